@@ -1,0 +1,1 @@
+"""Baseline networks and registration frameworks, each with an EP2T adapter."""

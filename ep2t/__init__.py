@@ -1,0 +1,36 @@
+"""ep2t: Event-Points-to-Tensor.
+
+Learned (EP2T, from E2PNet, NeurIPS 2023) and hand-crafted (E-Statistic) tensorisation of
+event-camera streams into ``[B, C, H, W]`` grids. Depends on torch and numpy only.
+"""
+from .events import EventBatch, Windows, fen_windows, fit_windows, sample_events, select_windows
+from .tensorize import (
+    EStatistic,
+    count_image,
+    feature_image,
+    normalized_time,
+    stack_by_count,
+    stack_by_time,
+    timestamp_image,
+    voxel_grid,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EventBatch",
+    "Windows",
+    "fen_windows",
+    "fit_windows",
+    "sample_events",
+    "select_windows",
+    "EStatistic",
+    "count_image",
+    "feature_image",
+    "normalized_time",
+    "stack_by_count",
+    "stack_by_time",
+    "timestamp_image",
+    "voxel_grid",
+    "__version__",
+]

@@ -1,0 +1,1 @@
+"""Experiments, dataset readers, the synthetic event world, benchmarks and CLIs."""
