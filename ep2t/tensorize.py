@@ -66,7 +66,9 @@ def normalized_time(batch: EventBatch) -> Tensor:
     """
     # a contiguous copy first: reductions over the strided column are ~20x slower on CPU
     t, m = batch.t.contiguous(), batch.mask
-    if t.numel() and bool(m.all()):
+    if t.shape[1] == 0:
+        return torch.zeros_like(t)
+    if bool(m.all()):
         # common case, no padding: no masked reductions needed
         t_min = t.amin(dim=1, keepdim=True)
         span = t.amax(dim=1, keepdim=True) - t_min
@@ -242,7 +244,8 @@ def voxel_grid(
 
     * ``"bilinear"`` (default, E2VID/DSEC): ``(bins - 1) * tn``; weights sum to 1.
     * ``"tonic"``: ``bins * tn`` as ``tonic.transforms.ToVoxelGrid``; mass past the last
-      bin is dropped (so the last event of each window is lost, as in tonic).
+      bin is dropped, as in tonic: the last event of each window and the upper share of
+      every event in the last bin are lost.
     * ``"centered"`` (Metavision): bin centres at ``(i + 0.5) / bins``, clamped at the
       edges so weights sum to 1.
 
