@@ -3,7 +3,10 @@
 Learned (EP2T, from E2PNet, NeurIPS 2023) and hand-crafted (E-Statistic) tensorisation of
 event-camera streams into ``[B, C, H, W]`` grids. Depends on torch and numpy only.
 """
+from .attention import STA, OffsetAttention
 from .events import EventBatch, Windows, fen_windows, fit_windows, sample_events, select_windows
+from .model import EP2T, EP2TConfig
+from .neighbors import CentreGrid, centre_knn, event_centre_knn
 from .tensorize import (
     EStatistic,
     count_image,
@@ -18,6 +21,13 @@ from .tensorize import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "EP2T",
+    "EP2TConfig",
+    "STA",
+    "OffsetAttention",
+    "CentreGrid",
+    "centre_knn",
+    "event_centre_knn",
     "EventBatch",
     "Windows",
     "fen_windows",

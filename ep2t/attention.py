@@ -1,0 +1,154 @@
+"""Offset attention (PCT-style) and the Spatio-temporal Separated Attention block (STA).
+
+Offset attention over ``M`` positions with features ``x`` ``[B, C, M]`` and an optional
+query source ``q_src`` (cross-attention; default ``x``)::
+
+    q = W_qk q_src,  k = W_qk x,  v = W_v x          (q and k share one projection)
+    E[i, j] = q_i . k_j
+    S = softmax_j(E)                                   (over keys)
+    A[i, j] = S[i, j] / sum_i' S[i', j]                (L1 over queries)
+    r_j = sum_i v_i A[i, j]
+    out = x + ReLU(W_t (x - r))
+
+Exact memory-efficient form (the fast path): with ``lse_i = logsumexp_j E[i, j]``,
+``A[i, j] = softmax_i(E[i, j] - lse_i)``, so two chunked passes (one for ``lse``, one for
+the column softmax) give the same result without keeping an ``M x M`` matrix alive for
+more than one chunk. PCT adds 1e-9 to the column sum; the log-space form needs no guard,
+so neither implementation uses it. PCT's BatchNorm after ``W_t`` is left out, as it is
+unused in the published EP2T code (only modules that are used exist).
+
+Positions can be masked (``mask`` ``[B, M]``): masked positions are neither keys nor
+queries, and their outputs are zero.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["offset_attention_weights", "OffsetAttention", "STA", "ATTENTION_IMPLS"]
+
+ATTENTION_IMPLS = ("fast", "dense")
+
+
+def _attend_dense(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor]) -> Tensor:
+    """Reference: the full ``[B, M, M]`` matrix, exactly as written in the module docstring."""
+    e = torch.bmm(q.transpose(1, 2), k)  # [B, M_i, M_j]
+    if mask is not None:
+        e = e.masked_fill(~mask[:, None, :], -math.inf)  # masked keys
+    s = torch.softmax(e, dim=-1)
+    if mask is not None:
+        s = s.masked_fill(~mask[:, :, None], 0.0)  # masked queries
+        s = torch.nan_to_num(s, nan=0.0)
+    a = s / s.sum(dim=1, keepdim=True)
+    a = torch.nan_to_num(a, nan=0.0)
+    return torch.bmm(v, a)  # [B, C, M_j]
+
+
+def _attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int) -> Tensor:
+    """Two-pass chunked evaluation of the same quantity; memory O(B * M * chunk)."""
+    b, _, m = q.shape
+    qt = q.transpose(1, 2)  # [B, M_i, d]
+    key_bias = None if mask is None else torch.zeros(b, 1, m, dtype=q.dtype, device=q.device).masked_fill(~mask[:, None, :], -math.inf)
+    # pass 1: lse_i over keys j
+    lse = torch.empty(b, m, dtype=q.dtype, device=q.device)
+    for s in range(0, m, chunk):
+        e = torch.bmm(qt[:, s : s + chunk], k)  # [B, c, M_j]
+        if key_bias is not None:
+            e = e + key_bias
+        lse[:, s : s + chunk] = torch.logsumexp(e, dim=-1)
+    # pass 2: for each chunk of positions j, softmax over queries i of E[i, j] - lse_i,
+    # laid out [j, i] so the softmax runs along contiguous memory
+    bias = -lse
+    if mask is not None:
+        bias = bias.masked_fill(~mask, -math.inf)
+    bias = bias.unsqueeze(1)  # [B, 1, M_i]
+    kt = k.transpose(1, 2)  # [B, M_j, d]
+    vt = v.transpose(1, 2)  # [B, M_i, C]
+    out = torch.empty(b, m, v.shape[1], dtype=v.dtype, device=v.device)
+    for s in range(0, m, chunk):
+        e = torch.baddbmm(bias, kt[:, s : s + chunk], q)  # [B, c, M_i]
+        out[:, s : s + chunk] = torch.bmm(torch.softmax(e, dim=-1), vt)
+    out = out.transpose(1, 2)
+    if mask is not None:
+        out = torch.nan_to_num(out, nan=0.0).masked_fill(~mask[:, None, :], 0.0)
+    return out
+
+
+def offset_attention_weights(q: Tensor, k: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+    """``A`` ``[B, M, M]`` of the module docstring (for inspection and tests)."""
+    eye = torch.eye(q.shape[2], dtype=q.dtype, device=q.device).expand(q.shape[0], -1, -1)
+    return _attend_dense(q, k, eye, mask)
+
+
+class OffsetAttention(nn.Module):
+    """Offset attention block; ``forward(x [B, C, M], q_src=None, mask=None) -> [B, C, M]``.
+
+    Args:
+        channels: ``C``; qk_ratio: ``C / d`` of the shared query/key projection (PCT: 4).
+        impl: ``"fast"`` (chunked two-pass) or ``"dense"`` (reference); can be overridden
+            per call. chunk: positions per chunk of the fast path.
+    """
+
+    def __init__(self, channels: int = 64, qk_ratio: int = 4, chunk: int = 1024) -> None:
+        super().__init__()
+        self.qk = nn.Conv1d(channels, max(1, channels // qk_ratio), 1, bias=False)
+        self.v = nn.Conv1d(channels, channels, 1)
+        self.trans = nn.Conv1d(channels, channels, 1)
+        self.chunk = chunk
+
+    def forward(self, x: Tensor, q_src: Optional[Tensor] = None, mask: Optional[Tensor] = None, impl: str = "fast") -> Tensor:
+        if impl not in ATTENTION_IMPLS:
+            raise ValueError(f"impl={impl!r} must be one of {ATTENTION_IMPLS}")
+        q = self.qk(x if q_src is None else q_src)
+        k = self.qk(x)
+        v = self.v(x)
+        r = _attend_dense(q, k, v, mask) if impl == "dense" else _attend_fast(q, k, v, mask, self.chunk)
+        out = x + F.relu(self.trans(x - r))
+        if mask is not None:
+            out = out.masked_fill(~mask[:, None, :], 0.0)
+        return out
+
+
+class STA(nn.Module):
+    """Spatio-temporal Separated Attention (paper Sec. 3.1.2).
+
+    ``forward(f_s, f_t, f_st, mask=None) -> [B, C, M]`` with each input ``[B, C, M]``
+    (spatial, temporal, spatio-temporal LA features). With ``separated=True``::
+
+        G = A(f_st), T = A(f_t), S = A(f_s), Tc = A(f_t, q=f_s), Sc = A(f_s, q=f_t)
+        R = sigmoid(tanh(T * sigmoid(Tc)) * sigmoid(G) + tanh(S * sigmoid(Sc)) * sigmoid(G))
+        out = f_st + R * tanh(G)
+
+    (self-attention per domain, cross-attention between domains, retention gates, merge
+    into the spatio-temporal domain; five attention blocks, each with its own weights).
+    ``separated=False`` is the ablation "w/o S-T separation in STA": the three feature
+    sets are summed and pass one offset attention block.
+    """
+
+    def __init__(self, channels: int = 64, separated: bool = True, chunk: int = 1024) -> None:
+        super().__init__()
+        self.separated = separated
+        if separated:
+            self.att_st = OffsetAttention(channels, chunk=chunk)
+            self.att_t = OffsetAttention(channels, chunk=chunk)
+            self.att_s = OffsetAttention(channels, chunk=chunk)
+            self.cross_t = OffsetAttention(channels, chunk=chunk)
+            self.cross_s = OffsetAttention(channels, chunk=chunk)
+        else:
+            self.att = OffsetAttention(channels, chunk=chunk)
+
+    def forward(self, f_s: Tensor, f_t: Tensor, f_st: Tensor, mask: Optional[Tensor] = None, impl: str = "fast") -> Tensor:
+        if not self.separated:
+            return self.att(f_s + f_t + f_st, mask=mask, impl=impl)
+        g = self.att_st(f_st, mask=mask, impl=impl)
+        t = self.att_t(f_t, mask=mask, impl=impl)
+        s = self.att_s(f_s, mask=mask, impl=impl)
+        tc = self.cross_t(f_t, q_src=f_s, mask=mask, impl=impl)
+        sc = self.cross_s(f_s, q_src=f_t, mask=mask, impl=impl)
+        sg = torch.sigmoid(g)
+        r = torch.sigmoid(torch.tanh(t * torch.sigmoid(tc)) * sg + torch.tanh(s * torch.sigmoid(sc)) * sg)
+        return f_st + r * torch.tanh(g)

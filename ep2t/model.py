@@ -1,0 +1,407 @@
+"""EP2T: Event-Points-to-Tensor (E2PNet, NeurIPS 2023, Sec. 3.1).
+
+Data flow for ``B`` windows of ``N`` (padded) events, ``M`` aggregation centres::
+
+    events --normalise--> points [B, N, 3] (x/W, y/H, t in [0, 1]) + polarity
+      LA   (x3 metrics)   -> F_s, F_t, F_st          [B, 64, M]   (Local Aggregation)
+      STA                 -> F                        [B, 64, M]   (Separated Attention)
+      FP                  -> per-event features       [B, N, 64]   (Feature Propagation)
+      head                -> point features (L2-norm) [B, N, 64]   (``point_features``)
+                             + per-event weight in (0, 1) [B, N]
+      tensorisers         -> grid [B, 64 + 13, H, W]               (``forward``)
+
+Choices where the paper and the published code differ or are silent (see
+``shared/notes/official-code-pitfalls.md``):
+
+* x, y and t are all normalised, and centres live in the same space (the code normalised
+  x only, collapsing every neighbourhood).
+* The K neighbours are chosen by the weighted metric ``w_space d_space + w_time d_time``
+  (the code used a hard ball). A neighbour is then replaced by the centre's nearest event
+  when ``d_space >= radius_space`` or ``d_time >= radius_time``: by default the radii
+  equal the branch weights, as the paper writes; they are separate parameters.
+* FP uses the ``fp_k`` nearest centres (default 4) with ``w = 1 / max(d^2, 1e-5)``;
+  ``fp_k=None`` uses all centres, the paper's formula.
+* The feature image is the per-pixel *mean* of point features: deterministic, no noise.
+* The learned per-event weight reaches every hand-crafted channel; those blocks are
+  max-normalised per sample (differentiable) as in :class:`ep2t.EStatistic`.
+* BatchNorm statistics are taken over valid events / centres of non-empty samples only
+  (padding never takes part).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .attention import STA
+from .events import EventBatch
+from .neighbors import CentreGrid, centre_knn, event_centre_knn
+from .tensorize import (
+    _max_normalise,
+    count_image,
+    feature_image,
+    normalized_time,
+    stack_by_count,
+    stack_by_time,
+    timestamp_image,
+    voxel_grid,
+)
+
+__all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
+
+TENSORIZERS = ("feature", "stack", "voxel", "count", "time")
+
+
+@dataclasses.dataclass
+class EP2TConfig:
+    """Configuration of :class:`EP2T`; the defaults are the paper's settings.
+
+    Attributes:
+        height, width: nominal input size (the paper crops 256x256); any size is accepted.
+        centres: aggregation-centre grid ``(nx, ny, nt)``; ``centre_margin`` its margin
+            (``None``: centres at cell centres).
+        k: neighbours per centre in LA.
+        branch_weights: ``(w_space, w_time)`` of the spatial, temporal and
+            spatio-temporal branches.
+        radius_space, radius_time: per-branch replacement thresholds on the mean squared
+            spatial / temporal distance; ``None`` = the branch weights (the paper).
+        la_channels: LA shared MLP widths (input is 7: dx, dy, dt, x, y, t, p).
+        fp_k: centres per event in FP (``None`` = all centres); fp_channels: FP MLP.
+        head_hidden, feature_dim: head ``fp_channels[-1] -> head_hidden -> feature_dim``.
+        tensorizers: which grids to emit, from ``"feature"`` (``feature_dim`` channels),
+            ``"stack"`` (``frames``), ``"voxel"`` (``2 * bins``), ``"count"`` (2), ``"time"`` (2).
+        stacking: ``"time"`` (SBT) or ``"count"`` (SBN); voxel_scaling: see ``voxel_grid``.
+        use_la_fp, use_sta, sta_separation: ablation switches (paper Table 2). Without LA+FP,
+            a per-event MLP embeds each event and STA runs over events; with neither,
+            EP2T reduces to E-Statistic (13 channels, nothing learned).
+        impl: ``"fast"`` or ``"dense"`` (reference); attention_chunk, knn_chunk: the fast
+            path's memory bounds.
+    """
+
+    height: int = 256
+    width: int = 256
+    centres: Tuple[int, int, int] = (30, 30, 5)
+    centre_margin: Optional[Tuple[float, float, float]] = None
+    k: int = 64
+    branch_weights: Tuple[Tuple[float, float], ...] = ((0.8, 0.1), (0.1, 0.8), (0.5, 0.5))
+    radius_space: Optional[Tuple[float, float, float]] = None
+    radius_time: Optional[Tuple[float, float, float]] = None
+    la_channels: Tuple[int, ...] = (16, 32, 64)
+    fp_k: Optional[int] = 4
+    fp_channels: Tuple[int, ...] = (64, 64, 64)
+    head_hidden: int = 256
+    feature_dim: int = 64
+    tensorizers: Tuple[str, ...] = TENSORIZERS
+    frames: int = 3
+    bins: int = 3
+    stacking: str = "time"
+    voxel_scaling: str = "bilinear"
+    use_la_fp: bool = True
+    use_sta: bool = True
+    sta_separation: bool = True
+    impl: str = "fast"
+    attention_chunk: int = 256
+    knn_chunk: int = 2048
+
+    def __post_init__(self) -> None:
+        self.centres = tuple(int(c) for c in self.centres)
+        self.branch_weights = tuple(tuple(float(w) for w in p) for p in self.branch_weights)
+        self.tensorizers = tuple(self.tensorizers)
+        self.la_channels = tuple(self.la_channels)
+        self.fp_channels = tuple(self.fp_channels)
+        if len(self.branch_weights) != 3 or any(len(p) != 2 or min(p) <= 0 for p in self.branch_weights):
+            raise ValueError(f"branch_weights must be three positive (w_space, w_time) pairs, got {self.branch_weights}")
+        for name in ("radius_space", "radius_time"):
+            v = getattr(self, name)
+            if v is not None:
+                if len(v) != 3:
+                    raise ValueError(f"{name} must have one value per branch (3), got {v}")
+                setattr(self, name, tuple(float(x) for x in v))
+        bad = [t for t in self.tensorizers if t not in TENSORIZERS]
+        if bad or not self.tensorizers:
+            raise ValueError(f"tensorizers {bad or '()'} not in {TENSORIZERS}")
+        if self.impl not in ("fast", "dense"):
+            raise ValueError(f"impl={self.impl!r} must be 'fast' or 'dense'")
+        if self.k < 1 or (self.fp_k is not None and not 1 <= self.fp_k <= self.num_centres):
+            raise ValueError(f"k={self.k} must be >= 1 and fp_k={self.fp_k} in [1, {self.num_centres}] or None")
+        if self.stacking not in ("time", "count"):
+            raise ValueError(f"stacking={self.stacking!r} must be 'time' or 'count'")
+        if not self.learned and "feature" in self.tensorizers:
+            # nothing is learned: the ablation "w/o LA+STA+FP" is plain E-Statistic
+            self.tensorizers = tuple(t for t in self.tensorizers if t != "feature")
+
+    @property
+    def num_centres(self) -> int:
+        nx, ny, nt = self.centres
+        return nx * ny * nt
+
+    @property
+    def learned(self) -> bool:
+        """False when every learned module is switched off (E-Statistic only)."""
+        return self.use_la_fp or self.use_sta
+
+    def radii(self) -> List[Tuple[float, float]]:
+        rs = self.radius_space or tuple(w[0] for w in self.branch_weights)
+        rt = self.radius_time or tuple(w[1] for w in self.branch_weights)
+        return list(zip(rs, rt))
+
+    def to_dict(self) -> Dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Dict) -> "EP2TConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - fields
+        if unknown:
+            raise ValueError(f"unknown EP2TConfig fields {sorted(unknown)}")
+        return cls(**d)
+
+
+# --------------------------------------------------------------------------------------
+# building blocks
+# --------------------------------------------------------------------------------------
+class MaskedBatchNorm(nn.BatchNorm1d):
+    """BatchNorm over rows ``[R, C]`` whose statistics use only rows where ``mask``.
+
+    In training mode with fewer than two valid rows the running statistics are used
+    (a batch statistic of one value is undefined). Masked rows come out as zero.
+    """
+
+    def forward(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:  # type: ignore[override]
+        if mask is None or bool(mask.all()):
+            if self.training and x.shape[0] < 2:
+                return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+            return super().forward(x)
+        out = torch.zeros_like(x)
+        xv = x[mask]
+        train = self.training and xv.shape[0] >= 2
+        out[mask] = F.batch_norm(xv, self.running_mean, self.running_var, self.weight, self.bias, train, self.momentum, self.eps)
+        return out
+
+
+class SharedMLP(nn.Module):
+    """Linear + MaskedBatchNorm + ReLU per layer on rows ``[R, C_in] -> [R, C_out]``
+    (a 1x1 convolution over points, written as a matmul)."""
+
+    def __init__(self, c_in: int, widths: Sequence[int], last_act: bool = True) -> None:
+        super().__init__()
+        self.linears = nn.ModuleList()
+        self.norms = nn.ModuleList()
+        c = c_in
+        for w in widths:
+            self.linears.append(nn.Linear(c, w, bias=False))
+            self.norms.append(MaskedBatchNorm(w))
+            c = w
+        self.last_act = last_act
+
+    def forward(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        n = len(self.linears)
+        for i, (lin, bn) in enumerate(zip(self.linears, self.norms)):
+            if self.training:
+                x = bn(lin(x), mask)
+            else:
+                # inference: BatchNorm is an affine map; fold it into the matmul (the
+                # separate BN pass over [rows, C] costs as much as the matmul itself)
+                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+                x = F.linear(x, lin.weight * scale[:, None], bn.bias - bn.running_mean * scale)
+            if i < n - 1 or self.last_act:
+                x = F.relu_(x) if not x.requires_grad else F.relu(x)
+        return x
+
+
+def _gather_points(values: Tensor, idx: Tensor) -> Tensor:
+    """``values`` ``[B, N, C]`` at ``idx`` ``[B, ...]`` -> ``[B, ..., C]``."""
+    b, n, c = values.shape
+    flat = idx.reshape(b, -1) + (torch.arange(b, device=idx.device) * n).unsqueeze(1)
+    return values.reshape(b * n, c)[flat.reshape(-1)].reshape(*idx.shape, c)
+
+
+class LocalAggregation(nn.Module):
+    """One LA branch: K neighbours of each centre under one metric, shared MLP, max over K.
+
+    ``forward(points [B, N, 3], polarity [B, N], mask [B, N], centres [M, 3]) -> [B, C, M]``.
+    """
+
+    def __init__(self, w_space: float, w_time: float, radius_space: float, radius_time: float, k: int,
+                 channels: Sequence[int] = (16, 32, 64), knn_chunk: int = 2048) -> None:
+        super().__init__()
+        self.w_space, self.w_time = w_space, w_time
+        self.radius_space, self.radius_time = radius_space, radius_time
+        self.k, self.knn_chunk = k, knn_chunk
+        self.mlp = SharedMLP(7, channels)
+
+    def neighbours(self, points: Tensor, mask: Tensor, centres: Tensor, impl: str) -> Tensor:
+        """int64 ``[B, M, K]`` neighbour indices after the radius replacement."""
+        idx, _, found = centre_knn(points, mask, centres, self.k, self.w_space, self.w_time, impl=impl, chunk=self.knn_chunk)
+        d = _gather_points(points, idx) - centres[None, :, None, :]
+        d_space = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) * 0.5
+        d_time = d[..., 2] * d[..., 2]
+        far = (~found) | (d_space >= self.radius_space) | (d_time >= self.radius_time)
+        return torch.where(far, idx[..., :1].expand_as(idx), idx)
+
+    def forward(self, points: Tensor, polarity: Tensor, mask: Tensor, centres: Tensor, impl: str = "fast") -> Tensor:
+        b, n, _ = points.shape
+        m = centres.shape[0]
+        idx = self.neighbours(points, mask, centres, impl)
+        feats = torch.cat([points, polarity.unsqueeze(-1)], -1)  # [B, N, 4]
+        nb = _gather_points(feats, idx)  # [B, M, K, 4]
+        rel = nb[..., :3] - centres[None, :, None, :]
+        x = torch.cat([rel, nb], -1)  # dx, dy, dt, x, y, t, p
+        nonempty = mask.any(1)  # [B]
+        row_mask = nonempty[:, None].expand(b, m * self.k).reshape(-1)
+        y = self.mlp(x.reshape(-1, 7), row_mask)
+        y = y.reshape(b, m, self.k, -1).amax(dim=2)  # [B, M, C]
+        y = y * nonempty[:, None, None].to(y.dtype)
+        return y.transpose(1, 2).contiguous()
+
+
+class FeaturePropagation(nn.Module):
+    """Centre features to events: inverse-squared-distance weights over the ``k`` nearest
+    centres (``k=None``: all), then a shared MLP on ``cat(interpolated, x, y, t, p)``.
+
+    ``forward(points [B, N, 3], polarity [B, N], mask [B, N], f [B, C, M]) -> [B, N, C_out]``.
+    """
+
+    def __init__(self, grid: CentreGrid, in_channels: int, channels: Sequence[int], k: Optional[int] = 4) -> None:
+        super().__init__()
+        self.grid, self.k = grid, k
+        self.mlp = SharedMLP(in_channels + 4, channels)
+
+    def interpolate(self, points: Tensor, f: Tensor, impl: str = "fast", chunk: int = 4096) -> Tensor:
+        """``[B, N, C]`` weighted average of centre features ``f`` ``[B, C, M]``."""
+        b, n, _ = points.shape
+        fm = f.transpose(1, 2)  # [B, M, C]
+        if self.k is None:  # the paper's formula: every centre contributes
+            centres = self.grid.coords(points.device, points.dtype)
+            step = n if impl == "dense" else chunk
+            out = []
+            for s in range(0, max(n, 1), step):
+                d = points[:, s : s + step, None, :] - centres[None, None]
+                w = 1.0 / (d * d).sum(-1).clamp_min(1e-5)
+                w = w / w.sum(-1, keepdim=True)
+                out.append(torch.bmm(w, fm))
+            return torch.cat(out, 1)[:, :n]
+        idx, d2 = event_centre_knn(points, self.grid, self.k, impl=impl)
+        w = 1.0 / d2.clamp_min(1e-5)
+        w = w / w.sum(-1, keepdim=True)
+        nb = _gather_points(fm, idx)  # [B, N, k, C]
+        return (w.unsqueeze(-1) * nb).sum(2)
+
+    def forward(self, points: Tensor, polarity: Tensor, mask: Tensor, f: Tensor, impl: str = "fast") -> Tensor:
+        b, n, _ = points.shape
+        x = torch.cat([self.interpolate(points, f, impl), points, polarity.unsqueeze(-1)], -1)
+        return self.mlp(x.reshape(b * n, -1), mask.reshape(-1)).reshape(b, n, -1)
+
+
+# --------------------------------------------------------------------------------------
+# EP2T
+# --------------------------------------------------------------------------------------
+class EP2T(nn.Module):
+    """Event-Points-to-Tensor: learned grid representation of event windows.
+
+    ``forward(batch) -> [B, out_channels, H, W]``; ``point_features(batch) -> [B, N, C]``.
+    With the default config ``out_channels = 77`` (64 feature + 3 SBT + 6 voxel + 2 count
+    + 2 timestamp), the channel count of the authors' models. See the module docstring.
+    """
+
+    def __init__(self, config: Optional[EP2TConfig] = None) -> None:
+        super().__init__()
+        cfg = config or EP2TConfig()
+        self.config = cfg
+        self.grid = CentreGrid(cfg.centres, cfg.centre_margin)
+        width = cfg.la_channels[-1]
+        if cfg.use_la_fp:
+            self.la = nn.ModuleList(
+                LocalAggregation(ws, wt, rs, rt, cfg.k, cfg.la_channels, cfg.knn_chunk)
+                for (ws, wt), (rs, rt) in zip(cfg.branch_weights, cfg.radii())
+            )
+            self.fp = FeaturePropagation(self.grid, width, cfg.fp_channels, cfg.fp_k)
+            head_in = cfg.fp_channels[-1]
+        elif cfg.use_sta:
+            # ablation w/o LA+FP: each event embedded alone, one MLP per branch
+            self.embed = nn.ModuleList(SharedMLP(4, cfg.la_channels) for _ in range(3))
+            head_in = width
+        if cfg.use_sta:
+            self.sta = STA(width, cfg.sta_separation, cfg.attention_chunk)
+        if cfg.learned:
+            self.head = SharedMLP(head_in, (cfg.head_hidden, cfg.feature_dim), last_act=False)
+            self.weight_head = nn.Linear(cfg.feature_dim, 1)
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def out_channels(self) -> int:
+        c = self.config
+        sizes = {"feature": c.feature_dim, "stack": c.frames, "voxel": 2 * c.bins, "count": 2, "time": 2}
+        return sum(sizes[t] for t in c.tensorizers)
+
+    @property
+    def channel_names(self) -> List[str]:
+        c = self.config
+        s = "sbt" if c.stacking == "time" else "sbn"
+        names = {
+            "feature": [f"feat{i}" for i in range(c.feature_dim)],
+            "stack": [f"{s}{i}" for i in range(c.frames)],
+            "voxel": [f"voxel_{p}{i}" for p in ("neg", "pos") for i in range(c.bins)],
+            "count": ["count_neg", "count_pos"],
+            "time": ["time_neg", "time_pos"],
+        }
+        return [n for t in c.tensorizers for n in names[t]]
+
+    # ------------------------------------------------------------------ the network
+    def _points(self, batch: EventBatch) -> Tuple[Tensor, Tensor]:
+        xy = batch.events[..., :2] / torch.tensor([batch.width, batch.height], dtype=torch.float32, device=batch.device)
+        pts = torch.cat([xy, normalized_time(batch).unsqueeze(-1)], -1)
+        return pts * batch.mask.unsqueeze(-1), batch.p
+
+    def _features_and_weights(self, batch: EventBatch, impl: Optional[str]) -> Tuple[Tensor, Tensor]:
+        cfg = self.config
+        if not cfg.learned:
+            raise ValueError("this EP2T has LA, STA and FP switched off: it has no point features (it is E-Statistic)")
+        impl = impl or cfg.impl
+        pts, pol = self._points(batch)
+        mask = batch.mask
+        b, n, _ = pts.shape
+        if cfg.use_la_fp:
+            centres = self.grid.coords(pts.device, pts.dtype)
+            f_s, f_t, f_st = (la(pts, pol, mask, centres, impl) for la in self.la)
+            if cfg.use_sta:
+                f = self.sta(f_s, f_t, f_st, impl=impl)
+            else:
+                f = f_s + f_t + f_st
+            per_event = self.fp(pts, pol, mask, f, impl)  # [B, N, C]
+        else:
+            x = torch.cat([pts, pol.unsqueeze(-1)], -1).reshape(b * n, 4)
+            f_s, f_t, f_st = (e(x, mask.reshape(-1)).reshape(b, n, -1).transpose(1, 2) for e in self.embed)
+            per_event = self.sta(f_s, f_t, f_st, mask=mask, impl=impl).transpose(1, 2)
+        h = self.head(per_event.reshape(b * n, -1), mask.reshape(-1)).reshape(b, n, -1)
+        feats = F.normalize(h, dim=-1) * mask.unsqueeze(-1)
+        weights = torch.sigmoid(self.weight_head(feats).squeeze(-1)) * mask
+        return feats, weights
+
+    def point_features(self, batch: EventBatch, impl: Optional[str] = None) -> Tensor:
+        """Per-event features ``[B, N, feature_dim]`` (unit norm; zero on padding): "w/o TR"."""
+        return self._features_and_weights(batch, impl)[0]
+
+    def forward(self, batch: EventBatch, impl: Optional[str] = None) -> Tensor:
+        """``[B, out_channels, H, W]``; ``impl`` overrides ``config.impl`` for this call."""
+        if not isinstance(batch, EventBatch):
+            raise ValueError(f"EP2T expects an ep2t.EventBatch, got {type(batch).__name__}; build one with EventBatch.from_*")
+        cfg = self.config
+        feats, weights = self._features_and_weights(batch, impl) if cfg.learned else (None, None)
+        blocks = []
+        for t in cfg.tensorizers:
+            if t == "feature":
+                blocks.append(feature_image(batch, feats))
+            elif t == "stack":
+                fn = stack_by_time if cfg.stacking == "time" else stack_by_count
+                blocks.append(_max_normalise(fn(batch, cfg.frames, weights)))
+            elif t == "voxel":
+                blocks.append(_max_normalise(voxel_grid(batch, cfg.bins, weights, cfg.voxel_scaling)))
+            elif t == "count":
+                blocks.append(_max_normalise(count_image(batch, weights)))
+            else:
+                blocks.append(timestamp_image(batch, weights))
+        return torch.cat(blocks, 1)

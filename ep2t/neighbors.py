@@ -1,0 +1,480 @@
+"""Aggregation-centre grids and exact spatio-temporal k-nearest-neighbour search.
+
+Two searches, each with an obviously correct dense reference and a fast path behind one
+signature (``impl="dense"`` / ``impl="fast"``); both return bit-identical results.
+
+* :func:`centre_knn` (Local Aggregation): for every centre the ``k`` nearest *events* under
+  the weighted metric ``w_space * d_space + w_time * d_time`` with
+  ``d_space = (dx^2 + dy^2) / 2`` and ``d_time = dt^2`` (mean squared distance per domain,
+  paper Sec. 3.1.1), in normalised coordinates (x/W, y/H, t in [0, 1]).
+* :func:`event_centre_knn` (Feature Propagation): for every event the ``k`` nearest
+  *centres* under the plain squared Euclidean distance.
+
+Ordering is total: by distance, ties by index (lowest first), so results never depend on
+the order of a sort or on the device. Internally the pair (distance, index) is packed in
+one int64 key (the float32 bits of a non-negative distance order like the float).
+
+Fast centre search: events are bucketed into the cells of a ``gx x gy x gt`` grid and
+sorted by cell, so one row of cells along x is one contiguous range of events. For each
+centre a box of cells sized from the expected k-NN distance is searched; the result is
+accepted only when the k-th distance is below the distance to the box's unsearched
+outside (so it is provably the exact answer); the others retry with a box twice as large,
+and the last few fall back to an exact chunked scan. No ``[centres x events]`` matrix is
+built; work and memory grow with the number of candidate pairs, i.e. linearly in events.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import List, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["CentreGrid", "weighted_sq_dist", "centre_knn", "event_centre_knn", "KNN_IMPLS"]
+
+KNN_IMPLS = ("fast", "dense")
+_SENTINEL = torch.iinfo(torch.int64).max
+_LOW32 = (1 << 32) - 1
+HEADROOM, GROWTH, LEVELS = 1.5, 2.0, 6  # first-ball size, its growth per retry, retries
+
+
+# --------------------------------------------------------------------------------------
+# the centre grid
+# --------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class CentreGrid:
+    """A uniform ``nx x ny x nt`` grid of aggregation centres in normalised space.
+
+    Args:
+        shape: ``(nx, ny, nt)``; the paper uses ``(30, 30, 5)`` = 4500 centres.
+        margin: per-axis distance from 0 and 1 of the outermost centres. ``None`` places
+            centres at cell centres, ``(i + 0.5) / n`` (a margin of half a spacing).
+
+    Centre ``m`` has grid index ``(ix, iy, it)`` with ``m = (it * ny + iy) * nx + ix``.
+    """
+
+    shape: Tuple[int, int, int] = (30, 30, 5)
+    margin: Optional[Tuple[float, float, float]] = None
+
+    def __post_init__(self) -> None:
+        if len(self.shape) != 3 or any(int(n) < 1 for n in self.shape):
+            raise ValueError(f"CentreGrid.shape must be three positive ints, got {self.shape}")
+        if self.margin is not None and (len(self.margin) != 3 or any(not 0 <= m <= 0.5 for m in self.margin)):
+            raise ValueError(f"CentreGrid.margin must be three floats in [0, 0.5], got {self.margin}")
+
+    @property
+    def num_centres(self) -> int:
+        nx, ny, nt = self.shape
+        return nx * ny * nt
+
+    def axes(self, device=None, dtype=torch.float32) -> List[Tensor]:
+        """Per-axis centre coordinates ``[nx]``, ``[ny]``, ``[nt]``."""
+        out = []
+        for i, n in enumerate(self.shape):
+            if self.margin is None:
+                out.append((torch.arange(n, device=device, dtype=torch.float64) + 0.5).div(n).to(dtype))
+            else:
+                m = self.margin[i]
+                ax = torch.linspace(m, 1 - m, n, device=device, dtype=torch.float64) if n > 1 else torch.full((1,), 0.5, device=device, dtype=torch.float64)
+                out.append(ax.to(dtype))
+        return out
+
+    def coords(self, device=None, dtype=torch.float32) -> Tensor:
+        """``[M, 3]`` centre coordinates (x, y, t), ordered as documented above."""
+        xs, ys, ts = self.axes(device, dtype)
+        t, y, x = torch.meshgrid(ts, ys, xs, indexing="ij")
+        return torch.stack([x.reshape(-1), y.reshape(-1), t.reshape(-1)], dim=1)
+
+
+# --------------------------------------------------------------------------------------
+# shared pieces
+# --------------------------------------------------------------------------------------
+def weighted_sq_dist(a: Tensor, b: Tensor, w_space: float, w_time: float) -> Tensor:
+    """``w_space * (dx^2 + dy^2) / 2 + w_time * dt^2`` over the last axis (x, y, t).
+
+    Both implementations call this one function on the same coordinates, so their
+    distances agree bit for bit.
+    """
+    d = a - b
+    dx, dy, dt = d.unbind(-1)
+    return w_space * ((dx * dx + dy * dy) * 0.5) + w_time * (dt * dt)
+
+
+def _sq_dist(a: Tensor, b: Tensor) -> Tensor:
+    d = a - b
+    dx, dy, dt = d.unbind(-1)
+    return dx * dx + dy * dy + dt * dt
+
+
+def _pack(dist: Tensor, index: Tensor) -> Tensor:
+    """int64 key ordering by (distance, index); ``dist`` float32 >= 0, ``index`` < 2**32."""
+    bits = dist.to(torch.float32).contiguous().view(torch.int32).to(torch.int64)
+    return (bits << 32) | index.to(torch.int64)
+
+
+def _unpack(key: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """(index int64, distance float32, found bool) from keys; the sentinel is 'not found'."""
+    found = key != _SENTINEL
+    index = torch.where(found, key & _LOW32, torch.zeros_like(key))
+    bits = torch.where(found, key >> 32, torch.full_like(key, 0x7F800000))  # +inf
+    dist = bits.to(torch.int32).view(torch.float32)
+    return index, dist, found
+
+
+def _finish(idx: Tensor, dist: Tensor, found: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Slots without a neighbour point at the nearest one (slot 0), or 0 when none exists."""
+    idx = torch.where(found, idx, idx[..., :1].expand_as(idx))
+    return idx, dist, found
+
+
+def _check_impl(impl: str) -> None:
+    if impl not in KNN_IMPLS:
+        raise ValueError(f"impl={impl!r} must be one of {KNN_IMPLS}")
+
+
+# --------------------------------------------------------------------------------------
+# centre -> events (Local Aggregation)
+# --------------------------------------------------------------------------------------
+def centre_knn(
+    points: Tensor,
+    mask: Tensor,
+    centres: Tensor,
+    k: int,
+    w_space: float,
+    w_time: float,
+    impl: str = "fast",
+    cells: Optional[Tuple[int, int, int]] = None,
+    chunk: int = 2048,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """The ``k`` nearest valid events of every centre under the weighted metric.
+
+    Args:
+        points: float32 ``[B, N, 3]`` normalised (x, y, t) in ``[0, 1]``.
+        mask: bool ``[B, N]`` valid events.
+        centres: float32 ``[M, 3]`` (shared by all samples).
+        k: neighbours per centre.
+        w_space, w_time: metric weights (both ``> 0``).
+        impl: ``"fast"`` (bucketed grid search) or ``"dense"`` (full distance matrix and a
+            stable full sort: the reference).
+        cells: bucket grid ``(gx, gy, gt)`` of the fast path (default: ~1-2 events a cell).
+        chunk: centres processed together (bounds the fast path's memory).
+    Returns:
+        ``idx`` int64 ``[B, M, k]`` event indices into ``N``, ordered nearest first;
+        ``dist`` float32 ``[B, M, k]``; ``found`` bool ``[B, M, k]``, False for slots
+        beyond a sample's event count (their ``idx`` repeats the nearest; 0 and ``inf``
+        for an empty sample).
+    """
+    _check_impl(impl)
+    if not (w_space > 0 and w_time > 0):
+        raise ValueError(f"metric weights must be positive, got w_space={w_space}, w_time={w_time}")
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if impl == "dense":
+        return _centre_knn_dense(points, mask, centres, k, w_space, w_time)
+    return _centre_knn_grid(points, mask, centres, k, w_space, w_time, cells, chunk)
+
+
+def _centre_knn_dense(points, mask, centres, k, ws, wt):
+    b, n, _ = points.shape
+    m = centres.shape[0]
+    if n == 0:
+        z = torch.zeros(b, m, k, dtype=torch.int64, device=points.device)
+        return z, torch.full((b, m, k), math.inf, device=points.device), torch.zeros(b, m, k, dtype=torch.bool, device=points.device)
+    d = weighted_sq_dist(centres[None, :, None, :], points[:, None, :, :], ws, wt)  # [B, M, N]
+    d = d.masked_fill(~mask[:, None, :], math.inf)
+    # a stable full sort: ties resolve to the lower event index, as in the fast path
+    dist, order = torch.sort(d, dim=-1, stable=True)
+    kk = min(k, n)
+    idx, dist = order[..., :kk], dist[..., :kk]
+    if kk < k:
+        pad = k - kk
+        idx = torch.cat([idx, idx.new_zeros(b, m, pad)], -1)
+        dist = torch.cat([dist, dist.new_full((b, m, pad), math.inf)], -1)
+    found = torch.isfinite(dist)
+    return _finish(idx, dist, found)
+
+
+def _default_cells(rho: float, ws: float, wt: float, per_extent: float = 2.0) -> Tuple[int, int, int]:
+    """Bucket grid whose cells are ~1/per_extent of the first ball's half-extents per axis
+    (anisotropic like the metric, so boxes hug the ball without many rows)."""
+    ex, et = math.sqrt(2 * rho / ws), math.sqrt(rho / wt)
+    gxy = int(min(256, max(1, math.ceil(per_extent / ex))))
+    gt = int(min(256, max(1, math.ceil(per_extent / et))))
+    return (gxy, gxy, gt)
+
+
+def _bucket(points: Tensor, mask: Tensor, cells: Tuple[int, int, int]):
+    """Sort events by (sample, t-cell, y-cell, x-cell); CSR starts/counts per cell."""
+    b, n, _ = points.shape
+    gx, gy, gt = cells
+    g = torch.tensor([gx, gy, gt], device=points.device)
+    ci = (points * g.to(points.dtype)).floor().to(torch.int64)
+    ci = torch.minimum(ci.clamp_min(0), g - 1)
+    per_sample = gx * gy * gt
+    bidx = torch.arange(b, device=points.device).unsqueeze(1)
+    cell = ((bidx * gt + ci[..., 2]) * gy + ci[..., 1]) * gx + ci[..., 0]
+    cell = torch.where(mask, cell, torch.full_like(cell, b * per_sample))  # padding sorts last
+    flat = cell.reshape(-1)
+    order = torch.sort(flat, stable=True).indices
+    counts = torch.bincount(flat, minlength=b * per_sample + 1)[: b * per_sample]
+    starts = torch.cumsum(counts, 0) - counts
+    return order, starts, counts
+
+
+def _centre_knn_grid(points, mask, centres, k, ws, wt, cells, chunk):
+    b, n, _ = points.shape
+    m = centres.shape[0]
+    dev = points.device
+    out_key = torch.full((b * m, k), _SENTINEL, dtype=torch.int64, device=dev)
+    n_valid = mask.sum(1)
+    if n == 0 or int(n_valid.max()) == 0:
+        idx, dist, found = _unpack(out_key.view(b, m, k))
+        return _finish(idx, dist, found)
+    # first ball: the k-NN distance expected for uniformly spread events, with 1.5x headroom
+    # (volume of {ws*(dx^2+dy^2)/2 + wt*dt^2 <= rho} is (4pi/3) * (2/ws) * rho^1.5 / sqrt(wt))
+    nv = n_valid.to(torch.float64).clamp_min(1)
+    rho0 = (HEADROOM * k * math.sqrt(wt) / (nv * (4 * math.pi / 3) * (2 / ws))) ** (2.0 / 3.0)
+    if cells is None:
+        cells = _default_cells(float(rho0.mean()), ws, wt)
+    order, starts, counts = _bucket(points, mask, cells)
+    pts_sorted = points.reshape(-1, 3)[order]
+    idx_sorted = order % n  # index within its sample
+
+    q_b = torch.arange(b, device=dev).repeat_interleave(m)
+    q_m = torch.arange(m, device=dev).repeat(b)
+    rho = _local_rho(counts, cells, centres[q_m], q_b, rho0[q_b], k, ws, wt)
+    todo = torch.nonzero(n_valid[q_b] > 0).squeeze(1)
+    for level in range(LEVELS):
+        if todo.numel() == 0:
+            break
+        keep: List[Tensor] = []
+        for s in range(0, todo.numel(), chunk):
+            qi = todo[s : s + chunk]
+            keys, resolved = _grid_pass(
+                points.dtype, pts_sorted, idx_sorted, starts, counts, centres[q_m[qi]], q_b[qi],
+                rho[qi] * (GROWTH**level), k, ws, wt, cells,
+            )
+            out_key[qi[resolved]] = keys[resolved]
+            keep.append(qi[~resolved])
+        todo = torch.cat(keep)
+    if todo.numel():
+        # the few centres still open (isolated, or crowded by a far cluster): exact scan
+        for s in range(0, todo.numel(), max(1, chunk // 4)):
+            qi = todo[s : s + max(1, chunk // 4)]
+            out_key[qi] = _scan_keys(points, mask, centres[q_m[qi]], q_b[qi], k, ws, wt)
+    idx, dist, found = _unpack(out_key.view(b, m, k))
+    return _finish(idx, dist, found)
+
+
+def _local_rho(counts, cells, q, qb, rho, k, ws, wt, rounds: int = 2) -> Tensor:
+    """Per-centre first-ball size from the local event density (float64 ``[Q]``).
+
+    The density is read off a summed-area table of the bucket counts over the ball's
+    bounding box; the ball is then resized to hold ``HEADROOM * k`` events at that
+    density. Only the speed depends on this guess, never the result.
+    """
+    gx, gy, gt = cells
+    b = int(qb.max()) + 1 if qb.numel() else 1
+    c = counts.view(-1, gt, gy, gx)[:b].to(torch.float64)
+    sat = torch.zeros(c.shape[0], gt + 1, gy + 1, gx + 1, dtype=torch.float64, device=c.device)
+    sat[:, 1:, 1:, 1:] = c.cumsum(1).cumsum(2).cumsum(3)
+    qd = q.to(torch.float64)
+    unit = (4 * math.pi / 3) * (2 / ws) / math.sqrt(wt)  # ball volume / rho^1.5
+    for _ in range(rounds):
+        ex, et = torch.sqrt(2 * rho / ws), torch.sqrt(rho / wt)
+        lo, hi = [], []
+        for a, (e, g) in enumerate(((ex, gx), (ex, gy), (et, gt))):
+            lo.append(torch.floor((qd[:, a] - e) * g).clamp(0, g - 1).to(torch.int64))
+            hi.append(torch.floor((qd[:, a] + e) * g).clamp(0, g - 1).to(torch.int64) + 1)
+        x0, y0, t0 = lo
+        x1, y1, t1 = hi
+        cnt = (sat[qb, t1, y1, x1] - sat[qb, t0, y1, x1] - sat[qb, t1, y0, x1] - sat[qb, t1, y1, x0]
+               + sat[qb, t0, y0, x1] + sat[qb, t0, y1, x0] + sat[qb, t1, y0, x0] - sat[qb, t0, y0, x0])
+        vol = (x1 - x0).to(torch.float64) / gx * (y1 - y0).to(torch.float64) / gy * (t1 - t0).to(torch.float64) / gt
+        density = (cnt / vol).clamp_min(1.0)  # at least one event per unit volume
+        rho = (HEADROOM * k / (density * unit)) ** (2.0 / 3.0)
+    return rho
+
+
+def _scan_keys(points, mask, q, qb, k, ws, wt) -> Tensor:
+    """Exact k smallest keys of queries ``q`` [Q, 3] against all events of their samples."""
+    n = points.shape[1]
+    d = weighted_sq_dist(q[:, None, :], points[qb], ws, wt)  # [Q, N]
+    key = _pack(d, torch.arange(n, device=points.device).expand_as(d))
+    key = key.masked_fill(~mask[qb], _SENTINEL)
+    kk = min(k, n)
+    top = torch.topk(key, kk, dim=1, largest=False, sorted=True).values
+    if kk < k:
+        top = torch.cat([top, top.new_full((top.shape[0], k - kk), _SENTINEL)], 1)
+    return top
+
+
+def _grid_pass(dtype, pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, cells):
+    """One box search for queries ``q`` [Q, 3]; returns their k smallest keys and which are exact."""
+    dev = q.device
+    gx, gy, gt = cells
+    per_sample = gx * gy * gt
+    qd = q.to(torch.float64)
+    ex = torch.sqrt(2.0 * rho / ws)  # half-extent of the metric ball along x, y
+    et = torch.sqrt(rho / wt)        # ... along t
+
+    def cell_range(c, e, g):
+        lo = torch.floor((c - e) * g).clamp(0, g - 1).to(torch.int64)
+        hi = torch.floor((c + e) * g).clamp(0, g - 1).to(torch.int64)
+        return lo, hi
+
+    y0, y1 = cell_range(qd[:, 1], ex, gy)
+    t0, t1 = cell_range(qd[:, 2], et, gt)
+    ny_q = y1 - y0 + 1
+    rows_q = ny_q * (t1 - t0 + 1)
+    nq = q.shape[0]
+    # one (query, y-cell, t-cell) row of cells is one contiguous run of sorted events;
+    # each row's x-range is trimmed to the ball's chord through that row
+    row_q = torch.arange(nq, device=dev).repeat_interleave(rows_q)
+    local = torch.arange(row_q.numel(), device=dev) - (torch.cumsum(rows_q, 0) - rows_q)[row_q]
+    iy = y0[row_q] + local % ny_q[row_q]
+    it = t0[row_q] + torch.div(local, ny_q[row_q], rounding_mode="floor")
+
+    def gap_to_cell(c, i, g):
+        lo, hi = i.to(torch.float64) / g, (i + 1).to(torch.float64) / g
+        return (lo - c).clamp_min(0) + (c - hi).clamp_min(0)
+
+    dy = gap_to_cell(qd[row_q, 1], iy, gy)
+    dt = gap_to_cell(qd[row_q, 2], it, gt)
+    budget = rho[row_q] - ws * 0.5 * dy * dy - wt * dt * dt
+    xe = torch.sqrt(2.0 * budget.clamp_min(0) / ws)
+    xa = torch.floor((qd[row_q, 0] - xe) * gx).clamp(0, gx - 1).to(torch.int64)
+    xb = torch.floor((qd[row_q, 0] + xe) * gx).clamp(0, gx - 1).to(torch.int64)
+    row_cell = (qb[row_q] * gt + it) * gy + iy
+    first = row_cell * gx + xa
+    last = row_cell * gx + xb
+    r_start = starts[first]
+    r_len = torch.where(budget >= 0, starts[last] + counts[last] - r_start, torch.zeros_like(r_start))
+    q_len = torch.zeros(nq, dtype=torch.int64, device=dev).index_add_(0, row_q, r_len)
+    total = int(q_len.sum())
+    width = max(int(q_len.max()), 1) if nq else 1
+    keys = torch.full((nq, max(width, 1)), _SENTINEL, dtype=torch.int64, device=dev)
+    if total:
+        r_off = torch.cumsum(r_len, 0) - r_len
+        cand_row = torch.arange(row_q.numel(), device=dev).repeat_interleave(r_len)
+        pos = torch.arange(total, device=dev) + (r_start - r_off)[cand_row]
+        cq = row_q[cand_row]
+        q_off = torch.cumsum(q_len, 0) - q_len
+        slot = torch.arange(total, device=dev) - q_off[cq]
+        d = weighted_sq_dist(q[cq], pts_sorted[pos], ws, wt)
+        keys[cq, slot] = _pack(d, idx_sorted[pos])
+    kk = min(k, keys.shape[1])
+    top = torch.topk(keys, kk, dim=1, largest=False, sorted=True).values
+    if kk < k:
+        top = torch.cat([top, top.new_full((nq, k - kk), _SENTINEL)], 1)
+    # every event with d <= rho lies in a searched cell, so the result is exact when the
+    # k-th candidate is below rho (a small safety factor covers float32 rounding of d);
+    # a ball reaching every corner of the domain searched everything
+    _, dk, found_k = _unpack(top[:, k - 1])
+    resolved = (found_k & (dk.to(torch.float64) < rho * (1 - 1e-5))) | (rho > ws + wt)
+    return top, resolved
+
+
+# --------------------------------------------------------------------------------------
+# events -> centres (Feature Propagation)
+# --------------------------------------------------------------------------------------
+def event_centre_knn(
+    points: Tensor, grid: CentreGrid, k: int, impl: str = "fast", chunk: int = 8192
+) -> Tuple[Tensor, Tensor]:
+    """The ``k`` nearest centres of every event (squared Euclidean, normalised space).
+
+    Args:
+        points: float32 ``[B, N, 3]``; grid: the centre grid; k: ``1 <= k <= M``.
+        impl: ``"fast"`` (per-axis candidates on the product grid, see below) or
+            ``"dense"`` (all ``N x M`` distances and a stable full sort).
+    Returns:
+        ``idx`` int64 ``[B, N, k]`` centre indices, nearest first; ``d2`` float32 ``[B, N, k]``.
+    """
+    _check_impl(impl)
+    m = grid.num_centres
+    if not 1 <= k <= m:
+        raise ValueError(f"k must be in [1, {m}] (the number of centres), got {k}")
+    centres = grid.coords(points.device, points.dtype)
+    b, n, _ = points.shape
+    flat = points.reshape(-1, 3)
+    if impl == "dense":
+        d = _sq_dist(flat[:, None, :], centres[None, :, :])  # [B*N, M]
+        d2, idx = torch.sort(d, dim=-1, stable=True)
+        return idx[:, :k].reshape(b, n, k), d2[:, :k].reshape(b, n, k)
+    keys = torch.empty(flat.shape[0], k, dtype=torch.int64, device=points.device)
+    for s in range(0, flat.shape[0], chunk):
+        keys[s : s + chunk] = _grid_event_keys(flat[s : s + chunk], grid, centres, k)
+    idx, d2, _ = _unpack(keys)
+    return idx.reshape(b, n, k), d2.reshape(b, n, k)
+
+
+def _axis_runs(coord: Tensor, axis: Tensor, lo: Tensor, length: int):
+    """Index runs ``lo .. lo + length - 1`` (clipped) along one sorted axis.
+
+    Returns the indices ``[P, length]``, their validity, and the gap from ``coord`` to the
+    nearest axis value *outside* the run (``inf`` where the run reaches the axis end).
+    """
+    n = axis.shape[0]
+    idx = lo[:, None] + torch.arange(length, device=coord.device)
+    valid = idx < n
+    idx = idx.clamp_max(n - 1)
+    hi = (lo + length - 1).clamp_max(n - 1)
+    inf = torch.full_like(coord, math.inf)
+    below = torch.where(lo > 0, coord - axis[(lo - 1).clamp_min(0)], inf)
+    above = torch.where(hi < n - 1, axis[(hi + 1).clamp_max(n - 1)] - coord, inf)
+    return idx, valid, torch.minimum(below, above).clamp_min(0)
+
+
+def _box_keys(p: Tensor, grid: CentreGrid, centres: Tensor, runs, k: int):
+    """k smallest keys over the product of per-axis runs, and whether that box is exact."""
+    nx, ny, _ = grid.shape
+    (ix, vx, gx), (iy, vy, gy), (it, vt, gt) = runs
+    cidx = (it[:, :, None, None] * ny + iy[:, None, :, None]) * nx + ix[:, None, None, :]
+    valid = vt[:, :, None, None] & vy[:, None, :, None] & vx[:, None, None, :]
+    cidx, valid = cidx.reshape(p.shape[0], -1), valid.reshape(p.shape[0], -1)
+    d = _sq_dist(p[:, None, :], centres[cidx])
+    key = _pack(d, cidx).masked_fill(~valid, _SENTINEL)
+    top = torch.topk(key, k, dim=1, largest=False, sorted=True).values
+    # anything outside the box is farther than its smallest per-axis gap
+    bound = torch.minimum(torch.minimum(gx * gx, gy * gy), gt * gt)
+    _, dk, found = _unpack(top[:, k - 1])
+    exact = found & ((dk < bound * (1 - 1e-5)) | torch.isinf(bound))
+    return top, dk, exact
+
+
+def _grid_event_keys(p: Tensor, grid: CentreGrid, centres: Tensor, k: int) -> Tensor:
+    """Exact k nearest centres of points ``p`` [P, 3] on the product grid.
+
+    Pass 1 searches the box formed by the k nearest values of each axis (k^3 centres;
+    it holds at least k centres, so its k-th distance bounds the true one). Where the
+    box might miss a closer centre (its k-th distance is not below the gap to the box's
+    outside), pass 2 searches the box of every axis value within that bound: anything
+    outside it is strictly farther than k centres inside, whatever the rounding.
+    """
+    axes = grid.axes(p.device, p.dtype)
+    runs = []
+    for a, ax in enumerate(axes):
+        n = ax.shape[0]
+        kk = min(k, n)
+        i = torch.searchsorted(ax, p[:, a].contiguous())
+        # the k nearest of a sorted axis are a contiguous run inside [i - k, i + k)
+        lo = (i - kk).clamp(0, max(n - 2 * kk, 0))
+        cand = lo[:, None] + torch.arange(min(2 * kk, n), device=p.device)
+        top = torch.topk(_pack((p[:, a, None] - ax[cand]) ** 2, cand), kk, dim=1, largest=False).values
+        runs.append(_axis_runs(p[:, a], ax, (top & _LOW32).amin(1), kk))
+    top, dk, exact = _box_keys(p, grid, centres, runs, k)
+    if bool(exact.all()):
+        return top
+    bad = torch.nonzero(~exact).squeeze(1)
+    pb = p[bad]
+    r = dk[bad].sqrt() * (1 + 1e-5) + 1e-7
+    runs = []
+    for a, ax in enumerate(axes):
+        lo = torch.searchsorted(ax, (pb[:, a] - r).contiguous())
+        hi = torch.searchsorted(ax, (pb[:, a] + r).contiguous(), right=True)
+        length = max(int((hi - lo).max()), 1)
+        runs.append(_axis_runs(pb[:, a], ax, lo, length))
+    top2, _, _ = _box_keys(pb, grid, centres, runs, k)
+    top[bad] = top2
+    return top
