@@ -34,48 +34,62 @@ __all__ = ["offset_attention_weights", "OffsetAttention", "STA", "ATTENTION_IMPL
 ATTENTION_IMPLS = ("fast", "dense")
 
 
+def _neg(dtype: torch.dtype) -> float:
+    # a finite "minus infinity": exp() of it is exactly 0, and fully masked rows stay
+    # finite (uniform) instead of NaN, so gradients never meet NaN
+    return torch.finfo(dtype).min / 2
+
+
 def _attend_dense(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor]) -> Tensor:
     """Reference: the full ``[B, M, M]`` matrix, exactly as written in the module docstring."""
     e = torch.bmm(q.transpose(1, 2), k)  # [B, M_i, M_j]
     if mask is not None:
-        e = e.masked_fill(~mask[:, None, :], -math.inf)  # masked keys
+        e = e.masked_fill(~mask[:, None, :], _neg(e.dtype))  # masked keys
     s = torch.softmax(e, dim=-1)
     if mask is not None:
-        s = s.masked_fill(~mask[:, :, None], 0.0)  # masked queries
-        s = torch.nan_to_num(s, nan=0.0)
-    a = s / s.sum(dim=1, keepdim=True)
-    a = torch.nan_to_num(a, nan=0.0)
-    return torch.bmm(v, a)  # [B, C, M_j]
+        s = s * mask[:, :, None].to(s.dtype)  # masked queries
+    a = s / s.sum(dim=1, keepdim=True).clamp_min(torch.finfo(s.dtype).tiny)
+    out = torch.bmm(v, a)  # [B, C, M_j]
+    return out if mask is None else out * mask[:, None, :].to(out.dtype)
 
 
 def _attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int) -> Tensor:
     """Two-pass chunked evaluation of the same quantity; memory O(B * M * chunk)."""
     b, _, m = q.shape
     qt = q.transpose(1, 2)  # [B, M_i, d]
-    key_bias = None if mask is None else torch.zeros(b, 1, m, dtype=q.dtype, device=q.device).masked_fill(~mask[:, None, :], -math.inf)
+    neg = _neg(q.dtype)
+    key_bias = None if mask is None else torch.zeros(b, 1, m, dtype=q.dtype, device=q.device).masked_fill(~mask[:, None, :], neg)
     # pass 1: lse_i over keys j
-    lse = torch.empty(b, m, dtype=q.dtype, device=q.device)
+    lse = []
     for s in range(0, m, chunk):
         e = torch.bmm(qt[:, s : s + chunk], k)  # [B, c, M_j]
         if key_bias is not None:
             e = e + key_bias
-        lse[:, s : s + chunk] = torch.logsumexp(e, dim=-1)
+        if e.requires_grad:
+            lse.append(torch.logsumexp(e, dim=-1))
+        else:  # the same, in place: max + log(sum(exp(e - max)))
+            mx = e.amax(dim=-1, keepdim=True)
+            lse.append((mx + e.sub_(mx).exp_().sum(dim=-1, keepdim=True).log_()).squeeze(-1))
+    bias = -torch.cat(lse, 1)
     # pass 2: for each chunk of positions j, softmax over queries i of E[i, j] - lse_i,
-    # laid out [j, i] so the softmax runs along contiguous memory
-    bias = -lse
+    # laid out [j, i] so the reductions run along contiguous memory. The bias rides in
+    # the matmul as an extra coordinate (k_j, 1) . (q_i, -lse_i), and the softmax's
+    # division is applied to the small [c, C] output instead of the [c, M] weights.
     if mask is not None:
-        bias = bias.masked_fill(~mask, -math.inf)
-    bias = bias.unsqueeze(1)  # [B, 1, M_i]
-    kt = k.transpose(1, 2)  # [B, M_j, d]
+        bias = bias.masked_fill(~mask, neg)
+    q_aug = torch.cat([q, bias.unsqueeze(1)], 1)  # [B, d + 1, M_i]
+    kt = torch.cat([k, torch.ones_like(k[:, :1])], 1).transpose(1, 2)  # [B, M_j, d + 1]
     vt = v.transpose(1, 2)  # [B, M_i, C]
-    out = torch.empty(b, m, v.shape[1], dtype=v.dtype, device=v.device)
+    out = []
     for s in range(0, m, chunk):
-        e = torch.baddbmm(bias, kt[:, s : s + chunk], q)  # [B, c, M_i]
-        out[:, s : s + chunk] = torch.bmm(torch.softmax(e, dim=-1), vt)
-    out = out.transpose(1, 2)
-    if mask is not None:
-        out = torch.nan_to_num(out, nan=0.0).masked_fill(~mask[:, None, :], 0.0)
-    return out
+        e = torch.bmm(kt[:, s : s + chunk], q_aug)  # [B, c, M_i]
+        if e.requires_grad:
+            w = (e - e.amax(dim=-1, keepdim=True)).exp()
+        else:
+            w = e.sub_(e.amax(dim=-1, keepdim=True)).exp_()
+        out.append(torch.bmm(w, vt) / w.sum(dim=-1, keepdim=True))
+    out = torch.cat(out, 1).transpose(1, 2)  # [B, C, M_j]
+    return out if mask is None else out * mask[:, None, :].to(out.dtype)
 
 
 def offset_attention_weights(q: Tensor, k: Tensor, mask: Optional[Tensor] = None) -> Tensor:
@@ -108,9 +122,7 @@ class OffsetAttention(nn.Module):
         v = self.v(x)
         r = _attend_dense(q, k, v, mask) if impl == "dense" else _attend_fast(q, k, v, mask, self.chunk)
         out = x + F.relu(self.trans(x - r))
-        if mask is not None:
-            out = out.masked_fill(~mask[:, None, :], 0.0)
-        return out
+        return out if mask is None else out * mask[:, None, :].to(out.dtype)
 
 
 class STA(nn.Module):

@@ -197,19 +197,43 @@ class SharedMLP(nn.Module):
             c = w
         self.last_act = last_act
 
-    def forward(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+    def _affine(self, i: int, x: Tensor, mask: Optional[Tensor], bias: bool = True) -> Tensor:
+        lin, bn = self.linears[i], self.norms[i]
+        if self.training:
+            return bn(lin(x), mask)
+        # inference: BatchNorm is an affine map; fold it into the matmul (a separate BN
+        # pass over [rows, C] costs as much as the matmul itself)
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        w = lin.weight * scale[:, None]
+        if not bias:
+            return x @ w.t()
+        return F.linear(x, w, bn.bias - bn.running_mean * scale)
+
+    def _bias(self, i: int) -> Tensor:
+        bn = self.norms[i]
+        return bn.bias - bn.running_mean * bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+
+    def _act(self, x: Tensor) -> Tensor:
+        return F.relu_(x) if not x.requires_grad else F.relu(x)
+
+    def forward(self, x: Tensor, mask: Optional[Tensor] = None, pool: Optional[int] = None) -> Tensor:
+        """``[R, C_in] -> [R, C_out]``; with ``pool=K`` rows come in groups of ``K`` and the
+        output is their max, ``[R / K, C_out]`` (in inference the last layer's bias and
+        ReLU, both monotone, are applied after the max, on K times fewer rows)."""
         n = len(self.linears)
-        for i, (lin, bn) in enumerate(zip(self.linears, self.norms)):
-            if self.training:
-                x = bn(lin(x), mask)
-            else:
-                # inference: BatchNorm is an affine map; fold it into the matmul (the
-                # separate BN pass over [rows, C] costs as much as the matmul itself)
-                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-                x = F.linear(x, lin.weight * scale[:, None], bn.bias - bn.running_mean * scale)
-            if i < n - 1 or self.last_act:
-                x = F.relu_(x) if not x.requires_grad else F.relu(x)
-        return x
+        for i in range(n - 1):
+            x = self._act(self._affine(i, x, mask))
+        act = self.last_act
+        if pool is None:
+            x = self._affine(n - 1, x, mask)
+            return self._act(x) if act else x
+        if self.training or not act:
+            x = self._affine(n - 1, x, mask)
+            x = self._act(x) if act else x
+            return x.reshape(-1, pool, x.shape[-1]).amax(1)
+        x = self._affine(n - 1, x, mask, bias=False)
+        x = x.reshape(-1, pool, x.shape[-1]).amax(1) + self._bias(n - 1)
+        return self._act(x)
 
 
 def _gather_points(values: Tensor, idx: Tensor) -> Tensor:
@@ -235,8 +259,11 @@ class LocalAggregation(nn.Module):
 
     def neighbours(self, points: Tensor, mask: Tensor, centres: Tensor, impl: str) -> Tensor:
         """int64 ``[B, M, K]`` neighbour indices after the radius replacement."""
-        idx, _, found = centre_knn(points, mask, centres, self.k, self.w_space, self.w_time, impl=impl, chunk=self.knn_chunk)
-        d = _gather_points(points, idx) - centres[None, :, None, :]
+        # neighbour selection runs in float32 whatever the model dtype, so that both
+        # implementations order candidates by the same rounded distances
+        p32, c32 = points.float(), centres.float()
+        idx, _, found = centre_knn(p32, mask, c32, self.k, self.w_space, self.w_time, impl=impl, chunk=self.knn_chunk)
+        d = _gather_points(p32, idx) - c32[None, :, None, :]
         d_space = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) * 0.5
         d_time = d[..., 2] * d[..., 2]
         far = (~found) | (d_space >= self.radius_space) | (d_time >= self.radius_time)
@@ -252,8 +279,7 @@ class LocalAggregation(nn.Module):
         x = torch.cat([rel, nb], -1)  # dx, dy, dt, x, y, t, p
         nonempty = mask.any(1)  # [B]
         row_mask = nonempty[:, None].expand(b, m * self.k).reshape(-1)
-        y = self.mlp(x.reshape(-1, 7), row_mask)
-        y = y.reshape(b, m, self.k, -1).amax(dim=2)  # [B, M, C]
+        y = self.mlp(x.reshape(-1, 7), row_mask, pool=self.k).reshape(b, m, -1)  # max over K: [B, M, C]
         y = y * nonempty[:, None, None].to(y.dtype)
         return y.transpose(1, 2).contiguous()
 
@@ -284,8 +310,10 @@ class FeaturePropagation(nn.Module):
                 w = w / w.sum(-1, keepdim=True)
                 out.append(torch.bmm(w, fm))
             return torch.cat(out, 1)[:, :n]
-        idx, d2 = event_centre_knn(points, self.grid, self.k, impl=impl)
-        w = 1.0 / d2.clamp_min(1e-5)
+        idx, _ = event_centre_knn(points.float(), self.grid, self.k, impl=impl)
+        centres = self.grid.coords(points.device, points.dtype)
+        d = points.unsqueeze(2) - centres[idx]  # [B, N, k, 3]
+        w = 1.0 / (d * d).sum(-1).clamp_min(1e-5)
         w = w / w.sum(-1, keepdim=True)
         nb = _gather_points(fm, idx)  # [B, N, k, C]
         return (w.unsqueeze(-1) * nb).sum(2)
@@ -352,9 +380,11 @@ class EP2T(nn.Module):
 
     # ------------------------------------------------------------------ the network
     def _points(self, batch: EventBatch) -> Tuple[Tensor, Tensor]:
+        """Normalised points ``[B, N, 3]`` and polarity ``[B, N]`` in the parameters' dtype."""
+        dtype = next(self.parameters()).dtype if self.config.learned else torch.float32
         xy = batch.events[..., :2] / torch.tensor([batch.width, batch.height], dtype=torch.float32, device=batch.device)
         pts = torch.cat([xy, normalized_time(batch).unsqueeze(-1)], -1)
-        return pts * batch.mask.unsqueeze(-1), batch.p
+        return (pts * batch.mask.unsqueeze(-1)).to(dtype), batch.p.to(dtype)
 
     def _features_and_weights(self, batch: EventBatch, impl: Optional[str]) -> Tuple[Tensor, Tensor]:
         cfg = self.config

@@ -170,6 +170,7 @@ def centre_knn(
         raise ValueError(f"metric weights must be positive, got w_space={w_space}, w_time={w_time}")
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
+    points, centres = points.float(), centres.float()
     if impl == "dense":
         return _centre_knn_dense(points, mask, centres, k, w_space, w_time)
     return _centre_knn_grid(points, mask, centres, k, w_space, w_time, cells, chunk)
@@ -395,6 +396,7 @@ def event_centre_knn(
     m = grid.num_centres
     if not 1 <= k <= m:
         raise ValueError(f"k must be in [1, {m}] (the number of centres), got {k}")
+    points = points.float()
     centres = grid.coords(points.device, points.dtype)
     b, n, _ = points.shape
     flat = points.reshape(-1, 3)

@@ -345,13 +345,16 @@ def feature_image(batch: EventBatch, features: Tensor) -> Tensor:
     idx = (b * hw + _pixel_index(batch, torch.int64)).reshape(-1)
     keep = batch.mask.reshape(-1)
     idx_k, feat_k = idx[keep], features.reshape(-1, c)[keep]
+    # divide each event by its pixel's count first: the scatter then yields the mean
+    # directly, and the division touches N rows instead of B*H*W
+    counts = torch.bincount(idx_k, minlength=bsz * hw).to(features.dtype)
+    feat_k = feat_k / counts[idx_k].unsqueeze(1)
     sums = torch.zeros(bsz * hw, c, dtype=features.dtype, device=features.device)
     if feat_k.device.type == "cpu":
         sums = sums.index_add(0, idx_k, feat_k)
     else:
         sums = sums.index_put((idx_k,), feat_k, accumulate=True)
-    counts = torch.bincount(idx_k, minlength=bsz * hw).to(features.dtype).clamp_min(1).unsqueeze(1)
-    return (sums / counts).view(bsz, batch.height, batch.width, c).permute(0, 3, 1, 2)
+    return sums.view(bsz, batch.height, batch.width, c).permute(0, 3, 1, 2)
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,122 @@
+"""``python -m tasks.benchmark ep2t``: EP2T fast path vs dense reference (issue 3).
+
+Paper settings: B = 1, 8192 events sampled from a 20000-event window, 256x256, 4500
+centres, K = 64, inference (eval, no autograd). Reported: median latency and peak memory
+of both implementations in one process, and their ratios; the fast path's time for
+growing N; the paper's Table 5 sweep (sampling points, FEN).
+
+Two event distributions: "uniform" (events uniform in x, y, t) and "edges" (events
+along a dozen moving edges plus 10% noise, the structure real event windows have).
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+from .timing import format_table, median_time, peak_memory
+
+
+def edge_events(n: int, size: int, seed: int, noise: float = 0.1) -> np.ndarray:
+    """float64 ``[n, 4]`` (x, y, t s, p): events on moving line edges + uniform noise, time-sorted."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0, 0.05, n))
+    n_edges = 12
+    which = rng.integers(0, n_edges, n)
+    angle = rng.uniform(0, np.pi, n_edges)
+    offset0 = rng.uniform(0.2, 0.8, n_edges) * size
+    speed = rng.uniform(-2000, 2000, n_edges)  # px / s
+    along = rng.uniform(-0.5, 0.5, n) * size * rng.uniform(0.3, 1.0, n_edges)[which]
+    c = size / 2
+    nrm = offset0[which] - c + speed[which] * t + rng.normal(0, 1.0, n)  # distance of the edge from the centre
+    x = np.mod(c + np.cos(angle[which]) * nrm - np.sin(angle[which]) * along, size)
+    y = np.mod(c + np.sin(angle[which]) * nrm + np.cos(angle[which]) * along, size)
+    is_noise = rng.random(n) < noise
+    x[is_noise] = rng.uniform(0, size, is_noise.sum())
+    y[is_noise] = rng.uniform(0, size, is_noise.sum())
+    p = np.where(speed[which] > 0, 1.0, -1.0)
+    p[is_noise] = rng.choice([-1.0, 1.0], is_noise.sum())
+    return np.stack([np.floor(x), np.floor(y), t, p], 1)
+
+
+def uniform_events(n: int, size: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.stack([rng.integers(0, size, n), rng.integers(0, size, n), np.sort(rng.uniform(0, 0.05, n)),
+                     rng.choice([-1.0, 1.0], n)], 1).astype(np.float64)
+
+
+def _batch(kind: str, fen: int, points: int, size: int, seed: int = 0):
+    from ep2t import EventBatch, sample_events
+
+    window = (edge_events if kind == "edges" else uniform_events)(fen, size, seed)
+    idx = sample_events(len(window), points, "random", seed)
+    return EventBatch.from_array(window[idx], size, size)
+
+
+def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
+    from ep2t import EP2T, EP2TConfig
+
+    torch.manual_seed(0)
+    dev = torch.device(args.device)
+    model = EP2T(EP2TConfig()).eval().to(dev)
+    rows: List[Dict[str, object]] = []
+
+    def measure(batch, impl, repeats):
+        batch = batch.to(dev)
+        with torch.inference_mode():
+            t = median_time(lambda: model(batch, impl=impl), repeats, warmup=1, device=dev)
+            mem = peak_memory(lambda: model(batch, impl=impl), device=dev)
+        return t, mem
+
+    print(f"EP2T benchmark on {dev} ({torch.get_num_threads()} CPU threads), paper settings: "
+          "B=1, 8192 of 20000 events, 256x256, 30x30x5 centres, K=64, inference")
+    for kind in args.kinds:
+        b = _batch(kind, 20_000, 8192, 256)
+        t_f, m_f = measure(b, "fast", args.repeats)
+        if args.skip_dense:
+            t_d = m_d = float("nan")
+        else:
+            t_d, m_d = measure(b, "dense", args.dense_repeats)
+        rows.append({"events": kind, "fast ms": f"{t_f * 1e3:.0f}", "fast MB": f"{m_f / 2**20:.0f}",
+                     "dense ms": f"{t_d * 1e3:.0f}", "dense MB": f"{m_d / 2**20:.0f}",
+                     "speed-up": f"{t_d / t_f:.1f}x", "memory ratio": f"{m_d / max(m_f, 1):.1f}x"})
+    print(format_table(rows, list(rows[0].keys())))
+
+    scale: List[Dict[str, object]] = []
+    base = None
+    for n in args.scaling:
+        b = _batch("edges", n, n, 256)
+        t, m = measure(b, "fast", max(1, args.repeats // 2))
+        base = base or (n, t)
+        scale.append({"N events": f"{n:,}", "fast ms": f"{t * 1e3:.0f}", "MB": f"{m / 2**20:.0f}",
+                      "time ratio": f"{t / base[1]:.2f}", "N ratio": f"{n / base[0]:.0f}",
+                      "ms per 1k events": f"{t * 1e6 / n:.1f}"})
+    if scale:
+        print("\nFast path scaling (edges, all N events are points):")
+        print(format_table(scale, list(scale[0].keys())))
+
+    sweep: List[Dict[str, object]] = []
+    for fen, pts in [(20_000, 512), (20_000, 4096), (20_000, 8192), (20_000, 16384), (8192, 8192), (60_000, 8192)]:
+        if not args.sweep:
+            break
+        b = _batch("edges", fen, pts, 256)
+        t, m = measure(b, "fast", max(1, args.repeats // 2))
+        sweep.append({"FEN": f"{fen:,}", "sampling points": f"{pts:,}", "fast ms": f"{t * 1e3:.0f}", "MB": f"{m / 2**20:.0f}"})
+    if sweep:
+        print("\nTable 5 sweep (edges, fast path):")
+        print(format_table(sweep, list(sweep[0].keys())))
+    return rows + scale + sweep
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("ep2t", help="EP2T fast path vs dense reference, scaling, Table 5 sweep")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--kinds", nargs="+", default=["edges", "uniform"], choices=["edges", "uniform"])
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--dense-repeats", type=int, default=2)
+    p.add_argument("--skip-dense", action="store_true")
+    p.add_argument("--scaling", type=int, nargs="*", default=[2048, 8192, 32768, 131072])
+    p.add_argument("--no-sweep", dest="sweep", action="store_false")
+    p.set_defaults(fn=bench_ep2t)
