@@ -1,6 +1,7 @@
 """``python -m tasks <command>``: the experiments and tools of the project.
 
-Commands are added as the experiments land; ``python -m tasks --help`` lists them.
+    python -m tasks synth --preset e2p --out data/e2p      # synthetic data (issue 4)
+    python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
 """
 from __future__ import annotations
 
@@ -10,16 +11,22 @@ from typing import List, Optional
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tasks", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m tasks", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("benchmark", help="speed and memory benchmarks (same as python -m tasks.benchmark)")
     bench.add_argument("rest", nargs=argparse.REMAINDER)
+    bench.set_defaults(fn=None)
+    from .synthetic.cli import add_parser as add_synth
+
+    add_synth(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main
 
         return bench_main(args.rest)
-    return 2
+    args.fn(args)
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,127 @@
+"""``python -m tasks synth --preset <e2p|flow|recon|recognition> --out DIR --seed S [--tiny]``.
+
+Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for tests):
+
+* ``e2p``: one room; ``indoor_flying1..4`` (normal, 10 s each, as MVSEC's E2P split:
+  train 1-3, test 4) and ``indoor_flying4_challenging`` (same layout with HDR emitters,
+  fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``).
+* ``flow``: two MVSEC-layout sequences with GT flow (``flow_train``, ``flow_test``), 5 s.
+* ``recon``: two ECD-layout sequence folders, 5 s.
+* ``recognition``: an N-Caltech101-like tree of ``.bin`` files and an N-Cars-like tree of
+  ``.dat`` files.
+Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequence.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from .geometry import Pinhole, invert
+from .scene import Scene
+from .sensors import T_CAM_LIDAR
+from .world import Conditions, record_sequence, sequence_figure, write_manifest
+from .writers import write_ecd, write_mvsec, write_pcd, write_vector
+
+PRESETS = ("e2p", "flow", "recon", "recognition")
+
+
+def _tiny_camera() -> Pinhole:
+    return Pinhole(64, 48, 42.0, 42.0, 32.0, 24.0)
+
+
+def _bar(total: float, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=round(total, 3), desc=desc, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
+
+
+def _record(scene, camera, cond, seed, desc) -> Dict:
+    bar = _bar(cond.duration, desc)
+    last = [0.0]
+
+    def progress(t):
+        bar.update(t - last[0])
+        last[0] = t
+
+    rec = record_sequence(scene, camera, cond, seed, progress=progress)
+    bar.close()
+    return rec
+
+
+def _seq_info(rec: Dict, cond: Conditions) -> Dict:
+    ev = rec["events"]
+    dur = cond.duration
+    return {"conditions": cond.name, "duration_s": dur, "events": int(len(ev)),
+            "events_per_s": round(len(ev) / dur), "frames": int(len(rec["frames"])),
+            "lidar_scans": len(rec["scans"]), "sim_wall_s": round(rec["stats"]["sim_wall_s"], 1),
+            "render_samples": rec["stats"]["accepted"] + rec["stats"]["rejected"],
+            "contrast": cond.sim.contrast, "sigma": cond.sim.sigma, "refractory_s": cond.sim.refractory}
+
+
+def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dict:
+    if preset not in PRESETS:
+        raise ValueError(f"preset {preset!r} not in {PRESETS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    camera = _tiny_camera() if tiny else Pinhole()
+    info: Dict = {"preset": preset, "seed": seed, "tiny": tiny, "sensor": f"{camera.width}x{camera.height}",
+                  "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "sequences": {}}
+    dur = {"e2p": 10.0, "flow": 5.0, "recon": 5.0}.get(preset, 0.0)
+    if tiny:
+        dur = 0.3
+    if preset in ("e2p", "flow", "recon"):
+        scene = Scene.room(seed)
+        names: List = []
+        if preset == "e2p":
+            names = [(f"indoor_flying{i}", "normal", seed * 10 + i) for i in (1, 2, 3, 4)]
+            names.append(("indoor_flying4_challenging", "challenging", seed * 10 + 4))
+        elif preset == "flow":
+            names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2)]
+        else:
+            names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2)]
+        for name, cond_name, s in names:
+            cond = Conditions.preset(cond_name, dur)
+            sc = Scene.room(seed, hdr=True) if cond.hdr else scene
+            rec = _record(sc, camera, cond, s, name)
+            if preset == "recon":
+                write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
+            else:
+                write_mvsec(out, name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"],
+                            rec["depth"], rec["frame_ts"], rec["flow"], rec["flow_ts"], rec["scans"], rec["scan_ts"],
+                            camera, T_CAM_LIDAR)
+            sequence_figure(out / f"{name}.png", rec, camera, title=f"{preset}: {name} ({cond_name})")
+            info["sequences"][name] = _seq_info(rec, cond)
+        dense = scene.sample_surface(np.random.default_rng(seed), density=50 if tiny else 400)
+        write_pcd(out / "dense_map.pcd", dense)
+        info["dense_map_points"] = int(len(dense))
+        info["T_cam_lidar"] = T_CAM_LIDAR.tolist()
+        info["pose_convention"] = "davis/left/pose holds T_world_cam (camera-to-world), 100 Hz"
+    else:
+        from tqdm import tqdm
+
+        from .recognition import write_ncaltech_like, write_ncars_like
+
+        n_cls, per = (3, 2) if tiny else (10, 12)
+        size = (48, 36) if tiny else (240, 180)
+        with tqdm(total=n_cls * per, desc="N-Caltech101-like") as bar:
+            info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
+        tr, te = (2, 1) if tiny else (30, 10)
+        with tqdm(total=2 * (tr + te), desc="N-Cars-like") as bar:
+            info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
+    info["wall_s"] = round(time.perf_counter() - t_start, 1)
+    write_manifest(out, info)
+    return info
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("synth", help="generate synthetic data in the real dataset layouts")
+    p.add_argument("--preset", choices=PRESETS, default="e2p")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tiny", action="store_true", help="a seconds-long miniature (for tests)")
+    p.set_defaults(fn=lambda a: run_preset(a.preset, a.out, a.seed, a.tiny))

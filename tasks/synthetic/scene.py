@@ -1,0 +1,195 @@
+"""Procedural indoor scenes and a vectorised ray caster (torch, CPU or GPU).
+
+A scene is a room (the inside of an axis-aligned box) with axis-aligned boxes in it. The
+albedo is a function of the world position only (3-D value noise at a few octaves, plus
+high-contrast stripes), so every view of a surface point sees the same texture. Shading
+is Lambertian from a ceiling light plus ambient; optional emitters ("windows" and lamps)
+on the walls are 100-1000x brighter than the walls, for high dynamic range.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+@dataclasses.dataclass
+class Box:
+    lo: np.ndarray
+    hi: np.ndarray
+    albedo: float = 1.0
+
+
+@dataclasses.dataclass
+class Emitter:
+    """An axis-aligned rectangle on a room wall: ``axis`` and ``side`` pick the wall,
+    ``lo``/``hi`` bound the rectangle in world coordinates (the wall axis ignored)."""
+
+    axis: int
+    side: int
+    lo: np.ndarray
+    hi: np.ndarray
+    radiance: float
+
+
+@dataclasses.dataclass
+class Scene:
+    room_lo: np.ndarray
+    room_hi: np.ndarray
+    boxes: List[Box]
+    emitters: List[Emitter]
+    light: np.ndarray
+    seed: int
+    stripe_contrast: float = 0.35
+    stripe_sharpness: float = 3.0
+    patch_level: float = 0.6
+
+    def __post_init__(self) -> None:
+        rng = np.random.default_rng(self.seed + 7919)
+        # a band-limited random field: plane waves at three scales (0.7, 1.5 and 4 cycles/m)
+        freqs = np.repeat([0.7, 1.5, 4.0], 4)
+        dirs = rng.normal(size=(len(freqs), 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        self._waves = torch.from_numpy((dirs * freqs[:, None] * 2 * np.pi).astype(np.float32))
+        self._phase = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(freqs)).astype(np.float32))
+        self._amp = torch.from_numpy((np.repeat([0.5, 0.3, 0.2], 4) / 4 * 2).astype(np.float32))
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def room(seed: int = 0, size: Tuple[float, float, float] = (8.0, 6.0, 3.0), n_boxes: int = 6, hdr: bool = False) -> "Scene":
+        """A room of ``size`` metres with ``n_boxes`` boxes; layout drawn from ``seed``."""
+        rng = np.random.default_rng(seed)
+        lo = np.array([-size[0] / 2, -size[1] / 2, 0.0])
+        hi = np.array([size[0] / 2, size[1] / 2, size[2]])
+        boxes = []
+        for _ in range(n_boxes):
+            dims = rng.uniform([0.4, 0.4, 0.3], [1.2, 1.2, 1.6])
+            # boxes stand on the floor near the walls, leaving the middle free to fly
+            side = rng.integers(4)
+            cx = rng.uniform(lo[0] + 0.8, hi[0] - 0.8)
+            cy = rng.uniform(lo[1] + 0.8, hi[1] - 0.8)
+            if side == 0:
+                cx = lo[0] + dims[0] / 2 + 0.1
+            elif side == 1:
+                cx = hi[0] - dims[0] / 2 - 0.1
+            elif side == 2:
+                cy = lo[1] + dims[1] / 2 + 0.1
+            else:
+                cy = hi[1] - dims[1] / 2 - 0.1
+            c = np.array([cx, cy, dims[2] / 2])
+            boxes.append(Box(c - dims / 2, c + dims / 2, float(rng.uniform(0.5, 1.0))))
+        emitters = []
+        if hdr:
+            for _ in range(2):
+                axis, side = int(rng.integers(2)), int(rng.integers(2))
+                a = 1 - axis
+                centre = rng.uniform(lo[a] + 1.5, hi[a] - 1.5)
+                elo, ehi = lo.copy(), hi.copy()
+                elo[a], ehi[a] = centre - 0.6, centre + 0.6
+                elo[2], ehi[2] = 1.0, 2.2
+                emitters.append(Emitter(axis, side, elo, ehi, float(rng.uniform(100, 1000))))
+        light = np.array([0.0, 0.0, size[2] - 0.05])
+        return Scene(lo, hi, boxes, emitters, light, seed)
+
+    def free_space(self, margin: float = 0.8) -> Tuple[np.ndarray, np.ndarray]:
+        """A box of camera positions away from walls, floor, ceiling and boxes' tops."""
+        top = max([b.hi[2] for b in self.boxes], default=0.0)
+        lo = self.room_lo + margin
+        hi = self.room_hi - margin
+        lo[2] = max(lo[2], min(top + 0.3, hi[2] - 0.2))
+        return lo, hi
+
+    # ------------------------------------------------------------------ texture
+    def albedo(self, p: Tensor) -> Tensor:
+        """Albedo in (0, 1] at world points ``p`` ``[R, 3]`` (a function of position only).
+
+        Mostly plain walls with gentle shading variation, and textured patches (posters,
+        clutter: high-contrast stripes) over about a quarter of the surface, as indoor
+        scenes are: most pixels see little texture, edges are where events come from.
+        """
+        w = self._waves.to(p.device)
+        waves = torch.sin(p @ w.T + self._phase.to(p.device)) * self._amp.to(p.device)
+        field = waves.sum(1)  # ~[-1, 1]
+        patch = torch.sigmoid(10 * (waves[:, 4:8].sum(1) * 2 - self.patch_level))  # ~25% of the area
+        stripes = 0.5 + 0.5 * torch.tanh(self.stripe_sharpness * torch.sin(p[:, 0] * 9.0 + p[:, 1] * 6.0 + p[:, 2] * 7.5 + 2 * field))
+        return (0.45 + 0.06 * field + patch * self.stripe_contrast * (stripes - 0.5)).clamp(0.03, 1.0)
+
+    # ------------------------------------------------------------------ ray casting
+    def intersect(self, origins: Tensor, dirs: Tensor) -> Dict[str, Tensor]:
+        """First hit of rays (float32 ``[R, 3]`` each) with the room and boxes.
+
+        Returns ``t`` (ray parameter, metres along unit rays), ``point`` ``[R, 3]``,
+        ``normal`` ``[R, 3]`` (facing the ray), ``box_albedo`` ``[R]`` and ``radiance``
+        ``[R]`` (emission, 0 where none).
+        """
+        dev = origins.device
+        inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
+        lo = torch.as_tensor(self.room_lo, dtype=dirs.dtype, device=dev)
+        hi = torch.as_tensor(self.room_hi, dtype=dirs.dtype, device=dev)
+        t1, t2 = (lo - origins) * inv, (hi - origins) * inv
+        tfar = torch.maximum(t1, t2)
+        t_hit, axis = tfar.min(dim=1)
+        normal = torch.zeros_like(dirs)
+        normal.scatter_(1, axis[:, None], -torch.sign(dirs.gather(1, axis[:, None])))
+        albedo = torch.ones_like(t_hit)
+        for box in self.boxes:
+            blo = torch.as_tensor(box.lo, dtype=dirs.dtype, device=dev)
+            bhi = torch.as_tensor(box.hi, dtype=dirs.dtype, device=dev)
+            a, b = (blo - origins) * inv, (bhi - origins) * inv
+            tnear, ax = torch.minimum(a, b).max(dim=1)
+            tout = torch.maximum(a, b).min(dim=1).values
+            hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_hit)
+            t_hit = torch.where(hit, tnear, t_hit)
+            n_box = torch.zeros_like(dirs).scatter_(1, ax[:, None], -torch.sign(dirs.gather(1, ax[:, None])))
+            normal = torch.where(hit[:, None], n_box, normal)
+            albedo = torch.where(hit, torch.full_like(albedo, box.albedo), albedo)
+        point = origins + dirs * t_hit[:, None]
+        radiance = torch.zeros_like(t_hit)
+        for e in self.emitters:
+            wall = self.room_lo[e.axis] if e.side == 0 else self.room_hi[e.axis]
+            on_wall = (point[:, e.axis] - wall).abs() < 1e-3
+            inside = on_wall
+            for a in range(3):
+                if a != e.axis:
+                    inside = inside & (point[:, a] >= e.lo[a]) & (point[:, a] <= e.hi[a])
+            radiance = torch.where(inside, torch.full_like(radiance, e.radiance), radiance)
+        return {"t": t_hit, "point": point, "normal": normal, "box_albedo": albedo, "radiance": radiance}
+
+    def shade(self, hit: Dict[str, Tensor]) -> Tensor:
+        """Scene radiance ``[R]`` at the hits (view-independent: Lambert + ambient + emission)."""
+        light = torch.as_tensor(self.light, dtype=hit["point"].dtype, device=hit["point"].device)
+        to_l = light - hit["point"]
+        dist2 = (to_l * to_l).sum(1).clamp_min(0.25)
+        lambert = ((to_l * hit["normal"]).sum(1) / dist2.sqrt()).clamp_min(0)
+        light_term = 0.35 + 0.65 * lambert * (4.0 / dist2).clamp(max=1.0)
+        diffuse = self.albedo(hit["point"]) * hit["box_albedo"] * light_term
+        return torch.where(hit["radiance"] > 0, hit["radiance"], diffuse)
+
+    def sample_surface(self, rng: np.random.Generator, density: float = 400.0) -> np.ndarray:
+        """Dense map: float32 ``[P, 3]`` points uniform on every visible surface (per m^2)."""
+        faces = []
+        for lo, hi, inside in [(self.room_lo, self.room_hi, True)] + [(b.lo, b.hi, False) for b in self.boxes]:
+            for axis in range(3):
+                for side in (0, 1):
+                    if not inside and axis == 2 and side == 0:
+                        continue  # box bottoms rest on the floor
+                    faces.append((lo, hi, axis, side))
+        pts = []
+        for lo, hi, axis, side in faces:
+            others = [a for a in range(3) if a != axis]
+            area = (hi[others[0]] - lo[others[0]]) * (hi[others[1]] - lo[others[1]])
+            n = max(1, int(area * density))
+            p = np.empty((n, 3))
+            for a in others:
+                p[:, a] = rng.uniform(lo[a], hi[a], n)
+            p[:, axis] = lo[axis] if side == 0 else hi[axis]
+            pts.append(p)
+        pts = np.concatenate(pts)
+        # drop points hidden inside boxes (room faces covered by a box, box faces touching)
+        keep = np.ones(len(pts), bool)
+        for b in self.boxes:
+            keep &= ~np.all((pts > b.lo + 1e-6) & (pts < b.hi - 1e-6), axis=1)
+        return pts[keep].astype(np.float32)

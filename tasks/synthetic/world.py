@@ -1,0 +1,130 @@
+"""Recording synthetic sequences and the presets of ``python -m tasks synth``."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from .esim import EventSimulator, SimulatorConfig, simulate
+from .geometry import Pinhole, Trajectory, invert
+from .render import Renderer, flow_from_depth
+from .scene import Scene
+from .sensors import T_CAM_LIDAR, FrameCamera, FrameCameraConfig, Lidar, LidarConfig
+
+
+@dataclasses.dataclass
+class Conditions:
+    """Recording conditions: 'normal' or 'challenging' (fast motion, HDR, low light)."""
+
+    name: str = "normal"
+    duration: float = 10.0
+    n_waypoints: int = 4
+    look_spread: float = 0.6
+    hdr: bool = False
+    light_scale: float = 1.0
+    sim: SimulatorConfig = dataclasses.field(default_factory=lambda: SimulatorConfig(min_dt=5e-3, refractory=1e-4))
+    frames: FrameCameraConfig = dataclasses.field(default_factory=FrameCameraConfig)
+
+    @staticmethod
+    def preset(name: str, duration: float = 10.0) -> "Conditions":
+        if name == "normal":
+            return Conditions("normal", duration)
+        if name == "challenging":
+            return Conditions("challenging", duration, n_waypoints=9, look_spread=0.9, hdr=True, light_scale=0.15,
+                              frames=FrameCameraConfig(exposure=0.03, gain=1.6, read_noise=0.02))
+        raise ValueError(f"conditions {name!r} must be 'normal' or 'challenging'")
+
+
+def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
+                    progress: Optional[Callable[[float], None]] = None, lidar: bool = True) -> Dict[str, np.ndarray]:
+    """Simulate one sequence: events, frames, depth, flow, poses, LiDAR scans.
+
+    Returns numpy arrays; times in seconds from the sequence start.
+    """
+    rng = np.random.default_rng(seed)
+    lo, hi = scene.free_space()
+    c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
+    traj = Trajectory.random(rng, c - half, c + half, conditions.duration, conditions.n_waypoints, look_spread=conditions.look_spread)
+    renderer = Renderer(scene, camera)
+    scale = conditions.light_scale
+
+    def irradiance(t: float) -> np.ndarray:
+        return renderer.render(traj.pose(float(np.clip(t, 0, conditions.duration))))["irradiance"] * scale
+
+    sim = EventSimulator(camera.height, camera.width, conditions.sim, seed)
+    t0 = time.perf_counter()
+    events, stats = simulate(irradiance, 0.0, conditions.duration, sim, progress=progress)
+    stats["sim_wall_s"] = time.perf_counter() - t0
+    fc = FrameCamera(conditions.frames, seed + 1)
+    rate = conditions.frames.rate
+    frame_ts = np.arange(0.5 / rate, conditions.duration, 1 / rate)
+    frames = np.stack([fc.capture(irradiance, t) for t in frame_ts]) if len(frame_ts) else np.zeros((0, camera.height, camera.width), np.uint8)
+    depth = np.stack([renderer.render(traj.pose(t))["depth"] for t in frame_ts]) if len(frame_ts) else np.zeros((0, camera.height, camera.width))
+    flow = np.stack([flow_from_depth(camera, d, traj.pose(t), traj.pose(min(t + 1 / rate, conditions.duration)))
+                     for d, t in zip(depth, frame_ts)]) if len(frame_ts) else np.zeros((0, 2, camera.height, camera.width))
+    pose_ts = np.arange(0.0, conditions.duration + 1e-9, 0.01)
+    poses = traj.poses(pose_ts)
+    scan_ts = np.arange(0.05, conditions.duration, 0.1)
+    scans: List[np.ndarray] = []
+    if lidar:
+        lid = Lidar(scene, LidarConfig(), T_CAM_LIDAR, seed + 2)
+        scans = [lid.scan(traj.pose(t)) for t in scan_ts]
+    return {"events": events, "frames": frames, "frame_ts": frame_ts, "depth": depth, "flow": flow,
+            "flow_ts": frame_ts, "poses": poses, "pose_ts": pose_ts, "scans": scans, "scan_ts": scan_ts,
+            "stats": stats, "trajectory": traj}
+
+
+def sequence_figure(path: Path, rec: Dict, camera: Pinhole, scene_map: Optional[np.ndarray] = None, title: str = "") -> None:
+    """Events as an image beside the frame, the depth and the LiDAR points projected."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    i = len(rec["frame_ts"]) // 2
+    t = rec["frame_ts"][i]
+    ev = rec["events"]
+    sel = (ev["t"] >= t - 0.01) & (ev["t"] < t + 0.01)
+    img = np.zeros((camera.height, camera.width))
+    np.add.at(img, (ev["y"][sel], ev["x"][sel]), ev["p"][sel])
+    fig, ax = plt.subplots(1, 4, figsize=(16, 3.4))
+    ax[0].imshow(rec["frames"][i], cmap="gray", vmin=0, vmax=255)
+    ax[0].set_title(f"frame t={t:.2f}s")
+    v = max(1, np.abs(img).max() / 2)
+    ax[1].imshow(img, cmap="bwr", vmin=-v, vmax=v)
+    ax[1].set_title(f"events +-10 ms ({sel.sum()}), red=ON")
+    ax[2].imshow(rec["depth"][i], cmap="viridis")
+    ax[2].set_title("depth (m)")
+    ax[3].imshow(rec["frames"][i], cmap="gray", vmin=0, vmax=255)
+    j = int(np.argmin(np.abs(rec["scan_ts"] - t))) if len(rec["scans"]) else None
+    if j is not None:
+        pts = rec["scans"][j][:, :3]
+        T_wc = rec["trajectory"].pose(float(rec["scan_ts"][j]))
+        pc = pts @ T_CAM_LIDAR[:3, :3].T + T_CAM_LIDAR[:3, 3]
+        uv, z = camera.project(pc)
+        ok = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+        ax[3].scatter(uv[ok, 0], uv[ok, 1], c=z[ok], s=1, cmap="jet")
+        ax[3].set_title("LiDAR scan projected")
+    for a in ax:
+        a.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def write_manifest(out: Path, info: Dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").write_text(json.dumps(info, indent=2, default=str))
+    lines = [f"# Synthetic data: preset {info.get('preset')}", ""]
+    for k, v in info.items():
+        if k != "sequences":
+            lines.append(f"- {k}: {v}")
+    for name, s in info.get("sequences", {}).items():
+        lines.append(f"\n## {name}")
+        lines.extend(f"- {k}: {v}" for k, v in s.items())
+    (out / "MANIFEST.md").write_text("\n".join(lines) + "\n")
