@@ -2,6 +2,7 @@
 
     python -m tasks.benchmark tensorize      # ep2t vs tonic, count image and voxel grid
     python -m tasks.benchmark ep2t           # EP2T fast path vs dense reference (issue 3)
+    python -m tasks.benchmark synth          # event simulator throughput (issue 4)
 """
 from __future__ import annotations
 
@@ -80,11 +81,11 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--repeats", type=int, default=7)
     p.set_defaults(fn=bench_tensorize)
-    try:
-        from .bench_ep2t import add_parser as add_ep2t  # issue 3
-        add_ep2t(sub)
-    except ImportError:
-        pass
+    from .bench_ep2t import add_parser as add_ep2t
+    from .bench_synth import add_parser as add_synth
+
+    add_ep2t(sub)
+    add_synth(sub)
     args = parser.parse_args(argv)
     args.fn(args)
     return 0

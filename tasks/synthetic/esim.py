@@ -18,7 +18,9 @@ Noise and non-idealities (all off with their defaults at 0):
 
 Sampling (:func:`simulate`): adaptive, so that no pixel's log intensity changes by more
 than ``max_log_step`` (default the threshold) between two accepted samples; a sample that
-changes more is rejected and the step halved, down to ``min_dt``. Output events are
+changes more is rejected and the step halved, down to ``min_dt`` (the documented rate cap:
+occlusion edges jump across a point-sampled pixel, which no step resolves, and cheap
+presets cap the render rate; there the linear interpolation spreads the crossings). Output events are
 sorted by time (stable), with float64 seconds.
 """
 from __future__ import annotations

@@ -125,27 +125,26 @@ class Scene:
         ``normal`` ``[R, 3]`` (facing the ray), ``box_albedo`` ``[R]`` and ``radiance``
         ``[R]`` (emission, 0 where none).
         """
-        dev = origins.device
+        dev, dt = origins.device, dirs.dtype
         inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
-        lo = torch.as_tensor(self.room_lo, dtype=dirs.dtype, device=dev)
-        hi = torch.as_tensor(self.room_hi, dtype=dirs.dtype, device=dev)
-        t1, t2 = (lo - origins) * inv, (hi - origins) * inv
-        tfar = torch.maximum(t1, t2)
-        t_hit, axis = tfar.min(dim=1)
-        normal = torch.zeros_like(dirs)
-        normal.scatter_(1, axis[:, None], -torch.sign(dirs.gather(1, axis[:, None])))
+        # one origin for every ray (a camera or LiDAR centre) keeps the slab terms small
+        same = bool((origins == origins[:1]).all()) if len(origins) else True
+        o = origins[:1] if same else origins
+        lo = torch.as_tensor(self.room_lo, dtype=dt, device=dev)
+        hi = torch.as_tensor(self.room_hi, dtype=dt, device=dev)
+        t_hit, axis = torch.maximum((lo - o) * inv, (hi - o) * inv).min(dim=1)  # leaving the room
         albedo = torch.ones_like(t_hit)
         for box in self.boxes:
-            blo = torch.as_tensor(box.lo, dtype=dirs.dtype, device=dev)
-            bhi = torch.as_tensor(box.hi, dtype=dirs.dtype, device=dev)
-            a, b = (blo - origins) * inv, (bhi - origins) * inv
+            a = (torch.as_tensor(box.lo, dtype=dt, device=dev) - o) * inv
+            b = (torch.as_tensor(box.hi, dtype=dt, device=dev) - o) * inv
             tnear, ax = torch.minimum(a, b).max(dim=1)
-            tout = torch.maximum(a, b).min(dim=1).values
+            tout = torch.maximum(a, b).amin(dim=1)
             hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_hit)
             t_hit = torch.where(hit, tnear, t_hit)
-            n_box = torch.zeros_like(dirs).scatter_(1, ax[:, None], -torch.sign(dirs.gather(1, ax[:, None])))
-            normal = torch.where(hit[:, None], n_box, normal)
-            albedo = torch.where(hit, torch.full_like(albedo, box.albedo), albedo)
+            axis = torch.where(hit, ax, axis)
+            albedo = torch.where(hit, box.albedo, albedo)
+        # the face normal faces the ray along the hit axis
+        normal = torch.zeros_like(dirs).scatter_(1, axis[:, None], -torch.sign(dirs.gather(1, axis[:, None])))
         point = origins + dirs * t_hit[:, None]
         radiance = torch.zeros_like(t_hit)
         for e in self.emitters:

@@ -23,7 +23,7 @@ class FrameCameraConfig:
 
     rate: float = 25.0
     exposure: float = 0.008
-    n_sub: int = 4
+    n_sub: int = 3  # odd: the centre sample is at the frame time
     gain: float = 1.6
     dynamic_range_db: float = 55.0
     gamma: float = 1 / 2.2

@@ -51,9 +51,18 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
     traj = Trajectory.random(rng, c - half, c + half, conditions.duration, conditions.n_waypoints, look_spread=conditions.look_spread)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
+    cache: Dict[float, Dict[str, np.ndarray]] = {}
+
+    def view(t: float) -> Dict[str, np.ndarray]:
+        # the frame camera's centre sub-exposure and the depth map share one render
+        t = float(np.clip(t, 0, conditions.duration))
+        if t not in cache:
+            cache.clear()
+            cache[t] = renderer.render(traj.pose(t))
+        return cache[t]
 
     def irradiance(t: float) -> np.ndarray:
-        return renderer.render(traj.pose(float(np.clip(t, 0, conditions.duration))))["irradiance"] * scale
+        return view(t)["irradiance"] * scale
 
     sim = EventSimulator(camera.height, camera.width, conditions.sim, seed)
     t0 = time.perf_counter()
@@ -62,8 +71,12 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
     fc = FrameCamera(conditions.frames, seed + 1)
     rate = conditions.frames.rate
     frame_ts = np.arange(0.5 / rate, conditions.duration, 1 / rate)
-    frames = np.stack([fc.capture(irradiance, t) for t in frame_ts]) if len(frame_ts) else np.zeros((0, camera.height, camera.width), np.uint8)
-    depth = np.stack([renderer.render(traj.pose(t))["depth"] for t in frame_ts]) if len(frame_ts) else np.zeros((0, camera.height, camera.width))
+    frames, depth = [], []
+    for t in frame_ts:
+        frames.append(fc.capture(irradiance, t))
+        depth.append(view(t)["depth"])
+    frames = np.stack(frames) if frames else np.zeros((0, camera.height, camera.width), np.uint8)
+    depth = np.stack(depth) if depth else np.zeros((0, camera.height, camera.width), np.float32)
     flow = np.stack([flow_from_depth(camera, d, traj.pose(t), traj.pose(min(t + 1 / rate, conditions.duration)))
                      for d, t in zip(depth, frame_ts)]) if len(frame_ts) else np.zeros((0, 2, camera.height, camera.width))
     pose_ts = np.arange(0.0, conditions.duration + 1e-9, 0.01)

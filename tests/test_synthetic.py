@@ -1,0 +1,281 @@
+"""The synthetic world: geometry, renderer, flow, ESIM physics, sensors, writers, presets."""
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from tasks.synthetic.esim import EventSimulator, SimulatorConfig, simulate
+from tasks.synthetic.geometry import Pinhole, Trajectory, invert, look_at
+from tasks.synthetic.render import Renderer, flow_from_depth
+from tasks.synthetic.scene import Scene
+from tasks.synthetic.sensors import T_CAM_LIDAR, FrameCamera, FrameCameraConfig, Lidar, LidarConfig
+from tasks.synthetic.writers import (rotation_to_quaternion, write_ncaltech_bin, write_ncars_dat, write_pcd)
+
+CAM = Pinhole(80, 60, 55.0, 55.0, 40.0, 30.0)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return Scene.room(3)
+
+
+def test_trajectory_is_smooth_and_inside(scene):
+    lo, hi = scene.free_space()
+    tr = Trajectory.random(np.random.default_rng(0), lo, hi, 5.0, 5)
+    ts = np.linspace(0, 5, 501)
+    pos = tr.position(ts)
+    assert (pos >= lo - 0.5).all() and (pos <= hi + 0.5).all()
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert step.max() < 5 * np.median(step) + 1e-3  # no jumps
+    T = tr.pose(1.234)
+    torch.testing.assert_close(torch.from_numpy(T[:3, :3] @ T[:3, :3].T), torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(torch.from_numpy(invert(T) @ T), torch.eye(4, dtype=torch.float64))
+
+
+def test_texture_is_a_function_of_world_position(scene):
+    """The same surface point looks the same from two different viewpoints."""
+    r = Renderer(scene, CAM)
+    T0 = look_at(np.array([0.0, 0.0, 1.8]), np.array([3.0, 1.0, 1.0]))
+    T1 = look_at(np.array([0.4, -0.3, 1.9]), np.array([3.0, 1.0, 1.2]))
+    v0 = r.render(T0)
+    X = torch.from_numpy(v0["points"].reshape(-1, 3)).float()
+    o = torch.from_numpy(T1[:3, 3]).float().expand_as(X)
+    d = X - o
+    hit = scene.intersect(o, d / d.norm(dim=1, keepdim=True))
+    visible = (hit["point"] - X).norm(dim=1) < 1e-3
+    assert visible.float().mean() > 0.5
+    torch.testing.assert_close(scene.shade(hit)[visible], torch.from_numpy(v0["irradiance"].reshape(-1))[visible], atol=1e-4, rtol=1e-4)
+    assert (v0["depth"] > 0).all()
+
+
+def test_flow_warps_second_view_onto_first(scene):
+    r = Renderer(scene, CAM)
+    T0 = look_at(np.array([0.0, 0.0, 1.8]), np.array([3.0, 1.0, 1.0]))
+    T1 = look_at(np.array([0.05, 0.03, 1.8]), np.array([3.0, 1.1, 1.0]))
+    v0, v1 = r.render(T0), r.render(T1)
+    flow = flow_from_depth(CAM, v0["depth"], T0, T1)
+    h, w = v0["depth"].shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    x1, y1 = u + flow[0], v + flow[1]
+    inside = (x1 >= 0) & (x1 <= w - 1) & (y1 >= 0) & (y1 <= h - 1)
+    # no occlusion: the warped pixel sees the same depth in view 1 as predicted
+    X1 = (CAM.rays() * v0["depth"][..., None]) @ (invert(T1) @ T0)[:3, :3].T + (invert(T1) @ T0)[:3, 3]
+    xi, yi = np.clip(np.round(x1).astype(int), 0, w - 1), np.clip(np.round(y1).astype(int), 0, h - 1)
+    ok = inside & (np.abs(v1["depth"][yi, xi] - X1[..., 2]) < 0.02)
+    grid = torch.from_numpy(np.stack([x1 / (w - 1) * 2 - 1, y1 / (h - 1) * 2 - 1], -1)).float()[None]
+    warped = torch.nn.functional.grid_sample(torch.from_numpy(v1["irradiance"])[None, None], grid, align_corners=True)[0, 0].numpy()
+    err = np.abs(warped - v0["irradiance"])[ok]
+    base = np.abs(v1["irradiance"] - v0["irradiance"])[ok]
+    assert ok.mean() > 0.5
+    assert np.median(err) < 0.2 * np.median(base)
+    assert np.abs(flow).max() > 0.5  # the views really differ
+
+
+def _ramp_sim(curves, ts, cfg, seed=0):
+    """Feed per-pixel log-intensity curves [T, P] to a 1 x P sensor."""
+    sim = EventSimulator(1, curves.shape[1], cfg, seed)
+    sim.reset(np.exp(curves[0]) - cfg.eps, ts[0])
+    out = [sim.step(np.exp(c) - cfg.eps, t) for c, t in zip(curves[1:], ts[1:])]
+    return np.concatenate(out), sim
+
+
+def test_esim_polarity_sum_and_timing():
+    rng = np.random.default_rng(0)
+    ts = np.linspace(0, 1, 201)
+    P = 50
+    # smooth random log-intensity curves per pixel
+    L = np.cumsum(rng.normal(0, 0.05, (len(ts), P)), 0) + np.log(0.5)
+    cfg = SimulatorConfig(contrast=0.2, sigma=0.0)
+    ev, sim = _ramp_sim(L, ts, cfg)
+    assert (np.diff(ev["t"]) >= 0).all() and ev["t"].min() > 0 and ev["t"].max() <= 1.0
+    for x in range(P):
+        s = ev["p"][ev["x"] == x].sum() * 0.2
+        assert abs(s - (L[-1, x] - L[0, x])) < 0.2 + 1e-9
+    # monotone increase: only ON events, at the exact crossing times of a log-linear ramp
+    ts2 = np.linspace(0, 1.1, 221)
+    lin = np.log(0.1) + np.outer(ts2, [1.0])  # +1 per second in log
+    ev2, _ = _ramp_sim(lin, ts2, cfg)
+    assert (ev2["p"] == 1).all() and len(ev2) == 5
+    np.testing.assert_allclose(ev2["t"], [0.2, 0.4, 0.6, 0.8, 1.0], atol=1e-9)
+    ev3, _ = _ramp_sim(lin[::-1].copy(), ts2, cfg)
+    assert (ev3["p"] == -1).all()
+
+
+def test_esim_mismatch_still_tracks_with_per_pixel_thresholds():
+    rng = np.random.default_rng(1)
+    ts = np.linspace(0, 1, 101)
+    L = np.cumsum(rng.normal(0, 0.08, (len(ts), 30)), 0)
+    ev, sim = _ramp_sim(L, ts, SimulatorConfig(contrast=0.2, sigma=0.03))
+    for x in range(30):
+        on = (ev["x"] == x) & (ev["p"] > 0)
+        off = (ev["x"] == x) & (ev["p"] < 0)
+        tracked = on.sum() * sim.c_on[x] - off.sum() * sim.c_off[x]
+        assert abs(tracked - (L[-1, x] - L[0, x])) < max(sim.c_on[x], sim.c_off[x]) + 1e-9
+
+
+def test_static_scene_gives_no_events(scene):
+    r = Renderer(scene, CAM)
+    T = look_at(np.array([0.0, 0.0, 1.8]), np.array([3.0, 1.0, 1.0]))
+    sim = EventSimulator(CAM.height, CAM.width, SimulatorConfig(), 0)
+    ev, stats = simulate(lambda t: r.render(T)["irradiance"], 0.0, 0.05, sim)
+    assert len(ev) == 0 and stats["accepted"] > 0
+
+
+def test_refractory_period_respected():
+    ts = np.linspace(0, 0.1, 11)
+    L = np.outer(ts, [30.0, 60.0])  # fast ramps: many crossings per step
+    ev, _ = _ramp_sim(L, ts, SimulatorConfig(contrast=0.2, sigma=0.0, refractory=5e-3))
+    for x in (0, 1):
+        t = ev["t"][ev["x"] == x]
+        assert len(t) > 3 and (np.diff(t) >= 5e-3 - 1e-12).all()
+
+
+def test_noise_sources():
+    ts = np.linspace(0, 1, 11)
+    flat = np.zeros((len(ts), 200))
+    ev, _ = _ramp_sim(flat, ts, SimulatorConfig(shot_noise_hz=5.0, sigma=0.0))
+    assert 500 < len(ev) < 1500 and set(np.unique(ev["p"])) == {-1, 1}
+    ev, _ = _ramp_sim(flat, ts, SimulatorConfig(leak_hz=2.0, sigma=0.0))
+    assert 200 < len(ev) < 600 and (ev["p"] == 1).all()  # leak events are ON events
+
+
+def test_moving_camera_events_and_adaptive_sampling(scene):
+    r = Renderer(scene, CAM)
+    lo, hi = scene.free_space()
+    tr = Trajectory.random(np.random.default_rng(2), lo, hi, 2.0, 3)
+    sim = EventSimulator(CAM.height, CAM.width, SimulatorConfig(min_dt=1e-4), 0)
+    samples, times = [], []
+    ev, stats = simulate(lambda t: r.render(tr.pose(t))["irradiance"], 0.0, 0.05, sim,
+                         on_sample=lambda t, img: (samples.append(np.log(img.astype(np.float64) + 1e-3)), times.append(t)))
+    assert len(ev) > 100 and (np.diff(ev["t"]) >= 0).all()
+    steps = np.abs(np.diff(np.stack(samples), axis=0)).max(axis=(1, 2))
+    dts = np.diff(times)
+    # no pixel changes by more than C between samples, except where an occlusion edge
+    # jumps across a pixel (a step in time no sampling rate resolves): those stop at min_dt
+    assert (steps[dts > 1e-4 * 1.001] <= 0.2 + 1e-9).all()
+    assert (steps <= 0.2 + 1e-9).mean() > 0.5
+    assert ev["x"].max() < CAM.width and ev["y"].max() < CAM.height
+
+
+def test_frame_camera_hdr_clips_and_blurs():
+    scene = Scene.room(5, hdr=True)
+    r = Renderer(scene, CAM)
+    e = scene.emitters[0]
+    centre = (e.lo + e.hi) / 2
+    centre[e.axis] = scene.room_lo[e.axis] if e.side == 0 else scene.room_hi[e.axis]
+    T = look_at(np.array([0.0, 0.0, 1.6]), centre)
+    fc = FrameCamera(FrameCameraConfig(read_noise=0.0))
+    frame = fc.capture(lambda t: r.render(T)["irradiance"], 0.0)
+    assert frame[CAM.height // 2, CAM.width // 2] == 255  # the window saturates the frame
+    dark = FrameCamera(FrameCameraConfig(read_noise=0.0, gain=1e-4)).capture(lambda t: r.render(T)["irradiance"], 0.0)
+    assert (dark[frame < 255] == 0).mean() > 0.9  # low light sinks below the floor
+    tr = Trajectory.random(np.random.default_rng(0), *Scene.room(5).free_space(), 1.0, 4)
+    sharp = FrameCamera(FrameCameraConfig(exposure=1e-4, read_noise=0)).capture(lambda t: r.render(tr.pose(t))["irradiance"], 0.5)
+    blur = FrameCamera(FrameCameraConfig(exposure=0.2, n_sub=8, read_noise=0)).capture(lambda t: r.render(tr.pose(t))["irradiance"], 0.5)
+    g = lambda f: np.abs(np.diff(f.astype(float), axis=1)).mean()
+    assert g(blur) < g(sharp)
+
+
+def test_lidar_points_lie_on_surfaces(scene):
+    lid = Lidar(scene, LidarConfig(azimuth_step=2.0, range_noise=0.0))
+    T = look_at(np.array([0.0, 0.0, 1.8]), np.array([3.0, 1.0, 1.0]))
+    pts = lid.scan(T)
+    assert pts.shape[1] == 4 and len(pts) == 16 * 180
+    world = pts[:, :3] @ (T @ T_CAM_LIDAR)[:3, :3].T + (T @ T_CAM_LIDAR)[:3, 3]
+    lo, hi = scene.room_lo, scene.room_hi
+    on_room = np.min(np.abs(np.concatenate([world - lo, hi - world], 1)), 1) < 1e-3
+    on_box = np.zeros(len(world), bool)
+    for b in scene.boxes:
+        inside = np.all((world >= b.lo - 1e-3) & (world <= b.hi + 1e-3), 1)
+        on_box |= inside & (np.min(np.abs(np.concatenate([world - b.lo, b.hi - world], 1)), 1) < 1e-3)
+    assert (on_room | on_box).mean() > 0.99
+    el = np.degrees(np.arcsin(pts[:, 2] / np.linalg.norm(pts[:, :3], axis=1)))
+    assert len(np.unique(np.round(el))) == 16 and el.min() > -15.5 and el.max() < 15.5
+
+
+def test_dense_map_on_surfaces(scene):
+    m = scene.sample_surface(np.random.default_rng(0), density=20)
+    assert m.dtype == np.float32 and len(m) > 500
+    assert (m >= scene.room_lo - 1e-5).all() and (m <= scene.room_hi + 1e-5).all()
+
+
+def test_quaternions():
+    T = look_at(np.array([0.0, 0.0, 1.0]), np.array([1.0, 2.0, 0.5]), roll=0.3)
+    q = rotation_to_quaternion(T[:3, :3])
+    x, y, z, w = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(R, T[:3, :3], atol=1e-9)
+
+
+def test_ncaltech_bin_round_trip_with_tonic(tmp_path):
+    tio = pytest.importorskip("tonic.io")
+    rng = np.random.default_rng(0)
+    n = 500
+    x, y = rng.integers(0, 240, n), rng.integers(0, 180, n)
+    t = np.sort(rng.integers(0, 300_000, n))
+    p = rng.choice([-1, 1], n)
+    write_ncaltech_bin(tmp_path / "a.bin", x, y, t, p)
+    ev = tio.read_mnist_file(str(tmp_path / "a.bin"), dtype=np.dtype([("x", int), ("y", int), ("t", int), ("p", int)]))
+    np.testing.assert_array_equal(ev["x"], x)
+    np.testing.assert_array_equal(ev["y"], y)
+    np.testing.assert_array_equal(ev["t"], t)
+    np.testing.assert_array_equal(ev["p"], (p > 0).astype(int))
+    with pytest.raises(ValueError, match="2\\*\\*23"):
+        write_ncaltech_bin(tmp_path / "b.bin", x, y, t + 2**23, p)
+
+
+def test_ncars_dat_layout(tmp_path):
+    x, y, t, p = np.array([1, 119, 5]), np.array([0, 99, 50]), np.array([10, 20, 99_999]), np.array([1, -1, 1])
+    write_ncars_dat(tmp_path / "s.dat", x, y, t, p)
+    raw = (tmp_path / "s.dat").read_bytes()
+    pos = 0
+    while raw[pos:pos + 1] == b"%":  # ASCII header lines
+        pos = raw.index(b"\n", pos) + 1
+    body = raw[pos:]
+    assert body[:2] == bytes([0, 8])
+    rec = np.frombuffer(body[2:], dtype=[("t", "<u4"), ("a", "<u4")])
+    np.testing.assert_array_equal(rec["t"], t)
+    np.testing.assert_array_equal(rec["a"] & 0x3FFF, x)
+    np.testing.assert_array_equal((rec["a"] & 0x0FFFC000) >> 14, y)
+    np.testing.assert_array_equal((rec["a"] & 0x10000000) >> 28, (p > 0).astype(int))
+
+
+def test_tiny_presets_run_deterministically(tmp_path):
+    from tasks.synthetic.cli import run_preset
+
+    info = run_preset("e2p", tmp_path / "a", seed=1, tiny=True)
+    run_preset("e2p", tmp_path / "b", seed=1, tiny=True)
+    assert set(info["sequences"]) == {"indoor_flying1", "indoor_flying2", "indoor_flying3", "indoor_flying4", "indoor_flying4_challenging"}
+    with h5py.File(tmp_path / "a" / "indoor_flying1_data.hdf5") as fa, h5py.File(tmp_path / "b" / "indoor_flying1_data.hdf5") as fb:
+        ea, eb = fa["davis/left/events"][:], fb["davis/left/events"][:]
+        np.testing.assert_array_equal(ea, eb)
+        assert ea.shape[1] == 4 and ea[:, 2].min() > 1.5e9 and set(np.unique(ea[:, 3])) <= {-1.0, 1.0}
+        assert (np.diff(ea[:, 2]) >= 0).all()
+        inds = fa["davis/left/image_raw_event_inds"][:]
+        ts = fa["davis/left/image_raw_ts"][:]
+        np.testing.assert_array_equal(inds, np.searchsorted(ea[:, 2], ts) - 1)
+        assert fa["velodyne/scans"].shape[2] == 4
+    with h5py.File(tmp_path / "a" / "indoor_flying1_gt.hdf5") as g:
+        assert g["davis/left/pose"].shape[1:] == (4, 4) and g["davis/left/flow_dist"].shape[1] == 2
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert manifest["sequences"]["indoor_flying1"]["events"] == len(ea) > 0
+    assert (tmp_path / "a" / "indoor_flying1.png").stat().st_size > 1000
+    for preset in ("recon", "recognition"):
+        run_preset(preset, tmp_path / preset, seed=0, tiny=True)
+    assert (tmp_path / "recon" / "recon_seq1" / "events.txt").exists()
+    assert len(list((tmp_path / "recognition" / "ncaltech101" / "Caltech101").glob("*/*.bin"))) == 6
+    assert len(list((tmp_path / "recognition" / "ncars").glob("n-cars_*/*/*.dat"))) == 6
+
+
+def test_pcd(tmp_path):
+    pts = np.random.default_rng(0).random((10, 3)).astype(np.float32)
+    write_pcd(tmp_path / "m.pcd", pts)
+    lines = (tmp_path / "m.pcd").read_text().splitlines()
+    assert lines[-11] == "DATA ascii" and len(lines[-10:]) == 10
+    np.testing.assert_allclose(np.loadtxt(lines[-10:]), pts, atol=1e-5)
