@@ -1,5 +1,6 @@
 """``python -m tasks <command>``: the experiments and tools of the project.
 
+    python -m tasks demo                                   # end-to-end demo (the README's main job for now)
     python -m tasks synth --preset e2p --out data/e2p      # synthetic data (issue 4)
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
 """
@@ -17,9 +18,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     bench = sub.add_parser("benchmark", help="speed and memory benchmarks (same as python -m tasks.benchmark)")
     bench.add_argument("rest", nargs=argparse.REMAINDER)
     bench.set_defaults(fn=None)
+    from .demo import add_parser as add_demo
     from .synthetic.cli import add_parser as add_synth
 
     add_synth(sub)
+    add_demo(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main

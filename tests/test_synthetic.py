@@ -266,6 +266,11 @@ def test_tiny_presets_run_deterministically(tmp_path):
     manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
     assert manifest["sequences"]["indoor_flying1"]["events"] == len(ea) > 0
     assert (tmp_path / "a" / "indoor_flying1.png").stat().st_size > 1000
+    with h5py.File(tmp_path / "a" / "vector" / "synthetic_room1.synced.left_event.hdf5") as v:
+        assert v["events/t"].dtype == np.int64 and set(np.unique(v["events/p"][:])) <= {0, 1}
+        assert int(v["t_offset"][()]) > 0 and len(v["events/x"]) == len(ea)
+    gt = np.loadtxt(tmp_path / "a" / "vector" / "synthetic_room1.synced.gt.txt", skiprows=2)
+    assert gt.shape[1] == 8
     for preset in ("recon", "recognition"):
         run_preset(preset, tmp_path / preset, seed=0, tiny=True)
     assert (tmp_path / "recon" / "recon_seq1" / "events.txt").exists()

@@ -4,7 +4,8 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
 
 * ``e2p``: one room; ``indoor_flying1..4`` (normal, 10 s each, as MVSEC's E2P split:
   train 1-3, test 4) and ``indoor_flying4_challenging`` (same layout with HDR emitters,
-  fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``).
+  fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
+  and ``vector/``: the first sequence in the VECtor layout.
 * ``flow``: two MVSEC-layout sequences with GT flow (``flow_train``, ``flow_test``), 5 s.
 * ``recon``: two ECD-layout sequence folders, 5 s.
 * ``recognition``: an N-Caltech101-like tree of ``.bin`` files and an N-Cars-like tree of
@@ -84,10 +85,12 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
             names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2)]
         else:
             names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2)]
+        first = None
         for name, cond_name, s in names:
             cond = Conditions.preset(cond_name, dur)
             sc = Scene.room(seed, hdr=True) if cond.hdr else scene
             rec = _record(sc, camera, cond, s, name)
+            first = first or rec
             if preset == "recon":
                 write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
             else:
@@ -99,6 +102,12 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
         dense = scene.sample_surface(np.random.default_rng(seed), density=50 if tiny else 400)
         write_pcd(out / "dense_map.pcd", dense)
         info["dense_map_points"] = int(len(dense))
+        if preset == "e2p":
+            # the first sequence again in the VECtor layout (same sensor size, not 640x480)
+            poses_wl = first["poses"] @ T_CAM_LIDAR
+            write_vector(out / "vector", "synthetic_room", first["events"], poses_wl, first["pose_ts"], dense, camera, T_CAM_LIDAR)
+            info["vector"] = "vector/: indoor_flying1 written in the VECtor layout (events h5 in us, gt.txt LiDAR poses, .pcd map)"
+
         info["T_cam_lidar"] = T_CAM_LIDAR.tolist()
         info["pose_convention"] = "davis/left/pose holds T_world_cam (camera-to-world), 100 Hz"
     else:

@@ -60,6 +60,13 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     return out.reshape(*R.shape[:-2], 4)
 
 
+def _img_opts(a: np.ndarray) -> Dict:
+    """One chunk per image, LZF-compressed (fast, lossless, readable by every h5py)."""
+    if a.ndim < 3 or len(a) == 0:
+        return {}
+    return {"chunks": (1,) + tuple(a.shape[1:]), "compression": "lzf"}
+
+
 def write_kalibr_yaml(path: Path, camera: Pinhole, T_cam_lidar: np.ndarray) -> None:
     """Kalibr-style calibration (``cam0``: intrinsics, distortion, resolution, T_cam_lidar)."""
     rows = "\n".join("  - [" + ", ".join(f"{v:.9f}" for v in r) + "]" for r in T_cam_lidar)
@@ -109,7 +116,7 @@ def write_mvsec(
     with _atomic(data_path) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("davis/left")
         g.create_dataset("events", data=ev, chunks=(min(len(ev), 65536) or 1, 4))
-        g.create_dataset("image_raw", data=frames, dtype=np.uint8)
+        g.create_dataset("image_raw", data=frames, dtype=np.uint8, **_img_opts(frames))
         g.create_dataset("image_raw_ts", data=frame_ts + t0)
         g.create_dataset("image_raw_event_inds", data=np.searchsorted(ev[:, 2], frame_ts + t0) - 1)
         g.create_dataset("imu", data=np.zeros((0, 6)))
@@ -126,11 +133,12 @@ def write_mvsec(
         g.create_dataset("pose_ts", data=pose_ts + t0)
         g.create_dataset("odometry", data=poses_wc)
         g.create_dataset("odometry_ts", data=pose_ts + t0)
-        g.create_dataset("depth_image_raw", data=depth.astype(np.float32))
+        g.create_dataset("depth_image_raw", data=depth.astype(np.float32), **_img_opts(depth))
         g.create_dataset("depth_image_raw_ts", data=depth_ts + t0)
-        g.create_dataset("depth_image_rect", data=depth.astype(np.float32))
-        g.create_dataset("depth_image_rect_ts", data=depth_ts + t0)
-        g.create_dataset("flow_dist", data=flow.astype(np.float32))
+        # no lens distortion here: the rectified depth is the raw one (an HDF5 hard link, no copy)
+        g["depth_image_rect"] = g["depth_image_raw"]
+        g["depth_image_rect_ts"] = g["depth_image_raw_ts"]
+        g.create_dataset("flow_dist", data=flow.astype(np.float32), **_img_opts(flow))
         g.create_dataset("flow_dist_ts", data=flow_ts + t0)
     calib = out / f"camchain-imucam-{seq.split('_')[0]}.yaml"
     write_kalibr_yaml(calib, camera, T_cam_lidar)
