@@ -2,6 +2,7 @@
 
     python -m tasks demo                                   # end-to-end demo (the README's main job for now)
     python -m tasks synth --preset e2p --out data/e2p      # synthetic data (issue 4)
+    python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches (issue 5)
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
 """
 from __future__ import annotations
@@ -18,11 +19,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     bench = sub.add_parser("benchmark", help="speed and memory benchmarks (same as python -m tasks.benchmark)")
     bench.add_argument("rest", nargs=argparse.REMAINDER)
     bench.set_defaults(fn=None)
+    from .data.cli import add_parser as add_e2p
     from .demo import add_parser as add_demo
     from .synthetic.cli import add_parser as add_synth
 
     add_synth(sub)
     add_demo(sub)
+    add_e2p(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main

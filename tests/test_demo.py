@@ -7,7 +7,7 @@ from tasks.demo import run_demo
 
 
 def test_demo_end_to_end(tmp_path, capsys):
-    run_demo(tmp_path, seconds=0.3, seed=0)
+    run_demo(tmp_path, seconds=0.6, seed=0)
     out = capsys.readouterr().out
     assert "EP2T (fast path, CPU)" in out and "(4, 77, 256, 256)" in out or "77, 256, 256)" in out
     assert (tmp_path / "demo_grids.png").stat().st_size > 10_000

@@ -22,7 +22,7 @@ class Conditions:
 
     name: str = "normal"
     duration: float = 10.0
-    n_waypoints: int = 4
+    n_waypoints: int = 4  # per trajectory of max(duration, 10) s: sets the speed
     look_spread: float = 0.6
     hdr: bool = False
     light_scale: float = 1.0
@@ -34,7 +34,7 @@ class Conditions:
         if name == "normal":
             return Conditions("normal", duration)
         if name == "challenging":
-            return Conditions("challenging", duration, n_waypoints=9, look_spread=0.9, hdr=True, light_scale=0.15,
+            return Conditions("challenging", duration, n_waypoints=7, look_spread=0.9, hdr=True, light_scale=0.15,
                               frames=FrameCameraConfig(exposure=0.03, gain=1.6, read_noise=0.02))
         raise ValueError(f"conditions {name!r} must be 'normal' or 'challenging'")
 
@@ -48,7 +48,9 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
     rng = np.random.default_rng(seed)
     lo, hi = scene.free_space()
     c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
-    traj = Trajectory.random(rng, c - half, c + half, conditions.duration, conditions.n_waypoints, look_spread=conditions.look_spread)
+    # the path is laid out over at least 10 s, so a short recording keeps the preset's speed
+    traj = Trajectory.random(rng, c - half, c + half, max(conditions.duration, 10.0), conditions.n_waypoints,
+                             look_spread=conditions.look_spread)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}

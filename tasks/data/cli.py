@@ -1,0 +1,93 @@
+"""``python -m tasks e2p-build``: E2P caches from MVSEC-layout sequences (real or synthetic).
+
+    python -m tasks e2p-build --data data/e2p --out data/e2p_cache
+    python -m tasks e2p-build --data /path/to/mvsec --out cache --split train=indoor_flying1,indoor_flying2,indoor_flying3 --split test=indoor_flying4
+
+Default splits (the paper's MVSEC-E2P): train = indoor_flying1-3 (random crops), test =
+indoor_flying4 (centre crop), and test_challenging = indoor_flying4_challenging when the
+synthetic preset wrote it. Each sequence's map accumulates its own LiDAR scans.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Dict, List
+
+DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
+                  "test_challenging": ["indoor_flying4_challenging"]}
+
+
+def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000, n_points: int = 4096, max_windows: int = 0,
+          seed: int = 0, voxel: float = 0.05, crop: int = 256) -> Dict:
+    from tqdm import tqdm
+
+    from .e2p import build_samples, map_from_scans, sample_figure, write_cache
+    from .mvsec import MVSECSequence
+
+    data, out = Path(data), Path(out)
+    t0 = time.perf_counter()
+    report: Dict = {"data": str(data), "fen": fen, "points": n_points, "splits": {}}
+    plans = []
+    for split, names in splits.items():
+        seqs = []
+        for name in names:
+            f = data / f"{name}_data.hdf5"
+            if not f.exists():
+                if split == "test_challenging" and splits is DEFAULT_SPLITS:
+                    continue  # only the synthetic preset has it
+                raise FileNotFoundError(f"{f} not found: split '{split}' needs sequence '{name}'; check --data/--split")
+            seqs.append(MVSECSequence(f))
+        if seqs:
+            plans.append((split, seqs))
+    total = 0
+    for _, seqs in plans:
+        for s in seqs:
+            n = len(s) // fen
+            total += min(n, max_windows) if max_windows else n
+    with tqdm(total=total, desc="E2P samples", unit="window") as bar:
+        for split, seqs in plans:
+            samples = []
+            for k, s in enumerate(seqs):
+                world = map_from_scans(s, voxel)
+                samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
+                                         seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update)
+            path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "sequences": ",".join(x.name for x in seqs)})
+            pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
+            if pick:
+                sample_figure(out / f"samples_{split}.png", pick, f"E2P {split}: events | frame | frustum points (GT pose)")
+            report["splits"][split] = {"file": str(path), "samples": len(samples), "sequences": [x.name for x in seqs],
+                                       "mean_events_in_crop": round(float(sum(len(x["events"]) for x in samples) / max(len(samples), 1))),
+                                       "mean_points_in_frustum": round(float(sum(x["n_in_frustum"] for x in samples) / max(len(samples), 1)))}
+    report["wall_s"] = round(time.perf_counter() - t0, 1)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").write_text(json.dumps(report, indent=2))
+    for split, r in report["splits"].items():
+        print(f"{split:>17}: {r['samples']:5d} samples from {', '.join(r['sequences'])} -> {r['file']}")
+    return report
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("e2p-build", help="build E2P caches (FEN windows, crops, frames, frustum map points)")
+    p.add_argument("--data", type=Path, required=True, help="folder of <seq>_data.hdf5 / <seq>_gt.hdf5 / camchain*.yaml")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--split", action="append", default=None, help="NAME=seq1,seq2 (repeatable)")
+    p.add_argument("--fen", type=int, default=20000)
+    p.add_argument("--points", type=int, default=4096)
+    p.add_argument("--crop", type=int, default=256)
+    p.add_argument("--max-windows", type=int, default=0, help="per sequence, evenly spread (0 = all)")
+    p.add_argument("--voxel", type=float, default=0.05, help="map voxel size in metres")
+    p.add_argument("--seed", type=int, default=0)
+
+    def run(a):
+        splits = DEFAULT_SPLITS
+        if a.split:
+            splits = {}
+            for s in a.split:
+                if "=" not in s:
+                    raise SystemExit(f"--split {s!r}: expected NAME=seq1,seq2")
+                k, v = s.split("=", 1)
+                splits[k] = [x for x in v.split(",") if x]
+        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop)
+
+    p.set_defaults(fn=run)

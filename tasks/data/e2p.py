@@ -1,0 +1,250 @@
+"""E2P dataset construction (paper Sec. 3.3), its HDF5 cache, Dataset and collate.
+
+A sample is one FEN window of events (default 20000) with the ground-truth camera pose
+at the window's middle time, a 256x256 crop (intrinsics shifted; random for training,
+the MVSEC centre crop for evaluation), the grayscale frame nearest in time with the same
+crop, and the map points inside the crop's viewing frustum, sampled to a fixed count.
+
+Conventions: ``T_cw`` maps world to camera coordinates (protocols.md); points are stored in
+the world frame; events as float32 (x, y in crop pixels, t seconds from the window start,
+p in {-1, +1}).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .common import require_file
+
+
+# ---------------------------------------------------------------- frustum selection
+def frustum_planes(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Inward normals ``[4, 3]`` of the side planes through the camera centre and the
+    corners of the image rectangle ``[-0.5, W - 0.5] x [-0.5, H - 0.5]`` (camera frame)."""
+    Kinv = np.linalg.inv(K)
+    c = np.array([[-0.5, -0.5, 1], [width - 0.5, -0.5, 1], [width - 0.5, height - 0.5, 1], [-0.5, height - 0.5, 1]])
+    rays = c @ Kinv.T
+    n = np.cross(rays, np.roll(rays, -1, axis=0))  # consecutive corners, clockwise in the image
+    centre = np.array([(width - 1) / 2, (height - 1) / 2, 1.0]) @ Kinv.T
+    return n * np.sign(n @ centre)[:, None]
+
+
+def frustum_mask(points_cam: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1, far: float = 50.0) -> np.ndarray:
+    """bool ``[P]``: points (camera frame ``[P, 3]``) inside the viewing frustum: four
+    side planes and the near/far limits, no division (vectorised half-space tests)."""
+    n = frustum_planes(K, width, height)
+    z = points_cam[:, 2]
+    inside = (z >= near) & (z <= far)
+    d = points_cam @ n.T  # [P, 4]
+    return inside & (d >= 0).all(1)
+
+
+def frustum_mask_naive(points_cam: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1, far: float = 50.0) -> np.ndarray:
+    """Reference: project every point and keep those landing on the image."""
+    out = np.zeros(len(points_cam), bool)
+    for i, (x, y, z) in enumerate(points_cam):
+        if z < near or z > far:
+            continue
+        u = K[0, 0] * x / z + K[0, 2]
+        v = K[1, 1] * y / z + K[1, 2]
+        out[i] = (-0.5 <= u <= width - 0.5) and (-0.5 <= v <= height - 0.5)
+    return out
+
+
+def frustum_mask_projection(points_cam: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1, far: float = 50.0) -> np.ndarray:
+    """Naive projection, vectorised (the fair speed baseline for :func:`frustum_mask`)."""
+    z = points_cam[:, 2]
+    ok = (z >= near) & (z <= far)
+    zs = np.where(ok, z, 1.0)
+    u = K[0, 0] * points_cam[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * points_cam[:, 1] / zs + K[1, 2]
+    return ok & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the first) per ``voxel``-sized cell."""
+    if len(points) == 0 or voxel <= 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def map_from_scans(seq, voxel: float = 0.05) -> np.ndarray:
+    """World-frame map from an MVSEC sequence's LiDAR scans and GT poses (float32 ``[M, 3]``)."""
+    if seq.calib is None or "T_cam_lidar" not in seq.calib:
+        raise KeyError(f"{seq.data_path}: calibration with cam0.T_cam_lidar needed to place LiDAR scans; pass calib=")
+    T_cl = seq.calib["T_cam_lidar"]
+    scans, ts = seq.scans()
+    pts = []
+    for i, t in enumerate(ts):
+        if t < seq.poses.ts[0] or t > seq.poses.ts[-1]:
+            continue
+        s = seq.scan(i)[:, :3].astype(np.float64)
+        T = seq.pose(t) @ T_cl
+        pts.append(s @ T[:3, :3].T + T[:3, 3])
+    if not pts:
+        raise ValueError(f"{seq.data_path}: no LiDAR scan inside the pose time range")
+    return voxel_downsample(np.concatenate(pts), voxel).astype(np.float32)
+
+
+# ---------------------------------------------------------------- building samples
+def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256, n_points: int = 4096,
+                  mode: str = "eval", seed: int = 0, max_windows: Optional[int] = None, near: float = 0.1,
+                  far: float = 50.0, skip_empty: bool = False, progress=None) -> List[Dict]:
+    """E2P samples of one sequence (list of dicts of numpy arrays), see the module docstring."""
+    from ep2t import fen_windows
+
+    from tasks.synthetic.geometry import invert
+
+    if mode not in ("train", "eval"):
+        raise ValueError(f"mode={mode!r} must be 'train' (random crops) or 'eval' (centre crop)")
+    rng = np.random.default_rng(seed)
+    K = seq.calib["K"]
+    W, H = seq.calib["resolution"]
+    if W < crop or H < crop:
+        raise ValueError(f"{seq.data_path}: sensor {W}x{H} smaller than the {crop}x{crop} crop")
+    frames, frame_ts = seq.frames()
+    t_all = seq.times()
+    wins = fen_windows(t_all, fen)
+    t_lo, t_hi = seq.poses.ts[0], seq.poses.ts[-1]
+    idx = [w for w in range(len(wins)) if t_lo <= (wins.t_start[w] + wins.t_end[w]) / 2 <= t_hi]
+    if max_windows is not None and len(idx) > max_windows:
+        idx = [idx[i] for i in np.linspace(0, len(idx) - 1, max_windows).round().astype(int)]
+    out = []
+    for w in idx:
+        ev = seq.events(int(wins.start[w]), int(wins.stop[w]))
+        t_mid = float((wins.t_start[w] + wins.t_end[w]) / 2)
+        if mode == "eval":
+            x0, y0 = (W - crop) // 2, (H - crop) // 2  # 45, 2 on MVSEC: the EV-FlowNet crop
+        else:
+            x0, y0 = int(rng.integers(0, W - crop + 1)), int(rng.integers(0, H - crop + 1))
+        keep = (ev[:, 0] >= x0) & (ev[:, 0] < x0 + crop) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + crop)
+        e = ev[keep]
+        events = np.stack([e[:, 0] - x0, e[:, 1] - y0, e[:, 2] - wins.t_start[w], e[:, 3]], 1).astype(np.float32)
+        Kc = K.copy()
+        Kc[0, 2] -= x0
+        Kc[1, 2] -= y0
+        T_cw = invert(seq.pose(t_mid))
+        pc = world_map.astype(np.float64) @ T_cw[:3, :3].T + T_cw[:3, 3]
+        sel = np.nonzero(frustum_mask(pc, Kc, crop, crop, near, far))[0]
+        if len(sel) == 0:
+            if skip_empty:
+                continue
+            raise ValueError(f"{seq.data_path}: empty frustum at t={t_mid:.6f} (no map point in view); "
+                             "check the map and poses, or pass skip_empty=True")
+        pick = rng.choice(sel, n_points, replace=len(sel) < n_points)
+        fi = int(np.argmin(np.abs(frame_ts - t_mid)))
+        out.append({"events": events, "frame": np.asarray(frames[fi])[y0 : y0 + crop, x0 : x0 + crop],
+                    "points": world_map[pick].astype(np.float32), "T_cw": T_cw.astype(np.float32),
+                    "K": Kc.astype(np.float32), "crop": np.array([x0, y0], np.int32), "t": t_mid,
+                    "frame_dt": float(frame_ts[fi] - t_mid), "seq": seq.name, "n_in_frustum": len(sel)})
+        if progress:
+            progress(1)
+    return out
+
+
+# ---------------------------------------------------------------- the cache
+def write_cache(path, samples: Sequence[Dict], attrs: Optional[Dict] = None) -> Path:
+    """All samples of a split in one HDF5 file, written to ``<path>.partial`` then renamed."""
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    lens = np.array([len(s["events"]) for s in samples], np.int64)
+    with h5py.File(tmp, "w") as f:
+        f.create_dataset("events", data=np.concatenate([s["events"] for s in samples]) if samples else np.zeros((0, 4), np.float32))
+        f.create_dataset("event_offsets", data=np.concatenate([[0], np.cumsum(lens)]))
+        for k in ("frame", "points", "T_cw", "K", "crop"):
+            f.create_dataset(k, data=np.stack([s[k] for s in samples]) if samples else np.zeros((0,)))
+        for k in ("t", "frame_dt", "n_in_frustum"):
+            f.create_dataset(k, data=np.array([s[k] for s in samples]))
+        f.create_dataset("seq", data=np.array([s["seq"] for s in samples], dtype="S64"))
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+        f.attrs["complete"] = True
+    os.replace(tmp, path)
+    return path
+
+
+class E2PDataset(torch.utils.data.Dataset):
+    """Samples of an E2P cache file; items are dicts of numpy arrays (see ``build_samples``)."""
+
+    def __init__(self, path) -> None:
+        import h5py
+
+        self.path = require_file(path, "E2P cache", "build it with: python -m tasks e2p-build")
+        with h5py.File(self.path, "r") as f:
+            if not f.attrs.get("complete", False):
+                raise ValueError(f"{self.path}: incomplete cache (interrupted build); delete it and rebuild")
+            self._n = int(f["t"].shape[0])
+            self.attrs = dict(f.attrs)
+        self._f = None
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> Dict:
+        import h5py
+
+        if self._f is None:  # opened lazily, once per worker process
+            self._f = h5py.File(self.path, "r")
+        f = self._f
+        a, b = f["event_offsets"][i], f["event_offsets"][i + 1]
+        return {"events": f["events"][a:b], "frame": f["frame"][i], "points": f["points"][i], "T_cw": f["T_cw"][i],
+                "K": f["K"][i], "crop": f["crop"][i], "t": float(f["t"][i]), "seq": f["seq"][i].decode()}
+
+
+def collate_e2p(items: List[Dict]) -> Dict:
+    """EventBatch (crop-sized sensor) + stacked tensors: frame ``[B, 1, H, W]`` in [0, 1],
+    points ``[B, P, 3]``, T_cw ``[B, 4, 4]``, K ``[B, 3, 3]``."""
+    from ep2t import EventBatch
+
+    size = items[0]["frame"].shape
+    batch = EventBatch.from_samples([it["events"] for it in items], size[0], size[1], columns="xytp", time_unit="s",
+                                    t0=[0.0] * len(items))
+    return {"events": batch,
+            "frame": torch.from_numpy(np.stack([it["frame"] for it in items])).float().div(255).unsqueeze(1),
+            "points": torch.from_numpy(np.stack([it["points"] for it in items])),
+            "T_cw": torch.from_numpy(np.stack([it["T_cw"] for it in items])),
+            "K": torch.from_numpy(np.stack([it["K"] for it in items])),
+            "t": torch.tensor([it["t"] for it in items], dtype=torch.float64), "seq": [it["seq"] for it in items]}
+
+
+def sample_figure(path, samples: Sequence[Dict], title: str = "") -> None:
+    """Per sample: event image, frame, frustum points projected with the GT pose over the frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(samples)
+    fig, ax = plt.subplots(n, 3, figsize=(10, 3.3 * n), squeeze=False)
+    for r, s in enumerate(samples):
+        h, w = s["frame"].shape
+        img = np.zeros((h, w))
+        e = s["events"]
+        np.add.at(img, (e[:, 1].astype(int), e[:, 0].astype(int)), e[:, 3])
+        v = max(1.0, np.abs(img).max() / 2)
+        ax[r, 0].imshow(img, cmap="bwr", vmin=-v, vmax=v)
+        ax[r, 0].set_title(f"{s['seq']} t={s['t']:.2f}: {len(e)} events")
+        ax[r, 1].imshow(s["frame"], cmap="gray", vmin=0, vmax=255)
+        ax[r, 1].set_title("frame (same crop)")
+        pc = s["points"].astype(np.float64) @ s["T_cw"][:3, :3].T + s["T_cw"][:3, 3]
+        uv = pc[:, :2] / pc[:, 2:3] * np.array([s["K"][0, 0], s["K"][1, 1]]) + s["K"][:2, 2]
+        ax[r, 2].imshow(s["frame"], cmap="gray", vmin=0, vmax=255)
+        ax[r, 2].scatter(uv[:, 0], uv[:, 1], c=pc[:, 2], s=0.5, cmap="jet")
+        ax[r, 2].set_xlim(0, w)
+        ax[r, 2].set_ylim(h, 0)
+        ax[r, 2].set_title(f"{len(s['points'])} frustum points, GT pose")
+        for a in ax[r]:
+            a.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)

@@ -1,0 +1,140 @@
+"""N-Caltech101 (``.bin``) and N-Cars (``.dat``) readers and datasets with fixed splits.
+
+Splits are deterministic and documented:
+
+* N-Caltech101: per class, files sorted by name and permuted with ``seed`` (default 0);
+  the first 70% train, the next 15% val, the rest test (at least one test and, with three
+  or more files, one val sample per class). There is no official split.
+* N-Cars: the official ``n-cars_train`` / ``n-cars_test`` folders; val is 10% of
+  ``n-cars_train`` per class (sorted, permuted with ``seed``), train the rest.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, List, Optional, Tuple
+
+import numpy as np
+
+EVENT_DTYPE = np.dtype([("x", np.int16), ("y", np.int16), ("t", np.int64), ("p", np.int8)])
+
+
+def read_ncaltech_bin(path) -> np.ndarray:
+    """Structured events (x, y, t us, p 0/1) of an ATIS ``.bin`` (5 bytes per event).
+
+    Records with y == 240 are timestamp-overflow markers: each adds 2**13 us to the
+    stamps after it (the convention of the published reader), and is dropped.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"N-Caltech101 file not found: {p}")
+    raw = np.fromfile(p, dtype=np.uint8)
+    if raw.size % 5:
+        raise ValueError(f"{p}: truncated, {raw.size} bytes is not a whole number of 5-byte events "
+                         f"(last {raw.size % 5} bytes dangling); re-copy the file")
+    r = raw.reshape(-1, 5).astype(np.int64)
+    x, y = r[:, 0], r[:, 1]
+    ts = ((r[:, 2] & 0x7F) << 16) | (r[:, 3] << 8) | r[:, 4]
+    over = y == 240
+    ts = ts + np.cumsum(over) * (2**13)
+    keep = ~over
+    out = np.empty(int(keep.sum()), EVENT_DTYPE)
+    out["x"], out["y"], out["t"], out["p"] = x[keep], y[keep], ts[keep], (r[keep, 2] >> 7)
+    return out
+
+
+def read_ncars_dat(path) -> np.ndarray:
+    """Structured events (x, y, t us, p 0/1) of a Prophesee ``.dat`` file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"N-Cars file not found: {p}")
+    raw = p.read_bytes()
+    pos = 0
+    while raw[pos : pos + 1] == b"%":
+        nl = raw.find(b"\n", pos)
+        if nl < 0:
+            raise ValueError(f"{p}: header line never ends; not a .dat file")
+        pos = nl + 1
+    if len(raw) < pos + 2:
+        raise ValueError(f"{p}: truncated before the event type/size bytes")
+    ev_type, ev_size = raw[pos], raw[pos + 1]
+    if ev_size != 8:
+        raise ValueError(f"{p}: event size {ev_size}, expected 8 (t uint32, addr uint32)")
+    body = raw[pos + 2 :]
+    if len(body) % 8:
+        raise ValueError(f"{p}: truncated, {len(body)} record bytes is not a multiple of 8; re-copy the file")
+    rec = np.frombuffer(body, dtype=[("t", "<u4"), ("a", "<u4")])
+    out = np.empty(len(rec), EVENT_DTYPE)
+    a = rec["a"]
+    out["x"], out["y"] = a & 0x3FFF, (a & 0x0FFFC000) >> 14
+    out["t"], out["p"] = rec["t"], (a & 0x10000000) >> 28
+    return out
+
+
+def _split(files: List[Path], fractions: Tuple[float, float], seed: int) -> Tuple[List[Path], List[Path], List[Path]]:
+    files = sorted(files)
+    perm = np.random.default_rng(seed).permutation(len(files))
+    files = [files[i] for i in perm]
+    n = len(files)
+    n_test = max(1, int(round(n * (1 - fractions[0] - fractions[1])))) if n >= 2 else 0
+    n_val = max(1, int(round(n * fractions[1]))) if n >= 3 else 0
+    n_train = n - n_val - n_test
+    return files[:n_train], files[n_train : n_train + n_val], files[n_train + n_val :]
+
+
+class EventClassification:
+    """A list of (file, label) with a reader; ``__getitem__`` -> (structured events, label).
+
+    ``transform`` (e.g. ``ep2t.transforms.ToEventBatch``) is applied to the events.
+    """
+
+    def __init__(self, items: List[Tuple[Path, int]], classes: List[str], reader: Callable, sensor_size, transform=None) -> None:
+        self.items, self.classes, self.reader, self.sensor_size, self.transform = items, classes, reader, sensor_size, transform
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int):
+        path, label = self.items[i]
+        ev = self.reader(path)
+        return (self.transform(ev) if self.transform else ev), label
+
+
+def ncaltech101(root, split: str = "train", seed: int = 0, transform=None) -> EventClassification:
+    """N-Caltech101 from ``root`` (the folder holding one sub-folder per class, or its parent
+    ``Caltech101/``); works offline, no archive check. sensor_size = (240, 180, 2)."""
+    root = Path(root)
+    if (root / "Caltech101").is_dir():
+        root = root / "Caltech101"
+    if not root.is_dir():
+        raise FileNotFoundError(f"N-Caltech101 folder not found: {root} (expected one sub-folder per class of .bin files)")
+    classes = sorted(d.name for d in root.iterdir() if d.is_dir())
+    if not classes:
+        raise FileNotFoundError(f"{root}: no class folders of .bin files")
+    which = {"train": 0, "val": 1, "test": 2}
+    if split not in which:
+        raise ValueError(f"split={split!r} must be train, val or test")
+    items = []
+    for c, name in enumerate(classes):
+        parts = _split(list((root / name).glob("*.bin")), (0.7, 0.15), seed)
+        items += [(f, c) for f in parts[which[split]]]
+    return EventClassification(items, classes, read_ncaltech_bin, (240, 180, 2), transform)
+
+
+def ncars(root, split: str = "train", seed: int = 0, transform=None) -> EventClassification:
+    """N-Cars from ``root`` holding ``n-cars_train`` and ``n-cars_test``; sensor (120, 100, 2)."""
+    root = Path(root)
+    folder = root / ("n-cars_test" if split == "test" else "n-cars_train")
+    if not folder.is_dir():
+        raise FileNotFoundError(f"N-Cars folder not found: {folder} (expected n-cars_train/ and n-cars_test/ with cars/ and background/)")
+    classes = ["background", "cars"]
+    items = []
+    for c, name in enumerate(classes):
+        files = list((folder / name).glob("*.dat"))
+        if split == "test":
+            items += [(f, c) for f in sorted(files)]
+        else:
+            tr, va, te = _split(files, (0.9, 0.1), seed)
+            items += [(f, c) for f in ((tr + te) if split == "train" else va)]
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split={split!r} must be train, val or test")
+    return EventClassification(items, classes, read_ncars_dat, (120, 100, 2), transform)

@@ -1,0 +1,141 @@
+"""VECtor reader: events h5 (microsecond t, 0/1 polarity, ms_to_idx, t_offset), gt.txt,
+calibration yamls, dense ``.pcd`` map."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+
+from .common import PoseTrack, h5_dataset, parse_simple_yaml, quat_to_rot, require_file
+
+
+class VECtorSequence:
+    """Lazy events (sliced through ``ms_to_idx``) and poses of one VECtor sequence.
+
+    Times are seconds: ``(t_offset + t) / 1e6``. Poses (gt.txt) are the LiDAR/body pose
+    ``T_map_lidar``; ``camera_pose(t)`` applies the camera-LiDAR extrinsic.
+    """
+
+    def __init__(self, events_h5, gt_txt=None, calib_dir=None, map_pcd=None) -> None:
+        import h5py
+
+        self.events_path = require_file(events_h5, "VECtor events file", "pass <seq>1.synced.left_event.hdf5")
+        self._f = h5py.File(self.events_path, "r")
+        for k in ("events/x", "events/y", "events/t", "events/p", "t_offset"):
+            h5_dataset(self._f, k, self.events_path)
+        self.t_offset = int(self._f["t_offset"][()])
+        self._ms = self._f["ms_to_idx"][:] if "ms_to_idx" in self._f else None
+        self.gt_path = Path(gt_txt) if gt_txt else None
+        self.calib_dir = Path(calib_dir) if calib_dir else self.events_path.parent
+        self.map_path = Path(map_pcd) if map_pcd else None
+        self._poses: Optional[PoseTrack] = None
+
+    def __len__(self) -> int:
+        return int(self._f["events/t"].shape[0])
+
+    def _slice(self, a: int, b: int) -> np.ndarray:
+        f = self._f
+        t = f["events/t"][a:b].astype(np.int64)
+        out = np.empty((b - a, 4))
+        out[:, 0], out[:, 1] = f["events/x"][a:b], f["events/y"][a:b]
+        out[:, 2] = (self.t_offset + t) * 1e-6
+        out[:, 3] = np.where(f["events/p"][a:b] > 0, 1.0, -1.0)
+        return out
+
+    def events(self, start: int = 0, stop: Optional[int] = None) -> np.ndarray:
+        """float64 ``[n, 4]`` (x, y, t seconds, p in {-1, +1})."""
+        stop = len(self) if stop is None else min(stop, len(self))
+        return self._slice(start, stop)
+
+    def events_between(self, t0: float, t1: float) -> np.ndarray:
+        """Events with ``t0 <= t < t1`` (seconds), located through ``ms_to_idx``."""
+        rel0, rel1 = t0 * 1e6 - self.t_offset, t1 * 1e6 - self.t_offset
+        ds = self._f["events/t"]
+        if self._ms is not None and len(self._ms):
+            m0 = int(np.clip(np.floor(rel0 / 1000), 0, len(self._ms) - 1))
+            m1 = int(np.clip(np.ceil(rel1 / 1000) + 1, 0, len(self._ms) - 1))
+            a, b = int(self._ms[m0]), int(self._ms[m1]) if m1 < len(self._ms) - 1 else len(self)
+            b = max(b, a)
+            t = ds[a:b]
+            return self._slice(a + int(np.searchsorted(t, rel0)), a + int(np.searchsorted(t, rel1)))
+        t = ds[:]
+        return self._slice(int(np.searchsorted(t, rel0)), int(np.searchsorted(t, rel1)))
+
+    @property
+    def poses(self) -> PoseTrack:
+        if self._poses is None:
+            if self.gt_path is None:
+                raise FileNotFoundError("VECtor: no gt.txt given; pass gt_txt=<seq>1.synced.gt.txt")
+            gt = read_gt_txt(self.gt_path)
+            T = np.tile(np.eye(4), (len(gt), 1, 1))
+            T[:, :3, :3] = quat_to_rot(gt[:, 4:8])
+            T[:, :3, 3] = gt[:, 1:4]
+            self._poses = PoseTrack(gt[:, 0], T, str(self.gt_path))
+        return self._poses
+
+    def calibration(self) -> Dict:
+        intr = parse_simple_yaml(require_file(self.calib_dir / "left_event_camera_intrinsic_results.yaml", "VECtor intrinsics").read_text())
+        ext = parse_simple_yaml(require_file(self.calib_dir / "camera_lidar_extrinsic_results.yaml", "VECtor camera-LiDAR extrinsic").read_text())
+        if "camera_matrix" not in intr or "data" not in intr["camera_matrix"]:
+            raise KeyError(f"{self.calib_dir}: missing key 'camera_matrix.data' in the intrinsics yaml")
+        if "cam0" not in ext or "T_cam_lidar" not in ext["cam0"]:
+            raise KeyError(f"{self.calib_dir}: missing key 'cam0.T_cam_lidar' in the extrinsic yaml")
+        return {"K": np.array(intr["camera_matrix"]["data"], dtype=np.float64).reshape(3, 3),
+                "resolution": (int(intr.get("image_width", 0)), int(intr.get("image_height", 0))),
+                "T_cam_lidar": np.array(ext["cam0"]["T_cam_lidar"], dtype=np.float64)}
+
+    def camera_pose(self, t: float) -> np.ndarray:
+        """``T_map_cam = T_map_lidar @ inv(T_cam_lidar)`` at time ``t``."""
+        from tasks.synthetic.geometry import invert
+
+        return self.poses.at(t) @ invert(self.calibration()["T_cam_lidar"])
+
+    def dense_map(self) -> np.ndarray:
+        if self.map_path is None:
+            raise FileNotFoundError("VECtor: no dense map given; pass map_pcd=<seq>.pcd")
+        return read_pcd(self.map_path)
+
+
+def read_gt_txt(path) -> np.ndarray:
+    """``[P, 8]`` rows ``ts x y z qx qy qz qw`` after the two header lines."""
+    p = require_file(path, "VECtor gt.txt")
+    try:
+        gt = np.loadtxt(p, skiprows=2, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{p}: malformed ground truth ({e}); expected 2 header lines then 'ts x y z qx qy qz qw'") from None
+    if gt.shape[1] != 8:
+        raise ValueError(f"{p}: {gt.shape[1]} columns, expected 8 (ts x y z qx qy qz qw)")
+    return gt
+
+
+def read_pcd(path) -> np.ndarray:
+    """float32 ``[P, 3]`` from an ASCII or binary PCD with fields x y z first."""
+    p = require_file(path, "point cloud (.pcd)")
+    raw = p.read_bytes()
+    header, pos = {}, 0
+    while True:
+        end = raw.index(b"\n", pos)
+        line = raw[pos:end].decode("ascii", "replace").strip()
+        pos = end + 1
+        if line.startswith("#") or not line:
+            continue
+        k, _, v = line.partition(" ")
+        header[k.upper()] = v.split()
+        if k.upper() == "DATA":
+            break
+    fields = header.get("FIELDS", [])
+    if fields[:3] != ["x", "y", "z"]:
+        raise ValueError(f"{p}: PCD fields {fields} do not start with x y z")
+    n = int(header["POINTS"][0])
+    if header["DATA"][0] == "ascii":
+        pts = np.loadtxt(raw[pos:].decode().splitlines(), ndmin=2)[:, :3]
+    elif header["DATA"][0] == "binary":
+        sizes = [int(s) for s in header["SIZE"]]
+        pts = np.frombuffer(raw[pos : pos + n * sum(sizes)], dtype=np.uint8).reshape(n, sum(sizes))
+        pts = pts[:, :12].copy().view(np.float32).reshape(n, 3)
+    else:
+        raise ValueError(f"{p}: PCD DATA {header['DATA'][0]} not supported (ascii or binary)")
+    if len(pts) != n:
+        raise ValueError(f"{p}: truncated, {len(pts)} of {n} points")
+    return pts.astype(np.float32)
