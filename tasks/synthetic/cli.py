@@ -74,7 +74,7 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
                   "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "sequences": {}}
     dur = {"e2p": 10.0, "flow": 5.0, "recon": 5.0}.get(preset, 0.0)
     if tiny:
-        dur = 0.3
+        dur = 1.0
     if preset in ("e2p", "flow", "recon"):
         scene = Scene.room(seed)
         names: List = []
