@@ -45,7 +45,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
         for s in seqs:
             n = len(s) // fen
             total += min(n, max_windows) if max_windows else n
-    with tqdm(total=total, desc="E2P samples", unit="window") as bar:
+    with tqdm(total=total, desc="E2P samples", unit="window", disable=None) as bar:  # no bar when not a terminal
         for split, seqs in plans:
             samples = []
             for k, s in enumerate(seqs):

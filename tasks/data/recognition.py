@@ -3,8 +3,8 @@
 Splits are deterministic and documented:
 
 * N-Caltech101: per class, files sorted by name and permuted with ``seed`` (default 0);
-  the first 70% train, the next 15% val, the rest test (at least one test and, with three
-  or more files, one val sample per class). There is no official split.
+  val and test get floor(15%) each (at least one test and, with three or more files, one
+  val sample per class), train the rest. There is no official split.
 * N-Cars: the official ``n-cars_train`` / ``n-cars_test`` folders; val is 10% of
   ``n-cars_train`` per class (sorted, permuted with ``seed``), train the rest.
 """
@@ -75,8 +75,9 @@ def _split(files: List[Path], fractions: Tuple[float, float], seed: int) -> Tupl
     perm = np.random.default_rng(seed).permutation(len(files))
     files = [files[i] for i in perm]
     n = len(files)
-    n_test = max(1, int(round(n * (1 - fractions[0] - fractions[1])))) if n >= 2 else 0
-    n_val = max(1, int(round(n * fractions[1]))) if n >= 3 else 0
+    # floors for val and test (at least one each when there are enough files); train gets the rest
+    n_test = max(1, int(np.floor(n * (1 - fractions[0] - fractions[1]) + 1e-9))) if n >= 2 else 0
+    n_val = max(1, int(np.floor(n * fractions[1] + 1e-9))) if n >= 3 else 0
     n_train = n - n_val - n_test
     return files[:n_train], files[n_train : n_train + n_val], files[n_train + n_val :]
 

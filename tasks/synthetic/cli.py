@@ -37,7 +37,7 @@ def _tiny_camera() -> Pinhole:
 def _bar(total: float, desc: str):
     from tqdm import tqdm
 
-    return tqdm(total=round(total, 3), desc=desc, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
+    return tqdm(total=round(total, 3), desc=desc, unit="sim s", disable=None, bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
 
 
 def _record(scene, camera, cond, seed, desc) -> Dict:
@@ -117,10 +117,10 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
 
         n_cls, per = (3, 2) if tiny else (10, 12)
         size = (48, 36) if tiny else (240, 180)
-        with tqdm(total=n_cls * per, desc="N-Caltech101-like") as bar:
+        with tqdm(total=n_cls * per, desc="N-Caltech101-like", disable=None) as bar:
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
         tr, te = (2, 1) if tiny else (30, 10)
-        with tqdm(total=2 * (tr + te), desc="N-Cars-like") as bar:
+        with tqdm(total=2 * (tr + te), desc="N-Cars-like", disable=None) as bar:
             info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
     info["wall_s"] = round(time.perf_counter() - t_start, 1)
     write_manifest(out, info)
