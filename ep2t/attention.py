@@ -22,7 +22,6 @@ queries, and their outputs are zero.
 """
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import torch

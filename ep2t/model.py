@@ -39,16 +39,7 @@ from torch import Tensor, nn
 from .attention import STA
 from .events import EventBatch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
-from .tensorize import (
-    _max_normalise,
-    count_image,
-    feature_image,
-    normalized_time,
-    stack_by_count,
-    stack_by_time,
-    timestamp_image,
-    voxel_grid,
-)
+from .tensorize import EStatistic, feature_image, normalized_time
 
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
 
@@ -357,26 +348,21 @@ class EP2T(nn.Module):
         if cfg.learned:
             self.head = SharedMLP(head_in, (cfg.head_hidden, cfg.feature_dim), last_act=False)
             self.weight_head = nn.Linear(cfg.feature_dim, 1)
+        # the hand-crafted channels (weighted by the learned per-event scalar when learned)
+        self.estat = EStatistic(cfg.frames, cfg.bins, cfg.stacking, cfg.voxel_scaling,
+                                blocks=tuple(t for t in cfg.tensorizers if t != "feature"))
 
     # ------------------------------------------------------------------ shapes
     @property
     def out_channels(self) -> int:
         c = self.config
-        sizes = {"feature": c.feature_dim, "stack": c.frames, "voxel": 2 * c.bins, "count": 2, "time": 2}
-        return sum(sizes[t] for t in c.tensorizers)
+        return sum(c.feature_dim if t == "feature" else self.estat.block_channels(t) for t in c.tensorizers)
 
     @property
     def channel_names(self) -> List[str]:
         c = self.config
-        s = "sbt" if c.stacking == "time" else "sbn"
-        names = {
-            "feature": [f"feat{i}" for i in range(c.feature_dim)],
-            "stack": [f"{s}{i}" for i in range(c.frames)],
-            "voxel": [f"voxel_{p}{i}" for p in ("neg", "pos") for i in range(c.bins)],
-            "count": ["count_neg", "count_pos"],
-            "time": ["time_neg", "time_pos"],
-        }
-        return [n for t in c.tensorizers for n in names[t]]
+        return [n for t in c.tensorizers
+                for n in ([f"feat{i}" for i in range(c.feature_dim)] if t == "feature" else self.estat.block_names(t))]
 
     # ------------------------------------------------------------------ the network
     def _points(self, batch: EventBatch) -> Tuple[Tensor, Tensor]:
@@ -415,23 +401,43 @@ class EP2T(nn.Module):
         """Per-event features ``[B, N, feature_dim]`` (unit norm; zero on padding): "w/o TR"."""
         return self._features_and_weights(batch, impl)[0]
 
+    # ------------------------------------------------------------------ persistence
+    def save(self, path) -> None:
+        """Config (as plain data) and weights in one file, written atomically.
+
+        No code is pickled: the file loads with ``torch.load(weights_only=True)``.
+        """
+        import os
+
+        tmp = f"{path}.partial"
+        torch.save({"format": "ep2t-v1", "config": self.config.to_dict(), "state_dict": self.state_dict()}, tmp)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path, map_location="cpu") -> "EP2T":
+        """The model saved by :meth:`save` (config and weights together)."""
+        try:
+            blob = torch.load(path, map_location=map_location, weights_only=True)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"EP2T checkpoint not found: {path}") from None
+        except Exception as e:  # truncated or foreign files
+            raise ValueError(f"{path}: not a readable EP2T file ({type(e).__name__}: {e}); save it with EP2T.save") from None
+        if not isinstance(blob, dict) or blob.get("format") != "ep2t-v1":
+            raise ValueError(f"{path}: not an EP2T file (missing format tag); save it with EP2T.save")
+        cfg = blob["config"]
+        for k in ("centres", "la_channels", "fp_channels", "tensorizers", "centre_margin", "radius_space", "radius_time"):
+            if isinstance(cfg.get(k), list):
+                cfg[k] = tuple(cfg[k])
+        cfg["branch_weights"] = tuple(tuple(p) for p in cfg["branch_weights"])
+        model = cls(EP2TConfig.from_dict(cfg))
+        model.load_state_dict(blob["state_dict"])
+        return model
+
     def forward(self, batch: EventBatch, impl: Optional[str] = None) -> Tensor:
         """``[B, out_channels, H, W]``; ``impl`` overrides ``config.impl`` for this call."""
         if not isinstance(batch, EventBatch):
             raise ValueError(f"EP2T expects an ep2t.EventBatch, got {type(batch).__name__}; build one with EventBatch.from_*")
         cfg = self.config
         feats, weights = self._features_and_weights(batch, impl) if cfg.learned else (None, None)
-        blocks = []
-        for t in cfg.tensorizers:
-            if t == "feature":
-                blocks.append(feature_image(batch, feats))
-            elif t == "stack":
-                fn = stack_by_time if cfg.stacking == "time" else stack_by_count
-                blocks.append(_max_normalise(fn(batch, cfg.frames, weights)))
-            elif t == "voxel":
-                blocks.append(_max_normalise(voxel_grid(batch, cfg.bins, weights, cfg.voxel_scaling)))
-            elif t == "count":
-                blocks.append(_max_normalise(count_image(batch, weights)))
-            else:
-                blocks.append(timestamp_image(batch, weights))
+        blocks = [feature_image(batch, feats) if t == "feature" else self.estat.block(t, batch, weights) for t in cfg.tensorizers]
         return torch.cat(blocks, 1)

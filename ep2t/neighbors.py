@@ -315,7 +315,6 @@ def _grid_pass(dtype, pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws,
     """One box search for queries ``q`` [Q, 3]; returns their k smallest keys and which are exact."""
     dev = q.device
     gx, gy, gt = cells
-    per_sample = gx * gy * gt
     qd = q.to(torch.float64)
     ex = torch.sqrt(2.0 * rho / ws)  # half-extent of the metric ball along x, y
     et = torch.sqrt(rho / wt)        # ... along t

@@ -386,6 +386,8 @@ class EStatistic(nn.Module):
         scaling: voxel time scaling (see :func:`voxel_grid`).
     """
 
+    BLOCKS = ("stack", "voxel", "count", "time")
+
     def __init__(
         self,
         frames: int = 3,
@@ -393,39 +395,55 @@ class EStatistic(nn.Module):
         stacking: str = "time",
         scaling: str = "bilinear",
         normalize: bool = True,
+        blocks: Tuple[str, ...] = BLOCKS,
     ) -> None:
         super().__init__()
         if stacking not in ("time", "count"):
             raise ValueError(f"stacking={stacking!r} must be 'time' or 'count'")
         if scaling not in VOXEL_SCALINGS:
             raise ValueError(f"scaling={scaling!r} must be one of {VOXEL_SCALINGS}")
+        bad = [b for b in blocks if b not in self.BLOCKS]
+        if bad:
+            raise ValueError(f"blocks {bad} not in {self.BLOCKS}")
         self.frames, self.bins, self.stacking, self.scaling, self.normalize = frames, bins, stacking, scaling, normalize
+        self.blocks = tuple(blocks)
+
+    def block_channels(self, name: str) -> int:
+        return {"stack": self.frames, "voxel": 2 * self.bins, "count": 2, "time": 2}[name]
 
     @property
     def out_channels(self) -> int:
-        return self.frames + 2 * self.bins + 4
+        return sum(self.block_channels(b) for b in self.blocks)
+
+    def block_names(self, name: str) -> List[str]:
+        s = "sbt" if self.stacking == "time" else "sbn"
+        return {
+            "stack": [f"{s}{i}" for i in range(self.frames)],
+            "voxel": [f"voxel_{pol}{i}" for pol in ("neg", "pos") for i in range(self.bins)],
+            "count": ["count_neg", "count_pos"],
+            "time": ["time_neg", "time_pos"],
+        }[name]
 
     @property
     def channel_names(self) -> List[str]:
-        s = "sbt" if self.stacking == "time" else "sbn"
-        return (
-            [f"{s}{i}" for i in range(self.frames)]
-            + [f"voxel_{pol}{i}" for pol in ("neg", "pos") for i in range(self.bins)]
-            + ["count_neg", "count_pos", "time_neg", "time_pos"]
-        )
+        return [n for b in self.blocks for n in self.block_names(b)]
+
+    def block(self, name: str, batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
+        """One block ``[B, C_block, H, W]``, normalised as documented."""
+        if name == "stack":
+            fn = stack_by_time if self.stacking == "time" else stack_by_count
+            out = fn(batch, self.frames, values)
+        elif name == "voxel":
+            out = voxel_grid(batch, self.bins, values, self.scaling)
+        elif name == "count":
+            out = count_image(batch, values)
+        else:
+            return timestamp_image(batch, values)  # already in [0, 1]
+        return _max_normalise(out) if self.normalize else out
 
     def forward(self, batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
         """``[B, 13, H, W]`` (for the defaults); ``values``: optional ``[B, N]`` weights."""
-        stack_fn = stack_by_time if self.stacking == "time" else stack_by_count
-        blocks = [
-            stack_fn(batch, self.frames, values),
-            voxel_grid(batch, self.bins, values, self.scaling),
-            count_image(batch, values),
-        ]
-        if self.normalize:
-            blocks = [_max_normalise(b) for b in blocks]
-        blocks.append(timestamp_image(batch, values))
-        return torch.cat(blocks, dim=1)
+        return torch.cat([self.block(b, batch, values) for b in self.blocks], dim=1)
 
     def extra_repr(self) -> str:
-        return f"frames={self.frames}, bins={self.bins}, stacking={self.stacking!r}, scaling={self.scaling!r}, normalize={self.normalize}"
+        return f"frames={self.frames}, bins={self.bins}, stacking={self.stacking!r}, scaling={self.scaling!r}, normalize={self.normalize}, blocks={self.blocks}"

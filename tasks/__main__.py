@@ -1,5 +1,6 @@
 """``python -m tasks <command>``: the experiments and tools of the project.
 
+    python -m tasks registration                           # E2P registration benchmark (issue 7, LCD)
     python -m tasks demo                                   # end-to-end demo (the README's main job for now)
     python -m tasks synth --preset e2p --out data/e2p      # synthetic data (issue 4)
     python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches (issue 5)
@@ -21,11 +22,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     bench.set_defaults(fn=None)
     from .data.cli import add_parser as add_e2p
     from .demo import add_parser as add_demo
+    from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth
 
     add_synth(sub)
     add_demo(sub)
     add_e2p(sub)
+    add_registration(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main

@@ -3,6 +3,7 @@
     python -m tasks.benchmark tensorize      # ep2t vs tonic, count image and voxel grid
     python -m tasks.benchmark ep2t           # EP2T fast path vs dense reference (issue 3)
     python -m tasks.benchmark synth          # event simulator throughput (issue 4)
+    python -m tasks.benchmark frustum        # E2P frustum selection vs projection (issue 5)
 """
 from __future__ import annotations
 
@@ -82,10 +83,12 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.set_defaults(fn=bench_tensorize)
     from .bench_ep2t import add_parser as add_ep2t
+    from .bench_frustum import add_parser as add_frustum
     from .bench_synth import add_parser as add_synth
 
     add_ep2t(sub)
     add_synth(sub)
+    add_frustum(sub)
     args = parser.parse_args(argv)
     args.fn(args)
     return 0

@@ -10,7 +10,6 @@ This stands in for the README's main job until the registration experiment
 """
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ def run_demo(out: Path, seconds: float = 1.0, seed: int = 0) -> None:
     from .synthetic.geometry import Pinhole
     from .synthetic.scene import Scene
     from .synthetic.sensors import T_CAM_LIDAR
-    from .synthetic.world import Conditions, record_sequence, sequence_figure
+    from .synthetic.world import Conditions, sequence_figure
     from .synthetic.writers import write_mvsec
     from .synthetic.cli import _record
 

@@ -4,20 +4,18 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-import torch
 
 from ep2t import EventBatch
 from tasks.data.common import PoseTrack, parse_simple_yaml
 from tasks.data.e2p import (E2PDataset, build_samples, collate_e2p, frustum_mask, frustum_mask_naive,
                             frustum_mask_projection, map_from_scans, write_cache)
 from tasks.data.ecd import ECDSequence
-from tasks.data.mvsec import MVSECSequence, read_kalibr
+from tasks.data.mvsec import MVSECSequence
 from tasks.data.recognition import ncaltech101, ncars, read_ncaltech_bin, read_ncars_dat
-from tasks.data.vector import VECtorSequence, read_pcd
+from tasks.data.vector import VECtorSequence
 from tasks.synthetic.geometry import Pinhole, look_at
 from tasks.synthetic.sensors import T_CAM_LIDAR
-from tasks.synthetic.writers import (MVSEC_T0, write_ecd, write_mvsec, write_ncaltech_bin, write_ncars_dat, write_pcd,
-                                     write_vector)
+from tasks.synthetic.writers import MVSEC_T0, write_ecd, write_mvsec, write_ncaltech_bin, write_ncars_dat, write_vector
 
 CAM = Pinhole(40, 30, 30.0, 30.0, 20.0, 15.0)
 

@@ -276,6 +276,7 @@ def test_tiny_presets_run_deterministically(tmp_path):
     assert (tmp_path / "recon" / "recon_seq1" / "events.txt").exists()
     assert len(list((tmp_path / "recognition" / "ncaltech101" / "Caltech101").glob("*/*.bin"))) == 6
     assert len(list((tmp_path / "recognition" / "ncars").glob("n-cars_*/*/*.dat"))) == 6
+    assert (tmp_path / "recognition" / "recognition.png").stat().st_size > 1000
 
 
 def test_pcd(tmp_path):

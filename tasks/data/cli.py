@@ -12,14 +12,14 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                   "test_challenging": ["indoor_flying4_challenging"]}
 
 
 def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000, n_points: int = 4096, max_windows: int = 0,
-          seed: int = 0, voxel: float = 0.05, crop: int = 256) -> Dict:
+          seed: int = 0, voxel: float = 0.05, crop: int = 256, train_stride: Optional[int] = None) -> Dict:
     from tqdm import tqdm
 
     from .e2p import build_samples, map_from_scans, sample_figure, write_cache
@@ -41,9 +41,9 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
         if seqs:
             plans.append((split, seqs))
     total = 0
-    for _, seqs in plans:
+    for split, seqs in plans:
         for s in seqs:
-            n = len(s) // fen
+            n = len(s) // fen * (fen // train_stride if (split == "train" and train_stride) else 1)
             total += min(n, max_windows) if max_windows else n
     with tqdm(total=total, desc="E2P samples", unit="window", disable=None) as bar:  # no bar when not a terminal
         for split, seqs in plans:
@@ -51,7 +51,8 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
             for k, s in enumerate(seqs):
                 world = map_from_scans(s, voxel)
                 samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
-                                         seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update)
+                                         seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update,
+                                         stride=train_stride if split == "train" else None)
             path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "sequences": ",".join(x.name for x in seqs)})
             pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
             if pick:

@@ -1,7 +1,6 @@
 """Shared helpers: file checks with clear errors, HDF5 access, SE(3) interpolation, calibration."""
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Dict, List, Optional
 

@@ -34,13 +34,26 @@ def frustum_planes(K: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def frustum_mask(points_cam: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1, far: float = 50.0) -> np.ndarray:
-    """bool ``[P]``: points (camera frame ``[P, 3]``) inside the viewing frustum: four
-    side planes and the near/far limits, no division (vectorised half-space tests)."""
-    n = frustum_planes(K, width, height)
-    z = points_cam[:, 2]
-    inside = (z >= near) & (z <= far)
-    d = points_cam @ n.T  # [P, 4]
-    return inside & (d >= 0).all(1)
+    """bool ``[P]``: points (camera frame ``[P, 3]``) inside the viewing frustum.
+
+    The four side planes pass through the camera centre and the image corners; for a
+    pinhole without skew their half-spaces are ``x >= a z``, ``x <= b z``, ``y >= c z``,
+    ``y <= d z`` with ``a = (-0.5 - cx) / fx`` and so on (the normals of
+    :func:`frustum_planes`, written per axis), plus the near/far limits: multiplies and
+    compares only, no division and no projection.
+    """
+    if abs(K[0, 1]) > 1e-12:
+        n = frustum_planes(K, width, height)  # skewed intrinsics: the general plane test
+        z = points_cam[:, 2]
+        return (z >= near) & (z <= far) & ((points_cam @ n.T) >= 0).all(1)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    x, y, z = points_cam[:, 0], points_cam[:, 1], points_cam[:, 2]
+    m = (z >= near) & (z <= far)
+    m &= x >= ((-0.5 - cx) / fx) * z
+    m &= x <= ((width - 0.5 - cx) / fx) * z
+    m &= y >= ((-0.5 - cy) / fy) * z
+    m &= y <= ((height - 0.5 - cy) / fy) * z
+    return m
 
 
 def frustum_mask_naive(points_cam: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1, far: float = 50.0) -> np.ndarray:
@@ -95,8 +108,12 @@ def map_from_scans(seq, voxel: float = 0.05) -> np.ndarray:
 # ---------------------------------------------------------------- building samples
 def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256, n_points: int = 4096,
                   mode: str = "eval", seed: int = 0, max_windows: Optional[int] = None, near: float = 0.1,
-                  far: float = 50.0, skip_empty: bool = False, progress=None) -> List[Dict]:
-    """E2P samples of one sequence (list of dicts of numpy arrays), see the module docstring."""
+                  far: float = 50.0, skip_empty: bool = False, progress=None, stride: Optional[int] = None) -> List[Dict]:
+    """E2P samples of one sequence (list of dicts of numpy arrays), see the module docstring.
+
+    ``stride`` (events between window starts, default ``fen``) < ``fen`` gives overlapping
+    windows, e.g. a denser retrieval gallery.
+    """
     from ep2t import fen_windows
 
     from tasks.synthetic.geometry import invert
@@ -110,7 +127,7 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
         raise ValueError(f"{seq.data_path}: sensor {W}x{H} smaller than the {crop}x{crop} crop")
     frames, frame_ts = seq.frames()
     t_all = seq.times()
-    wins = fen_windows(t_all, fen)
+    wins = fen_windows(t_all, fen, stride=stride)
     t_lo, t_hi = seq.poses.ts[0], seq.poses.ts[-1]
     idx = [w for w in range(len(wins)) if t_lo <= (wins.t_start[w] + wins.t_end[w]) / 2 <= t_hi]
     if max_windows is not None and len(idx) > max_windows:

@@ -11,7 +11,7 @@ Splits are deterministic and documented:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, List, Optional, Tuple
+from typing import Callable, List, Tuple
 
 import numpy as np
 
@@ -56,7 +56,7 @@ def read_ncars_dat(path) -> np.ndarray:
         pos = nl + 1
     if len(raw) < pos + 2:
         raise ValueError(f"{p}: truncated before the event type/size bytes")
-    ev_type, ev_size = raw[pos], raw[pos + 1]
+    ev_size = raw[pos + 1]  # raw[pos] is the event type (0: CD events)
     if ev_size != 8:
         raise ValueError(f"{p}: event size {ev_size}, expected 8 (t uint32, addr uint32)")
     body = raw[pos + 2 :]

@@ -14,14 +14,13 @@ Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequenc
 """
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
 
-from .geometry import Pinhole, invert
+from .geometry import Pinhole
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
 from .world import Conditions, record_sequence, sequence_figure, write_manifest
@@ -40,7 +39,7 @@ def _bar(total: float, desc: str):
     return tqdm(total=round(total, 3), desc=desc, unit="sim s", disable=None, bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
 
 
-def _record(scene, camera, cond, seed, desc) -> Dict:
+def _record(scene, camera, cond, seed, desc, base_seed=None) -> Dict:
     bar = _bar(cond.duration, desc)
     last = [0.0]
 
@@ -48,7 +47,7 @@ def _record(scene, camera, cond, seed, desc) -> Dict:
         bar.update(t - last[0])
         last[0] = t
 
-    rec = record_sequence(scene, camera, cond, seed, progress=progress)
+    rec = record_sequence(scene, camera, cond, seed, progress=progress, base_seed=base_seed)
     bar.close()
     return rec
 
@@ -63,7 +62,7 @@ def _seq_info(rec: Dict, cond: Conditions) -> Dict:
             "contrast": cond.sim.contrast, "sigma": cond.sim.sigma, "refractory_s": cond.sim.refractory}
 
 
-def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dict:
+def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None) -> Dict:
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} not in {PRESETS}")
     out = Path(out)
@@ -75,6 +74,8 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
     dur = {"e2p": 10.0, "flow": 5.0, "recon": 5.0}.get(preset, 0.0)
     if tiny:
         dur = 1.0
+    if duration is not None:
+        dur = float(duration)
     if preset in ("e2p", "flow", "recon"):
         scene = Scene.room(seed)
         names: List = []
@@ -89,7 +90,8 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
         for name, cond_name, s in names:
             cond = Conditions.preset(cond_name, dur)
             sc = Scene.room(seed, hdr=True) if cond.hdr else scene
-            rec = _record(sc, camera, cond, s, name)
+            # E2P sequences are repeated flights along one jittered base path (as MVSEC's)
+            rec = _record(sc, camera, cond, s, name, base_seed=seed * 10 + 7 if preset == "e2p" else None)
             first = first or rec
             if preset == "recon":
                 write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
@@ -122,9 +124,35 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False) -> Dic
         tr, te = (2, 1) if tiny else (30, 10)
         with tqdm(total=2 * (tr + te), desc="N-Cars-like", disable=None) as bar:
             info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
+        _recognition_figure(out)
     info["wall_s"] = round(time.perf_counter() - t_start, 1)
     write_manifest(out, info)
     return info
+
+
+def _recognition_figure(out: Path) -> None:
+    """One event image per class of both sets (ON red, OFF blue)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..data.recognition import read_ncaltech_bin, read_ncars_dat
+
+    files = [(d.name, sorted(d.glob("*.bin"))[0], read_ncaltech_bin) for d in sorted((out / "ncaltech101" / "Caltech101").iterdir())]
+    files += [(f"n-cars {c}", sorted((out / "ncars" / "n-cars_train" / c).glob("*.dat"))[0], read_ncars_dat) for c in ("cars", "background")]
+    fig, ax = plt.subplots(1, len(files), figsize=(2.2 * len(files), 2.4), squeeze=False)
+    for a, (name, f, reader) in zip(ax[0], files):
+        ev = reader(f)
+        img = np.zeros((int(ev["y"].max()) + 1, int(ev["x"].max()) + 1))
+        np.add.at(img, (ev["y"], ev["x"]), np.where(ev["p"] > 0, 1.0, -1.0))
+        v = max(1.0, np.abs(img).max() / 2)
+        a.imshow(img, cmap="bwr", vmin=-v, vmax=v)
+        a.set_title(f"{name}\n{len(ev)} ev", fontsize=8)
+        a.axis("off")
+    fig.tight_layout()
+    fig.savefig(out / "recognition.png", dpi=80)
+    plt.close(fig)
 
 
 def add_parser(sub) -> None:

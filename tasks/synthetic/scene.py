@@ -9,7 +9,7 @@ on the walls are 100-1000x brighter than the walls, for high dynamic range.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 import torch

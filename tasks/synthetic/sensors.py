@@ -7,7 +7,6 @@ from typing import Callable, Tuple
 import numpy as np
 import torch
 
-from .geometry import invert
 from .scene import Scene
 
 

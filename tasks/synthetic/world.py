@@ -10,7 +10,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 
 from .esim import EventSimulator, SimulatorConfig, simulate
-from .geometry import Pinhole, Trajectory, invert
+from .geometry import Pinhole, Trajectory
 from .render import Renderer, flow_from_depth
 from .scene import Scene
 from .sensors import T_CAM_LIDAR, FrameCamera, FrameCameraConfig, Lidar, LidarConfig
@@ -23,6 +23,7 @@ class Conditions:
     name: str = "normal"
     duration: float = 10.0
     n_waypoints: int = 4  # per trajectory of max(duration, 10) s: sets the speed
+    speed: float = 1.0  # the path is flown this many times faster
     look_spread: float = 0.6
     hdr: bool = False
     light_scale: float = 1.0
@@ -34,23 +35,31 @@ class Conditions:
         if name == "normal":
             return Conditions("normal", duration)
         if name == "challenging":
-            return Conditions("challenging", duration, n_waypoints=7, look_spread=0.9, hdr=True, light_scale=0.15,
+            return Conditions("challenging", duration, speed=2.0, hdr=True, light_scale=0.15,
                               frames=FrameCameraConfig(exposure=0.03, gain=1.6, read_noise=0.02))
         raise ValueError(f"conditions {name!r} must be 'normal' or 'challenging'")
 
 
 def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
-                    progress: Optional[Callable[[float], None]] = None, lidar: bool = True) -> Dict[str, np.ndarray]:
+                    progress: Optional[Callable[[float], None]] = None, lidar: bool = True,
+                    base_seed: Optional[int] = None, jitter: float = 0.15) -> Dict[str, np.ndarray]:
     """Simulate one sequence: events, frames, depth, flow, poses, LiDAR scans.
 
-    Returns numpy arrays; times in seconds from the sequence start.
+    With ``base_seed`` the path is a shared base path (drawn from ``base_seed``) with its
+    waypoints and look-at targets jittered by ``jitter`` metres (std) from ``seed``: like
+    MVSEC's indoor_flying1-4, repeated flights through the same room. Returns numpy
+    arrays; times in seconds from the sequence start.
     """
-    rng = np.random.default_rng(seed)
     lo, hi = scene.free_space()
     c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
     # the path is laid out over at least 10 s, so a short recording keeps the preset's speed
-    traj = Trajectory.random(rng, c - half, c + half, max(conditions.duration, 10.0), conditions.n_waypoints,
+    traj = Trajectory.random(np.random.default_rng(seed if base_seed is None else base_seed), c - half, c + half,
+                             max(conditions.duration, 10.0) / conditions.speed, conditions.n_waypoints,
                              look_spread=conditions.look_spread)
+    if base_seed is not None:
+        rng = np.random.default_rng(seed)
+        traj.waypoints = np.clip(traj.waypoints + rng.normal(0, jitter, traj.waypoints.shape), lo, hi)
+        traj.targets = traj.targets + rng.normal(0, 2 * jitter, traj.targets.shape)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}
@@ -118,7 +127,6 @@ def sequence_figure(path: Path, rec: Dict, camera: Pinhole, scene_map: Optional[
     j = int(np.argmin(np.abs(rec["scan_ts"] - t))) if len(rec["scans"]) else None
     if j is not None:
         pts = rec["scans"][j][:, :3]
-        T_wc = rec["trajectory"].pose(float(rec["scan_ts"][j]))
         pc = pts @ T_CAM_LIDAR[:3, :3].T + T_CAM_LIDAR[:3, 3]
         uv, z = camera.project(pc)
         ok = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)

@@ -1,0 +1,117 @@
+"""LCD (Pham et al., AAAI 2020): retrieval-based 2D-3D registration, with EP2T plugged in.
+
+* :class:`PatchNet`: a conv encoder (k4 s2, BN, ReLU) from a C-channel grid to a
+  D-dim L2-normalised descriptor, and a mirrored transposed-conv decoder that
+  reconstructs the grid (C = 1 grayscale, 13 E-Statistic, 77 EP2T). Grids are resized to
+  ``size`` x ``size`` (adaptive average pooling) first. The decoder output is linear, not
+  a sigmoid, because EP2T and E-Statistic channels are signed.
+* :class:`PointNetAE`: shared MLP 64-64 | 64-128-1024, max-pool, FC to D (L2-normalised);
+  decoder FC D->1024->1024->N*3. Input: point patches normalised to the unit sphere.
+* :func:`lcd_loss`: MSE(2D reconstruction) + Chamfer(3D reconstruction) + triplet loss
+  (margin 0.2, squared distances, hardest negative in the batch) between the two
+  descriptor sets.
+* :class:`PointFeatureEncoder`: the "EP2T w/o TR" 2D side: EP2T point features, max-pool
+  over events, linear to D (no tensorisation, no decoder).
+"""
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def _block(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 4, 2, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+
+
+def _up(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.ConvTranspose2d(c_in, c_out, 4, 2, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+
+
+class PatchNet(nn.Module):
+    """``forward(grid [B, C, H, W]) -> (descriptor [B, D], reconstruction [B, C, size, size], target)``."""
+
+    def __init__(self, in_channels: int, dim: int = 256, size: int = 64, width: int = 32) -> None:
+        super().__init__()
+        if size % 16:
+            raise ValueError(f"size must be a multiple of 16, got {size}")
+        self.size = size
+        w = [width, width * 2, width * 4, width * 8]
+        self.encoder = nn.Sequential(_block(in_channels, w[0]), _block(w[0], w[1]), _block(w[1], w[2]), _block(w[2], w[3]),
+                                     nn.Conv2d(w[3], dim, size // 16))
+        self.decoder = nn.Sequential(nn.ConvTranspose2d(dim, w[3], size // 16), nn.BatchNorm2d(w[3]), nn.ReLU(inplace=True),
+                                     _up(w[3], w[2]), _up(w[2], w[1]), _up(w[1], w[0]), nn.ConvTranspose2d(w[0], in_channels, 4, 2, 1))
+
+    def forward(self, grid: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        x = F.adaptive_avg_pool2d(grid, self.size)
+        z = self.encoder(x)
+        return F.normalize(z.flatten(1), dim=1), self.decoder(z), x
+
+
+class PointNetAE(nn.Module):
+    """``forward(points [B, N, 3]) -> (descriptor [B, D], reconstruction [B, N_out, 3])``."""
+
+    def __init__(self, dim: int = 256, n_out: int = 1024) -> None:
+        super().__init__()
+        self.n_out = n_out
+        self.mlp1 = nn.Sequential(nn.Conv1d(3, 64, 1), nn.BatchNorm1d(64), nn.ReLU(True), nn.Conv1d(64, 64, 1), nn.BatchNorm1d(64), nn.ReLU(True))
+        self.mlp2 = nn.Sequential(nn.Conv1d(64, 64, 1), nn.BatchNorm1d(64), nn.ReLU(True), nn.Conv1d(64, 128, 1), nn.BatchNorm1d(128), nn.ReLU(True),
+                                  nn.Conv1d(128, 1024, 1), nn.BatchNorm1d(1024), nn.ReLU(True))
+        self.fc = nn.Linear(1024, dim)
+        self.decoder = nn.Sequential(nn.Linear(dim, 1024), nn.ReLU(True), nn.Linear(1024, 1024), nn.ReLU(True), nn.Linear(1024, n_out * 3))
+
+    def forward(self, points: Tensor) -> Tuple[Tensor, Tensor]:
+        x = self.mlp2(self.mlp1(points.transpose(1, 2))).amax(dim=2)
+        z = self.fc(x)
+        return F.normalize(z, dim=1), self.decoder(z).view(-1, self.n_out, 3)
+
+
+class PointFeatureEncoder(nn.Module):
+    """EP2T w/o TR: ``forward(point_features [B, N, C], mask [B, N]) -> descriptor [B, D]``."""
+
+    def __init__(self, in_channels: int, dim: int = 256) -> None:
+        super().__init__()
+        self.fc = nn.Linear(in_channels, dim)
+
+    def forward(self, feats: Tensor, mask: Tensor) -> Tensor:
+        neg = torch.finfo(feats.dtype).min
+        pooled = feats.masked_fill(~mask.unsqueeze(-1), neg).amax(dim=1)
+        pooled = torch.where(mask.any(1, keepdim=True), pooled, torch.zeros_like(pooled))
+        return F.normalize(self.fc(pooled), dim=1)
+
+
+def normalise_points(points: Tensor) -> Tensor:
+    """Centre each patch ``[B, N, 3]`` and scale it into the unit sphere."""
+    c = points - points.mean(dim=1, keepdim=True)
+    return c / c.norm(dim=2).amax(dim=1).clamp_min(1e-6)[:, None, None]
+
+
+def chamfer(a: Tensor, b: Tensor) -> Tensor:
+    """Symmetric Chamfer distance (mean squared nearest-neighbour distance), ``[B, N, 3]`` x ``[B, M, 3]``."""
+    d = torch.cdist(a, b) ** 2
+    return d.amin(2).mean() + d.amin(1).mean()
+
+
+def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2) -> Tensor:
+    """Triplet loss on squared distances; positives are matching rows, the hardest negative
+    is taken over the batch in both directions (2D anchor -> 3D, 3D anchor -> 2D)."""
+    dist = torch.cdist(d2d, d3d) ** 2  # [B, B]
+    pos = dist.diagonal()
+    b = dist.shape[0]
+    if b < 2:
+        return dist.new_zeros(())
+    off = dist + torch.eye(b, device=dist.device, dtype=dist.dtype) * 1e6
+    hard_a = off.amin(dim=1)
+    hard_b = off.amin(dim=0)
+    return (F.relu(pos - hard_a + margin) + F.relu(pos - hard_b + margin)).mean() / 2
+
+
+def lcd_loss(desc2d: Tensor, desc3d: Tensor, recon2d: Optional[Tensor], target2d: Optional[Tensor],
+             recon3d: Tensor, points: Tensor, margin: float = 0.2) -> Dict[str, Tensor]:
+    """The LCD objective; returns the terms and their sum under ``"loss"``."""
+    out = {"triplet": triplet_hardest(desc2d, desc3d, margin), "chamfer": chamfer(recon3d, points)}
+    out["recon2d"] = F.mse_loss(recon2d, target2d) if recon2d is not None else desc2d.new_zeros(())
+    out["loss"] = out["triplet"] + out["chamfer"] + out["recon2d"]
+    return out

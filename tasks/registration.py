@@ -1,0 +1,347 @@
+"""``python -m tasks registration``: event-to-point-cloud registration (paper Sec. 4.1, Table 1).
+
+The quick profile (the README's main job) runs end to end on a 2-core CPU:
+
+1. synthetic E2P data (four short flights along one jittered path in one room, train 1-3 /
+   test 4, plus a challenging version of 4), generated once and reused
+   (``runs/registration/data_*``);
+2. E2P caches (FEN windows, crops, frames, frustum points) via ``tasks.data.e2p``;
+3. for each representation (grayscale frame, E-Statistic, EP2T, EP2T w/o TR) an LCD model
+   trained with its representation (EP2T's parameters train jointly);
+4. retrieval evaluation: the gallery is point-cloud descriptors of the training
+   trajectories' samples (their GT poses), queries are test event windows; the predicted
+   pose is the top-1 gallery pose. Reported over all queries (protocols.md): mean/median
+   RE (deg) and TE (m), success rate (TE < 0.5 m and RE < 5 deg), Recall@1/5/10 with the
+   same joint threshold, runtime per query; on the normal and the challenging test split;
+5. a table in the paper's layout, ``metrics.json``, ``config.json`` and figures (map points
+   projected with the GT and the predicted pose over the event image).
+
+``--protocol official-top10-min`` adds the authors' lenient figure (min RE and min TE taken
+independently over the top-10 retrieved poses), labelled as such. DeepI2P is not wired in
+yet (see the issue note).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+import torch
+from torch import nn
+
+REPRESENTATIONS = ("gray", "estat", "ep2t", "ep2t_wo_tr")
+# Table 2: EP2T with parts switched off (LCD); "w/o all" is E-Statistic by construction
+ABLATIONS = ("ep2t", "ep2t_nosep", "ep2t_nosta", "ep2t_nolafp", "ep2t_none")
+ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nosta": {"use_sta": False},
+                  "ep2t_nolafp": {"use_la_fp": False}, "ep2t_none": {"use_sta": False, "use_la_fp": False}}
+LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
+          "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",
+          "ep2t_none": "EP2T w/o LA+STA+FP"}
+
+
+@dataclasses.dataclass
+class Profile:
+    name: str
+    seconds: float  # per synthetic trajectory
+    fen: int
+    points: int  # map points per sample
+    ep2t_points: int  # events EP2T sees per window
+    centres: tuple
+    k: int
+    epochs: int
+    batch: int
+    lr: float
+    patch: int  # PatchNet input size
+    max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
+
+    @staticmethod
+    def get(name: str) -> "Profile":
+        if name == "quick":
+            return Profile("quick", 3.0, 20000, 512, 2048, (12, 12, 3), 16, 5, 8, 1e-3, 64, max_train=160)
+        if name == "paper":
+            return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64)
+        raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")
+
+
+# ---------------------------------------------------------------- metrics
+def pose_errors(T_gt: np.ndarray, T_pred: np.ndarray):
+    """RE (deg, geodesic) and TE (m) between world->camera poses ``[..., 4, 4]``."""
+    R = np.einsum("...ji,...jk->...ik", T_gt[..., :3, :3], T_pred[..., :3, :3])
+    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+    re = np.degrees(np.arccos(c))
+    # camera centres: C = -R^T t
+    C_gt = -np.einsum("...ji,...j->...i", T_gt[..., :3, :3], T_gt[..., :3, 3])
+    C_pr = -np.einsum("...ji,...j->...i", T_pred[..., :3, :3], T_pred[..., :3, 3])
+    return re, np.linalg.norm(C_gt - C_pr, axis=-1)
+
+
+def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray, g_pose: np.ndarray,
+                      te_thr: float = 0.5, re_thr: float = 5.0, official: bool = False) -> Dict[str, float]:
+    d = ((q_desc[:, None, :] - g_desc[None]) ** 2).sum(-1)
+    order = np.argsort(d, axis=1, kind="stable")
+    re, te = pose_errors(q_pose[:, None], g_pose[order[:, :10]])  # [Q, 10]
+    ok = (te < te_thr) & (re < re_thr)
+    out = {"RE_mean": float(re[:, 0].mean()), "RE_median": float(np.median(re[:, 0])),
+           "TE_mean": float(te[:, 0].mean()), "TE_median": float(np.median(te[:, 0])),
+           "success": float(ok[:, 0].mean()), "R@1": float(ok[:, :1].any(1).mean()),
+           "R@5": float(ok[:, :5].any(1).mean()), "R@10": float(ok[:, :10].any(1).mean()), "queries": int(len(q_desc))}
+    # the best any retrieval could do: some gallery pose within the thresholds
+    re_all, te_all = pose_errors(q_pose[:, None], g_pose[None])
+    out["oracle_success"] = float(((te_all < te_thr) & (re_all < re_thr)).any(1).mean())
+    if official:
+        out["official_top10_min_RE"] = float(re.min(1).mean())
+        out["official_top10_min_TE"] = float(te.min(1).mean())
+    return out
+
+
+# ---------------------------------------------------------------- models
+class LCDModel(nn.Module):
+    """2D branch (representation -> PatchNet or point-feature encoder) + PointNet AE."""
+
+    def __init__(self, rep: str, prof: Profile) -> None:
+        super().__init__()
+        from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE
+        from ep2t import EP2T, EP2TConfig, EStatistic
+
+        self.rep = rep
+        self.pointnet = PointNetAE(256, n_out=prof.points)
+        if rep.startswith("ep2t"):
+            flags = ABLATION_FLAGS.get(rep, {})
+            self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k, **flags))
+        if rep == "gray":
+            self.patch = PatchNet(1, 256, prof.patch)
+        elif rep == "estat":
+            self.estat = EStatistic()
+            self.patch = PatchNet(13, 256, prof.patch)
+        elif rep in ABLATIONS:
+            self.patch = PatchNet(self.ep2t.out_channels, 256, prof.patch)
+        else:
+            self.point_enc = PointFeatureEncoder(self.ep2t.config.feature_dim, 256)
+
+    def encode_2d(self, batch: Dict):
+        if self.rep == "gray":
+            return self.patch(batch["frame"])
+        if self.rep == "estat":
+            return self.patch(self.estat(batch["events_full"]))
+        if self.rep in ABLATIONS:
+            return self.patch(self.ep2t(batch["events"]))
+        ev = batch["events"]
+        return self.point_enc(self.ep2t.point_features(ev), ev.mask), None, None
+
+
+def _prepare(items: List[Dict], prof: Profile, rng: np.random.Generator) -> Dict:
+    from adapters.lcd import normalise_points
+    from ep2t import sample_events
+
+    from .data.e2p import collate_e2p
+
+    b = collate_e2p(items)
+    b["events_full"] = b["events"]
+    sub = [dict(it, events=it["events"][sample_events(len(it["events"]), prof.ep2t_points, "random", int(rng.integers(1 << 30)))]) for it in items]
+    b["events"] = collate_e2p(sub)["events"]
+    b["points_n"] = normalise_points(b["points"])
+    return b
+
+
+def _save_atomic(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None) -> LCDModel:
+    """Train (or resume from ``ckpt``) one LCD model; checkpoints atomically every epoch."""
+    from adapters.lcd import lcd_loss
+
+    torch.manual_seed(seed)
+    model = LCDModel(rep, prof)
+    opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
+    start = 0
+    if ckpt.exists():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        start = state["epoch"] + 1
+    rng = np.random.default_rng(seed)
+    for epoch in range(start, prof.epochs):
+        model.train()
+        order = np.random.default_rng(seed * 1000 + epoch).permutation(len(train_items))
+        for s in range(0, len(order) - 1, prof.batch):
+            items = [train_items[i] for i in order[s : s + prof.batch]]
+            if len(items) < 2:
+                continue
+            b = _prepare(items, prof, rng)
+            d2, rec2, tgt2 = model.encode_2d(b)
+            d3, rec3 = model.pointnet(b["points_n"])
+            loss = lcd_loss(d2, d3, rec2, tgt2, rec3, b["points_n"])["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if bar is not None:
+                bar.update(len(items))
+                bar.set_postfix(rep=rep, epoch=epoch, loss=f"{loss.item():.3f}")
+        _save_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch}, ckpt)
+    return model
+
+
+@torch.no_grad()
+def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed: int = 0):
+    model.eval()
+    rng = np.random.default_rng(seed)
+    out, t_total = [], 0.0
+    for s in range(0, len(items), prof.batch):
+        b = _prepare(items[s : s + prof.batch], prof, rng)
+        t0 = time.perf_counter()
+        d = model.encode_2d(b)[0] if side == "2d" else model.pointnet(b["points_n"])[0]
+        t_total += time.perf_counter() - t0
+        out.append(d.numpy())
+    return np.concatenate(out), t_total / max(len(items), 1)
+
+
+def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np.ndarray, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .data.e2p import frustum_mask
+
+    h, w = query["frame"].shape
+    img = np.zeros((h, w))
+    e = query["events"]
+    np.add.at(img, (e[:, 1].astype(int), e[:, 0].astype(int)), e[:, 3])
+    fig, ax = plt.subplots(1, 2, figsize=(8, 4))
+    for a, T, name in ((ax[0], query["T_cw"], "GT pose"), (ax[1], T_pred, "predicted pose")):
+        pc = world_map.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        sel = frustum_mask(pc, query["K"].astype(np.float64), w, h)
+        pc = pc[sel][:: max(1, sel.sum() // 3000)]
+        uv = pc[:, :2] / pc[:, 2:3] * [query["K"][0, 0], query["K"][1, 1]] + query["K"][:2, 2]
+        v = max(1.0, np.abs(img).max() / 2)
+        a.imshow(img, cmap="gray_r", vmin=-v, vmax=v)
+        a.scatter(uv[:, 0], uv[:, 1], c=pc[:, 2], s=0.4, cmap="jet", alpha=0.6)
+        a.set_xlim(0, w)
+        a.set_ylim(h, 0)
+        a.set_title(name)
+        a.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+
+
+def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool) -> str:
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "R@1", "R@5", "R@10", "oracle %", "ms/query"]
+    if official:
+        cols += ["official top10-min RE", "TE"]
+    lines = []
+    for split, per_rep in results.items():
+        lines.append(f"\n{split} split (LCD retrieval, strict protocol: top-1 pose, all queries; success = TE < 0.5 m and RE < 5 deg)")
+        lines.append("| representation | " + " | ".join(cols) + " |")
+        lines.append("|" + "---|" * (len(cols) + 1))
+        for rep, m in per_rep.items():
+            row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}",
+                   f"{100 * m['success']:.1f}", f"{100 * m['R@1']:.1f}", f"{100 * m['R@5']:.1f}", f"{100 * m['R@10']:.1f}",
+                   f"{100 * m['oracle_success']:.1f}", f"{m['ms_per_query']:.1f}"]
+            if official:
+                row += [f"{m['official_top10_min_RE']:.2f}", f"{m['official_top10_min_TE']:.3f}"]
+            lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> Dict:
+    from tqdm import tqdm
+
+    from .data.cli import build
+    from .data.e2p import E2PDataset, map_from_scans
+    from .data.mvsec import MVSECSequence
+    from .synthetic.cli import run_preset
+
+    prof = Profile.get(args.profile)
+    if args.epochs is not None:
+        prof.epochs = args.epochs
+    reps = args.reps.split(",") if args.reps else list(ABLATIONS if getattr(args, "ablation", False) else REPRESENTATIONS)
+    bad = [r for r in reps if r not in LABELS]
+    if bad:
+        raise SystemExit(f"unknown representations {bad}; choose from {sorted(LABELS)}")
+    out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v2"  # bump when the generator changes
+    if args.data:
+        cache = Path(args.data)
+    else:
+        raw = data_root / "raw"
+        if not (raw / "manifest.json").exists():
+            print(f"generating synthetic E2P data ({prof.seconds:.0f} s per trajectory) in {raw} ...")
+            run_preset("e2p", raw, seed=args.seed, duration=prof.seconds)
+        cache = data_root / "cache"
+        if not (cache / "manifest.json").exists():
+            build(raw, cache, {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
+                               "test_challenging": ["indoor_flying4_challenging"]}, fen=prof.fen, n_points=prof.points, seed=args.seed,
+                  train_stride=prof.fen // 4)  # overlapping windows: a denser gallery
+    splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
+    if "train" not in splits or "test" not in splits:
+        raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
+    items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
+    config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "data": str(cache),
+              "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name}
+    (out / "config.json").write_text(json.dumps(config, indent=2))
+    results: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in items if s != "train"}
+    world_maps = {}
+    train_items = items["train"]
+    if prof.max_train and len(train_items) > prof.max_train:
+        train_items = [train_items[i] for i in np.linspace(0, len(train_items) - 1, prof.max_train).round().astype(int)]
+    total = len(reps) * prof.epochs * len(train_items)
+    with tqdm(total=total, desc="registration", unit="sample", disable=None) as bar:
+        for rep in reps:
+            model = train_model(rep, train_items, prof, args.seed, out / f"{rep}.ckpt", bar)
+            g_desc, _ = describe(model, items["train"], prof, "3d")
+            g_pose = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
+            for split in results:
+                q_desc, t_q = describe(model, items[split], prof, "2d")
+                q_pose = np.stack([it["T_cw"] for it in items[split]]).astype(np.float64)
+                m = retrieval_metrics(q_desc, g_desc, q_pose, g_pose, official=args.protocol == "official-top10-min")
+                t0 = time.perf_counter()
+                ((q_desc[:, None] - g_desc[None]) ** 2).sum(-1).argmin(1)
+                m["ms_per_query"] = 1e3 * (t_q + (time.perf_counter() - t0) / max(len(q_desc), 1))
+                results[split][rep] = m
+                # figures: the map with the GT and the predicted pose, first and middle query
+                if not args.data:
+                    seq = items[split][0]["seq"]
+                    if seq not in world_maps:
+                        world_maps[seq] = map_from_scans(MVSECSequence(data_root / "raw" / f"{seq}_data.hdf5"))
+                    d = ((q_desc[:, None] - g_desc[None]) ** 2).sum(-1).argmin(1)
+                    for qi in sorted({0, len(q_desc) // 2}):
+                        re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
+                        projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
+                                          f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+    table = format_table(results, args.protocol == "official-top10-min")
+    table += ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
+              " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE)")
+    wall = time.perf_counter() - t_start
+    (out / "metrics.json").write_text(json.dumps({"results": results, "wall_s": wall, "config": config}, indent=2))
+    (out / "table.md").write_text(table + "\n")
+    print(f"\nE2P registration, {config['label']}: {len(train_items)} training samples, {len(items['train'])} in the gallery, "
+          + ", ".join(f"{len(items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all")
+    print(table)
+    print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
+    return {"results": results, "out": str(out)}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("registration", help="E2P registration benchmark (LCD; synthetic data by default)")
+    p.add_argument("--profile", choices=["quick", "paper"], default="quick")
+    p.add_argument("--data", default=None, help="an E2P cache folder (train.h5, test.h5[, test_challenging.h5]) instead of synthetic data")
+    p.add_argument("--out", default=None)
+    p.add_argument("--work", default="runs/registration", help="where synthetic data is generated and reused")
+    p.add_argument("--reps", default=None, help=f"comma-separated subset of {','.join(REPRESENTATIONS)}")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
+    p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(fn=run)

@@ -1,0 +1,87 @@
+"""LCD pieces, registration metrics and a tiny end-to-end registration run."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, triplet_hardest
+from tasks.registration import pose_errors, retrieval_metrics
+
+
+def _pose(deg_z: float, t):
+    c, s = np.cos(np.radians(deg_z)), np.sin(np.radians(deg_z))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = t
+    return T
+
+
+def test_pose_errors():
+    re, te = pose_errors(_pose(0, [0, 0, 0]), _pose(10, [0, 0, 0]))
+    assert abs(re - 10) < 1e-6 and te < 1e-9
+    # T_cw translation t = -R C: same rotation, camera centre moved by 1 m
+    re, te = pose_errors(_pose(30, [0, 0, 0]), _pose(30, -_pose(30, [0, 0, 0])[:3, :3] @ np.array([1.0, 0, 0])))
+    assert re < 1e-5 and abs(te - 1) < 1e-9
+
+
+def test_retrieval_metrics_perfect_and_shuffled():
+    rng = np.random.default_rng(0)
+    g_pose = np.stack([_pose(10 * i, [i, 0, 0]) for i in range(20)])
+    g = rng.normal(size=(20, 8))
+    m = retrieval_metrics(g.copy(), g, g_pose.copy(), g_pose, official=True)
+    assert m["success"] == 1.0 and m["R@1"] == 1.0 and m["RE_mean"] < 1e-6 and m["oracle_success"] == 1.0
+    assert m["official_top10_min_TE"] < 1e-9
+    perm = rng.permutation(20)
+    m2 = retrieval_metrics(g[perm], g, g_pose.copy(), g_pose)
+    assert m2["success"] == np.mean(perm == np.arange(20))
+    assert m2["R@10"] >= m2["R@5"] >= m2["R@1"]
+
+
+def test_lcd_modules_and_losses():
+    torch.manual_seed(0)
+    grid = torch.randn(3, 13, 48, 40)
+    d, rec, tgt = PatchNet(13, 32, size=32, width=8)(grid)
+    assert d.shape == (3, 32) and rec.shape == tgt.shape == (3, 13, 32, 32)
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(3))
+    pts = normalise_points(torch.randn(3, 100, 3) * 5 + 2)
+    assert pts.norm(dim=2).amax(1).allclose(torch.ones(3))
+    d3, rec3 = PointNetAE(32, n_out=64)(pts)
+    assert d3.shape == (3, 32) and rec3.shape == (3, 64, 3)
+    assert chamfer(pts, pts).item() < 1e-6
+    # perfectly matched, well separated descriptors: zero triplet loss
+    e = torch.eye(4)
+    assert triplet_hardest(e, e).item() == 0.0
+    assert triplet_hardest(e, e.roll(1, 0)).item() > 0
+    loss = lcd_loss(d, d3, rec, tgt, rec3, pts)
+    loss["loss"].backward()
+    enc = PointFeatureEncoder(8, 16)
+    feats = torch.randn(2, 5, 8)
+    mask = torch.tensor([[True] * 5, [False] * 5])
+    out = enc(feats, mask)
+    assert torch.isfinite(out).all() and out.shape == (2, 16)
+
+
+def test_tiny_registration_end_to_end(tmp_path, capsys):
+    from tasks.data.cli import build
+    from tasks.registration import run
+    from tasks.synthetic.cli import run_preset
+
+    run_preset("e2p", tmp_path / "raw", seed=0, tiny=True)
+    build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
+                                                 "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32)
+    args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / "run"), work=str(tmp_path),
+                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False)
+    run(args)
+    out = capsys.readouterr().out
+    assert "Grayscale image" in out and "EP2T w/o TR" in out and "official top10-min" in out
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["results"]["test"]
+    assert set(metrics) == {"gray", "estat", "ep2t", "ep2t_wo_tr", "ep2t_nosta"}
+    for m in metrics.values():
+        assert 0 <= m["success"] <= m["R@1"] + 1e-9 <= 1 and m["queries"] > 0
+    # checkpoints were written atomically and a rerun resumes (no further epochs to train)
+    assert (tmp_path / "run" / "ep2t.ckpt").exists() and not list((tmp_path / "run").glob("*.partial"))
+    state = torch.load(tmp_path / "run" / "gray.ckpt", weights_only=False)
+    assert state["epoch"] == 0
