@@ -271,7 +271,7 @@ def run(args: argparse.Namespace) -> Dict:
     out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v2"  # bump when the generator changes
+    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v3"  # bump when the generator changes
     if args.data:
         cache = Path(args.data)
     else:

@@ -42,7 +42,7 @@ class Conditions:
 
 def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
                     progress: Optional[Callable[[float], None]] = None, lidar: bool = True,
-                    base_seed: Optional[int] = None, jitter: float = 0.15) -> Dict[str, np.ndarray]:
+                    base_seed: Optional[int] = None, jitter: float = 0.1) -> Dict[str, np.ndarray]:
     """Simulate one sequence: events, frames, depth, flow, poses, LiDAR scans.
 
     With ``base_seed`` the path is a shared base path (drawn from ``base_seed``) with its
@@ -59,7 +59,7 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
     if base_seed is not None:
         rng = np.random.default_rng(seed)
         traj.waypoints = np.clip(traj.waypoints + rng.normal(0, jitter, traj.waypoints.shape), lo, hi)
-        traj.targets = traj.targets + rng.normal(0, 2 * jitter, traj.targets.shape)
+        traj.targets = traj.targets + rng.normal(0, jitter, traj.targets.shape)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}
