@@ -209,6 +209,12 @@ def _fields(sample: Any, where: str) -> Tuple[ArrayLike, ...]:
     )
 
 
+def _compiling() -> bool:
+    # value checks sync with the host; skip them while torch.compile traces (torch >= 2.3)
+    fn = getattr(getattr(torch, "compiler", None), "is_compiling", None)
+    return bool(fn()) if fn is not None else False
+
+
 # --------------------------------------------------------------------------------------
 # the container
 # --------------------------------------------------------------------------------------
@@ -255,7 +261,7 @@ class EventBatch:
                 raise ValueError(f"EventBatch: {name} must be a positive int, got {v!r}")
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "width", int(self.width))
-        if ev.numel() and not torch.compiler.is_compiling():
+        if ev.numel() and not _compiling():
             self._check_values()
 
     def _check_values(self) -> None:
