@@ -1,0 +1,99 @@
+"""DeepI2P's pose stage (Li & Lee, CVPR 2021): SE(3) from per-point frustum labels.
+
+Given world points, a per-point label "inside the camera frustum" and optionally the
+coarse image cell of each inside point, find ``T_cw`` by robust least squares over
+SE(3) (rotation vector + translation; ``scipy.optimize.least_squares`` with a Cauchy
+loss), restarted from many initial poses; the lowest final cost wins. Residuals, in
+pixels:
+
+* an inside-labelled point pays its distance outside the image rectangle, plus a
+  penalty for being behind the camera;
+* an outside-labelled point pays its distance to the nearest border when it projects
+  inside (0 when it projects outside or lies behind);
+* with cell labels, an inside point also pays its distance outside its labelled cell.
+
+At the true pose every residual is zero (tested).
+
+The classification network that predicts the labels is not built yet (issue 7); this
+module is the solver and its ground-truth sanity check.
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import numpy as np
+
+
+def _pose(x: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+    T[:3, 3] = x[3:]
+    return T
+
+
+def _residuals(x, pts, inside, K, width, height, cells, grid, z_min=0.1) -> np.ndarray:
+    T = _pose(x)
+    X = pts @ T[:3, :3].T + T[:3, 3]
+    z = X[:, 2]
+    zs = np.where(z > z_min, z, z_min)
+    u = K[0, 0] * X[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * X[:, 1] / zs + K[1, 2]
+    out_dist = np.maximum(0, -u) + np.maximum(0, u - width) + np.maximum(0, -v) + np.maximum(0, v - height)
+    behind = np.maximum(0, z_min - z) * K[0, 0]
+    in_rect = (u >= 0) & (u <= width) & (v >= 0) & (v <= height) & (z > z_min)
+    border = np.minimum.reduce([u, width - u, v, height - v])
+    r = np.where(inside, out_dist + behind, np.where(in_rect, border, 0.0))
+    if cells is None:
+        return r
+    gx, gy = grid
+    u0 = (cells % gx) * width / gx
+    v0 = (cells // gx) * height / gy
+    du = np.maximum(0, u0 - u) + np.maximum(0, u - (u0 + width / gx))
+    dv = np.maximum(0, v0 - v) + np.maximum(0, v - (v0 + height / gy))
+    cell_r = np.where(inside, du + dv, 0.0)  # distance outside the labelled cell (0 inside it)
+    return np.concatenate([r, cell_r])
+
+
+def cell_labels(pts: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, height: int, grid=(8, 8)) -> Tuple[np.ndarray, np.ndarray]:
+    """Ground-truth labels: bool ``[N]`` inside the frustum and int ``[N]`` cell index (-1 outside)."""
+    X = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = X[:, 2]
+    zs = np.where(z > 1e-6, z, 1e-6)
+    u = K[0, 0] * X[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * X[:, 1] / zs + K[1, 2]
+    inside = (z > 0.1) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    cx = np.clip((u / width * grid[0]).astype(int), 0, grid[0] - 1)
+    cy = np.clip((v / height * grid[1]).astype(int), 0, grid[1] - 1)
+    return inside, np.where(inside, cy * grid[0] + cx, -1)
+
+
+def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, height: int,
+               cells: Optional[np.ndarray] = None, grid=(8, 8), n_yaw: int = 12, n_trans: int = 3,
+               seed: int = 0, f_scale: float = 10.0) -> Tuple[np.ndarray, float]:
+    """``T_cw`` (4x4) and its final cost from labels; restarts over yaw (about the world z
+    axis, a camera looking horizontally) and translations near the labelled points."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    if inside.sum() == 0:
+        raise ValueError("solve_pose: no point is labelled inside the frustum; the pose is unconstrained")
+    centre = pts[inside].mean(0)
+    best, best_cost = None, np.inf
+    # camera axes: z forward (horizontal), y down; world z up
+    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # world->camera for yaw 0 (looking +x)
+    for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False):
+        Rz = Rotation.from_euler("z", yaw).as_matrix()
+        R = base @ Rz.T  # camera looking along (cos yaw, sin yaw, 0)
+        fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        for k in range(n_trans):
+            dist = np.linalg.norm(pts[inside] - centre, axis=1).mean() * (1.0 + k)
+            C = centre - fwd * dist + rng.normal(0, 0.1, 3)  # camera centre behind the seen points
+            x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), -R @ C])
+            res = least_squares(_residuals, x0, loss="cauchy", f_scale=f_scale, max_nfev=200,
+                                args=(pts, inside, K, width, height, cells, grid))
+            if res.cost < best_cost:
+                best, best_cost = res.x, res.cost
+    return _pose(best), float(best_cost)

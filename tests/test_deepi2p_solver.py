@@ -1,0 +1,54 @@
+"""DeepI2P's pose solver recovers the pose from ground-truth frustum labels."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from adapters.deepi2p_solver import cell_labels, solve_pose
+from tasks.registration import pose_errors
+from tasks.synthetic.geometry import invert, look_at
+
+
+def _scene(seed=0, n=1500):
+    rng = np.random.default_rng(seed)
+    # points on the walls of a 8 x 6 x 3 m room around the camera
+    pts = np.concatenate([
+        np.stack([np.full(n // 4, 4.0), rng.uniform(-3, 3, n // 4), rng.uniform(0, 3, n // 4)], 1),
+        np.stack([np.full(n // 4, -4.0), rng.uniform(-3, 3, n // 4), rng.uniform(0, 3, n // 4)], 1),
+        np.stack([rng.uniform(-4, 4, n // 4), np.full(n // 4, 3.0), rng.uniform(0, 3, n // 4)], 1),
+        np.stack([rng.uniform(-4, 4, n // 4), np.full(n // 4, -3.0), rng.uniform(0, 3, n // 4)], 1),
+    ])
+    K = np.array([[120.0, 0, 64.0], [0, 120.0, 64.0], [0, 0, 1]])
+    T_cw = invert(look_at(np.array([0.5, -0.4, 1.5]), np.array([4.0, 1.0, 1.2])))
+    return pts, K, T_cw
+
+
+def test_solver_recovers_pose_from_gt_labels_and_cells():
+    pts, K, T_cw = _scene()
+    inside, cells = cell_labels(pts, T_cw, K, 128, 128)
+    assert 100 < inside.sum() < len(pts) - 100
+    from scipy.spatial.transform import Rotation
+
+    from adapters.deepi2p_solver import _residuals
+
+    x_gt = np.concatenate([Rotation.from_matrix(T_cw[:3, :3]).as_rotvec(), T_cw[:3, 3]])
+    assert np.abs(_residuals(x_gt, pts, inside, K, 128, 128, cells, (8, 8))).max() < 1e-6  # GT costs nothing
+    T, cost = solve_pose(pts, inside, K, 128, 128, cells=cells, n_yaw=8, n_trans=2)
+    re, te = pose_errors(T_cw, T)
+    assert re < 1.0 and te < 0.1, (re, te)
+
+
+def test_solver_from_frustum_labels_only_is_label_consistent():
+    # frustum labels alone leave the pose ambiguous here (many poses see the same wall
+    # patch); what the solver must deliver is a pose that reproduces the labels
+    pts, K, T_cw = _scene(1)
+    inside, _ = cell_labels(pts, T_cw, K, 128, 128)
+    T, _ = solve_pose(pts, inside, K, 128, 128, n_yaw=8, n_trans=2)
+    again, _ = cell_labels(pts, T, K, 128, 128)
+    assert (again == inside).mean() > 0.97
+
+
+def test_solver_rejects_empty_labels():
+    pts, K, _ = _scene()
+    with pytest.raises(ValueError, match="no point is labelled inside"):
+        solve_pose(pts, np.zeros(len(pts), bool), K, 128, 128)
