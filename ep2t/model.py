@@ -380,6 +380,8 @@ class EP2T(nn.Module):
         pts, pol = self._points(batch)
         mask = batch.mask
         b, n, _ = pts.shape
+        if n == 0:  # no event rows at all: nothing to aggregate (empty samples give zero grids)
+            return pts.new_zeros(b, 0, cfg.feature_dim), pts.new_zeros(b, 0)
         if cfg.use_la_fp:
             centres = self.grid.coords(pts.device, pts.dtype)
             f_s, f_t, f_st = (la(pts, pol, mask, centres, impl) for la in self.la)
