@@ -6,6 +6,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from tasks.synthetic.geometry import rotation_to_quaternion
+
 
 def require_file(path, what: str, fix: str = "") -> Path:
     """``path`` as a Path, or FileNotFoundError naming what is missing and the fix."""
@@ -36,12 +38,6 @@ def h5_searchsorted(ds, value: float, col: Optional[int] = None, side: str = "le
 
 
 # ---------------------------------------------------------------- SE(3)
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    from tasks.synthetic.writers import rotation_to_quaternion
-
-    return rotation_to_quaternion(R)
-
-
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """``[..., 4]`` (qx, qy, qz, qw) -> ``[..., 3, 3]``."""
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -67,7 +63,7 @@ class PoseTrack:
             order = np.argsort(ts, kind="stable")
             ts, poses = ts[order], poses[order]
         self.ts, self.poses, self.name = ts, np.asarray(poses, dtype=np.float64), name
-        self.quats = _rot_to_quat(self.poses[:, :3, :3])
+        self.quats = rotation_to_quaternion(self.poses[:, :3, :3])
         # keep consecutive quaternions in one hemisphere so slerp takes the short way
         for i in range(1, len(self.quats)):
             if np.dot(self.quats[i - 1], self.quats[i]) < 0:

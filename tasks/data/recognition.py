@@ -123,6 +123,8 @@ def ncaltech101(root, split: str = "train", seed: int = 0, transform=None) -> Ev
 
 def ncars(root, split: str = "train", seed: int = 0, transform=None) -> EventClassification:
     """N-Cars from ``root`` holding ``n-cars_train`` and ``n-cars_test``; sensor (120, 100, 2)."""
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split={split!r} must be train, val or test")
     root = Path(root)
     folder = root / ("n-cars_test" if split == "test" else "n-cars_train")
     if not folder.is_dir():
@@ -136,6 +138,4 @@ def ncars(root, split: str = "train", seed: int = 0, transform=None) -> EventCla
         else:
             tr, va, te = _split(files, (0.9, 0.1), seed)
             items += [(f, c) for f in ((tr + te) if split == "train" else va)]
-    if split not in ("train", "val", "test"):
-        raise ValueError(f"split={split!r} must be train, val or test")
     return EventClassification(items, classes, read_ncars_dat, (120, 100, 2), transform)

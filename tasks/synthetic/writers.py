@@ -11,7 +11,7 @@ from typing import Dict, Sequence
 
 import numpy as np
 
-from .geometry import Pinhole
+from .geometry import Pinhole, rotation_to_quaternion
 
 MVSEC_T0 = 1_506_117_000.0  # ROS-epoch seconds, like MVSEC's indoor_flying recordings
 VECTOR_T0_US = 1_643_000_000_000_000  # microseconds
@@ -34,30 +34,6 @@ def _atomic(path: Path):
             return False
 
     return _Ctx()
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """``[..., 3, 3]`` rotations -> ``[..., 4]`` unit quaternions (qx, qy, qz, qw), qw >= 0."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 3, 3)
-    out = np.empty((len(m), 4))
-    for i, r in enumerate(m):
-        tr = np.trace(r)
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-            q = [0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-            q = [(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
-        else:
-            s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-            q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
-        q = np.array(q)
-        out[i] = q / np.linalg.norm(q) * (1 if q[3] >= 0 else -1)
-    return out.reshape(*R.shape[:-2], 4)
 
 
 def _img_opts(a: np.ndarray) -> Dict:
