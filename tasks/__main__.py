@@ -1,6 +1,10 @@
 """``python -m tasks <command>``: the experiments and tools of the project.
 
     python -m tasks registration                           # E2P registration benchmark (issue 7, LCD)
+    python -m tasks flow train --model evflownet           # optical flow, baseline vs + EP2T (issue 6)
+    python -m tasks reconstruction train --model cgan      # event-to-image reconstruction (issue 6)
+    python -m tasks recognition train --dataset ncaltech101  # EST object recognition (issue 6)
+    python -m tasks generalisation                         # all six (baseline, + EP2T) pairs, one table
     python -m tasks demo                                   # end-to-end demo (the README's main job for now)
     python -m tasks synth --preset e2p --out data/e2p      # synthetic data (issue 4)
     python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches (issue 5)
@@ -21,6 +25,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     bench.add_argument("rest", nargs=argparse.REMAINDER)
     bench.set_defaults(fn=None)
     from .data.cli import add_parser as add_e2p
+    from .generalisation.flow import add_parser as add_flow
+    from .generalisation.recognition import add_parser as add_recognition
+    from .generalisation.reconstruction import add_parser as add_reconstruction
+    from .generalisation.runner import add_parser as add_generalisation
     from .demo import add_parser as add_demo
     from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth
@@ -29,6 +37,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_demo(sub)
     add_e2p(sub)
     add_registration(sub)
+    add_flow(sub)
+    add_reconstruction(sub)
+    add_recognition(sub)
+    add_generalisation(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main

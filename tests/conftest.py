@@ -38,3 +38,14 @@ def rng() -> np.random.Generator:
 @pytest.fixture(autouse=True)
 def _seed_torch():
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def work(tmp_path_factory):
+    """Tiny synthetic data of the flow, recon and recognition presets (real file layouts), generated once."""
+    from tasks.generalisation.common import synthetic_root
+
+    w = tmp_path_factory.mktemp("gen_data")
+    for preset in ("flow", "recon", "recognition"):
+        synthetic_root(preset, w, 0, tiny=True)
+    return w

@@ -10,12 +10,23 @@ import torch
 import ep2t
 
 EXAMPLES = sorted((Path(__file__).parent.parent / "examples").glob("*.py"))
+QUICK = [p for p in EXAMPLES if p.name != "run_on_real_data.py"]
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", QUICK, ids=lambda p: p.name)
 def test_example_runs(path, capsys):
     runpy.run_path(str(path), run_name="__main__")
     assert capsys.readouterr().out.strip()
+
+
+def test_real_data_example(capsys, work):
+    """The real-data example on tiny files in the real layouts (it generates them itself)."""
+    mod = runpy.run_path(str(Path(__file__).parent.parent / "examples" / "run_on_real_data.py"))
+    mod["main"](["--work", str(work)])
+    out = capsys.readouterr().out
+    assert "every experiment ran on files in the real dataset layouts" in out
+    with pytest.raises(SystemExit, match="lacks"):
+        mod["main"](["flow", "--data", "/nonexistent"])
 
 
 def test_examples_exist():

@@ -111,3 +111,57 @@ def test_mvsec_reader_fuzz_truncated_files(tmp_path_factory, cut):
         s.events_between(s.t_start, s.t_end)
     except DOCUMENTED + (OSError,):  # h5py reports a truncated file as OSError naming the file
         pass
+
+
+_cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32).map(repr), st.integers(-5, 400).map(str),
+                  st.sampled_from(["", "x", "1e400", "-", "nan"]))
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.lists(_cell, min_size=0, max_size=6), max_size=12))
+def test_ecd_reader_fuzz_text(tmp_path_factory, rows):
+    """events.txt with random numbers/garbage per cell: a sequence or a documented error."""
+    from tasks.data.ecd import ECDSequence
+
+    d = tmp_path_factory.mktemp("ecd")
+    (d / "events.txt").write_text("\n".join(" ".join(r) for r in rows))
+    try:
+        s = ECDSequence(d)
+    except DOCUMENTED:
+        return
+    ev = s.events()
+    assert ev.shape[1] == 4 and np.isfinite(ev).all()
+    assert (np.diff(ev[:, 2]) >= 0).all()
+    assert set(np.unique(ev[:, 3])) <= {-1.0, 1.0}
+    with pytest.raises(FileNotFoundError):
+        s.frames()  # no images.txt: named, not a crash
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 20_000), st.binary(max_size=200))
+def test_vector_reader_fuzz_truncated_and_garbage(tmp_path_factory, cut, gt_bytes):
+    """VECtor events h5 truncated at random lengths, gt.txt of random bytes."""
+    from tasks.data.vector import VECtorSequence
+    from tasks.synthetic.geometry import Pinhole, look_at
+    from tasks.synthetic.sensors import T_CAM_LIDAR
+    from tasks.synthetic.writers import write_vector
+
+    d = tmp_path_factory.mktemp("vec")
+    cam = Pinhole(8, 6, 5.0, 5.0, 4.0, 3.0)
+    ev = np.zeros(60, dtype=[("x", np.int16), ("y", np.int16), ("t", np.float64), ("p", np.int8)])
+    ev["t"], ev["p"], ev["x"] = np.linspace(0, 0.2, 60), 1, 3
+    P = np.stack([look_at(np.array([0.0, 0, 1]), np.array([1.0, 0, 1]))] * 3)
+    files = write_vector(d, "s", ev, P, np.array([0.0, 0.1, 0.2]), np.ones((5, 3)), cam, T_CAM_LIDAR)
+    raw = files["events"].read_bytes()
+    files["events"].write_bytes(raw[: min(cut, len(raw))])
+    files["gt"].write_bytes(gt_bytes)
+    try:
+        s = VECtorSequence(files["events"], files["gt"])
+        e = s.events_between(s.events(0, 1)[0, 2], s.events(len(s) - 1)[-1, 2] + 1e-3) if len(s) else np.zeros((0, 4))
+        assert e.shape[1] == 4
+    except DOCUMENTED + (OSError,):
+        return
+    try:
+        s.poses
+    except DOCUMENTED + (UnicodeDecodeError,):
+        pass

@@ -274,8 +274,8 @@ def test_tiny_presets_run_deterministically(tmp_path):
     for preset in ("recon", "recognition"):
         run_preset(preset, tmp_path / preset, seed=0, tiny=True)
     assert (tmp_path / "recon" / "recon_seq1" / "events.txt").exists()
-    assert len(list((tmp_path / "recognition" / "ncaltech101" / "Caltech101").glob("*/*.bin"))) == 6
-    assert len(list((tmp_path / "recognition" / "ncars").glob("n-cars_*/*/*.dat"))) == 6
+    assert len(list((tmp_path / "recognition" / "ncaltech101" / "Caltech101").glob("*/*.bin"))) == 12
+    assert len(list((tmp_path / "recognition" / "ncars").glob("n-cars_*/*/*.dat"))) == 10
     assert (tmp_path / "recognition" / "recognition.png").stat().st_size > 1000
 
 

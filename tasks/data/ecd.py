@@ -23,6 +23,12 @@ class ECDSequence:
         if ev.size and ev.shape[1] != 4:
             raise ValueError(f"{ev_path}: {ev.shape[1]} columns, expected 4 (t x y p)")
         ev = ev.reshape(-1, 4)
+        bad = ~np.isfinite(ev).all(1)
+        if bad.any():
+            raise ValueError(f"{ev_path}: non-finite value on line {int(np.argmax(bad)) + 1}; expected numbers 't x y p'")
+        if len(ev) > 1 and (np.diff(ev[:, 0]) < 0).any():
+            raise ValueError(f"{ev_path}: timestamps decrease at line {int(np.argmax(np.diff(ev[:, 0]) < 0)) + 2}; "
+                             "ECD events must be in time order (sort the file by its first column)")
         self._t = ev[:, 0]
         self._xyp = ev[:, 1:]
         self._poses: Optional[PoseTrack] = None

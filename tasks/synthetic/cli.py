@@ -7,7 +7,8 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
   fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
   and ``vector/``: the first sequence in the VECtor layout.
 * ``flow``: two MVSEC-layout sequences with GT flow (``flow_train``, ``flow_test``), 5 s.
-* ``recon``: two ECD-layout sequence folders, 5 s.
+* ``recon``: three ECD-layout sequence folders, 5 s: ``recon_seq1`` (train), ``recon_seq3``
+  (test), ``recon_seq2`` (challenging test).
 * ``recognition``: an N-Caltech101-like tree of ``.bin`` files and an N-Cars-like tree of
   ``.dat`` files.
 Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequence.
@@ -85,7 +86,8 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
         elif preset == "flow":
             names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2)]
         else:
-            names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2)]
+            names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
+                     ("recon_seq3", "normal", seed * 10 + 3)]
         first = None
         for name, cond_name, s in names:
             cond = Conditions.preset(cond_name, dur)
@@ -117,11 +119,11 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
 
         from .recognition import write_ncaltech_like, write_ncars_like
 
-        n_cls, per = (3, 2) if tiny else (10, 12)
+        n_cls, per = (3, 4) if tiny else (10, 12)
         size = (48, 36) if tiny else (240, 180)
         with tqdm(total=n_cls * per, desc="N-Caltech101-like", disable=None) as bar:
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
-        tr, te = (2, 1) if tiny else (30, 10)
+        tr, te = (4, 1) if tiny else (30, 10)
         with tqdm(total=2 * (tr + te), desc="N-Cars-like", disable=None) as bar:
             info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
         _recognition_figure(out)

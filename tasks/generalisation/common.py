@@ -1,0 +1,148 @@
+"""What the three generalisation experiments (flow, reconstruction, recognition) share:
+the command line, presets and config files, synthetic data generation, the EP2T module of a
+preset, output folders and the Table 3 layout.
+
+Command line (each experiment)::
+
+    python -m tasks <flow|reconstruction|recognition> <train|eval> --model M [--ep2t | --no-ep2t]
+        [--dataset synthetic|...] [--data PATH] [--preset cpu|tiny|paper] [--config FILE.json]
+        [--epochs E] [--batch B] [--seed S] [--amp off|bf16|fp16] [--sync-bn] [--out DIR]
+
+Without ``--ep2t`` / ``--no-ep2t`` both variants (baseline, baseline + EP2T) are run and shown
+side by side. ``train`` trains (resuming from the checkpoint in the output folder if there is
+one) and then evaluates; ``eval`` evaluates the saved weights only.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+PRESETS = ("cpu", "tiny", "paper")
+
+
+def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets: Sequence[str]) -> None:
+    p.add_argument("action", choices=["train", "eval"])
+    p.add_argument("--model", choices=list(models), default=models[0])
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--ep2t", dest="variant", action="store_const", const="ep2t", help="only baseline + EP2T")
+    g.add_argument("--no-ep2t", dest="variant", action="store_const", const="baseline", help="only the baseline")
+    p.set_defaults(variant="both")
+    p.add_argument("--dataset", choices=list(datasets), default=datasets[0])
+    p.add_argument("--data", type=Path, default=None, help="dataset root (real data); synthetic data is generated when omitted")
+    p.add_argument("--preset", choices=PRESETS, default="cpu", help="cpu: minutes on 2 cores (labelled in outputs); tiny: tests; paper: the paper's sizes (GPU)")
+    p.add_argument("--config", type=Path, default=None, help="JSON file of preset overrides (keys as in config.json)")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None, help="global batch (split over torchrun processes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
+    p.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm under torchrun (CUDA)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps (default: each epoch)")
+    p.add_argument("--sleep-per-step", type=float, default=0.0, help=argparse.SUPPRESS)  # fault-injection tests
+    p.add_argument("--dump-rank-weights", default="", help=argparse.SUPPRESS)  # DDP tests: each rank's final weights
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
+    p.add_argument("--work", type=Path, default=Path("runs/data"), help="where synthetic data is generated and reused")
+
+
+def resolve_config(preset_cfg: Any, args: argparse.Namespace) -> Any:
+    """Preset dataclass, then ``--config`` JSON overrides, then explicit CLI flags."""
+    cfg = preset_cfg
+    if args.config is not None:
+        if not args.config.is_file():
+            raise SystemExit(f"--config {args.config}: file not found")
+        try:
+            over = json.loads(args.config.read_text())
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"--config {args.config}: not valid JSON ({e})") from None
+        known = {f.name for f in dataclasses.fields(cfg)}
+        bad = sorted(set(over) - known)
+        if bad:
+            raise SystemExit(f"--config {args.config}: unknown keys {bad}; known: {sorted(known)}")
+        cfg = dataclasses.replace(cfg, **{k: (tuple(v) if isinstance(v, list) else v) for k, v in over.items()})
+    if args.epochs is not None:
+        cfg = dataclasses.replace(cfg, epochs=args.epochs)
+    if args.batch is not None:
+        cfg = dataclasses.replace(cfg, batch=args.batch)
+    return cfg
+
+
+def engine_config(cfg: Any, args: argparse.Namespace):
+    from ..engine import EngineConfig
+
+    return EngineConfig(epochs=cfg.epochs, batch=cfg.batch, seed=args.seed, ckpt_every=args.ckpt_every, amp=args.amp,
+                        sync_bn=args.sync_bn, device=args.device, sleep_per_step=args.sleep_per_step,
+                        dump_rank_weights=getattr(args, "dump_rank_weights", ""),
+                        max_steps_per_epoch=getattr(cfg, "max_steps", 0))
+
+
+def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
+    """Generate (once) and return the synthetic data of a ``tasks.synthetic`` preset."""
+    from ..synthetic.cli import run_preset
+
+    root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v1"
+    if not (root / "manifest.json").exists():
+        if int(os.environ.get("RANK", "0")) == 0:
+            print(f"generating synthetic '{preset}' data in {root} ...")
+            run_preset(preset, root, seed=seed, tiny=tiny)
+        else:  # other torchrun ranks wait for rank 0's data
+            while not (root / "manifest.json").exists():
+                time.sleep(0.5)
+    return root
+
+
+def make_ep2t(cfg: Any, height: int, width: int):
+    """The EP2T of a preset (``cfg.ep2t_centres``, ``cfg.ep2t_k``) for a ``height x width`` grid."""
+    from ep2t import EP2T, EP2TConfig
+
+    return EP2T(EP2TConfig(height=height, width=width, centres=tuple(cfg.ep2t_centres), k=cfg.ep2t_k))
+
+
+def subsample(ev: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """At most ``n`` events of ``ev [m, 4]`` (random, sorted, no duplicates)."""
+    from ep2t import sample_events
+
+    return ev[sample_events(len(ev), n, "random", seed)] if len(ev) > n else ev
+
+
+def variants(args: argparse.Namespace) -> List[str]:
+    return ["baseline", "ep2t"] if args.variant == "both" else [args.variant]
+
+
+def out_dir(args: argparse.Namespace, experiment: str) -> Path:
+    return args.out if args.out is not None else Path("runs") / experiment / f"{args.dataset}-{args.model}-{args.preset}"
+
+
+def write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def is_main() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def table3(rows: List[Dict[str, Any]]) -> str:
+    """Rows ``{experiment, dataset, model, metric, reference, baseline, ep2t, better}`` -> a Markdown
+    table in the layout of the paper's Table 3 (baseline and + EP2T side by side)."""
+    lines = ["| experiment | dataset | model | metric | trivial reference | baseline | + EP2T |", "|---|---|---|---|---|---|---|"]
+
+    def f(v):
+        return "-" if v is None else (v if isinstance(v, str) else f"{v:.4g}")
+
+    for r in rows:
+        lines.append(f"| {r['experiment']} | {r['dataset']} | {r['model']} | {r['metric']} | {f(r.get('reference'))} | {f(r.get('baseline'))} | {f(r.get('ep2t'))} |")
+    return "\n".join(lines)
+
+
+def param_count(m: torch.nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())

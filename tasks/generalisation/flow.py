@@ -1,0 +1,339 @@
+"""``python -m tasks flow train|eval --model evflownet|cgan``: optical flow (paper Table 3).
+
+Data: MVSEC-layout sequences with GT flow (``davis/left/flow_dist``). Synthetic default: the
+``flow`` preset of ``tasks.synthetic`` (``flow_train`` / ``flow_test``); real data:
+``--dataset mvsec --data DIR`` with ``--train-seqs`` / ``--test-seqs`` names in DIR.
+
+Samples are the events between grayscale frames ``i`` and ``i + dt`` (dt = 1 and dt = 4
+frame intervals, both used for training), cropped (random crop + horizontal flip for
+training, the centre crop for evaluation; MVSEC's y=2, x=45 when the crop is 256 on a
+346x260 sensor). Metrics (protocols.md): AEE over valid pixels (an event in the window, GT
+finite and non-zero), per frame then averaged; outliers = EE > 3 px. Reference: zero flow.
+
+Losses: supervised multi-scale EPE where GT exists (the synthetic default, ``--loss auto``)
+or EV-FlowNet's self-supervised photometric + smoothness loss (``--loss photometric``);
+cGAN: pix2pix (adversarial + 100 x L1 to the GT flow).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import common
+
+MODELS = ("evflownet", "cgan")
+DATASETS = ("synthetic", "mvsec")
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    crop: int = 128
+    dts: Tuple[int, ...] = (1, 4)
+    base: int = 16  # network width (64 = the papers)
+    norm: bool = True  # EV-FlowNet BatchNorm (off: DDP on CPU matches one process exactly; SyncBatchNorm needs CUDA)
+    cgan_depth: int = 7
+    epochs: int = 12
+    batch: int = 8
+    lr: float = 1e-3
+    ep2t_points: int = 2048
+    ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
+    ep2t_k: int = 16
+    loss: str = "auto"  # auto | supervised | photometric
+    max_steps: int = 0
+    label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
+
+    @staticmethod
+    def preset(name: str) -> "FlowConfig":
+        if name == "tiny":
+            return FlowConfig(crop=32, base=4, cgan_depth=5, epochs=1, batch=2, ep2t_points=256, ep2t_centres=(3, 3, 2), ep2t_k=4,
+                              max_steps=2, label="tiny preset (tests)")
+        if name == "paper":
+            return FlowConfig(crop=256, base=64, cgan_depth=8, epochs=30, batch=8, lr=3e-4, ep2t_points=8192,
+                              ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
+        return FlowConfig()
+
+
+class FlowWindows(torch.utils.data.Dataset):
+    """Event windows between frames ``i`` and ``i + dt`` of MVSEC-layout sequences.
+
+    Item: ``events`` float32 ``[n, 4]`` (x, y, t s from the window start, p; crop coordinates),
+    ``ep2t_events`` (a random subset for EP2T), ``prev`` / ``next`` float32 ``[1, h, w]`` in
+    [0, 1], ``flow`` float32 ``[2, h, w]`` (pixels over the window), ``dt``.
+    """
+
+    def __init__(self, paths: List[Path], cfg: FlowConfig, train: bool, seed: int = 0, dts: Optional[Tuple[int, ...]] = None) -> None:
+        from ..data.mvsec import MVSECSequence
+
+        self.seqs = [MVSECSequence(p) for p in paths]
+        self.cfg, self.train, self.seed, self.epoch = cfg, train, seed, 0
+        self.items: List[Tuple[int, int, int]] = []
+        self.frames = []
+        for s, seq in enumerate(self.seqs):
+            frames, ts = seq.frames()
+            self.frames.append((np.asarray(frames[:]), ts))
+            _, fts = seq.flow()
+            h, w = frames.shape[1:]
+            if cfg.crop > min(h, w):
+                raise ValueError(f"crop {cfg.crop} is larger than the {w}x{h} sensor of {seq.name}; lower crop in --config")
+            for dt in dts or cfg.dts:
+                for i in range(len(ts) - dt):
+                    if ts[i] >= fts[0] and ts[i + dt] <= fts[-1] + (fts[-1] - fts[-2]):
+                        self.items.append((s, i, dt))
+        if not self.items:
+            raise ValueError(f"no frame pairs with GT flow in {[str(p) for p in paths]}")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, k: int) -> Dict:
+        from ..engine import derive_seed
+
+        s, i, dt = self.items[k]
+        seq, (frames, ts) = self.seqs[s], self.frames[s]
+        h, w = frames.shape[1:]
+        c = self.cfg.crop
+        rng = np.random.default_rng(derive_seed(self.seed, self.epoch, k, "flow"))
+        if self.train:
+            y0, x0 = int(rng.integers(0, h - c + 1)), int(rng.integers(0, w - c + 1))
+        elif (c, w, h) == (256, 346, 260):
+            y0, x0 = 2, 45  # the MVSEC evaluation crop
+        else:
+            y0, x0 = (h - c) // 2, (w - c) // 2
+        t0, t1 = float(ts[i]), float(ts[i + dt])
+        ev = np.asarray(seq.events_between(t0, t1), dtype=np.float64)
+        keep = (ev[:, 0] >= x0) & (ev[:, 0] < x0 + c) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + c)
+        ev = ev[keep]
+        ev = np.stack([ev[:, 0] - x0, ev[:, 1] - y0, ev[:, 2] - t0, ev[:, 3]], 1).astype(np.float32) if len(ev) else np.zeros((0, 4), np.float32)
+        prev = frames[i, y0 : y0 + c, x0 : x0 + c].astype(np.float32) / 255
+        nxt = frames[i + dt, y0 : y0 + c, x0 : x0 + c].astype(np.float32) / 255
+        flow = seq.gt_flow(t0, t1)[:, y0 : y0 + c, x0 : x0 + c].copy()
+        if self.train and rng.random() < 0.5:  # horizontal flip: x -> c - 1 - x, flow_x -> -flow_x
+            ev[:, 0] = c - 1 - ev[:, 0]
+            prev, nxt, flow = prev[:, ::-1], nxt[:, ::-1], flow[:, :, ::-1] * np.array([-1, 1], np.float32)[:, None, None]
+        sub = common.subsample(ev, self.cfg.ep2t_points, derive_seed(self.seed, self.epoch, k, "ep2t"))
+        return {"events": ev, "ep2t_events": sub, "prev": np.ascontiguousarray(prev)[None], "next": np.ascontiguousarray(nxt)[None],
+                "flow": np.ascontiguousarray(flow, dtype=np.float32), "dt": dt, "crop": c}
+
+
+def collate(items: List[Dict]) -> Dict:
+    from ep2t import EventBatch
+
+    c = items[0]["crop"]
+    out = {"events": EventBatch.from_samples([it["events"] for it in items], c, c),
+           "ep2t_events": EventBatch.from_samples([it["ep2t_events"] for it in items], c, c),
+           "dt": torch.tensor([it["dt"] for it in items])}
+    for k in ("prev", "next", "flow"):
+        out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+    return out
+
+
+def build_model(name: str, cfg: FlowConfig, with_ep2t: bool) -> Dict[str, nn.Module]:
+    """``{"net": Injected(...)}`` (+ ``"disc"`` for cGAN)."""
+    from adapters.cgan import PatchDiscriminator, UNetGenerator
+    from adapters.evflownet import EVFlowNet
+    from adapters.inject import Injected
+    from adapters.representations import CountTimestamp, EventStack
+
+    ep2t = common.make_ep2t(cfg, cfg.crop, cfg.crop) if with_ep2t else None
+    if name == "evflownet":
+        return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, norm=cfg.norm), ep2t)}
+    native = EventStack(3, "time")
+    return {"net": Injected(native, UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear"), ep2t),
+            "disc": PatchDiscriminator(2 + 3, cfg.base)}
+
+
+def predict(models: Dict[str, nn.Module], name: str, batch: Dict) -> torch.Tensor:
+    out = models["net"](batch["events"], ep2t_events=batch["ep2t_events"])
+    return out[-1] if name == "evflownet" else out
+
+
+def make_step(name: str, cfg: FlowConfig):
+    from adapters.cgan import discriminator_loss, generator_loss
+    from adapters.evflownet import epe_loss, photometric_loss
+
+    supervised = cfg.loss in ("auto", "supervised")
+
+    def step(ctx, b) -> Dict[str, float]:
+        net = ctx.models["net"]
+        valid = torch.isfinite(b["flow"]).all(1, keepdim=True)
+        gt = torch.nan_to_num(b["flow"])
+        with ctx.autocast():
+            out = net(b["events"], ep2t_events=b["ep2t_events"])
+        if name == "evflownet":
+            out = [o.float() for o in out]
+            loss = epe_loss(out, gt, valid) if supervised else photometric_loss(out, b["prev"], b["next"])
+            ctx.backward_step(loss, "net")
+            return {"loss": loss.item()}
+        disc = ctx.models["disc"]
+        cond = net.module.native(b["events"]) if hasattr(net, "module") else net.native(b["events"])
+        fake = out.float()
+        with ctx.autocast():
+            d_both = disc(torch.cat([gt, fake.detach()]), torch.cat([cond, cond]))
+        d_real, d_fake = d_both.float().chunk(2)
+        ld = discriminator_loss(d_real, d_fake)
+        ctx.backward_step(ld, "disc")
+        with ctx.autocast():
+            d_g = disc(fake, cond)
+        lg = generator_loss(d_g.float(), fake, gt, 100.0, valid.float())
+        ctx.backward_step(lg, "net")
+        return {"loss_g": lg.item(), "loss_d": ld.item()}
+
+    return step
+
+
+def flow_metrics(pred: np.ndarray, gt: np.ndarray, event_mask: np.ndarray) -> Tuple[float, float, int]:
+    """AEE and outlier fraction (EE > 3 px) over valid pixels of one frame; ``pred``/``gt`` ``[2, h, w]``."""
+    valid = event_mask & np.isfinite(gt).all(0) & (np.linalg.norm(np.nan_to_num(gt), axis=0) > 0)
+    if not valid.any():
+        return float("nan"), float("nan"), 0
+    ee = np.linalg.norm(pred - np.nan_to_num(gt), axis=0)[valid]
+    return float(ee.mean()), float((ee > 3).mean()), int(valid.sum())
+
+
+@torch.no_grad()
+def evaluate(models: Dict[str, nn.Module], name: str, ds: FlowWindows, batch: int, device) -> Dict:
+    """Per dt: AEE / outliers of the model and of zero flow, plus a few examples for figures."""
+    for m in models.values():
+        m.eval()
+    res: Dict = {}
+    for dt in ds.cfg.dts:
+        idx = [k for k, it in enumerate(ds.items) if it[2] == dt]
+        aee, out_, z_aee, z_out, examples = [], [], [], [], []
+        t_model = 0.0
+        for s in range(0, len(idx), batch):
+            items = [ds[k] for k in idx[s : s + batch]]
+            b = collate(items)
+            b = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in b.items()}
+            t0 = time.perf_counter()
+            pred = predict(models, name, b).float().cpu().numpy()
+            t_model += time.perf_counter() - t0
+            for j, it in enumerate(items):
+                mask = np.zeros(it["flow"].shape[1:], bool)
+                e = it["events"]
+                mask[e[:, 1].astype(int), e[:, 0].astype(int)] = True
+                a, o, n = flow_metrics(pred[j], it["flow"], mask)
+                za, zo, _ = flow_metrics(np.zeros_like(pred[j]), it["flow"], mask)
+                if n:
+                    aee.append(a), out_.append(o), z_aee.append(za), z_out.append(zo)
+                if len(examples) < 3 and (s + j) % max(1, len(idx) // 3) == 0:
+                    examples.append((it, pred[j]))
+        res[f"dt{dt}"] = {"AEE": float(np.mean(aee)), "outlier_pct": 100 * float(np.mean(out_)), "frames": len(aee),
+                          "zero_flow_AEE": float(np.mean(z_aee)), "zero_flow_outlier_pct": 100 * float(np.mean(z_out)),
+                          "ms_per_window": 1e3 * t_model / max(len(idx), 1)}
+        res[f"_examples_dt{dt}"] = examples
+    return res
+
+
+def flow_to_rgb(flow: np.ndarray, max_mag: Optional[float] = None) -> np.ndarray:
+    """Middlebury-style colour coding: hue = direction, saturation = magnitude; ``[2, h, w] -> [h, w, 3]``."""
+    import matplotlib.colors as mc
+
+    f = np.nan_to_num(flow)
+    mag = np.linalg.norm(f, axis=0)
+    m = max_mag or max(float(np.percentile(mag, 99)), 1e-6)
+    hsv = np.stack([(np.arctan2(f[1], f[0]) / (2 * np.pi)) % 1.0, np.clip(mag / m, 0, 1), np.ones_like(mag)], -1)
+    return mc.hsv_to_rgb(hsv)
+
+
+def flow_figure(path: Path, examples, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(len(examples), 3, figsize=(7.5, 2.6 * len(examples)), squeeze=False)
+    for r, (it, pred) in enumerate(examples):
+        c = it["crop"]
+        img = np.zeros((c, c))
+        e = it["events"]
+        np.add.at(img, (e[:, 1].astype(int), e[:, 0].astype(int)), e[:, 3])
+        m = max(float(np.percentile(np.linalg.norm(np.nan_to_num(it["flow"]), axis=0), 99)), 1e-6)
+        ax[r, 0].imshow(img, cmap="bwr", vmin=-2, vmax=2)
+        ax[r, 0].set_title(f"events (dt={it['dt']})", fontsize=8)
+        ax[r, 1].imshow(flow_to_rgb(it["flow"], m))
+        ax[r, 1].set_title("GT flow", fontsize=8)
+        ax[r, 2].imshow(flow_to_rgb(pred, m))
+        ax[r, 2].set_title("predicted flow (same colour scale)", fontsize=8)
+        for a in ax[r]:
+            a.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    # the colour wheel legend
+    yy, xx = np.mgrid[-1:1:64j, -1:1:64j]
+    wheel = flow_to_rgb(np.stack([xx, yy]), 1.0)
+    wheel[np.hypot(xx, yy) > 1] = 1
+    inset = fig.add_axes([0.01, 0.01, 0.08, 0.08])
+    inset.imshow(wheel)
+    inset.axis("off")
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, FlowWindows]:
+    if args.dataset == "synthetic":
+        root = common.synthetic_root("flow", args.work, args.seed, tiny=args.preset == "tiny") if args.data is None else args.data
+        train, test = [root / "flow_train_data.hdf5"], [root / "flow_test_data.hdf5"]
+    else:
+        if args.data is None:
+            raise SystemExit("--dataset mvsec needs --data DIR (the folder of <seq>_data.hdf5 / <seq>_gt.hdf5)")
+        train = [args.data / f"{s}_data.hdf5" for s in args.train_seqs.split(",")]
+        test = [args.data / f"{s}_data.hdf5" for s in args.test_seqs.split(",")]
+    return FlowWindows(train, cfg, True, args.seed), FlowWindows(test, cfg, False, args.seed)
+
+
+def run(args: argparse.Namespace) -> Dict:
+    from . import runner
+
+    cfg = common.resolve_config(FlowConfig.preset(args.preset), args)
+    if cfg.loss not in ("auto", "supervised", "photometric"):
+        raise SystemExit(f"loss={cfg.loss!r} must be auto, supervised or photometric")
+    train_ds, test_ds = datasets(args, cfg)
+    return runner.run_experiment("flow", args, cfg, train_ds, test_ds, collate,
+                                 build=lambda v: build_model(args.model, cfg, v == "ep2t"),
+                                 optimisers=lambda ms: _optimisers(ms, cfg),
+                                 step=make_step(args.model, cfg),
+                                 evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, _device(ms)),
+                                 rows=_rows, figures=_figures)
+
+
+def _device(models):
+    return next(iter(models.values())).parameters().__next__().device
+
+
+def _optimisers(models: Dict[str, nn.Module], cfg: FlowConfig):
+    betas = (0.5, 0.999) if "disc" in models else (0.9, 0.999)
+    opts = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr, betas=betas) for k, m in models.items()}
+    return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=max(cfg.epochs // 3, 1), gamma=0.5) for k, o in opts.items()}
+
+
+def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
+    rows = []
+    any_res = next(iter(results.values()))
+    for dt in (k for k in any_res if k.startswith("dt")):
+        for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers %", "outlier_pct", "zero_flow_outlier_pct")):
+            rows.append({"experiment": f"flow dt={dt[2:]}", "dataset": args.dataset, "model": args.model, "metric": metric,
+                         "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()}})
+    return rows
+
+
+def _figures(out: Path, variant: str, res: Dict, args) -> None:
+    for k in [k for k in res if k.startswith("_examples")]:
+        flow_figure(out / f"flow_{k[len('_examples_'):]}.png", res[k], f"{args.model} ({variant}), {args.dataset}, {k[len('_examples_'):]}")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("flow", help="optical flow: EV-FlowNet / cGAN, with and without EP2T (Table 3)")
+    common.add_common_args(p, MODELS, DATASETS)
+    p.add_argument("--train-seqs", default="outdoor_day2", help="MVSEC training sequences (names in --data)")
+    p.add_argument("--test-seqs", default="indoor_flying1,indoor_flying2,indoor_flying3,outdoor_day1")
+    p.set_defaults(fn=run)

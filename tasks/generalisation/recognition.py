@@ -1,0 +1,236 @@
+"""``python -m tasks recognition train|eval --model est --dataset ncaltech101|ncars``: object
+recognition (Table 3) with EST (learned quantisation + ResNet-34).
+
+Data: N-Caltech101 (``.bin`` files, one folder per class) or N-Cars (``.dat``,
+``n-cars_train`` / ``n-cars_test``), read by :mod:`tasks.data.recognition`; the synthetic
+default writes both layouts (``tasks.synthetic`` ``recognition`` preset). Model selection:
+the epoch with the best validation accuracy (never the test split) is kept in
+``best.pt`` and evaluated on test. Reference: chance (1 / classes) and the majority class.
+Figure: the test confusion matrix.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import common
+
+MODELS = ("est",)
+DATASETS = ("ncaltech101", "ncars")
+
+
+@dataclasses.dataclass(frozen=True)
+class RecogConfig:
+    input_size: int = 96  # the paper resizes to 224
+    width: int = 16  # ResNet-34 base width (64 = torchvision's)
+    bins: int = 9
+    max_events: int = 20000  # events per sample given to EST (random subset)
+    epochs: int = 20
+    batch: int = 8
+    lr: float = 1e-3
+    ep2t_points: int = 2048
+    ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
+    ep2t_k: int = 16
+    weights: str = ""  # optional local ResNet-34 ImageNet state dict
+    max_steps: int = 0
+    label: str = "CPU preset: 96x96 input, ResNet-34 widths x1/4, small EP2T"
+
+    @staticmethod
+    def preset(name: str) -> "RecogConfig":
+        if name == "tiny":
+            return RecogConfig(input_size=32, width=8, bins=3, max_events=2000, epochs=1, batch=2, ep2t_points=256,
+                               ep2t_centres=(3, 3, 2), ep2t_k=4, max_steps=2, label="tiny preset (tests)")
+        if name == "paper":
+            return RecogConfig(input_size=224, width=64, max_events=100000, epochs=60, batch=8, lr=1e-4, ep2t_points=8192,
+                               ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
+        return RecogConfig()
+
+
+class Recognition(torch.utils.data.Dataset):
+    """Wraps an ``EventClassification`` split: item = (events float32 ``[n, 4]`` (x, y, t s, p),
+    EP2T subset, label); training adds a random horizontal flip."""
+
+    def __init__(self, base, cfg: RecogConfig, train: bool, seed: int) -> None:
+        self.base, self.cfg, self.train, self.seed, self.epoch = base, cfg, train, seed, 0
+        self.width, self.height = base.sensor_size[0], base.sensor_size[1]
+        if len(base) == 0:
+            raise ValueError("empty split: check the dataset folder")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> Dict:
+        from ..engine import derive_seed
+
+        ev, label = self.base[i]
+        arr = np.zeros((len(ev), 4), np.float32)
+        if len(ev):
+            t = ev["t"].astype(np.int64)
+            arr[:, 0], arr[:, 1] = ev["x"], ev["y"]
+            arr[:, 2] = (t - t.min()) * 1e-6
+            arr[:, 3] = np.where(ev["p"] > 0, 1.0, -1.0)
+            arr = arr[np.argsort(arr[:, 2], kind="stable")]
+            inside = (arr[:, 0] < self.width) & (arr[:, 1] < self.height)
+            arr = arr[inside]  # a few real recordings have stray pixels outside the nominal sensor
+        seed = derive_seed(self.seed, self.epoch if self.train else -1, i, "recog")
+        arr = common.subsample(arr, self.cfg.max_events, seed)
+        if self.train and np.random.default_rng(seed).random() < 0.5:
+            arr[:, 0] = self.width - 1 - arr[:, 0]
+        return {"events": arr, "ep2t_events": common.subsample(arr, self.cfg.ep2t_points, seed + 1), "label": int(label),
+                "size": (self.height, self.width)}
+
+
+def collate(items: List[Dict]) -> Dict:
+    from ep2t import EventBatch
+
+    h, w = items[0]["size"]
+    return {"events": EventBatch.from_samples([it["events"] for it in items], h, w),
+            "ep2t_events": EventBatch.from_samples([it["ep2t_events"] for it in items], h, w),
+            "label": torch.tensor([it["label"] for it in items])}
+
+
+def build_model(cfg: RecogConfig, classes: int, height: int, width: int, with_ep2t: bool) -> Dict[str, nn.Module]:
+    from adapters.est import QuantizationLayer, est_classifier
+    from adapters.inject import Injected
+
+    q = QuantizationLayer(cfg.bins)
+    ep2t = common.make_ep2t(cfg, height, width) if with_ep2t else None
+    net = est_classifier(q.out_channels, classes, cfg.input_size, cfg.weights or None, cfg.width)
+    return {"net": Injected(q, net, ep2t)}
+
+
+def step(ctx, b) -> Dict[str, float]:
+    with ctx.autocast():
+        logits = ctx.models["net"](b["events"], ep2t_events=b["ep2t_events"]).float()
+    loss = nn.functional.cross_entropy(logits, b["label"])
+    ctx.backward_step(loss, "net")
+    return {"loss": loss.item(), "acc": (logits.argmax(1) == b["label"]).float().mean().item()}
+
+
+@torch.no_grad()
+def predict(net: nn.Module, ds: Recognition, batch: int, device) -> Tuple[np.ndarray, np.ndarray, float]:
+    net.eval()
+    preds, labels, t = [], [], 0.0
+    for s in range(0, len(ds), batch):
+        b = collate([ds[i] for i in range(s, min(s + batch, len(ds)))])
+        t0 = time.perf_counter()
+        preds.append(net(b["events"].to(device), ep2t_events=b["ep2t_events"].to(device)).argmax(1).cpu().numpy())
+        t += time.perf_counter() - t0
+        labels.append(b["label"].numpy())
+    return np.concatenate(preds), np.concatenate(labels), 1e3 * t / max(len(ds), 1)
+
+
+def confusion_figure(path: Path, cm: np.ndarray, classes: List[str], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(classes)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.45 * n, 0.8 + 0.45 * n))
+    ax.imshow(cm, cmap="Blues")
+    for i in range(n):
+        for j in range(n):
+            ax.text(j, i, int(cm[i, j]), ha="center", va="center", fontsize=7, color="black" if cm[i, j] < cm.max() / 2 else "white")
+    ax.set_xticks(range(n), classes, rotation=90, fontsize=7)
+    ax.set_yticks(range(n), classes, fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> Dict:
+    from ..data.recognition import ncaltech101, ncars
+    from . import runner
+    from .common import write_json
+
+    cfg = common.resolve_config(RecogConfig.preset(args.preset), args)
+    if args.data is None:
+        root = common.synthetic_root("recognition", args.work, args.seed, tiny=args.preset == "tiny")
+        data = root / ("ncaltech101" if args.dataset == "ncaltech101" else "ncars")
+    else:
+        data = args.data
+    make = ncaltech101 if args.dataset == "ncaltech101" else ncars
+    splits = {s: Recognition(make(data, s, seed=args.seed), cfg, s == "train", args.seed) for s in ("train", "val", "test")}
+    classes = splits["train"].base.classes
+    h, w = splits["train"].height, splits["train"].width
+
+    def on_epoch_end(models, vdir: Path):
+        if not (vdir / "last.ckpt").exists():  # a fresh run: forget a selection left by an earlier one
+            for f in ("best.pt", "best.json"):
+                (vdir / f).unlink(missing_ok=True)
+
+        def fn(epoch: int) -> Dict[str, float]:
+            net = models["net"]
+            p, y, _ = predict(net, splits["val"], cfg.batch, next(net.parameters()).device)
+            acc = float((p == y).mean())
+            best = vdir / "best.json"
+            import json
+
+            if not best.exists() or acc > json.loads(best.read_text())["val_acc"]:
+                from ..engine import save_atomic
+
+                save_atomic({k: v.detach().cpu() for k, v in net.state_dict().items()}, vdir / "best.pt")
+                write_json(best, {"val_acc": acc, "epoch": epoch})
+            net.train()
+            return {"val_acc": acc}
+
+        return fn
+
+    def select(models, vdir: Path) -> None:
+        if (vdir / "best.pt").exists():
+            models["net"].load_state_dict(torch.load(vdir / "best.pt", map_location="cpu", weights_only=True))
+
+    def evaluate(models) -> Dict:
+        import json
+
+        net = models["net"]
+        p, y, ms = predict(net, splits["test"], cfg.batch, next(net.parameters()).device)
+        cm = np.zeros((len(classes), len(classes)), int)
+        np.add.at(cm, (y, p), 1)
+        counts = np.bincount(y, minlength=len(classes))
+        return {"test": {"accuracy": float((p == y).mean()), "chance": 1.0 / len(classes), "majority": float(counts.max() / counts.sum()),
+                         "test_samples": int(len(y)), "ms_per_sample": ms},
+                "_cm": cm, "_classes": classes}
+
+    def figures(vdir: Path, variant: str, res: Dict, a) -> None:
+        import json
+
+        if (vdir / "best.json").exists():
+            res["selected_epoch"] = json.loads((vdir / "best.json").read_text())
+        confusion_figure(vdir / "confusion.png", res["_cm"], res["_classes"],
+                         f"EST ({variant}) {args.dataset}: test accuracy {res['test']['accuracy']:.3f}")
+
+    def rows(a, results: Dict[str, Dict]) -> List[Dict]:
+        r0 = next(iter(results.values()))["test"]
+        return [{"experiment": "recognition", "dataset": args.dataset, "model": "est", "metric": "top-1 accuracy",
+                 "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f}", **{v: r["test"]["accuracy"] for v, r in results.items()}}]
+
+    return runner.run_experiment("recognition", args, cfg, splits["train"], splits["test"], collate,
+                                 build=lambda v: build_model(cfg, len(classes), h, w, v == "ep2t"),
+                                 optimisers=lambda ms: _optimisers(ms, cfg), step=step, evaluate=evaluate, rows=rows,
+                                 figures=figures, on_epoch_end=on_epoch_end, select=select)
+
+
+def _optimisers(models, cfg: RecogConfig):
+    opts = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr) for k, m in models.items()}
+    return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=10, gamma=0.5) for k, o in opts.items()}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("recognition", help="object recognition: EST with and without EP2T (Table 3)")
+    common.add_common_args(p, MODELS, DATASETS)
+    p.set_defaults(fn=run)

@@ -1,0 +1,362 @@
+"""``python -m tasks reconstruction train|eval --model cgan|bteb``: event-to-image reconstruction (Table 3).
+
+Data: ECD-layout sequence folders (events.txt, images.txt + images/). Synthetic default: the
+``recon`` preset (``recon_seq1`` train, ``recon_seq3`` test, ``recon_seq2`` a challenging test:
+fast motion, HDR, low light); real data: ``--dataset ecd --data DIR --train-seqs a,b --test-seqs c``.
+
+* cGAN (supervised, pix2pix): the window is centred on a frame's timestamp (one frame
+  interval long) and the target is that frame.
+* BTEB (self-supervised): windows run between consecutive frames; stage 1 trains the flow
+  network by contrast maximisation, stage 2 the recurrent reconstruction network (flow
+  frozen) unrolled over ``unroll`` windows. At evaluation the recurrent network runs over
+  the whole test sequence in order; its output (log intensity up to offset/scale) is mapped
+  to [0, 1] per image by its 1st/99th percentiles. Reconstructions are matched to frames
+  exactly (windows end at frame timestamps, well within the protocol's 1 ms).
+
+Metrics (protocols.md): MSE on [0, 1], SSIM (``skimage.metrics.structural_similarity``,
+``data_range=1``, per image), LPIPS (AlexNet; "unavailable" without local ImageNet weights,
+see :mod:`.lpips_metric`). Reference: the mean training frame.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import common
+from .runner import Stage
+
+MODELS = ("cgan", "bteb")
+DATASETS = ("synthetic", "ecd")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReconConfig:
+    crop: int = 128
+    base: int = 16
+    cgan_depth: int = 7
+    epochs: int = 12
+    flow_epochs: int = 6  # BTEB stage 1
+    unroll: int = 5  # BTEB stage 2 (the paper: 20)
+    batch: int = 8
+    lr: float = 1e-3
+    ep2t_points: int = 2048
+    ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
+    ep2t_k: int = 16
+    contrast: float = 0.2  # BTEB: assumed contrast threshold of the photometric-constancy loss
+    max_steps: int = 0
+    label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
+
+    @staticmethod
+    def preset(name: str) -> "ReconConfig":
+        if name == "tiny":
+            return ReconConfig(crop=32, base=4, cgan_depth=5, epochs=1, flow_epochs=1, unroll=2, batch=2, ep2t_points=256,
+                               ep2t_centres=(3, 3, 2), ep2t_k=4, max_steps=2, label="tiny preset (tests)")
+        if name == "paper":
+            return ReconConfig(crop=256, base=64, cgan_depth=8, epochs=30, flow_epochs=30, unroll=20, batch=8, lr=2e-4,
+                               ep2t_points=8192, ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
+        return ReconConfig()
+
+
+class ReconWindows(torch.utils.data.Dataset):
+    """Windows of ECD sequences, each paired with a frame.
+
+    ``align="centre"``: the window is centred on frame ``k`` (cGAN); ``"end"``: it runs from
+    frame ``k-1`` to frame ``k`` (BTEB). ``unroll`` consecutive windows form one item.
+    Item: ``events`` / ``ep2t_events``: lists of float32 ``[n, 4]``; ``frames`` float32
+    ``[L, 1, c, c]`` in [0, 1]; ``index`` (seq, k).
+    """
+
+    def __init__(self, folders: List[Path], cfg: ReconConfig, train: bool, seed: int, align: str, unroll: int = 1) -> None:
+        from ..data.ecd import ECDSequence
+
+        self.cfg, self.train, self.seed, self.align, self.unroll, self.epoch = cfg, train, seed, align, unroll, 0
+        self.seqs, self.frames, self.ts = [], [], []
+        self.items: List[Tuple[int, int]] = []
+        for s, folder in enumerate(folders):
+            seq = ECDSequence(folder)
+            paths, ts = seq.frames()
+            if len(ts) < 2:
+                raise ValueError(f"{folder}: needs at least 2 frames")
+            imgs = np.stack([seq.load_frame(p) for p in paths])
+            if cfg.crop > min(imgs.shape[1:]):
+                raise ValueError(f"crop {cfg.crop} is larger than the frames {imgs.shape[2]}x{imgs.shape[1]} of {folder}")
+            self.seqs.append(seq), self.frames.append(imgs), self.ts.append(ts)
+            half = float(np.median(np.diff(ts))) / 2
+            ks = [k for k in range(1, len(ts) - 1) if ts[k] - half >= seq.events(0, 1)[0, 2]] if align == "centre" else list(range(1, len(ts)))
+            step = unroll if train else 1
+            self.items += [(s, k) for k in ks[: len(ks) - unroll + 1 : step]] if unroll > 1 else [(s, k) for k in ks]
+        if not self.items:
+            raise ValueError(f"no windows in {[str(f) for f in folders]}")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def window(self, s: int, k: int) -> Tuple[float, float]:
+        ts = self.ts[s]
+        if self.align == "end":
+            return float(ts[k - 1]), float(ts[k])
+        half = float(np.median(np.diff(ts))) / 2
+        return float(ts[k] - half), float(ts[k] + half)
+
+    def crop_origin(self, s: int, idx: int) -> Tuple[int, int]:
+        from ..engine import derive_seed
+
+        h, w = self.frames[s].shape[1:]
+        c = self.cfg.crop
+        if not self.train:
+            return (h - c) // 2, (w - c) // 2
+        rng = np.random.default_rng(derive_seed(self.seed, self.epoch, idx, "recon-crop"))
+        return int(rng.integers(0, h - c + 1)), int(rng.integers(0, w - c + 1))
+
+    def __getitem__(self, idx: int) -> Dict:
+        from ..engine import derive_seed
+
+        s, k0 = self.items[idx]
+        y0, x0 = self.crop_origin(s, idx)
+        c = self.cfg.crop
+        evs, subs, frames = [], [], []
+        for j, k in enumerate(range(k0, k0 + self.unroll)):
+            t0, t1 = self.window(s, k)
+            ev = self.seqs[s].events_between(t0, t1)
+            keep = (ev[:, 0] >= x0) & (ev[:, 0] < x0 + c) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + c)
+            ev = ev[keep]
+            ev = np.stack([ev[:, 0] - x0, ev[:, 1] - y0, ev[:, 2] - t0, ev[:, 3]], 1).astype(np.float32) if len(ev) else np.zeros((0, 4), np.float32)
+            evs.append(ev)
+            subs.append(common.subsample(ev, self.cfg.ep2t_points, derive_seed(self.seed, self.epoch, idx, j, "ep2t")))
+            frames.append(self.frames[s][k, y0 : y0 + c, x0 : x0 + c].astype(np.float32)[None] / 255)
+        return {"events": evs, "ep2t_events": subs, "frames": np.stack(frames), "crop": c, "index": (s, k0)}
+
+
+def collate(items: List[Dict]) -> Dict:
+    from ep2t import EventBatch
+
+    c, L = items[0]["crop"], len(items[0]["events"])
+    return {"events": [EventBatch.from_samples([it["events"][j] for it in items], c, c) for j in range(L)],
+            "ep2t_events": [EventBatch.from_samples([it["ep2t_events"][j] for it in items], c, c) for j in range(L)],
+            "frames": torch.from_numpy(np.stack([it["frames"] for it in items]))}
+
+
+def build_model(name: str, cfg: ReconConfig, with_ep2t: bool) -> Dict[str, nn.Module]:
+    from adapters.bteb import RecurrentReconstruction
+    from adapters.cgan import PatchDiscriminator, UNetGenerator
+    from adapters.evflownet import EVFlowNet
+    from adapters.inject import Injected
+    from adapters.representations import EventStack, VoxelGrid
+
+    ep2t = common.make_ep2t(cfg, cfg.crop, cfg.crop) if with_ep2t else None
+    if name == "cgan":
+        return {"net": Injected(EventStack(3, "time"), UNetGenerator(3, 1, cfg.base, cfg.cgan_depth, output="image"), ep2t),
+                "disc": PatchDiscriminator(1 + 3, cfg.base)}
+    # BTEB: the flow network keeps its native input; EP2T is added to the reconstruction network
+    return {"flow": Injected(VoxelGrid(5), EVFlowNet(5, cfg.base, max_flow=64.0)),
+            "net": Injected(VoxelGrid(5), RecurrentReconstruction(5, cfg.base), ep2t)}
+
+
+def cgan_step(ctx, b) -> Dict[str, float]:
+    from adapters.cgan import discriminator_loss, generator_loss
+
+    net, disc = ctx.models["net"], ctx.models["disc"]
+    ev, sub, target = b["events"][0], b["ep2t_events"][0], b["frames"][:, 0]
+    with ctx.autocast():
+        fake = net(ev, ep2t_events=sub).float()
+    cond = (net.module if hasattr(net, "module") else net).native(ev)
+    with ctx.autocast():
+        d_real, d_fake = disc(torch.cat([target, fake.detach()]), torch.cat([cond, cond])).float().chunk(2)
+    ld = discriminator_loss(d_real, d_fake)
+    ctx.backward_step(ld, "disc")
+    with ctx.autocast():
+        d_g = disc(fake, cond).float()
+    lg = generator_loss(d_g, fake, target, 100.0)
+    ctx.backward_step(lg, "net")
+    return {"loss_g": lg.item(), "loss_d": ld.item()}
+
+
+def bteb_flow_step(ctx, b) -> Dict[str, float]:
+    from adapters.bteb import contrast_loss
+
+    ev = b["events"][0]
+    with ctx.autocast():
+        flow = ctx.models["flow"](ev)[-1].float()
+    loss = contrast_loss(flow, ev)
+    ctx.backward_step(loss, "flow")
+    return {"loss_cm": loss.item()}
+
+
+def make_bteb_recon_step(models: Dict[str, nn.Module], cfg: ReconConfig):
+    from adapters.bteb import reconstruction_loss
+
+    def step(ctx, b) -> Dict[str, float]:
+        flownet = models["flow"].to(ctx.device).eval()
+        net = ctx.models["net"]
+        recs, flows, state = [], [], None
+        for ev, sub in zip(b["events"], b["ep2t_events"]):
+            with torch.no_grad():
+                flows.append(flownet(ev)[-1].float())
+            with ctx.autocast():
+                rec, state = net(ev, state, ep2t_events=sub)
+            recs.append(rec.float())
+        loss = reconstruction_loss(recs, flows, b["events"], contrast=cfg.contrast)
+        ctx.backward_step(loss, "net")
+        return {"loss_rec": loss.item()}
+
+    return step
+
+
+def image_metrics(pred: np.ndarray, target: np.ndarray) -> Tuple[float, float]:
+    """MSE and SSIM of two ``[h, w]`` images in [0, 1]."""
+    from skimage.metrics import structural_similarity
+
+    pred = np.clip(pred, 0, 1).astype(np.float64)
+    target = target.astype(np.float64)
+    return float(((pred - target) ** 2).mean()), float(structural_similarity(pred, target, data_range=1.0))
+
+
+@torch.no_grad()
+def reconstruct(models: Dict[str, nn.Module], name: str, ds: ReconWindows, batch: int, device) -> Tuple[np.ndarray, np.ndarray, float]:
+    """All test reconstructions ``[F, h, w]`` in [0, 1], the matching frames, and ms per window."""
+    from adapters.bteb import normalise_image
+
+    preds, targets, t_model = [], [], 0.0
+    if name == "cgan":
+        for s in range(0, len(ds), batch):
+            b = collate([ds[i] for i in range(s, min(s + batch, len(ds)))])
+            t0 = time.perf_counter()
+            out = models["net"](b["events"][0].to(device), ep2t_events=b["ep2t_events"][0].to(device)).float().cpu()
+            t_model += time.perf_counter() - t0
+            preds.append(out[:, 0].numpy()), targets.append(b["frames"][:, 0, 0].numpy())
+    else:  # recurrent: one pass over each test sequence in time order
+        state, last_seq = None, None
+        for i in range(len(ds)):
+            it = ds[i]
+            if it["index"][0] != last_seq:
+                state, last_seq = None, it["index"][0]
+            b = collate([it])
+            t0 = time.perf_counter()
+            rec, state = models["net"](b["events"][0].to(device), state, ep2t_events=b["ep2t_events"][0].to(device))
+            t_model += time.perf_counter() - t0
+            preds.append(normalise_image(rec.float()).cpu()[:, 0].numpy()), targets.append(b["frames"][:, 0, 0].numpy())
+    return np.concatenate(preds), np.concatenate(targets), 1e3 * t_model / max(len(ds), 1)
+
+
+def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.ndarray, batch: int, device, lpips_path=None) -> Dict:
+    from .lpips_metric import make_lpips
+
+    lp, why = make_lpips(lpips_path, str(device))
+    res: Dict = {"lpips_status": "computed (AlexNet, local ImageNet weights)" if lp else f"unavailable: {why}"}
+    for split, ds in tests.items():
+        preds, targets, ms = reconstruct(models, name, ds, batch, device)
+        m = [image_metrics(p, t) for p, t in zip(preds, targets)]
+        ref = [image_metrics(mean_image, t) for t in targets]
+        r = {"MSE": float(np.mean([a for a, _ in m])), "SSIM": float(np.mean([b for _, b in m])),
+             "mean_image_MSE": float(np.mean([a for a, _ in ref])), "mean_image_SSIM": float(np.mean([b for _, b in ref])),
+             "frames": len(preds), "ms_per_window": ms}
+        if lp is not None:
+            P, T = torch.from_numpy(preds)[:, None], torch.from_numpy(targets)[:, None]
+            r["LPIPS"] = float(torch.cat([lp(P[i : i + 16], T[i : i + 16]) for i in range(0, len(P), 16)]).mean())
+            r["mean_image_LPIPS"] = float(lp(torch.from_numpy(mean_image)[None, None].expand_as(T[:16]).contiguous(), T[:16]).mean())
+        res[split] = r
+        pick = np.linspace(0, len(preds) - 1, 3).round().astype(int)
+        res[f"_examples_{split}"] = [(ds[i]["events"][0], preds[i], targets[i]) for i in pick]
+    return res
+
+
+def recon_figure(path: Path, examples, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(len(examples), 3, figsize=(7.5, 2.6 * len(examples)), squeeze=False)
+    for r, (ev, pred, target) in enumerate(examples):
+        img = np.zeros_like(target)
+        np.add.at(img, (ev[:, 1].astype(int), ev[:, 0].astype(int)), ev[:, 3])
+        for a, im, t, kw in ((ax[r, 0], img, "events", {"cmap": "bwr", "vmin": -2, "vmax": 2}),
+                             (ax[r, 1], pred, "reconstruction", {"cmap": "gray", "vmin": 0, "vmax": 1}),
+                             (ax[r, 2], target, "frame", {"cmap": "gray", "vmin": 0, "vmax": 1})):
+            a.imshow(im, **kw)
+            a.set_title(t, fontsize=8)
+            a.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> Dict:
+    from . import runner
+
+    cfg = common.resolve_config(ReconConfig.preset(args.preset), args)
+    if args.dataset == "synthetic":
+        root = args.data or common.synthetic_root("recon", args.work, args.seed, tiny=args.preset == "tiny")
+        train_f, test_f = [root / "recon_seq1"], {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
+    else:
+        if args.data is None:
+            raise SystemExit("--dataset ecd needs --data DIR holding the ECD sequence folders")
+        train_f = [args.data / s for s in args.train_seqs.split(",")]
+        test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
+    align = "centre" if args.model == "cgan" else "end"
+    train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
+    tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
+    c = cfg.crop
+    h, w = train_ds.frames[0].shape[1:]
+    mean_image = np.mean([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255 for f in train_ds.frames], axis=(0, 1))
+    stages = None
+    if args.model == "bteb":
+        seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll)
+
+        def stages(models):
+            return [Stage("flow", ["flow"], bteb_flow_step, train_ds, collate, cfg.flow_epochs),
+                    Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate)]
+
+    return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
+                                 build=lambda v: build_model(args.model, cfg, v == "ep2t"),
+                                 optimisers=lambda ms: _optimisers(ms, cfg),
+                                 step=cgan_step, stages=stages,
+                                 evaluate=lambda ms: evaluate(ms, args.model, tests, mean_image, cfg.batch,
+                                                              next(ms["net"].parameters()).device, args.lpips_weights),
+                                 rows=_rows, figures=_figures)
+
+
+def _optimisers(models, cfg: ReconConfig):
+    betas = (0.5, 0.999) if "disc" in models else (0.9, 0.999)
+    opts = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr, betas=betas) for k, m in models.items()}
+    return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=max(cfg.epochs // 3, 1), gamma=0.5) for k, o in opts.items()}
+
+
+def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
+    rows = []
+    any_res = next(iter(results.values()))
+    for split in (k for k in any_res if k.startswith("test")):
+        for metric, key, ref in (("MSE", "MSE", "mean_image_MSE"), ("SSIM", "SSIM", "mean_image_SSIM"), ("LPIPS", "LPIPS", "mean_image_LPIPS")):
+            if key == "LPIPS" and "LPIPS" not in any_res[split]:
+                rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": "LPIPS",
+                             "reference": "unavailable", **{v: "unavailable (no local AlexNet weights)" for v in results}})
+                continue
+            rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": metric,
+                         "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()}})
+    return rows
+
+
+def _figures(out: Path, variant: str, res: Dict, args) -> None:
+    for k in [k for k in res if k.startswith("_examples_")]:
+        split = k[len("_examples_"):]
+        recon_figure(out / f"recon_{split}.png", res[k], f"{args.model} ({variant}), {args.dataset} {split}")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("reconstruction", help="event-to-image reconstruction: cGAN / BTEB, with and without EP2T (Table 3)")
+    common.add_common_args(p, MODELS, DATASETS)
+    p.add_argument("--lpips-weights", type=Path, default=None, help="torchvision AlexNet ImageNet state dict (alexnet-owt-*.pth) for LPIPS")
+    p.add_argument("--train-seqs", default="dynamic_6dof,boxes_6dof,poster_6dof", help="ECD sequence folders for training (in --data)")
+    p.add_argument("--test-seqs", default="shapes_6dof")
+    p.set_defaults(fn=run)

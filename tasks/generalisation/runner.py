@@ -1,0 +1,159 @@
+"""Train/evaluate loop of one generalisation experiment for the baseline and + EP2T variants,
+and ``python -m tasks generalisation`` (all six pairs on the synthetic defaults, one table).
+
+Output folder (``runs/<experiment>/<dataset>-<model>-<preset>/``)::
+
+    config.json, table.md, metrics.json          # both variants, Table 3 layout
+    baseline/ | ep2t/                            # per variant
+        last.ckpt (atomic, exact resume), log.jsonl, metrics.json, figures (*.png)
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import torch
+
+from . import common
+
+
+@dataclasses.dataclass
+class Stage:
+    """One training stage: which models it trains (their optimisers/schedulers), the step, data, epochs."""
+
+    name: str
+    models: List[str]
+    step: Callable
+    dataset: Any
+    collate: Callable
+    epochs: Optional[int] = None  # None: the config's epochs
+
+
+def _public(res: Dict) -> Dict:
+    return {k: v for k, v in res.items() if not k.startswith("_")}
+
+
+def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test_ds, collate: Callable, build: Callable,
+                   optimisers: Callable, step: Optional[Callable], evaluate: Callable, rows: Callable, figures: Callable,
+                   stages: Optional[Callable] = None, on_epoch_end: Optional[Callable] = None, select: Optional[Callable] = None) -> Dict:
+    """Run ``args.action`` (train then evaluate, or evaluate) for each variant and print Table 3 rows.
+
+    ``build(variant) -> models``; ``optimisers(models) -> (opts, scheds)``; ``stages(models) -> [Stage]``
+    (default: one stage with ``step`` on ``train_ds``); ``on_epoch_end(models, vdir) -> fn(epoch)``
+    (validation; runs on rank 0); ``select(models, vdir)`` loads the selected weights before
+    evaluation (e.g. best validation); ``evaluate(models) -> dict``.
+    """
+    from ..engine import CheckpointError, Dist, TaskSpec, fit, load_checkpoint
+
+    out = common.out_dir(args, name)
+    dist = Dist(args.device)
+    t_all = time.perf_counter()
+    results: Dict[str, Dict] = {}
+    train_info: Dict[str, Dict] = {}
+    try:
+        for v in common.variants(args):
+            vdir = out / v
+            torch.manual_seed(args.seed)
+            models = build(v)
+            opts, scheds = optimisers(models)
+            stage_list = stages(models) if stages is not None else [Stage("train", list(models), step, train_ds, collate)]
+            t0 = time.perf_counter()
+            for st in stage_list:
+                ckpt = vdir / (f"{st.name}.ckpt" if len(stage_list) > 1 else "last.ckpt")
+                ecfg = common.engine_config(cfg, args)
+                if st.epochs is not None:
+                    ecfg = dataclasses.replace(ecfg, epochs=st.epochs)
+                spec = TaskSpec({k: models[k] for k in st.models}, {k: opts[k] for k in st.models}, st.step, st.dataset, st.collate,
+                                {k: scheds[k] for k in st.models if k in scheds},
+                                config={"experiment": name, "model": args.model, "variant": v, "dataset": args.dataset,
+                                        "stage": st.name, "seed": args.seed, "cfg": dataclasses.asdict(cfg)},
+                                on_epoch_end=on_epoch_end(models, vdir) if on_epoch_end is not None else None)
+                if args.action == "train":
+                    if dist.main:
+                        vdir.mkdir(parents=True, exist_ok=True)
+                    dist.barrier()
+                    info = fit(spec, ecfg, ckpt, dist, desc=f"{name} {args.model} {v} {st.name}", log=vdir / "log.jsonl" if dist.main else None)
+                    train_info[f"{v}/{st.name}"] = {"steps_this_run": info["steps"], "resumed_from": info["resumed_from"],
+                                                   "final": info["history"][-1] if info["history"] else {}}
+                else:
+                    if not ckpt.exists():
+                        raise SystemExit(f"{ckpt}: no checkpoint; run '{name} train' with the same options first")
+                    state = load_checkpoint(ckpt)
+                    if state["epoch"] < ecfg.epochs:
+                        print(f"note: {ckpt} is from epoch {state['epoch']} of {ecfg.epochs} (training was interrupted)")
+                    for k in st.models:
+                        models[k].load_state_dict(state["models"][k])
+            train_s = time.perf_counter() - t0
+            if not dist.main:
+                continue
+            for m in models.values():
+                m.to(dist.device).eval()
+            if select is not None:
+                select(models, vdir)
+            res = evaluate(models)
+            res["train_wall_s"] = round(train_s, 1)
+            res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
+            figures(vdir, v, res, args)
+            common.write_json(vdir / "metrics.json", _public(res))
+            results[v] = _public(res)
+        if not dist.main:
+            return {}
+        table_rows = rows(args, results)
+        label = getattr(cfg, "label", args.preset)
+        table = common.table3(table_rows)
+        head = f"{name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - t_all:.0f} s"
+        common.write_json(out / "config.json", {"experiment": name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
+        prev = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+        merged = {**prev.get("results", {}), **results}
+        common.write_json(out / "metrics.json", {"results": merged, "rows": rows(args, merged), "train": train_info, "label": label})
+        (out / "table.md").write_text(head + "\n\n" + common.table3(rows(args, merged)) + "\n")
+        print("\n" + head)
+        print(table)
+        print(f"written: {out}/table.md, metrics.json; per variant: */metrics.json, */*.png, */last.ckpt")
+        return {"rows": table_rows, "results": results, "out": str(out)}
+    except CheckpointError as e:
+        raise SystemExit(str(e)) from None
+    finally:
+        dist.close()
+
+
+# ---------------------------------------------------------------- python -m tasks generalisation
+PAIRS = [("flow", "evflownet", "synthetic"), ("flow", "cgan", "synthetic"), ("reconstruction", "cgan", "synthetic"),
+         ("reconstruction", "bteb", "synthetic"), ("recognition", "est", "ncaltech101"), ("recognition", "est", "ncars")]
+
+
+def run_all(args: argparse.Namespace) -> Dict:
+    from ..__main__ import main as tasks_main
+
+    rows: List[Dict] = []
+    t0 = time.perf_counter()
+    for exp, model, dataset in PAIRS:
+        out = Path(args.out) / exp / f"{dataset}-{model}" if args.out else None
+        argv = [exp, "train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work)]
+        if out is not None:
+            argv += ["--out", str(out)]
+        print(f"\n=== {exp} {model} on {dataset} ===")
+        tasks_main(argv)
+        res_dir = out or Path("runs") / exp / f"{dataset}-{model}-{args.preset}"
+        rows += json.loads((res_dir / "metrics.json").read_text())["rows"]
+    table = common.table3(rows)
+    dest = Path(args.out or "runs/generalisation")
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "table.md").write_text(f"generalisation, {args.preset} preset, seed {args.seed}, {time.perf_counter() - t0:.0f} s\n\n" + table + "\n")
+    print(f"\nall generalisation experiments ({args.preset} preset, {time.perf_counter() - t0:.0f} s):")
+    print(table)
+    print(f"written: {dest}/table.md")
+    return {"rows": rows}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("generalisation", help="train/evaluate all six (baseline, + EP2T) pairs on synthetic data; one table")
+    p.add_argument("--preset", choices=common.PRESETS, default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None)
+    p.add_argument("--work", type=Path, default=Path("runs/data"))
+    p.set_defaults(fn=run_all)

@@ -1,0 +1,178 @@
+"""The generalisation experiments end to end on tiny synthetic data in the real file formats
+(MVSEC HDF5, ECD txt/PNG, N-Caltech101 .bin, N-Cars .dat), the training engine's exact
+resume after a real SIGKILL, checkpoint damage, and DDP with two gloo processes."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from tasks.__main__ import main as tasks_main
+from tasks.engine import CheckpointError, load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(argv, work, out):
+    tasks_main(argv + ["--preset", "tiny", "--work", str(work), "--out", str(out)])
+    return json.loads((out / "metrics.json").read_text())
+
+
+@pytest.mark.parametrize("model", ["evflownet", "cgan"])
+def test_flow_experiment(work, tmp_path, model):
+    m = _run(["flow", "train", "--model", model], work, tmp_path / "f")
+    metrics = {(r["experiment"], r["metric"]) for r in m["rows"]}
+    assert metrics == {("flow dt=1", "AEE (px)"), ("flow dt=1", "outliers %"), ("flow dt=4", "AEE (px)"), ("flow dt=4", "outliers %")}
+    for r in m["rows"]:
+        assert all(isinstance(r[k], float) and r[k] == r[k] for k in ("reference", "baseline", "ep2t"))
+    for v in ("baseline", "ep2t"):
+        assert (tmp_path / "f" / v / "flow_dt1.png").stat().st_size > 5000
+        assert (tmp_path / "f" / v / "last.ckpt").exists()
+    assert m["results"]["ep2t"]["parameters"]["net"] > m["results"]["baseline"]["parameters"]["net"]
+    # eval reloads the weights and reproduces the numbers
+    m2 = _run(["flow", "eval", "--model", model], work, tmp_path / "f")
+    assert m2["rows"] == m["rows"]
+
+
+@pytest.mark.parametrize("model", ["cgan", "bteb"])
+def test_reconstruction_experiment(work, tmp_path, model):
+    m = _run(["reconstruction", "train", "--model", model], work, tmp_path / "r")
+    rows = {(r["experiment"], r["metric"]): r for r in m["rows"]}
+    for split in ("test", "test_challenging"):
+        for metric in ("MSE", "SSIM"):
+            r = rows[(f"reconstruction {split}", metric)]
+            assert all(isinstance(r[k], float) for k in ("reference", "baseline", "ep2t"))
+        assert "unavailable" in str(rows[(f"reconstruction {split}", "LPIPS")]["baseline"]) or isinstance(rows[(f"reconstruction {split}", "LPIPS")]["baseline"], float)
+    assert (tmp_path / "r" / "ep2t" / "recon_test.png").stat().st_size > 5000
+    if model == "bteb":
+        assert (tmp_path / "r" / "ep2t" / "flow.ckpt").exists() and (tmp_path / "r" / "ep2t" / "recon.ckpt").exists()
+
+
+def test_lpips_is_unavailable_without_weights(tmp_path, monkeypatch):
+    from tasks.generalisation.lpips_metric import make_lpips
+
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    fn, why = make_lpips(None)
+    assert fn is None and "no ImageNet AlexNet weights" in why and "random backbone" in why
+    fn, why = make_lpips(tmp_path / "nope.pth")
+    assert fn is None and "not found" in why
+
+
+@pytest.mark.parametrize("dataset", ["ncaltech101", "ncars"])
+def test_recognition_experiment(work, tmp_path, dataset):
+    m = _run(["recognition", "train", "--dataset", dataset], work, tmp_path / "c")
+    (row,) = m["rows"]
+    assert row["metric"] == "top-1 accuracy" and 0 <= row["baseline"] <= 1 and 0 <= row["ep2t"] <= 1
+    assert (tmp_path / "c" / "ep2t" / "confusion.png").exists()
+    assert (tmp_path / "c" / "baseline" / "best.pt").exists()  # selected on validation
+    assert "selected_epoch" in json.loads((tmp_path / "c" / "baseline" / "metrics.json").read_text())
+
+
+def test_config_file_and_errors(work, tmp_path):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"crop": 16, "no_such_key": 1}))
+    with pytest.raises(SystemExit, match="unknown keys"):
+        _run(["flow", "train", "--no-ep2t", "--config", str(cfg)], work, tmp_path / "x")
+    cfg.write_text(json.dumps({"crop": 64, "max_steps": 1}))
+    with pytest.raises(ValueError, match="larger than"):
+        _run(["flow", "train", "--no-ep2t", "--config", str(cfg)], work, tmp_path / "x")
+    with pytest.raises(SystemExit, match="no checkpoint"):
+        _run(["recognition", "eval", "--no-ep2t"], work, tmp_path / "y")
+
+
+def test_truncated_checkpoint_is_reported(work, tmp_path):
+    out = tmp_path / "t"
+    _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], work, out)
+    ck = out / "baseline" / "last.ckpt"
+    data = ck.read_bytes()
+    ck.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_checkpoint(ck)
+    with pytest.raises(SystemExit, match="truncated or corrupt"):
+        _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], work, out)
+
+
+def _cmd(work, out, *extra):
+    return [sys.executable, "-m", "tasks", "flow", "train", "--model", "cgan", "--no-ep2t", "--preset", "tiny", "--epochs", "2",
+            "--batch", "2", "--work", str(work), "--out", str(out), *extra]
+
+
+def _weights(path: Path):
+    return load_checkpoint(path)["models"]
+
+
+def test_kill_mid_epoch_and_resume_is_bit_identical(work, tmp_path):
+    """SIGKILL a training subprocess mid-epoch, resume from its last checkpoint, and compare
+    every weight with an uninterrupted run: they must be equal bit for bit."""
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"max_steps": 5}))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    ref = tmp_path / "ref"
+    subprocess.run(_cmd(work, ref, "--config", str(cfg)), check=True, env=env, cwd=ROOT, capture_output=True)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_cmd(work, out, "--config", str(cfg), "--ckpt-every", "1", "--sleep-per-step", "0.5"), env=env, cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = out / "baseline" / "last.ckpt"
+    deadline = time.time() + 120
+    state = None
+    while time.time() < deadline:
+        if ck.exists():
+            state = load_checkpoint(ck)
+            if state["epoch"] == 1 and state["step"] >= 2:  # inside the second epoch
+                break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert state is not None and state["step"] > 0, "the kill did not land mid-epoch"
+    assert proc.returncode == -signal.SIGKILL
+    assert not list(out.glob("baseline/*.partial")) or load_checkpoint(ck)  # the last complete file is still loadable
+    subprocess.run(_cmd(work, out, "--config", str(cfg)), check=True, env=env, cwd=ROOT, capture_output=True)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["train"]["baseline/train"]["resumed_from"][0] == 1
+    a, b = _weights(ref / "baseline" / "last.ckpt"), _weights(out / "baseline" / "last.ckpt")
+    for net in a:
+        for k in a[net]:
+            assert torch.equal(a[net][k], b[net][k]), f"{net}.{k} differs after resume"
+
+
+def test_ddp_two_gloo_processes(work, tmp_path):
+    """torchrun with 2 CPU processes: both ranks end with identical weights, equal (to float
+    rounding of the gradient all-reduce) to a single process with the same global batch.
+    BatchNorm is off here: with it each rank normalises its local half-batch (SyncBatchNorm
+    needs CUDA), which changes the gradients by design."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"max_steps": 3, "norm": False}))
+    args = ["flow", "train", "--model", "evflownet", "--no-ep2t", "--preset", "tiny", "--batch", "4", "--work", str(work), "--config", str(cfg)]
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "tasks", *args,
+                    "--out", str(tmp_path / "ddp"), "--dump-rank-weights", str(tmp_path / "ranks")], check=True, env=env, cwd=ROOT,
+                   capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "tasks", *args, "--out", str(tmp_path / "single"), "--dump-rank-weights", str(tmp_path / "one")],
+                   check=True, env=env, cwd=ROOT, capture_output=True, timeout=300)
+    r0 = torch.load(tmp_path / "ranks" / "rank0.pt", weights_only=True)["net"]
+    r1 = torch.load(tmp_path / "ranks" / "rank1.pt", weights_only=True)["net"]
+    single = torch.load(tmp_path / "one" / "rank0.pt", weights_only=True)["net"]
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), f"ranks differ in {k}"
+    from tasks.generalisation.flow import FlowConfig, build_model
+
+    torch.manual_seed(0)
+    init = build_model("evflownet", dataclasses.replace(FlowConfig.preset("tiny"), norm=False), False)["net"].state_dict()
+    keys = [k for k in r0 if r0[k].is_floating_point() and "running" not in k]
+
+    def dist(a, b):
+        return sum(float((a[k].float() - b[k].float()).norm() ** 2) for k in keys) ** 0.5
+
+    # training moved the weights, and DDP ended much nearer the single-process weights than that
+    assert dist(single, init) > 0
+    assert dist(r0, single) < 1e-3 * dist(single, init), (dist(r0, single), dist(single, init))
+    m = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
+    assert m["rows"]
