@@ -28,7 +28,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 import torch
 from torch import nn
@@ -250,11 +250,12 @@ def _to_device(x: Any, device: torch.device) -> Any:
 
 
 def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[Dist] = None, desc: str = "train",
-        log: Optional[Path] = None) -> Dict[str, Any]:
+        log: Optional[Path] = None, bar=None) -> Dict[str, Any]:
     """Train ``spec`` for ``cfg.epochs``, resuming from ``ckpt`` if it exists.
 
     Returns ``{"history": [per-epoch dict], "steps": total steps run here, "resumed_from": (epoch, step) or None}``.
-    The models in ``spec.models`` are trained in place (and left unwrapped).
+    The models in ``spec.models`` are trained in place (and left unwrapped). ``bar``: an
+    outer tqdm bar to advance one per step instead of this call's own bar.
     """
     from tqdm import tqdm
 
@@ -306,7 +307,11 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
                      "schedulers": {k: s.state_dict() for k, s in spec.schedulers.items()},
                      "epoch": epoch, "step": step, "history": history, "rng_torch": torch.get_rng_state()}, Path(ckpt))
 
-    bar = tqdm(total=total, initial=done, desc=desc, unit="step", disable=None if dist.main else True, leave=False)
+    own_bar = bar is None
+    if own_bar:
+        bar = tqdm(total=total, initial=done, desc=desc, unit="step", disable=None if dist.main else True, leave=False)
+    else:
+        bar.update(done)
     try:
         for epoch in range(start_epoch, cfg.epochs):
             if hasattr(spec.dataset, "set_epoch"):
@@ -327,7 +332,7 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
                     sums[k] = sums.get(k, 0.0) + float(v)
                 steps_here += 1
                 bar.update(1)
-                bar.set_postfix(epoch=epoch, **{k: f"{v:.3g}" for k, v in list(metrics.items())[:3]})
+                bar.set_postfix(run=desc, epoch=epoch, **{k: f"{v:.3g}" for k, v in list(metrics.items())[:3]})
                 if cfg.sleep_per_step:
                     time.sleep(cfg.sleep_per_step)
                 if cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0 and step + 1 < len(plan[epoch]):
@@ -349,7 +354,8 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
             checkpoint(epoch + 1, 0)
             dist.barrier()
     finally:
-        bar.close()
+        if own_bar:
+            bar.close()
     for m in raw.values():
         m.eval()
     if cfg.dump_rank_weights:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 from typing import Dict, List
@@ -123,6 +122,13 @@ class LCDModel(nn.Module):
         else:
             self.point_enc = PointFeatureEncoder(self.ep2t.config.feature_dim, 256)
 
+    def forward(self, batch: Dict):
+        """One call for both branches (DDP wants one forward per backward):
+        ``(d2 [B, 256], rec2, target2, d3 [B, 256], rec3 [B, P, 3])``."""
+        d2, rec2, tgt2 = self.encode_2d(batch)
+        d3, rec3 = self.pointnet(batch["points_n"])
+        return d2, rec2, tgt2, d3, rec3
+
     def encode_2d(self, batch: Dict):
         if self.rep == "gray":
             return self.patch(batch["frame"])
@@ -134,68 +140,75 @@ class LCDModel(nn.Module):
         return self.point_enc(self.ep2t.point_features(ev), ev.mask), None, None
 
 
-def _prepare(items: List[Dict], prof: Profile, rng: np.random.Generator) -> Dict:
+class _Split(torch.utils.data.Dataset):
+    """E2P samples plus, per item, the random subset of events EP2T sees: a pure function of
+    ``(seed, epoch, index)`` (``set_epoch``), so training resumes exactly and evaluation is
+    deterministic (``train=False`` uses epoch -1)."""
+
+    def __init__(self, items: List[Dict], prof: Profile, seed: int, train: bool) -> None:
+        self.items, self.prof, self.seed, self.train, self.epoch = items, prof, seed, train, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> Dict:
+        from ep2t import sample_events
+
+        from .engine import derive_seed
+
+        it = self.items[i]
+        pick = sample_events(len(it["events"]), self.prof.ep2t_points, "random", derive_seed(self.seed, self.epoch if self.train else -1, i, "reg") % (1 << 31))
+        return dict(it, events_sub=it["events"][pick])
+
+
+def _collate(items: List[Dict]) -> Dict:
+    """``collate_e2p`` batch; ``events`` is EP2T's subset, ``events_full`` all events, ``points_n`` unit-sphere points."""
     from adapters.lcd import normalise_points
-    from ep2t import sample_events
 
     from .data.e2p import collate_e2p
 
     b = collate_e2p(items)
     b["events_full"] = b["events"]
-    sub = [dict(it, events=it["events"][sample_events(len(it["events"]), prof.ep2t_points, "random", int(rng.integers(1 << 30)))]) for it in items]
-    b["events"] = collate_e2p(sub)["events"]
+    b["events"] = collate_e2p([dict(it, events=it["events_sub"]) for it in items])["events"]
     b["points_n"] = normalise_points(b["points"])
+    b.pop("seq")
     return b
 
 
-def _save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None) -> LCDModel:
-    """Train (or resume from ``ckpt``) one LCD model; checkpoints atomically every epoch."""
+def _lcd_step(ctx, b) -> Dict[str, float]:
     from adapters.lcd import lcd_loss
+
+    with ctx.autocast():
+        d2, rec2, tgt2, d3, rec3 = ctx.models["lcd"](b)
+    loss = lcd_loss(d2.float(), d3.float(), rec2 if rec2 is None else rec2.float(), tgt2, rec3.float(), b["points_n"])["loss"]
+    ctx.backward_step(loss, "lcd")
+    return {"loss": loss.item()}
+
+
+def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None, dist=None, amp: str = "off") -> LCDModel:
+    """Train (or resume from ``ckpt``) one LCD model on the shared engine (``tasks.engine``:
+    atomic checkpoints every epoch, exact resume, DDP under torchrun)."""
+    from .engine import EngineConfig, TaskSpec, fit
 
     torch.manual_seed(seed)
     model = LCDModel(rep, prof)
     opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
-    start = 0
-    if ckpt.exists():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
-        start = state["epoch"] + 1
-    rng = np.random.default_rng(seed)
-    for epoch in range(start, prof.epochs):
-        model.train()
-        order = np.random.default_rng(seed * 1000 + epoch).permutation(len(train_items))
-        for s in range(0, len(order) - 1, prof.batch):
-            items = [train_items[i] for i in order[s : s + prof.batch]]
-            if len(items) < 2:
-                continue
-            b = _prepare(items, prof, rng)
-            d2, rec2, tgt2 = model.encode_2d(b)
-            d3, rec3 = model.pointnet(b["points_n"])
-            loss = lcd_loss(d2, d3, rec2, tgt2, rec3, b["points_n"])["loss"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            if bar is not None:
-                bar.update(len(items))
-                bar.set_postfix(rep=rep, epoch=epoch, loss=f"{loss.item():.3f}")
-        _save_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch}, ckpt)
+    spec = TaskSpec({"lcd": model}, {"lcd": opt}, _lcd_step, _Split(train_items, prof, seed, True), _collate,
+                    config={"experiment": "registration", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
+    fit(spec, EngineConfig(epochs=prof.epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"registration {rep}", bar=bar)
     return model
 
 
 @torch.no_grad()
 def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed: int = 0):
     model.eval()
-    rng = np.random.default_rng(seed)
+    ds = _Split(items, prof, seed, False)
     out, t_total = [], 0.0
     for s in range(0, len(items), prof.batch):
-        b = _prepare(items[s : s + prof.batch], prof, rng)
+        b = _collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))])
         t0 = time.perf_counter()
         d = model.encode_2d(b)[0] if side == "2d" else model.pointnet(b["points_n"])[0]
         t_total += time.perf_counter() - t0
@@ -268,12 +281,20 @@ def run(args: argparse.Namespace) -> Dict:
     bad = [r for r in reps if r not in LABELS]
     if bad:
         raise SystemExit(f"unknown representations {bad}; choose from {sorted(LABELS)}")
+    from .engine import Dist
+
+    dist = Dist()
+    if dist.distributed and not args.out:
+        raise SystemExit("under torchrun pass --out DIR (every process must use the same folder)")
     out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v3"  # bump when the generator changes
     if args.data:
         cache = Path(args.data)
+    elif not dist.main:  # rank 0 generates the data; the others wait for it
+        cache = data_root / "cache"
+        dist.barrier()
     else:
         raw = data_root / "raw"
         if not (raw / "manifest.json").exists():
@@ -284,6 +305,7 @@ def run(args: argparse.Namespace) -> Dict:
             build(raw, cache, {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                                "test_challenging": ["indoor_flying4_challenging"]}, fen=prof.fen, n_points=prof.points, seed=args.seed,
                   train_stride=prof.fen // 4)  # overlapping windows: a denser gallery
+        dist.barrier()  # the data is ready for the other ranks
     splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
     if "train" not in splits or "test" not in splits:
         raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
@@ -296,10 +318,12 @@ def run(args: argparse.Namespace) -> Dict:
     train_items = items["train"]
     if prof.max_train and len(train_items) > prof.max_train:
         train_items = [train_items[i] for i in np.linspace(0, len(train_items) - 1, prof.max_train).round().astype(int)]
-    total = len(reps) * prof.epochs * len(train_items)
-    with tqdm(total=total, desc="registration", unit="sample", disable=None) as bar:
+    total = len(reps) * prof.epochs * (len(train_items) // prof.batch)
+    with tqdm(total=total, desc="registration", unit="step", disable=None if dist.main else True) as bar:
         for rep in reps:
-            model = train_model(rep, train_items, prof, args.seed, out / f"{rep}.ckpt", bar)
+            model = train_model(rep, train_items, prof, args.seed, out / f"{rep}.ckpt", bar, dist, args.amp)
+            if not dist.main:
+                continue
             g_desc, _ = describe(model, items["train"], prof, "3d")
             g_pose = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
             for split in results:
@@ -320,6 +344,10 @@ def run(args: argparse.Namespace) -> Dict:
                         re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
                         projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+    if not dist.main:
+        dist.close()
+        return {}
+    dist.close()
     table = format_table(results, args.protocol == "official-top10-min")
     table += ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
               " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE)")
@@ -344,4 +372,5 @@ def add_parser(sub) -> None:
     p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
     p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.set_defaults(fn=run)

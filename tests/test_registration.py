@@ -73,7 +73,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
                                                  "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32)
     args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / "run"), work=str(tmp_path),
-                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False)
+                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False, amp="off")
     run(args)
     out = capsys.readouterr().out
     assert "Grayscale image" in out and "EP2T w/o TR" in out and "official top10-min" in out
@@ -83,5 +83,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
         assert 0 <= m["success"] <= m["R@1"] + 1e-9 <= 1 and m["queries"] > 0
     # checkpoints were written atomically and a rerun resumes (no further epochs to train)
     assert (tmp_path / "run" / "ep2t.ckpt").exists() and not list((tmp_path / "run").glob("*.partial"))
-    state = torch.load(tmp_path / "run" / "gray.ckpt", weights_only=False)
-    assert state["epoch"] == 0
+    from tasks.engine import load_checkpoint
+
+    state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
+    assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run

@@ -195,8 +195,6 @@ def run(args: argparse.Namespace) -> Dict:
             models["net"].load_state_dict(torch.load(vdir / "best.pt", map_location="cpu", weights_only=True))
 
     def evaluate(models) -> Dict:
-        import json
-
         net = models["net"]
         p, y, ms = predict(net, splits["test"], cfg.batch, next(net.parameters()).device)
         cm = np.zeros((len(classes), len(classes)), int)

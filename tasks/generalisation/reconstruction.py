@@ -90,8 +90,8 @@ class ReconWindows(torch.utils.data.Dataset):
             self.seqs.append(seq), self.frames.append(imgs), self.ts.append(ts)
             half = float(np.median(np.diff(ts))) / 2
             ks = [k for k in range(1, len(ts) - 1) if ts[k] - half >= seq.events(0, 1)[0, 2]] if align == "centre" else list(range(1, len(ts)))
-            step = unroll if train else 1
-            self.items += [(s, k) for k in ks[: len(ks) - unroll + 1 : step]] if unroll > 1 else [(s, k) for k in ks]
+            # overlapping unrolled sequences (one per start frame): more training steps per epoch
+            self.items += [(s, k) for k in ks[: len(ks) - unroll + 1]]
         if not self.items:
             raise ValueError(f"no windows in {[str(f) for f in folders]}")
 
@@ -310,18 +310,16 @@ def run(args: argparse.Namespace) -> Dict:
     c = cfg.crop
     h, w = train_ds.frames[0].shape[1:]
     mean_image = np.mean([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255 for f in train_ds.frames], axis=(0, 1))
-    stages = None
-    if args.model == "bteb":
-        seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll)
+    seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll) if args.model == "bteb" else None
 
-        def stages(models):
-            return [Stage("flow", ["flow"], bteb_flow_step, train_ds, collate, cfg.flow_epochs),
-                    Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate)]
+    def bteb_stages(models):
+        return [Stage("flow", ["flow"], bteb_flow_step, train_ds, collate, cfg.flow_epochs),
+                Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate)]
 
     return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
                                  build=lambda v: build_model(args.model, cfg, v == "ep2t"),
                                  optimisers=lambda ms: _optimisers(ms, cfg),
-                                 step=cgan_step, stages=stages,
+                                 step=cgan_step, stages=bteb_stages if args.model == "bteb" else None,
                                  evaluate=lambda ms: evaluate(ms, args.model, tests, mean_image, cfg.batch,
                                                               next(ms["net"].parameters()).device, args.lpips_weights),
                                  rows=_rows, figures=_figures)

@@ -119,11 +119,11 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
 
         from .recognition import write_ncaltech_like, write_ncars_like
 
-        n_cls, per = (3, 4) if tiny else (10, 12)
+        n_cls, per = (3, 4) if tiny else (10, 30)
         size = (48, 36) if tiny else (240, 180)
         with tqdm(total=n_cls * per, desc="N-Caltech101-like", disable=None) as bar:
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
-        tr, te = (4, 1) if tiny else (30, 10)
+        tr, te = (4, 1) if tiny else (100, 30)
         with tqdm(total=2 * (tr + te), desc="N-Cars-like", disable=None) as bar:
             info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
         _recognition_figure(out)
