@@ -14,8 +14,7 @@ pixels:
 
 At the true pose every residual is zero (tested).
 
-The classification network that predicts the labels is not built yet (issue 7); this
-module is the solver and its ground-truth sanity check.
+The classification network that predicts the labels is :mod:`adapters.deepi2p`.
 """
 from __future__ import annotations
 
@@ -71,29 +70,50 @@ def cell_labels(pts: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, he
 
 def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, height: int,
                cells: Optional[np.ndarray] = None, grid=(8, 8), n_yaw: int = 12, n_trans: int = 3,
-               seed: int = 0, f_scale: float = 10.0) -> Tuple[np.ndarray, float]:
+               seed: int = 0, f_scale: float = 10.0, prior: Optional[np.ndarray] = None, refine_top: Optional[int] = None,
+               max_points: Optional[int] = None, max_nfev: int = 200) -> Tuple[np.ndarray, float]:
     """``T_cw`` (4x4) and its final cost from labels; restarts over yaw (about the world z
-    axis, a camera looking horizontally) and translations near the labelled points."""
+    axis, a camera looking horizontally) and translations.
+
+    Without ``prior`` the camera centres are placed behind the labelled-inside points;
+    with a position ``prior`` (e.g. GPS/odometry) every restart starts there. ``refine_top``
+    optimises only the restarts with the lowest initial cost (the others are dropped after
+    one cost evaluation); ``max_points`` solves on a random subset of the points. Both trade
+    a little robustness for a large speed-up; the defaults optimise every restart on all points.
+    """
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
     if inside.sum() == 0:
         raise ValueError("solve_pose: no point is labelled inside the frustum; the pose is unconstrained")
+    if max_points is not None and len(pts) > max_points:
+        keep = rng.choice(len(pts), max_points, replace=False)
+        pts, inside = pts[keep], inside[keep]
+        cells = cells[keep] if cells is not None else None
+        if inside.sum() == 0:
+            raise ValueError("solve_pose: no point is labelled inside the frustum in the subset; raise max_points")
     centre = pts[inside].mean(0)
-    best, best_cost = None, np.inf
     # camera axes: z forward (horizontal), y down; world z up
     base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # world->camera for yaw 0 (looking +x)
+    starts = []
     for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False):
-        Rz = Rotation.from_euler("z", yaw).as_matrix()
-        R = base @ Rz.T  # camera looking along (cos yaw, sin yaw, 0)
+        R = base @ Rotation.from_euler("z", yaw).as_matrix().T  # camera looking along (cos yaw, sin yaw, 0)
         fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         for k in range(n_trans):
-            dist = np.linalg.norm(pts[inside] - centre, axis=1).mean() * (1.0 + k)
-            C = centre - fwd * dist + rng.normal(0, 0.1, 3)  # camera centre behind the seen points
-            x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), -R @ C])
-            res = least_squares(_residuals, x0, loss="cauchy", f_scale=f_scale, max_nfev=200,
-                                args=(pts, inside, K, width, height, cells, grid))
-            if res.cost < best_cost:
-                best, best_cost = res.x, res.cost
+            if prior is not None:
+                C = np.asarray(prior, np.float64) + (rng.normal(0, 0.25, 3) * [1, 1, 0.2] if k else 0.0)
+            else:
+                dist = np.linalg.norm(pts[inside] - centre, axis=1).mean() * (1.0 + k)
+                C = centre - fwd * dist + rng.normal(0, 0.1, 3)  # camera centre behind the seen points
+            starts.append(np.concatenate([Rotation.from_matrix(R).as_rotvec(), -R @ C]))
+    args = (pts, inside, K, width, height, cells, grid)
+    if refine_top is not None and refine_top < len(starts):
+        cost0 = [np.sum(np.log1p((_residuals(x, *args) / f_scale) ** 2)) for x in starts]
+        starts = [starts[i] for i in np.argsort(cost0)[:refine_top]]
+    best, best_cost = None, np.inf
+    for x0 in starts:
+        res = least_squares(_residuals, x0, loss="cauchy", f_scale=f_scale, max_nfev=max_nfev, args=args)
+        if res.cost < best_cost:
+            best, best_cost = res.x, res.cost
     return _pose(best), float(best_cost)

@@ -27,7 +27,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import numpy as np
 import torch
@@ -40,7 +40,8 @@ ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nos
                   "ep2t_nolafp": {"use_la_fp": False}, "ep2t_none": {"use_sta": False, "use_la_fp": False}}
 LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
           "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",
-          "ep2t_none": "EP2T w/o LA+STA+FP"}
+          "ep2t_none": "EP2T w/o LA+STA+FP", "random": "(reference) random retrieval",
+          "prior": "(reference) position prior, random heading"}
 
 
 @dataclasses.dataclass
@@ -57,13 +58,20 @@ class Profile:
     lr: float
     patch: int  # PatchNet input size
     max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
+    deepi2p_epochs: int = 5
+    scene_radius: float = 4.0  # DeepI2P scene points: the map within this radius of the position prior
+    solver_yaw: int = 12  # DeepI2P pose restarts (yaw x translation), all starting at the position prior
+    solver_trans: int = 2
+    solver_refine: int = 3  # restarts optimised (lowest initial cost); the rest are dropped after one evaluation
+    solver_points: int = 1024  # points the solver uses (random subset)
 
     @staticmethod
     def get(name: str) -> "Profile":
         if name == "quick":
             return Profile("quick", 3.0, 20000, 512, 2048, (12, 12, 3), 16, 5, 8, 1e-3, 64, max_train=160)
         if name == "paper":
-            return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64)
+            return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=24, solver_trans=3,
+                           solver_refine=8, solver_points=2048)
         raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")
 
 
@@ -216,6 +224,155 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
     return np.concatenate(out), t_total / max(len(items), 1)
 
 
+CACHE_NAME = "cache_v4"  # bump when the E2P sample format changes (v4: scene points for DeepI2P)
+DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
+CELL_GRID = (8, 8)
+
+
+class DeepI2PModel(nn.Module):
+    """Representation (as in :class:`LCDModel`) -> grid resized to ``prof.patch`` -> DeepI2P network."""
+
+    def __init__(self, rep: str, prof: Profile) -> None:
+        super().__init__()
+        from adapters.deepi2p import DeepI2PNet
+        from ep2t import EP2T, EP2TConfig, EStatistic
+
+        if rep not in DEEPI2P_REPS:
+            raise ValueError(f"DeepI2P takes a grid representation, one of {DEEPI2P_REPS}")
+        self.rep, self.patch = rep, prof.patch
+        if rep == "estat":
+            self.estat = EStatistic()
+        if rep == "ep2t":
+            self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
+        c = {"gray": 1, "estat": 13, "ep2t": 77}[rep]
+        self.net = DeepI2PNet(c, CELL_GRID, width=16)
+
+    def forward(self, b: Dict):
+        x = b["frame"] if self.rep == "gray" else (self.estat(b["events_full"]) if self.rep == "estat" else self.ep2t(b["events"]))
+        x = nn.functional.interpolate(x, size=(self.patch, self.patch), mode="bilinear", align_corners=False)
+        return self.net(x, b["scene_n"])
+
+
+def _scene_labels(b: Dict, items: List[Dict], prof: Profile) -> None:
+    """Add ``scene_n`` (points relative to the prior / radius), ``inside`` and ``cell`` labels to a batch."""
+    from adapters.deepi2p_solver import cell_labels
+
+    if "scene_points" not in items[0]:
+        raise SystemExit("this E2P cache has no scene_points (DeepI2P needs map points inside and outside the frustum); "
+                         "rebuild it with python -m tasks e2p-build, or use --frameworks lcd")
+    pts = np.stack([it["scene_points"] for it in items]).astype(np.float64)
+    prior = np.stack([it["scene_prior"] for it in items]).astype(np.float64)
+    crop = items[0]["frame"].shape[0]
+    labels = [cell_labels(p, it["T_cw"].astype(np.float64), it["K"].astype(np.float64), crop, crop, CELL_GRID) for p, it in zip(pts, items)]
+    b["scene_n"] = torch.from_numpy(((pts - prior[:, None]) / prof.scene_radius).astype(np.float32))
+    b["inside"] = torch.from_numpy(np.stack([l[0] for l in labels]))
+    b["cell"] = torch.from_numpy(np.stack([np.maximum(l[1], 0) for l in labels]).astype(np.int64))
+
+
+def _collate_deepi2p(prof: Profile):
+    def fn(items: List[Dict]) -> Dict:
+        b = _collate(items)
+        _scene_labels(b, items, prof)
+        return b
+
+    return fn
+
+
+def _deepi2p_step(ctx, b) -> Dict[str, float]:
+    from adapters.deepi2p import deepi2p_loss
+
+    with ctx.autocast():
+        fr, cells = ctx.models["deepi2p"](b)
+    loss = deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"])
+    ctx.backward_step(loss, "deepi2p")
+    acc = (fr.argmax(-1).bool() == b["inside"]).float().mean().item()
+    return {"loss": loss.item(), "frustum_acc": acc}
+
+
+def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None, dist=None, amp: str = "off"):
+    from .engine import EngineConfig, TaskSpec, fit
+
+    torch.manual_seed(seed)
+    model = DeepI2PModel(rep, prof)
+    opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
+    spec = TaskSpec({"deepi2p": model}, {"deepi2p": opt}, _deepi2p_step, _Split(train_items, prof, seed, True), _collate_deepi2p(prof),
+                    config={"experiment": "registration-deepi2p", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
+    fit(spec, EngineConfig(epochs=prof.deepi2p_epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"deepi2p {rep}", bar=bar)
+    return model
+
+
+@torch.no_grad()
+def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: int = 0) -> Tuple[Dict[str, float], np.ndarray]:
+    """Per query: predicted frustum/cell labels -> robust SE(3) solve. Returns metrics over all
+    queries (a failed solve, e.g. no point labelled inside, counts as the prior pose with yaw 0)."""
+    from adapters.deepi2p_solver import solve_pose
+
+    model.eval()
+    ds = _Split(items, prof, seed, False)
+    preds, acc, t_net, t_solve = [], [], 0.0, 0.0
+    for s in range(0, len(items), prof.batch):
+        chunk = [ds[i] for i in range(s, min(s + prof.batch, len(items)))]
+        b = _collate_deepi2p(prof)(chunk)
+        t0 = time.perf_counter()
+        fr, cells = model(b)
+        t_net += time.perf_counter() - t0
+        inside = fr.argmax(-1).bool().numpy()
+        cell = cells.argmax(-1).numpy()
+        acc.append((inside == b["inside"].numpy()).mean())
+        for j, it in enumerate(chunk):
+            t0 = time.perf_counter()
+            pts = it["scene_points"].astype(np.float64)
+            crop = it["frame"].shape[0]
+            try:
+                T, _ = solve_pose(pts, inside[j], it["K"].astype(np.float64), crop, crop, cells=cell[j], grid=CELL_GRID,
+                                  n_yaw=prof.solver_yaw, n_trans=prof.solver_trans, seed=seed, prior=it["scene_prior"],
+                                  refine_top=prof.solver_refine, max_points=prof.solver_points, max_nfev=100)
+            except ValueError:
+                T = _prior_pose(it["scene_prior"], 0.0)
+            t_solve += time.perf_counter() - t0
+            preds.append(T)
+    T_pred = np.stack(preds)
+    T_gt = np.stack([it["T_cw"] for it in items]).astype(np.float64)
+    re, te = pose_errors(T_gt, T_pred)
+    ok = (te < 0.5) & (re < 5.0)
+    return ({"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
+             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "queries": len(items),
+             "ms_per_query": 1e3 * (t_net + t_solve) / max(len(items), 1)}, T_pred)
+
+
+def _prior_pose(prior: np.ndarray, yaw: float) -> np.ndarray:
+    """World->camera pose at ``prior`` looking horizontally along ``yaw`` (camera z forward, y down, world z up)."""
+    from scipy.spatial.transform import Rotation
+
+    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    R = base @ Rotation.from_euler("z", yaw).as_matrix().T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.asarray(prior, np.float64)
+    return T
+
+
+def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) -> Dict[str, Dict[str, float]]:
+    """Trivial references: uniformly random retrieval (exact expectation over the gallery) and
+    the position prior with a random heading (DeepI2P's input without any learning)."""
+    q_pose = np.stack([it["T_cw"] for it in q_items]).astype(np.float64)
+    re, te = pose_errors(q_pose[:, None], g_pose[None])
+    ok = (te < 0.5) & (re < 5.0)
+    rnd = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
+           "success": float(ok.mean()), "R@1": float(ok.mean()),
+           "R@5": float((1 - (1 - ok.mean(1)) ** 5).mean()), "R@10": float((1 - (1 - ok.mean(1)) ** 10).mean()),
+           "oracle_success": float(ok.any(1).mean()), "queries": len(q_items), "ms_per_query": 0.0}
+    out = {"random": rnd}
+    if "scene_prior" in q_items[0]:
+        rng = np.random.default_rng(seed)
+        T = np.stack([_prior_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
+        re, te = pose_errors(q_pose, T)
+        out["prior"] = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()),
+                        "TE_median": float(np.median(te)), "success": float(((te < 0.5) & (re < 5.0)).mean()), "queries": len(q_items),
+                        "ms_per_query": 0.0}
+    return out
+
+
 def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np.ndarray, title: str) -> None:
     import matplotlib
 
@@ -261,7 +418,21 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
                    f"{100 * m['success']:.1f}", f"{100 * m['R@1']:.1f}", f"{100 * m['R@5']:.1f}", f"{100 * m['R@10']:.1f}",
                    f"{100 * m['oracle_success']:.1f}", f"{m['ms_per_query']:.1f}"]
             if official:
-                row += [f"{m['official_top10_min_RE']:.2f}", f"{m['official_top10_min_TE']:.3f}"]
+                row += [f"{m['official_top10_min_RE']:.2f}", f"{m['official_top10_min_TE']:.3f}"] if "official_top10_min_RE" in m else ["-", "-"]
+            lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "ms/query"]
+    lines = []
+    for split, per_rep in results.items():
+        lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries)")
+        lines.append("| representation | " + " | ".join(cols) + " |")
+        lines.append("|" + "---|" * (len(cols) + 1))
+        for rep, m in per_rep.items():
+            row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
+                   f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-", f"{m['ms_per_query']:.1f}"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -289,18 +460,18 @@ def run(args: argparse.Namespace) -> Dict:
     out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v3"  # bump when the generator changes
+    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v3"  # raw simulator output  # bump when the generator changes
     if args.data:
         cache = Path(args.data)
     elif not dist.main:  # rank 0 generates the data; the others wait for it
-        cache = data_root / "cache"
+        cache = data_root / CACHE_NAME
         dist.barrier()
     else:
         raw = data_root / "raw"
         if not (raw / "manifest.json").exists():
             print(f"generating synthetic E2P data ({prof.seconds:.0f} s per trajectory) in {raw} ...")
             run_preset("e2p", raw, seed=args.seed, duration=prof.seconds)
-        cache = data_root / "cache"
+        cache = data_root / CACHE_NAME
         if not (cache / "manifest.json").exists():
             build(raw, cache, {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                                "test_challenging": ["indoor_flying4_challenging"]}, fen=prof.fen, n_points=prof.points, seed=args.seed,
@@ -318,7 +489,12 @@ def run(args: argparse.Namespace) -> Dict:
     train_items = items["train"]
     if prof.max_train and len(train_items) > prof.max_train:
         train_items = [train_items[i] for i in np.linspace(0, len(train_items) - 1, prof.max_train).round().astype(int)]
-    total = len(reps) * prof.epochs * (len(train_items) // prof.batch)
+    frameworks = args.frameworks.split(",") if getattr(args, "frameworks", None) else ["lcd", "deepi2p"]
+    d_reps = [r for r in reps if r in DEEPI2P_REPS] if "deepi2p" in frameworks and not getattr(args, "ablation", False) else []
+    if "lcd" not in frameworks:
+        reps = []
+    results_d: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in results}
+    total = (len(reps) * prof.epochs + len(d_reps) * prof.deepi2p_epochs) * (len(train_items) // prof.batch)
     with tqdm(total=total, desc="registration", unit="step", disable=None if dist.main else True) as bar:
         for rep in reps:
             model = train_model(rep, train_items, prof, args.seed, out / f"{rep}.ckpt", bar, dist, args.amp)
@@ -344,21 +520,46 @@ def run(args: argparse.Namespace) -> Dict:
                         re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
                         projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+        for rep in d_reps:
+            model = train_deepi2p(rep, train_items, prof, args.seed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp)
+            if not dist.main:
+                continue
+            for split in results_d:
+                m, T_pred = eval_deepi2p(model, items[split], prof, args.seed)
+                results_d[split][rep] = m
+                if not args.data:
+                    seq = items[split][0]["seq"]
+                    if seq not in world_maps:
+                        world_maps[seq] = map_from_scans(MVSECSequence(data_root / "raw" / f"{seq}_data.hdf5"))
+                    qi = len(items[split]) // 2
+                    re, te = pose_errors(items[split][qi]["T_cw"].astype(np.float64), T_pred[qi])
+                    projection_figure(out / f"fig_{split}_deepi2p_{rep}_{qi}.png", items[split][qi], T_pred[qi], world_maps[seq],
+                                      f"DeepI2P + {LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+    g_pose_all = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
+    for split in results:
+        refs = reference_metrics(items[split], g_pose_all, args.seed)
+        if reps:
+            results[split]["random"] = refs["random"]
+        if d_reps and "prior" in refs:
+            results_d[split]["prior"] = refs["prior"]
     if not dist.main:
         dist.close()
         return {}
     dist.close()
-    table = format_table(results, args.protocol == "official-top10-min")
+    table = format_table(results, args.protocol == "official-top10-min") if reps else ""
+    if d_reps:
+        table += "\n" + format_deepi2p_table(results_d)
     table += ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
-              " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE)")
+              " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
+              " DeepI2P: grayscale 7.922 / 0.370, E-Statistic 6.748 / 0.250, EP2T 5.127 / 0.164")
     wall = time.perf_counter() - t_start
-    (out / "metrics.json").write_text(json.dumps({"results": results, "wall_s": wall, "config": config}, indent=2))
+    (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "wall_s": wall, "config": config}, indent=2))
     (out / "table.md").write_text(table + "\n")
     print(f"\nE2P registration, {config['label']}: {len(train_items)} training samples, {len(items['train'])} in the gallery, "
           + ", ".join(f"{len(items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all")
     print(table)
     print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
-    return {"results": results, "out": str(out)}
+    return {"results": results, "results_deepi2p": results_d, "out": str(out)}
 
 
 def add_parser(sub) -> None:
@@ -372,5 +573,6 @@ def add_parser(sub) -> None:
     p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
     p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frameworks", default="lcd,deepi2p", help="lcd (retrieval), deepi2p (classification + pose solve), or both")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.set_defaults(fn=run)

@@ -52,3 +52,16 @@ def test_solver_rejects_empty_labels():
     pts, K, _ = _scene()
     with pytest.raises(ValueError, match="no point is labelled inside"):
         solve_pose(pts, np.zeros(len(pts), bool), K, 128, 128)
+
+
+def test_solver_with_prior_and_pruned_restarts():
+    """The fast setting of the quick profile: restarts at a position prior 0.35 m off, only the
+    3 best-initialised refined, at most 100 evaluations each; within the success threshold."""
+    from tasks.synthetic.geometry import invert
+
+    pts, K, T_cw = _scene()
+    inside, cells = cell_labels(pts, T_cw, K, 128, 128)
+    prior = invert(T_cw)[:3, 3] + np.array([0.3, -0.2, 0.05])
+    T, _ = solve_pose(pts, inside, K, 128, 128, cells=cells, n_yaw=12, n_trans=2, prior=prior, refine_top=3, max_nfev=100)
+    re, te = pose_errors(T_cw, T)
+    assert re < 5.0 and te < 0.3, (re, te)

@@ -71,16 +71,21 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
 
     run_preset("e2p", tmp_path / "raw", seed=0, tiny=True)
     build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
-                                                 "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32)
+                                                 "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32, scene_points=128)
     args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / "run"), work=str(tmp_path),
                               reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False, amp="off")
     run(args)
     out = capsys.readouterr().out
     assert "Grayscale image" in out and "EP2T w/o TR" in out and "official top10-min" in out
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["results"]["test"]
-    assert set(metrics) == {"gray", "estat", "ep2t", "ep2t_wo_tr", "ep2t_nosta"}
+    assert set(metrics) == {"gray", "estat", "ep2t", "ep2t_wo_tr", "ep2t_nosta", "random"}
     for m in metrics.values():
         assert 0 <= m["success"] <= m["R@1"] + 1e-9 <= 1 and m["queries"] > 0
+    d = json.loads((tmp_path / "run" / "metrics.json").read_text())["results_deepi2p"]["test"]
+    assert set(d) == {"gray", "estat", "ep2t", "prior"}  # DeepI2P takes the grid representations
+    for m in d.values():
+        assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
+    assert "DeepI2P" in out
     # checkpoints were written atomically and a rerun resumes (no further epochs to train)
     assert (tmp_path / "run" / "ep2t.ckpt").exists() and not list((tmp_path / "run").glob("*.partial"))
     from tasks.engine import load_checkpoint

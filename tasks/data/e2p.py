@@ -108,11 +108,18 @@ def map_from_scans(seq, voxel: float = 0.05) -> np.ndarray:
 # ---------------------------------------------------------------- building samples
 def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256, n_points: int = 4096,
                   mode: str = "eval", seed: int = 0, max_windows: Optional[int] = None, near: float = 0.1,
-                  far: float = 50.0, skip_empty: bool = False, progress=None, stride: Optional[int] = None) -> List[Dict]:
+                  far: float = 50.0, skip_empty: bool = False, progress=None, stride: Optional[int] = None,
+                  scene_points: int = 1024, scene_radius: float = 4.0, prior_noise: float = 0.5) -> List[Dict]:
     """E2P samples of one sequence (list of dicts of numpy arrays), see the module docstring.
 
     ``stride`` (events between window starts, default ``fen``) < ``fen`` gives overlapping
     windows, e.g. a denser retrieval gallery.
+
+    For registration by classification (DeepI2P) each sample also holds ``scene_points``
+    (``[scene_points, 3]`` world points, inside *and* outside the frustum): the map within
+    ``scene_radius`` m of ``scene_prior``, a position prior = the camera centre plus Gaussian
+    noise (``prior_noise`` m horizontally, a fifth of it vertically), as a coarse GPS/odometry
+    fix would give. ``scene_points=0`` leaves them out.
     """
     from ep2t import fen_windows
 
@@ -156,7 +163,16 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
                              "check the map and poses, or pass skip_empty=True")
         pick = rng.choice(sel, n_points, replace=len(sel) < n_points)
         fi = int(np.argmin(np.abs(frame_ts - t_mid)))
-        out.append({"events": events, "frame": np.asarray(frames[fi])[y0 : y0 + crop, x0 : x0 + crop],
+        extra = {}
+        if scene_points:
+            C = invert(T_cw)[:3, 3]
+            prior = C + rng.normal(0, prior_noise, 3) * np.array([1.0, 1.0, 0.2])
+            near_idx = np.nonzero(np.linalg.norm(world_map - prior, axis=1) < scene_radius)[0]
+            if len(near_idx) == 0:
+                near_idx = np.argsort(np.linalg.norm(world_map - prior, axis=1))[:scene_points]
+            sp = rng.choice(near_idx, scene_points, replace=len(near_idx) < scene_points)
+            extra = {"scene_points": world_map[sp].astype(np.float32), "scene_prior": prior.astype(np.float32)}
+        out.append({**extra, "events": events, "frame": np.asarray(frames[fi])[y0 : y0 + crop, x0 : x0 + crop],
                     "points": world_map[pick].astype(np.float32), "T_cw": T_cw.astype(np.float32),
                     "K": Kc.astype(np.float32), "crop": np.array([x0, y0], np.int32), "t": t_mid,
                     "frame_dt": float(frame_ts[fi] - t_mid), "seq": seq.name, "n_in_frustum": len(sel)})
@@ -177,7 +193,9 @@ def write_cache(path, samples: Sequence[Dict], attrs: Optional[Dict] = None) -> 
     with h5py.File(tmp, "w") as f:
         f.create_dataset("events", data=np.concatenate([s["events"] for s in samples]) if samples else np.zeros((0, 4), np.float32))
         f.create_dataset("event_offsets", data=np.concatenate([[0], np.cumsum(lens)]))
-        for k in ("frame", "points", "T_cw", "K", "crop"):
+        for k in ("frame", "points", "T_cw", "K", "crop", "scene_points", "scene_prior"):
+            if k in ("scene_points", "scene_prior") and not (samples and k in samples[0]):
+                continue  # optional (DeepI2P)
             f.create_dataset(k, data=np.stack([s[k] for s in samples]) if samples else np.zeros((0,)))
         for k in ("t", "frame_dt", "n_in_frustum"):
             f.create_dataset(k, data=np.array([s[k] for s in samples]))
@@ -213,8 +231,11 @@ class E2PDataset(torch.utils.data.Dataset):
             self._f = h5py.File(self.path, "r")
         f = self._f
         a, b = f["event_offsets"][i], f["event_offsets"][i + 1]
-        return {"events": f["events"][a:b], "frame": f["frame"][i], "points": f["points"][i], "T_cw": f["T_cw"][i],
+        item = {"events": f["events"][a:b], "frame": f["frame"][i], "points": f["points"][i], "T_cw": f["T_cw"][i],
                 "K": f["K"][i], "crop": f["crop"][i], "t": float(f["t"][i]), "seq": f["seq"][i].decode()}
+        if "scene_points" in f:
+            item["scene_points"], item["scene_prior"] = f["scene_points"][i], f["scene_prior"][i]
+        return item
 
 
 def collate_e2p(items: List[Dict]) -> Dict:

@@ -2,6 +2,7 @@
 calibration yamls, dense ``.pcd`` map."""
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Dict, Optional
 
@@ -101,11 +102,15 @@ def read_gt_txt(path) -> np.ndarray:
     """``[P, 8]`` rows ``ts x y z qx qy qz qw`` after the two header lines."""
     p = require_file(path, "VECtor gt.txt")
     try:
-        gt = np.loadtxt(p, skiprows=2, ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # an empty file is reported below, by column count
+            gt = np.loadtxt(p, skiprows=2, ndmin=2)
     except ValueError as e:
         raise ValueError(f"{p}: malformed ground truth ({e}); expected 2 header lines then 'ts x y z qx qy qz qw'") from None
     if gt.shape[1] != 8:
         raise ValueError(f"{p}: {gt.shape[1]} columns, expected 8 (ts x y z qx qy qz qw)")
+    if not np.isfinite(gt).all():
+        raise ValueError(f"{p}: non-finite value on data line {int(np.argmax(~np.isfinite(gt).all(1))) + 1}")
     return gt
 
 
