@@ -5,7 +5,9 @@ following pix2pix's design.
   64-128-256-512-512-... (``base`` scales them), then ``depth`` x (ConvTranspose 4x4 stride 2,
   BN, ReLU) with U-Net skips and dropout 0.5 on the three innermost decoder stages. The paper
   size is ``depth=8`` on 256x256; a 2^depth input size is required (``depth`` adapts crops).
-  The output is ``tanh`` mapped to [0, 1] for images, linear for flow.
+  The output is ``tanh`` mapped to [0, 1] for images, linear for flow. ``norm="instance"``
+  is pix2pix at batch size 1 (its default), where batch and instance normalisation coincide
+  and test-time statistics are those of the test image, as pix2pix evaluates.
 * :class:`PatchDiscriminator`: PatchGAN 64-128-256-512 (70x70 receptive field) on
   ``cat(output, condition)``: a 30x30 logit map on 256x256 inputs (pix2pix's layout; the
   notes' "31x31" counts one more padded row).
@@ -27,8 +29,12 @@ class UNetGenerator(nn.Module):
 
     input_conv = "down.0.0"
 
-    def __init__(self, in_channels: int, out_channels: int, base: int = 64, depth: int = 8, output: str = "image") -> None:
+    def __init__(self, in_channels: int, out_channels: int, base: int = 64, depth: int = 8, output: str = "image",
+                 norm: str = "batch") -> None:
         super().__init__()
+        if norm not in ("batch", "instance"):
+            raise ValueError("norm must be 'batch' or 'instance' (pix2pix at batch size 1, where the two coincide)")
+        Norm = nn.BatchNorm2d if norm == "batch" else (lambda c: nn.InstanceNorm2d(c, affine=True))
         if depth < 4:
             raise ValueError("depth must be >= 4")
         if output not in ("image", "linear"):
@@ -39,14 +45,14 @@ class UNetGenerator(nn.Module):
         for i, w in enumerate(widths):
             layers: List[nn.Module] = [nn.Conv2d(c, w, 4, 2, 1, bias=i == 0 or i == depth - 1)]
             if 0 < i < depth - 1:  # pix2pix: no norm on the outermost and the innermost (1x1) layer
-                layers.append(nn.BatchNorm2d(w))
+                layers.append(Norm(w))
             layers.append(nn.LeakyReLU(0.2, inplace=False))
             self.down.append(nn.Sequential(*layers))
             c = w
         self.up = nn.ModuleList()
         for i in reversed(range(1, depth)):
             cin = widths[i] if i == depth - 1 else 2 * widths[i]
-            layers = [nn.ConvTranspose2d(cin, widths[i - 1], 4, 2, 1, bias=False), nn.BatchNorm2d(widths[i - 1]), nn.ReLU(inplace=False)]
+            layers = [nn.ConvTranspose2d(cin, widths[i - 1], 4, 2, 1, bias=False), Norm(widths[i - 1]), nn.ReLU(inplace=False)]
             if i >= depth - 3:
                 layers.append(nn.Dropout(0.5))
             self.up.append(nn.Sequential(*layers))

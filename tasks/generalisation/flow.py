@@ -39,6 +39,7 @@ class FlowConfig:
     base: int = 16  # network width (64 = the papers)
     norm: bool = True  # EV-FlowNet BatchNorm (off: DDP on CPU matches one process exactly; SyncBatchNorm needs CUDA)
     cgan_depth: int = 7
+    cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
     epochs: int = 12
     batch: int = 8
     lr: float = 1e-3
@@ -148,7 +149,7 @@ def build_model(name: str, cfg: FlowConfig, with_ep2t: bool) -> Dict[str, nn.Mod
     if name == "evflownet":
         return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, norm=cfg.norm), ep2t)}
     native = EventStack(3, "time")
-    return {"net": Injected(native, UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear"), ep2t),
+    return {"net": Injected(native, UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear", norm=cfg.cgan_norm), ep2t),
             "disc": PatchDiscriminator(2 + 3, cfg.base)}
 
 

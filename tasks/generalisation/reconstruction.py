@@ -41,6 +41,7 @@ class ReconConfig:
     crop: int = 128
     base: int = 16
     cgan_depth: int = 7
+    cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
     epochs: int = 12
     flow_epochs: int = 6  # BTEB stage 1
     unroll: int = 5  # BTEB stage 2 (the paper: 20)
@@ -155,7 +156,7 @@ def build_model(name: str, cfg: ReconConfig, with_ep2t: bool) -> Dict[str, nn.Mo
 
     ep2t = common.make_ep2t(cfg, cfg.crop, cfg.crop) if with_ep2t else None
     if name == "cgan":
-        return {"net": Injected(EventStack(3, "time"), UNetGenerator(3, 1, cfg.base, cfg.cgan_depth, output="image"), ep2t),
+        return {"net": Injected(EventStack(3, "time"), UNetGenerator(3, 1, cfg.base, cfg.cgan_depth, output="image", norm=cfg.cgan_norm), ep2t),
                 "disc": PatchDiscriminator(1 + 3, cfg.base)}
     # BTEB: the flow network keeps its native input; EP2T is added to the reconstruction network
     return {"flow": Injected(VoxelGrid(5), EVFlowNet(5, cfg.base, max_flow=64.0)),
