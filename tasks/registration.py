@@ -17,8 +17,12 @@ The quick profile (the README's main job) runs end to end on a 2-core CPU:
    projected with the GT and the predicted pose over the event image).
 
 ``--protocol official-top10-min`` adds the authors' lenient figure (min RE and min TE taken
-independently over the top-10 retrieved poses), labelled as such. DeepI2P is not wired in
-yet (see the issue note).
+independently over the top-10 retrieved poses), labelled as such.
+
+DeepI2P (``--frameworks``, default ``lcd,deepi2p``) is trained with the grid representations
+on the samples' scene points (map points near a position prior, inside and outside the
+frustum) and evaluated by the robust SE(3) solve of ``adapters.deepi2p_solver``. Both tables
+carry trivial references: random retrieval and the position prior with a random heading.
 """
 from __future__ import annotations
 
@@ -309,7 +313,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
 
     model.eval()
     ds = _Split(items, prof, seed, False)
-    preds, acc, t_net, t_solve = [], [], 0.0, 0.0
+    preds, acc, solved, t_net, t_solve = [], [], [], 0.0, 0.0
     for s in range(0, len(items), prof.batch):
         chunk = [ds[i] for i in range(s, min(s + prof.batch, len(items)))]
         b = _collate_deepi2p(prof)(chunk)
@@ -327,8 +331,10 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
                 T, _ = solve_pose(pts, inside[j], it["K"].astype(np.float64), crop, crop, cells=cell[j], grid=CELL_GRID,
                                   n_yaw=prof.solver_yaw, n_trans=prof.solver_trans, seed=seed, prior=it["scene_prior"],
                                   refine_top=prof.solver_refine, max_points=prof.solver_points, max_nfev=100)
-            except ValueError:
+                solved.append(True)
+            except ValueError:  # no point predicted inside: nothing to solve from; the prior with heading 0 stands in
                 T = _prior_pose(it["scene_prior"], 0.0)
+                solved.append(False)
             t_solve += time.perf_counter() - t0
             preds.append(T)
     T_pred = np.stack(preds)
@@ -336,7 +342,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
     re, te = pose_errors(T_gt, T_pred)
     ok = (te < 0.5) & (re < 5.0)
     return ({"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
-             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "queries": len(items),
+             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "solved": float(np.mean(solved)), "queries": len(items),
              "ms_per_query": 1e3 * (t_net + t_solve) / max(len(items), 1)}, T_pred)
 
 
@@ -424,15 +430,17 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
 
 
 def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "solved %", "ms/query"]
     lines = []
     for split, per_rep in results.items():
-        lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries)")
+        lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries;"
+                     " solved % = queries with at least one point classified inside, the others fall back to the prior)")
         lines.append("| representation | " + " | ".join(cols) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
         for rep, m in per_rep.items():
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
-                   f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-", f"{m['ms_per_query']:.1f}"]
+                   f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
+                   f"{100 * m['solved']:.1f}" if "solved" in m else "-", f"{m['ms_per_query']:.1f}"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 

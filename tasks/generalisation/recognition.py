@@ -32,7 +32,7 @@ class RecogConfig:
     width: int = 16  # ResNet-34 base width (64 = torchvision's)
     bins: int = 9
     max_events: int = 20000  # events per sample given to EST (random subset)
-    epochs: int = 20
+    epochs: int = 12  # CPU preset: about 13 min for both variants on 2 cores
     batch: int = 8
     lr: float = 1e-3
     ep2t_points: int = 2048
