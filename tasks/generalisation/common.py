@@ -146,3 +146,11 @@ def table3(rows: List[Dict[str, Any]]) -> str:
 
 def param_count(m: torch.nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
+
+
+def adam_optimisers(models: Dict[str, torch.nn.Module], lr: float, epochs: int):
+    """One Adam per model (pix2pix betas (0.5, 0.999) when a discriminator is present) and a
+    StepLR halving the rate every third of the run. Returns ``(optimisers, schedulers)``."""
+    betas = (0.5, 0.999) if "disc" in models else (0.9, 0.999)
+    opts = {k: torch.optim.Adam(m.parameters(), lr=lr, betas=betas) for k, m in models.items()}
+    return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=max(epochs // 3, 1), gamma=0.5) for k, o in opts.items()}

@@ -301,7 +301,7 @@ def run(args: argparse.Namespace) -> Dict:
     train_ds, test_ds = datasets(args, cfg)
     return runner.run_experiment("flow", args, cfg, train_ds, test_ds, collate,
                                  build=lambda v: build_model(args.model, cfg, v == "ep2t"),
-                                 optimisers=lambda ms: _optimisers(ms, cfg),
+                                 optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
                                  step=make_step(args.model, cfg),
                                  evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, _device(ms)),
                                  rows=_rows, figures=_figures)
@@ -309,12 +309,6 @@ def run(args: argparse.Namespace) -> Dict:
 
 def _device(models):
     return next(iter(models.values())).parameters().__next__().device
-
-
-def _optimisers(models: Dict[str, nn.Module], cfg: FlowConfig):
-    betas = (0.5, 0.999) if "disc" in models else (0.9, 0.999)
-    opts = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr, betas=betas) for k, m in models.items()}
-    return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=max(cfg.epochs // 3, 1), gamma=0.5) for k, o in opts.items()}
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:

@@ -319,17 +319,11 @@ def run(args: argparse.Namespace) -> Dict:
 
     return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
                                  build=lambda v: build_model(args.model, cfg, v == "ep2t"),
-                                 optimisers=lambda ms: _optimisers(ms, cfg),
+                                 optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
                                  step=cgan_step, stages=bteb_stages if args.model == "bteb" else None,
                                  evaluate=lambda ms: evaluate(ms, args.model, tests, mean_image, cfg.batch,
                                                               next(ms["net"].parameters()).device, args.lpips_weights),
                                  rows=_rows, figures=_figures)
-
-
-def _optimisers(models, cfg: ReconConfig):
-    betas = (0.5, 0.999) if "disc" in models else (0.9, 0.999)
-    opts = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr, betas=betas) for k, m in models.items()}
-    return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=max(cfg.epochs // 3, 1), gamma=0.5) for k, o in opts.items()}
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
