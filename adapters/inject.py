@@ -19,11 +19,7 @@ from typing import Any, Optional
 import torch
 from torch import Tensor, nn
 
-__all__ = ["widen_input_conv", "Injected", "get_submodule", "set_submodule"]
-
-
-def get_submodule(root: nn.Module, path: str) -> nn.Module:
-    return root.get_submodule(path)
+__all__ = ["widen_input_conv", "Injected", "set_submodule"]
 
 
 def set_submodule(root: nn.Module, path: str, new: nn.Module) -> None:
@@ -72,7 +68,7 @@ class Injected(nn.Module):
             path = getattr(backbone, "input_conv", None)
             if not isinstance(path, str):
                 raise AttributeError(f"{type(backbone).__name__} has no 'input_conv' attribute naming its input convolution")
-            set_submodule(backbone, path, widen_input_conv(get_submodule(backbone, path), int(ep2t.out_channels)))
+            set_submodule(backbone, path, widen_input_conv(backbone.get_submodule(path), int(ep2t.out_channels)))
 
     def representation(self, events, ep2t_events=None) -> Tensor:
         """The backbone input ``[B, Cn (+ Ce), H, W]``; ``ep2t_events`` (optional) is the batch

@@ -180,11 +180,11 @@ def _collate(items: List[Dict]) -> Dict:
     """``collate_e2p`` batch; ``events`` is EP2T's subset, ``events_full`` all events, ``points_n`` unit-sphere points."""
     from adapters.lcd import normalise_points
 
-    from .data.e2p import collate_e2p
+    from .data.e2p import collate_e2p, e2p_events
 
     b = collate_e2p(items)
     b["events_full"] = b["events"]
-    b["events"] = collate_e2p([dict(it, events=it["events_sub"]) for it in items])["events"]
+    b["events"] = e2p_events([it["events_sub"] for it in items], items[0]["frame"].shape)
     b["points_n"] = normalise_points(b["points"])
     b.pop("seq")
     return b

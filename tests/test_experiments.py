@@ -66,6 +66,29 @@ def test_lpips_is_unavailable_without_weights(tmp_path, monkeypatch):
     assert fn is None and "not found" in why
 
 
+def test_lpips_loads_a_local_alexnet_file(tmp_path, monkeypatch):
+    """With a local torchvision AlexNet state dict LPIPS is built with no download attempted
+    (the file's keys are mapped onto lpips' backbone, which would fail on a wrong file);
+    identical images score 0, different ones more."""
+    import torchvision
+
+    from tasks.generalisation import lpips_metric
+
+    sd = torchvision.models.alexnet(weights=None).state_dict()
+    torch.save(sd, tmp_path / "alexnet-owt-local.pth")
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", lambda *a, **k: pytest.fail("LPIPS tried to download"))
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "empty_hub"))
+    fn, why = lpips_metric.make_lpips(tmp_path / "alexnet-owt-local.pth")
+    assert fn is not None, why
+    x, y = torch.rand(2, 1, 32, 32), torch.rand(2, 1, 32, 32)
+    assert torch.equal(fn(x, x), torch.zeros(2)) and (fn(x, y) > 0).all()
+    # the torch hub cache is searched too
+    (tmp_path / "hub" / "checkpoints").mkdir(parents=True)
+    torch.save(sd, tmp_path / "hub" / "checkpoints" / "alexnet-owt-7be5be79.pth")
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
+    assert lpips_metric.find_alexnet_weights()[0].name == "alexnet-owt-7be5be79.pth"
+
+
 @pytest.mark.parametrize("dataset", ["ncaltech101", "ncars"])
 def test_recognition_experiment(work, tmp_path, dataset):
     m = _run(["recognition", "train", "--dataset", dataset], work, tmp_path / "c")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -238,15 +238,18 @@ class E2PDataset(torch.utils.data.Dataset):
         return item
 
 
+def e2p_events(events: Sequence[np.ndarray], size: Tuple[int, int]):
+    """EventBatch of E2P window events (``[n, 4]`` x, y, t s from the window start, p) on a ``size`` (H, W) crop."""
+    from ep2t import EventBatch
+
+    return EventBatch.from_samples(list(events), size[0], size[1], columns="xytp", time_unit="s", t0=[0.0] * len(events))
+
+
 def collate_e2p(items: List[Dict]) -> Dict:
     """EventBatch (crop-sized sensor) + stacked tensors: frame ``[B, 1, H, W]`` in [0, 1],
     points ``[B, P, 3]``, T_cw ``[B, 4, 4]``, K ``[B, 3, 3]``."""
-    from ep2t import EventBatch
-
     size = items[0]["frame"].shape
-    batch = EventBatch.from_samples([it["events"] for it in items], size[0], size[1], columns="xytp", time_unit="s",
-                                    t0=[0.0] * len(items))
-    return {"events": batch,
+    return {"events": e2p_events([it["events"] for it in items], size),
             "frame": torch.from_numpy(np.stack([it["frame"] for it in items])).float().div(255).unsqueeze(1),
             "points": torch.from_numpy(np.stack([it["points"] for it in items])),
             "T_cw": torch.from_numpy(np.stack([it["T_cw"] for it in items])),

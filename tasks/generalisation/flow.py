@@ -303,12 +303,8 @@ def run(args: argparse.Namespace) -> Dict:
                                  build=lambda v: build_model(args.model, cfg, v == "ep2t"),
                                  optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
                                  step=make_step(args.model, cfg),
-                                 evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, _device(ms)),
+                                 evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, next(ms["net"].parameters()).device),
                                  rows=_rows, figures=_figures)
-
-
-def _device(models):
-    return next(iter(models.values())).parameters().__next__().device
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:

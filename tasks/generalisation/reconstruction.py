@@ -78,7 +78,7 @@ class ReconWindows(torch.utils.data.Dataset):
         from ..data.ecd import ECDSequence
 
         self.cfg, self.train, self.seed, self.align, self.unroll, self.epoch = cfg, train, seed, align, unroll, 0
-        self.seqs, self.frames, self.ts = [], [], []
+        self.seqs, self.frames, self.ts, self.half = [], [], [], []
         self.items: List[Tuple[int, int]] = []
         for s, folder in enumerate(folders):
             seq = ECDSequence(folder)
@@ -88,8 +88,8 @@ class ReconWindows(torch.utils.data.Dataset):
             imgs = np.stack([seq.load_frame(p) for p in paths])
             if cfg.crop > min(imgs.shape[1:]):
                 raise ValueError(f"crop {cfg.crop} is larger than the frames {imgs.shape[2]}x{imgs.shape[1]} of {folder}")
-            self.seqs.append(seq), self.frames.append(imgs), self.ts.append(ts)
             half = float(np.median(np.diff(ts))) / 2
+            self.seqs.append(seq), self.frames.append(imgs), self.ts.append(ts), self.half.append(half)
             ks = [k for k in range(1, len(ts) - 1) if ts[k] - half >= seq.events(0, 1)[0, 2]] if align == "centre" else list(range(1, len(ts)))
             # overlapping unrolled sequences (one per start frame): more training steps per epoch
             self.items += [(s, k) for k in ks[: len(ks) - unroll + 1]]
@@ -106,8 +106,7 @@ class ReconWindows(torch.utils.data.Dataset):
         ts = self.ts[s]
         if self.align == "end":
             return float(ts[k - 1]), float(ts[k])
-        half = float(np.median(np.diff(ts))) / 2
-        return float(ts[k] - half), float(ts[k] + half)
+        return float(ts[k] - self.half[s]), float(ts[k] + self.half[s])
 
     def crop_origin(self, s: int, idx: int) -> Tuple[int, int]:
         from ..engine import derive_seed
@@ -264,7 +263,8 @@ def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.n
         if lp is not None:
             P, T = torch.from_numpy(preds)[:, None], torch.from_numpy(targets)[:, None]
             r["LPIPS"] = float(torch.cat([lp(P[i : i + 16], T[i : i + 16]) for i in range(0, len(P), 16)]).mean())
-            r["mean_image_LPIPS"] = float(lp(torch.from_numpy(mean_image)[None, None].expand_as(T[:16]).contiguous(), T[:16]).mean())
+            M = torch.from_numpy(mean_image)[None, None].expand_as(T).contiguous()
+            r["mean_image_LPIPS"] = float(torch.cat([lp(M[i : i + 16], T[i : i + 16]) for i in range(0, len(T), 16)]).mean())
         res[split] = r
         pick = np.linspace(0, len(preds) - 1, 3).round().astype(int)
         res[f"_examples_{split}"] = [(ds[i]["events"][0], preds[i], targets[i]) for i in pick]
