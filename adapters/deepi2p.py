@@ -18,13 +18,14 @@ Labels come from projecting the points with the GT pose and intrinsics
 """
 from __future__ import annotations
 
-from typing import Tuple
+import math
+from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["GridEncoder", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss"]
+__all__ = ["GridEncoder", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss", "select_inside"]
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -99,9 +100,28 @@ def focal_loss(logits: Tensor, labels: Tensor, alpha: float = 0.5, gamma: float 
     return (-w * (1 - lp.exp()) ** gamma * lp).mean()
 
 
-def deepi2p_loss(frustum: Tensor, cells: Tensor, inside: Tensor, cell_idx: Tensor) -> Tensor:
-    """Focal loss on the frustum labels + cross-entropy of the cell on inside points."""
-    loss = focal_loss(frustum, inside)
+def deepi2p_loss(frustum: Tensor, cells: Tensor, inside: Tensor, cell_idx: Tensor, alpha: Optional[float] = None) -> Tensor:
+    """Focal loss on the frustum labels + cross-entropy of the cell on inside points.
+
+    ``alpha`` (the weight of the "inside" class) defaults to the batch's outside fraction,
+    clamped to [0.5, 0.95]: only ~10 % of a scene's points lie in the frustum, and with
+    alpha = 0.5 a short training run settles on "everything outside".
+    """
+    if alpha is None:
+        alpha = float((1 - inside.float().mean()).clamp(0.5, 0.95))
+    loss = focal_loss(frustum, inside, alpha)
     if inside.any():
         loss = loss + F.cross_entropy(cells[inside], cell_idx[inside])
     return loss
+
+
+def select_inside(p_inside: Tensor, min_fraction: float = 0.05) -> Tensor:
+    """Points the solver treats as inside: ``p_inside [B, P]`` >= 0.5, or, where fewer than
+    ``min_fraction`` of a sample's points pass, its ``ceil(min_fraction * P)`` most likely
+    points (a ranking is informative even when a weak classifier is never confident).
+    Returns bool ``[B, P]``."""
+    chosen = p_inside >= 0.5
+    k = max(1, math.ceil(min_fraction * p_inside.shape[1]))
+    top = torch.zeros_like(chosen).scatter_(1, p_inside.topk(k, dim=1).indices, True)
+    few = chosen.sum(1, keepdim=True) < k
+    return torch.where(few, top, chosen)

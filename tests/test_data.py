@@ -263,3 +263,7 @@ def test_e2p_build_cache_dataset_collate(tmp_path):
 
     rep = build(tmp_path / "syn", tmp_path / "cli", {"train": ["indoor_flying1"], "test": ["indoor_flying4"]}, fen=500, n_points=64, crop=32)
     assert rep["splits"]["train"]["samples"] > 0 and (tmp_path / "cli" / "samples_test.png").exists()
+    # a per-split stride: half-overlapping test windows give (about) twice the queries
+    rep2 = build(tmp_path / "syn", tmp_path / "cli2", {"test": ["indoor_flying4"]}, fen=500, n_points=64, crop=32, strides={"test": 250})
+    n1, n2 = rep["splits"]["test"]["samples"], rep2["splits"]["test"]["samples"]
+    assert 2 * n1 - 2 <= n2 <= 2 * n1

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from adapters.deepi2p import DeepI2PNet, deepi2p_loss, focal_loss
+from adapters.deepi2p import DeepI2PNet, deepi2p_loss, focal_loss, select_inside
 
 
 def test_shapes_and_errors():
@@ -43,3 +43,25 @@ def test_network_fits_frustum_labels():
     with torch.no_grad():
         fr, _ = net(img, pts)
     assert (fr.argmax(-1).bool() == inside).float().mean() > 0.9
+
+
+def test_balanced_alpha_weights_the_rare_inside_class():
+    """Default alpha = the batch's outside fraction: with 10 % inside points, a miss on an
+    inside point costs 9x a false alarm on an outside point (alpha 0.5 would cost the same)."""
+    inside = torch.zeros(1, 10, dtype=torch.bool)
+    inside[0, 0] = True
+    cells = torch.zeros(1, 10, 4)
+    logits = torch.zeros(1, 10, 2)
+    logits[0, :, 0] = 2.0  # every point predicted outside
+    miss = deepi2p_loss(logits, cells, inside, torch.zeros(1, 10, dtype=torch.long)) - torch.log(torch.tensor(4.0))
+    torch.testing.assert_close(miss, focal_loss(logits, inside, 0.9))
+    ref = focal_loss(logits, inside, 0.5)
+    assert float(miss) > 1.5 * float(ref)
+
+
+def test_select_inside_threshold_then_ranking():
+    p = torch.tensor([[0.9, 0.8, 0.1, 0.2] + [0.0] * 16,   # 2 of 20 pass 0.5: at least 5 % -> threshold
+                      [0.4, 0.3, 0.45] + [0.0] * 17])      # none pass: the top ceil(0.05 * 20) = 1 point
+    sel = select_inside(p)
+    assert sel[0].tolist() == [True, True] + [False] * 18
+    assert sel[1].tolist() == [False, False, True] + [False] * 17

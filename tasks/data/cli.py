@@ -19,7 +19,11 @@ DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"
 
 
 def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000, n_points: int = 4096, max_windows: int = 0,
-          seed: int = 0, voxel: float = 0.05, crop: int = 256, train_stride: Optional[int] = None, scene_points: int = 1024) -> Dict:
+          seed: int = 0, voxel: float = 0.05, crop: int = 256, train_stride: Optional[int] = None, scene_points: int = 1024,
+          strides: Optional[Dict[str, int]] = None) -> Dict:
+    """Write ``<split>.h5`` E2P caches. Windows are ``fen`` events, disjoint unless the split has a
+    stride: ``train_stride`` for "train", ``strides[split]`` for any (overlapping windows give a
+    denser gallery, or more test queries)."""
     from tqdm import tqdm
 
     from .e2p import build_samples, map_from_scans, sample_figure, write_cache
@@ -40,10 +44,11 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
             seqs.append(MVSECSequence(f))
         if seqs:
             plans.append((split, seqs))
+    stride_of = {"train": train_stride, **(strides or {})}
     total = 0
     for split, seqs in plans:
         for s in seqs:
-            n = len(s) // fen * (fen // train_stride if (split == "train" and train_stride) else 1)
+            n = len(s) // fen * (fen // stride_of[split] if stride_of.get(split) else 1)
             total += min(n, max_windows) if max_windows else n
     with tqdm(total=total, desc="E2P samples", unit="window", disable=None) as bar:  # no bar when not a terminal
         for split, seqs in plans:
@@ -52,7 +57,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 world = map_from_scans(s, voxel)
                 samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
                                          seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update,
-                                         stride=train_stride if split == "train" else None, scene_points=scene_points)
+                                         stride=stride_of.get(split), scene_points=scene_points)
             path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "sequences": ",".join(x.name for x in seqs)})
             pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
             if pick:

@@ -87,7 +87,9 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     """Generate (once) and return the synthetic data of a ``tasks.synthetic`` preset."""
     from ..synthetic.cli import run_preset
 
-    root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v1"
+    # bump a preset's version when its generator changes, so stale caches are not reused
+    version = {"recon": 3}.get(preset, 1)
+    root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v{version}"
     if not (root / "manifest.json").exists():
         if int(os.environ.get("RANK", "0")) == 0:
             print(f"generating synthetic '{preset}' data in {root} ...")

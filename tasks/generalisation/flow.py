@@ -47,6 +47,9 @@ class FlowConfig:
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
     loss: str = "auto"  # auto | supervised | photometric
+    # Weight each window's supervised loss by 1/dt: a dt=4 window's errors are ~4x larger, and
+    # without it the short windows (the dt=1 metric) hardly shape the training.
+    dt_weight: bool = True
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
 
@@ -168,11 +171,13 @@ def make_step(name: str, cfg: FlowConfig):
         net = ctx.models["net"]
         valid = torch.isfinite(b["flow"]).all(1, keepdim=True)
         gt = torch.nan_to_num(b["flow"])
+        # per-window scale of the supervised error (1/dt, or 1): see FlowConfig.dt_weight
+        scale = 1.0 / b["dt"].to(gt)[:, None, None, None] if cfg.dt_weight else torch.ones_like(gt[:, :1, :1, :1])
         with ctx.autocast():
             out = net(b["events"], ep2t_events=b["ep2t_events"])
         if name == "evflownet":
             out = [o.float() for o in out]
-            loss = epe_loss(out, gt, valid) if supervised else photometric_loss(out, b["prev"], b["next"])
+            loss = epe_loss([o * scale for o in out], gt * scale, valid) if supervised else photometric_loss(out, b["prev"], b["next"])
             ctx.backward_step(loss, "net")
             return {"loss": loss.item()}
         disc = ctx.models["disc"]
@@ -185,7 +190,7 @@ def make_step(name: str, cfg: FlowConfig):
         ctx.backward_step(ld, "disc")
         with ctx.autocast():
             d_g = disc(fake, cond)
-        lg = generator_loss(d_g.float(), fake, gt, 100.0, valid.float())
+        lg = generator_loss(d_g.float(), fake * scale, gt * scale, 100.0, valid.float())
         ctx.backward_step(lg, "net")
         return {"loss_g": lg.item(), "loss_d": ld.item()}
 

@@ -1,7 +1,7 @@
 """``python -m tasks reconstruction train|eval --model cgan|bteb``: event-to-image reconstruction (Table 3).
 
 Data: ECD-layout sequence folders (events.txt, images.txt + images/). Synthetic default: the
-``recon`` preset (``recon_seq1`` train, ``recon_seq3`` test, ``recon_seq2`` a challenging test:
+``recon`` preset (``recon_seq1,4,5`` train, ``recon_seq3`` test, ``recon_seq2`` a challenging test:
 fast motion, HDR, low light); real data: ``--dataset ecd --data DIR --train-seqs a,b --test-seqs c``.
 
 * cGAN (supervised, pix2pix): the window is centred on a frame's timestamp (one frame
@@ -42,7 +42,7 @@ class ReconConfig:
     base: int = 16
     cgan_depth: int = 7
     cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
-    epochs: int = 12
+    epochs: int = 20
     flow_epochs: int = 6  # BTEB stage 1
     unroll: int = 5  # BTEB stage 2 (the paper: 20)
     batch: int = 8
@@ -299,7 +299,7 @@ def run(args: argparse.Namespace) -> Dict:
     cfg = common.resolve_config(ReconConfig.preset(args.preset), args)
     if args.dataset == "synthetic":
         root = args.data or common.synthetic_root("recon", args.work, args.seed, tiny=args.preset == "tiny")
-        train_f, test_f = [root / "recon_seq1"], {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
+        train_f, test_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"], {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
     else:
         if args.data is None:
             raise SystemExit("--dataset ecd needs --data DIR holding the ECD sequence folders")

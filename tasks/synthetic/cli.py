@@ -7,14 +7,16 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
   fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
   and ``vector/``: the first sequence in the VECtor layout.
 * ``flow``: two MVSEC-layout sequences with GT flow (``flow_train``, ``flow_test``), 5 s.
-* ``recon``: three ECD-layout sequence folders, 5 s: ``recon_seq1`` (train), ``recon_seq3``
-  (test), ``recon_seq2`` (challenging test).
+* ``recon``: five ECD-layout sequence folders, 5 s, in a room textured almost everywhere
+  (as ECD's scenes are): ``recon_seq1``, ``recon_seq4``, ``recon_seq5`` (train, as ECD's
+  several training sequences), ``recon_seq3`` (test), ``recon_seq2`` (challenging test).
 * ``recognition``: an N-Caltech101-like tree of ``.bin`` files and an N-Cars-like tree of
   ``.dat`` files.
 Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequence.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -78,7 +80,11 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     if duration is not None:
         dur = float(duration)
     if preset in ("e2p", "flow", "recon"):
-        scene = Scene.room(seed)
+        # ECD's sequences (shapes, poster, boxes, dynamic) are textured almost everywhere; the
+        # reconstruction preset's room is too (posters over ~half of the surface, stronger
+        # contrast), so a mean image is no longer a near-perfect guess of every frame.
+        texture = dict(patch_level=0.0, stripe_contrast=0.5) if preset == "recon" else {}
+        scene = dataclasses.replace(Scene.room(seed), **texture)
         names: List = []
         if preset == "e2p":
             names = [(f"indoor_flying{i}", "normal", seed * 10 + i) for i in (1, 2, 3, 4)]
@@ -87,11 +93,12 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
             names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2)]
         else:
             names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
-                     ("recon_seq3", "normal", seed * 10 + 3)]
+                     ("recon_seq3", "normal", seed * 10 + 3), ("recon_seq4", "normal", seed * 10 + 4),
+                     ("recon_seq5", "normal", seed * 10 + 5)]
         first = None
         for name, cond_name, s in names:
             cond = Conditions.preset(cond_name, dur)
-            sc = Scene.room(seed, hdr=True) if cond.hdr else scene
+            sc = dataclasses.replace(Scene.room(seed, hdr=True), **texture) if cond.hdr else scene
             # E2P sequences are repeated flights along one jittered base path (as MVSEC's)
             rec = _record(sc, camera, cond, s, name, base_seed=seed * 10 + 7 if preset == "e2p" else None)
             first = first or rec
