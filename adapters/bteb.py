@@ -103,23 +103,33 @@ def _splat(x: Tensor, y: Tensor, weight: Tensor, plane: Tensor, h: int, w: int, 
     return out.view(b, planes, h, w)
 
 
-def contrast_loss(flow: Tensor, batch: EventBatch, smooth_weight: float = 0.1) -> Tensor:
+def contrast_loss(flow: Tensor, batch: EventBatch, smooth_weight: float = 0.1, dequantise: bool = True) -> Tensor:
     """Average-timestamp contrast-maximisation loss for ``flow [B, 2, H, W]`` (pixels over the window).
 
     For reference times 0 and 1 (window start / end) events move by ``(t_ref - tn) * u``;
     per polarity, the image of average weights ``sum(k * w) / sum(k)`` (``w`` = tn toward
     the end, 1 - tn toward the start) is squared and summed, divided by the number of
     pixels that received events.
+
+    ``dequantise``: each event is placed uniformly at random inside its pixel (torch's
+    global RNG) before warping. Event coordinates are integers, so with bilinear voting zero
+    flow stacks every event exactly on a pixel centre and beats any sub-pixel flow: the loss
+    then has a spurious minimum at zero with walls at +-0.5 px, and training drifts to the
+    reversed flow (measured on the synthetic flow data). Jitter removes that lattice bias.
     """
     h, w = flow.shape[-2:]
     tn = normalized_time(batch)
     m = batch.mask.to(flow.dtype)
     u = flow_at_events(flow, batch)
     plane = (batch.p > 0).long()
+    x, y = batch.x, batch.y
+    if dequantise:
+        x = x + torch.rand_like(x) - 0.5
+        y = y + torch.rand_like(y) - 0.5
     total = flow.new_zeros(())
     for t_ref, wt in ((1.0, tn), (0.0, 1 - tn)):
-        xs = batch.x + (t_ref - tn) * u[..., 0]
-        ys = batch.y + (t_ref - tn) * u[..., 1]
+        xs = x + (t_ref - tn) * u[..., 0]
+        ys = y + (t_ref - tn) * u[..., 1]
         k = _splat(xs, ys, m, plane, h, w, 2)
         kt = _splat(xs, ys, m * wt, plane, h, w, 2)
         avg = kt / (k + 1e-9)

@@ -150,3 +150,29 @@ def test_normalise_image_range():
     x = torch.randn(3, 1, 16, 16) * 5 + 2
     y = normalise_image(x)
     assert float(y.min()) == 0.0 and float(y.max()) == 1.0
+
+
+def test_contrast_loss_dequantisation_removes_the_pixel_lattice_bias():
+    """Integer event coordinates favour zero flow over sub-pixel flows under bilinear voting
+    (spurious minima; on the synthetic flow data training drifted to the reversed flow); with
+    the default per-event jitter the sweep has one minimum, at the true motion (+2 px)."""
+    batch = _moving_bar(vx=2.0, n=4000)
+    sweep = (-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+
+    def losses(dequantise):
+        out = {}
+        for vx in sweep:
+            torch.manual_seed(0)
+            f = torch.zeros(1, 2, 32, 32)
+            f[:, 0] = vx
+            out[vx] = float(contrast_loss(f, batch, smooth_weight=0, dequantise=dequantise))
+        return out
+
+    raw, jit = losses(False), losses(True)
+
+    def decreasing_to_truth(d):  # monotone from -0.5 px up to the true +2 px
+        v = [d[k] for k in (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0)]
+        return all(a > b for a, b in zip(v, v[1:]))
+
+    assert not decreasing_to_truth(raw)  # jagged: the lattice favours some wrong flows
+    assert decreasing_to_truth(jit) and min(jit, key=jit.get) == 2.0

@@ -7,8 +7,10 @@ fast motion, HDR, low light); real data: ``--dataset ecd --data DIR --train-seqs
 * cGAN (supervised, pix2pix): the window is centred on a frame's timestamp (one frame
   interval long) and the target is that frame.
 * BTEB (self-supervised): windows run between consecutive frames; stage 1 trains the flow
-  network by contrast maximisation, stage 2 the recurrent reconstruction network (flow
-  frozen) unrolled over ``unroll`` windows. At evaluation the recurrent network runs over
+  network by contrast maximisation on windows of ``flow_span`` frame intervals (the events
+  must have moved a few pixels for the loss to see the motion), stage 2 the recurrent
+  reconstruction network (flow frozen, read over the same span and divided by it) unrolled
+  over ``unroll`` windows. At evaluation the recurrent network runs over
   the whole test sequence in order; its output (log intensity up to offset/scale) is mapped
   to [0, 1] per image by its 1st/99th percentiles. Reconstructions are matched to frames
   exactly (windows end at frame timestamps, well within the protocol's 1 ms).
@@ -43,8 +45,14 @@ class ReconConfig:
     cgan_depth: int = 7
     cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
     epochs: int = 20
-    flow_epochs: int = 6  # BTEB stage 1
+    flow_epochs: int = 3  # BTEB stage 1
+    # BTEB stage 1 windows span this many frame intervals: contrast maximisation needs events
+    # that moved a few pixels (over one interval they move ~1 px, and zero flow scores as
+    # well as the true one); stage 2 reads the flow of the window over the same span, / span
+    flow_span: int = 4
     unroll: int = 5  # BTEB stage 2 (the paper: 20)
+    unroll_stride: int = 2  # start frames of consecutive stage-2 sequences (1: every frame)
+    bteb_epochs: int = 10  # BTEB stage 2
     batch: int = 8
     lr: float = 1e-3
     ep2t_points: int = 2048
@@ -57,10 +65,10 @@ class ReconConfig:
     @staticmethod
     def preset(name: str) -> "ReconConfig":
         if name == "tiny":
-            return ReconConfig(crop=32, base=4, cgan_depth=5, epochs=1, flow_epochs=1, unroll=2, batch=2, ep2t_points=256,
+            return ReconConfig(crop=32, base=4, cgan_depth=5, epochs=1, flow_epochs=1, bteb_epochs=1, unroll=2, batch=2, ep2t_points=256,
                                ep2t_centres=(3, 3, 2), ep2t_k=4, max_steps=2, label="tiny preset (tests)")
         if name == "paper":
-            return ReconConfig(crop=256, base=64, cgan_depth=8, epochs=30, flow_epochs=30, unroll=20, batch=8, lr=2e-4,
+            return ReconConfig(crop=256, base=64, cgan_depth=8, epochs=30, flow_epochs=30, bteb_epochs=30, unroll=20, unroll_stride=1, batch=8, lr=2e-4,
                                ep2t_points=8192, ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
         return ReconConfig()
 
@@ -69,15 +77,19 @@ class ReconWindows(torch.utils.data.Dataset):
     """Windows of ECD sequences, each paired with a frame.
 
     ``align="centre"``: the window is centred on frame ``k`` (cGAN); ``"end"``: it runs from
-    frame ``k-1`` to frame ``k`` (BTEB). ``unroll`` consecutive windows form one item.
-    Item: ``events`` / ``ep2t_events``: lists of float32 ``[n, 4]``; ``frames`` float32
-    ``[L, 1, c, c]`` in [0, 1]; ``index`` (seq, k).
+    frame ``k - span`` to frame ``k`` (BTEB). ``unroll`` consecutive windows form one item;
+    items start every ``stride`` frames. With ``flow_span`` the item also carries, per window,
+    the events of the ``flow_span`` intervals ending at the same frame (BTEB's flow input).
+    Item: ``events`` / ``ep2t_events`` [/ ``flow_events``]: lists of float32 ``[n, 4]``;
+    ``frames`` float32 ``[L, 1, c, c]`` in [0, 1]; ``index`` (seq, k).
     """
 
-    def __init__(self, folders: List[Path], cfg: ReconConfig, train: bool, seed: int, align: str, unroll: int = 1) -> None:
+    def __init__(self, folders: List[Path], cfg: ReconConfig, train: bool, seed: int, align: str, unroll: int = 1,
+                 span: int = 1, stride: int = 1, flow_span: int = 0) -> None:
         from ..data.ecd import ECDSequence
 
         self.cfg, self.train, self.seed, self.align, self.unroll, self.epoch = cfg, train, seed, align, unroll, 0
+        self.span, self.flow_span = span, flow_span
         self.seqs, self.frames, self.ts, self.half = [], [], [], []
         self.items: List[Tuple[int, int]] = []
         for s, folder in enumerate(folders):
@@ -90,9 +102,10 @@ class ReconWindows(torch.utils.data.Dataset):
                 raise ValueError(f"crop {cfg.crop} is larger than the frames {imgs.shape[2]}x{imgs.shape[1]} of {folder}")
             half = float(np.median(np.diff(ts))) / 2
             self.seqs.append(seq), self.frames.append(imgs), self.ts.append(ts), self.half.append(half)
-            ks = [k for k in range(1, len(ts) - 1) if ts[k] - half >= seq.events(0, 1)[0, 2]] if align == "centre" else list(range(1, len(ts)))
-            # overlapping unrolled sequences (one per start frame): more training steps per epoch
-            self.items += [(s, k) for k in ks[: len(ks) - unroll + 1]]
+            first = max(span, flow_span)
+            ks = [k for k in range(1, len(ts) - 1) if ts[k] - half >= seq.events(0, 1)[0, 2]] if align == "centre" else list(range(first, len(ts)))
+            # overlapping unrolled sequences (one per ``stride`` start frames): more training steps per epoch
+            self.items += [(s, k) for k in ks[: len(ks) - unroll + 1 : stride]]
         if not self.items:
             raise ValueError(f"no windows in {[str(f) for f in folders]}")
 
@@ -102,10 +115,10 @@ class ReconWindows(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
-    def window(self, s: int, k: int) -> Tuple[float, float]:
+    def window(self, s: int, k: int, span: int = 0) -> Tuple[float, float]:
         ts = self.ts[s]
         if self.align == "end":
-            return float(ts[k - 1]), float(ts[k])
+            return float(ts[k - (span or self.span)]), float(ts[k])
         return float(ts[k] - self.half[s]), float(ts[k] + self.half[s])
 
     def crop_origin(self, s: int, idx: int) -> Tuple[int, int]:
@@ -124,26 +137,37 @@ class ReconWindows(torch.utils.data.Dataset):
         s, k0 = self.items[idx]
         y0, x0 = self.crop_origin(s, idx)
         c = self.cfg.crop
-        evs, subs, frames = [], [], []
+        evs, subs, frames, flow_evs = [], [], [], []
         for j, k in enumerate(range(k0, k0 + self.unroll)):
-            t0, t1 = self.window(s, k)
-            ev = self.seqs[s].events_between(t0, t1)
-            keep = (ev[:, 0] >= x0) & (ev[:, 0] < x0 + c) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + c)
-            ev = ev[keep]
-            ev = np.stack([ev[:, 0] - x0, ev[:, 1] - y0, ev[:, 2] - t0, ev[:, 3]], 1).astype(np.float32) if len(ev) else np.zeros((0, 4), np.float32)
+            ev = self._crop_events(s, *self.window(s, k), y0, x0)
             evs.append(ev)
             subs.append(common.subsample(ev, self.cfg.ep2t_points, derive_seed(self.seed, self.epoch, idx, j, "ep2t")))
             frames.append(self.frames[s][k, y0 : y0 + c, x0 : x0 + c].astype(np.float32)[None] / 255)
-        return {"events": evs, "ep2t_events": subs, "frames": np.stack(frames), "crop": c, "index": (s, k0)}
+            if self.flow_span:
+                flow_evs.append(self._crop_events(s, *self.window(s, k, self.flow_span), y0, x0))
+        out = {"events": evs, "ep2t_events": subs, "frames": np.stack(frames), "crop": c, "index": (s, k0)}
+        if self.flow_span:
+            out["flow_events"] = flow_evs
+        return out
+
+    def _crop_events(self, s: int, t0: float, t1: float, y0: int, x0: int) -> np.ndarray:
+        """Events of ``[t0, t1)`` inside the crop, as float32 ``[n, 4]`` (crop pixels, s from ``t0``)."""
+        c = self.cfg.crop
+        ev = self.seqs[s].events_between(t0, t1)
+        ev = ev[(ev[:, 0] >= x0) & (ev[:, 0] < x0 + c) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + c)]
+        if not len(ev):
+            return np.zeros((0, 4), np.float32)
+        return np.stack([ev[:, 0] - x0, ev[:, 1] - y0, ev[:, 2] - t0, ev[:, 3]], 1).astype(np.float32)
 
 
 def collate(items: List[Dict]) -> Dict:
     from ep2t import EventBatch
 
     c, L = items[0]["crop"], len(items[0]["events"])
-    return {"events": [EventBatch.from_samples([it["events"][j] for it in items], c, c) for j in range(L)],
-            "ep2t_events": [EventBatch.from_samples([it["ep2t_events"][j] for it in items], c, c) for j in range(L)],
-            "frames": torch.from_numpy(np.stack([it["frames"] for it in items]))}
+    out = {key: [EventBatch.from_samples([it[key][j] for it in items], c, c) for j in range(L)]
+           for key in ("events", "ep2t_events", "flow_events") if key in items[0]}
+    out["frames"] = torch.from_numpy(np.stack([it["frames"] for it in items]))
+    return out
 
 
 def build_model(name: str, cfg: ReconConfig, with_ep2t: bool) -> Dict[str, nn.Module]:
@@ -199,9 +223,9 @@ def make_bteb_recon_step(models: Dict[str, nn.Module], cfg: ReconConfig):
         flownet = models["flow"].to(ctx.device).eval()
         net = ctx.models["net"]
         recs, flows, state = [], [], None
-        for ev, sub in zip(b["events"], b["ep2t_events"]):
-            with torch.no_grad():
-                flows.append(flownet(ev)[-1].float())
+        for ev, sub, fev in zip(b["events"], b["ep2t_events"], b["flow_events"]):
+            with torch.no_grad():  # the flow over flow_span intervals, per interval
+                flows.append(flownet(fev)[-1].float() / cfg.flow_span)
             with ctx.autocast():
                 rec, state = net(ev, state, ep2t_events=sub)
             recs.append(rec.float())
@@ -307,15 +331,18 @@ def run(args: argparse.Namespace) -> Dict:
         test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
     align = "centre" if args.model == "cgan" else "end"
     train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
+    flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None
     tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
     c = cfg.crop
     h, w = train_ds.frames[0].shape[1:]
-    mean_image = np.mean([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255 for f in train_ds.frames], axis=(0, 1))
-    seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll) if args.model == "bteb" else None
+    mean_image = np.concatenate([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255
+                                 for f in train_ds.frames]).mean(0)  # over all training frames
+    seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll, stride=cfg.unroll_stride,
+                          flow_span=cfg.flow_span) if args.model == "bteb" else None
 
     def bteb_stages(models):
-        return [Stage("flow", ["flow"], bteb_flow_step, train_ds, collate, cfg.flow_epochs),
-                Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate)]
+        return [Stage("flow", ["flow"], bteb_flow_step, flow_ds, collate, cfg.flow_epochs),
+                Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate, cfg.bteb_epochs)]
 
     return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
                                  build=lambda v: build_model(args.model, cfg, v == "ep2t"),
