@@ -14,8 +14,9 @@ optical flow and event-to-image reconstruction; our own code following the paper
   (``L_k(x) ~ L_{k-1}(x - u_k(x))``, weight 0.05), unrolled over consecutive windows.
 
 The reconstruction is known up to an offset and scale (a self-supervised method sees only
-brightness *changes*); evaluation maps each image to [0, 1] by its 1st/99th percentiles
-(:func:`normalise_image`), as is usual for E2VID-type methods.
+brightness *changes*). ``tasks.generalisation.reconstruction`` therefore evaluates it after a
+per-frame least-squares affine fit to the frame, applied to its mean-image reference too;
+:func:`normalise_image` (1st/99th percentiles to [0, 1]) is the GT-free alternative for display.
 """
 from __future__ import annotations
 

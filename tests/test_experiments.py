@@ -42,18 +42,35 @@ def test_flow_experiment(work, tmp_path, model):
     assert m2["rows"] == m["rows"]
 
 
+def test_generalisation_runner_writes_one_table(work, tmp_path, capsys):
+    """``python -m tasks generalisation``: all six (baseline, + EP2T) pairs, one combined table."""
+    tasks_main(["generalisation", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "g")])
+    table = (tmp_path / "g" / "table.md").read_text()
+    for exp, model, dataset in (("flow dt=1", "evflownet", "synthetic"), ("flow dt=4", "cgan", "synthetic"),
+                                ("reconstruction test", "cgan", "synthetic"), ("reconstruction test", "bteb", "synthetic"),
+                                ("recognition", "est", "ncaltech101"), ("recognition", "est", "ncars")):
+        assert any(line.startswith(f"| {exp}") and f"| {dataset} | {model} |" in line for line in table.splitlines()), (exp, model)
+    assert table.count("| synthetic |") + table.count("| ncaltech101 |") + table.count("| ncars |") >= 6
+    assert "wall time per experiment" in table and "all generalisation experiments" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("model", ["cgan", "bteb"])
 def test_reconstruction_experiment(work, tmp_path, model):
     m = _run(["reconstruction", "train", "--model", model], work, tmp_path / "r")
     rows = {(r["experiment"], r["metric"]): r for r in m["rows"]}
     for split in ("test", "test_challenging"):
         for metric in ("MSE", "SSIM"):
-            r = rows[(f"reconstruction {split}", metric)]
+            # BTEB is evaluated after a per-frame affine fit (its output has no absolute scale), labelled so
+            r = rows[(f"reconstruction {split}", metric if model == "cgan" else f"{metric} (affine-fitted)")]
             assert all(isinstance(r[k], float) for k in ("reference", "baseline", "ep2t"))
         assert "unavailable" in str(rows[(f"reconstruction {split}", "LPIPS")]["baseline"]) or isinstance(rows[(f"reconstruction {split}", "LPIPS")]["baseline"], float)
     assert (tmp_path / "r" / "ep2t" / "recon_test.png").stat().st_size > 5000
     if model == "bteb":
-        assert (tmp_path / "r" / "ep2t" / "flow.ckpt").exists() and (tmp_path / "r" / "ep2t" / "recon.ckpt").exists()
+        # the flow network (no EP2T in it) is trained once and shared by both variants
+        assert (tmp_path / "r" / "flow.ckpt").exists() and (tmp_path / "r" / "ep2t" / "recon.ckpt").exists()
+        assert not (tmp_path / "r" / "ep2t" / "flow.ckpt").exists()
+        train = m["train"]
+        assert train["baseline/flow"]["steps_this_run"] > 0 and train["ep2t/flow"]["steps_this_run"] == 0
 
 
 def test_lpips_is_unavailable_without_weights(tmp_path, monkeypatch):
@@ -199,3 +216,15 @@ def test_ddp_two_gloo_processes(work, tmp_path):
     assert dist(r0, single) < 1e-3 * dist(single, init), (dist(r0, single), dist(single, init))
     m = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
     assert m["rows"]
+
+
+def test_affine_align_fits_offset_and_scale():
+    import numpy as np
+
+    from tasks.generalisation.reconstruction import affine_align
+
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0.2, 0.8, (16, 16)).astype(np.float32)
+    np.testing.assert_allclose(affine_align(-3.0 * t + 7.0, t), t, atol=1e-5)  # any a != 0, b is undone
+    flat = affine_align(np.zeros_like(t), t)  # no structure: the best constant, the frame's mean
+    np.testing.assert_allclose(flat, np.full_like(t, t.mean()), atol=1e-5)

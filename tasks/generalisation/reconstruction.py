@@ -35,6 +35,8 @@ from . import common
 from .runner import Stage
 
 MODELS = ("cgan", "bteb")
+ALIGNMENT = {"cgan": "none (absolute intensities)",
+             "bteb": "per-frame least-squares affine fit to the frame (model and mean-image reference alike)"}
 DATASETS = ("synthetic", "ecd")
 
 
@@ -50,8 +52,8 @@ class ReconConfig:
     # that moved a few pixels (over one interval they move ~1 px, and zero flow scores as
     # well as the true one); stage 2 reads the flow of the window over the same span, / span
     flow_span: int = 4
-    unroll: int = 5  # BTEB stage 2 (the paper: 20)
-    unroll_stride: int = 2  # start frames of consecutive stage-2 sequences (1: every frame)
+    unroll: int = 3  # BTEB stage 2 (the paper: 20)
+    unroll_stride: int = 3  # start frames of consecutive stage-2 sequences (1: every frame)
     bteb_epochs: int = 10  # BTEB stage 2
     batch: int = 8
     lr: float = 1e-3
@@ -236,6 +238,17 @@ def make_bteb_recon_step(models: Dict[str, nn.Module], cfg: ReconConfig):
     return step
 
 
+def affine_align(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``pred [h, w]`` mapped by the least-squares ``a * pred + b`` onto ``target``, clipped to [0, 1].
+
+    For methods defined up to offset and scale (BTEB sees only brightness changes, and its
+    scale follows the assumed contrast threshold): two numbers per frame, fitted the same way
+    for the model and for its mean-image reference."""
+    A = np.stack([pred.ravel(), np.ones(pred.size)], 1).astype(np.float64)
+    coef, *_ = np.linalg.lstsq(A, target.ravel().astype(np.float64), rcond=None)
+    return np.clip((A @ coef).reshape(pred.shape), 0, 1).astype(np.float32)
+
+
 def image_metrics(pred: np.ndarray, target: np.ndarray) -> Tuple[float, float]:
     """MSE and SSIM of two ``[h, w]`` images in [0, 1]."""
     from skimage.metrics import structural_similarity
@@ -247,9 +260,8 @@ def image_metrics(pred: np.ndarray, target: np.ndarray) -> Tuple[float, float]:
 
 @torch.no_grad()
 def reconstruct(models: Dict[str, nn.Module], name: str, ds: ReconWindows, batch: int, device) -> Tuple[np.ndarray, np.ndarray, float]:
-    """All test reconstructions ``[F, h, w]`` in [0, 1], the matching frames, and ms per window."""
-    from adapters.bteb import normalise_image
-
+    """All test reconstructions ``[F, h, w]`` (cGAN: in [0, 1]; BTEB: log intensity up to offset
+    and scale), the matching frames, and ms per window."""
     preds, targets, t_model = [], [], 0.0
     if name == "cgan":
         for s in range(0, len(ds), batch):
@@ -268,7 +280,7 @@ def reconstruct(models: Dict[str, nn.Module], name: str, ds: ReconWindows, batch
             t0 = time.perf_counter()
             rec, state = models["net"](b["events"][0].to(device), state, ep2t_events=b["ep2t_events"][0].to(device))
             t_model += time.perf_counter() - t0
-            preds.append(normalise_image(rec.float()).cpu()[:, 0].numpy()), targets.append(b["frames"][:, 0, 0].numpy())
+            preds.append(rec.float().cpu()[:, 0].numpy()), targets.append(b["frames"][:, 0, 0].numpy())
     return np.concatenate(preds), np.concatenate(targets), 1e3 * t_model / max(len(ds), 1)
 
 
@@ -276,18 +288,23 @@ def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.n
     from .lpips_metric import make_lpips
 
     lp, why = make_lpips(lpips_path, str(device))
-    res: Dict = {"lpips_status": "computed (AlexNet, local ImageNet weights)" if lp else f"unavailable: {why}"}
+    res: Dict = {"lpips_status": "computed (AlexNet, local ImageNet weights)" if lp else f"unavailable: {why}",
+                 "alignment": ALIGNMENT[name]}
     for split, ds in tests.items():
         preds, targets, ms = reconstruct(models, name, ds, batch, device)
+        refs = np.broadcast_to(mean_image, targets.shape)
+        if name == "bteb":  # up to offset and scale: the same per-frame affine fit for model and reference
+            preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
+            refs = np.stack([affine_align(mean_image, t) for t in targets])
         m = [image_metrics(p, t) for p, t in zip(preds, targets)]
-        ref = [image_metrics(mean_image, t) for t in targets]
+        ref = [image_metrics(r, t) for r, t in zip(refs, targets)]
         r = {"MSE": float(np.mean([a for a, _ in m])), "SSIM": float(np.mean([b for _, b in m])),
              "mean_image_MSE": float(np.mean([a for a, _ in ref])), "mean_image_SSIM": float(np.mean([b for _, b in ref])),
              "frames": len(preds), "ms_per_window": ms}
         if lp is not None:
             P, T = torch.from_numpy(preds)[:, None], torch.from_numpy(targets)[:, None]
             r["LPIPS"] = float(torch.cat([lp(P[i : i + 16], T[i : i + 16]) for i in range(0, len(P), 16)]).mean())
-            M = torch.from_numpy(mean_image)[None, None].expand_as(T).contiguous()
+            M = torch.from_numpy(np.ascontiguousarray(refs))[:, None]
             r["mean_image_LPIPS"] = float(torch.cat([lp(M[i : i + 16], T[i : i + 16]) for i in range(0, len(T), 16)]).mean())
         res[split] = r
         pick = np.linspace(0, len(preds) - 1, 3).round().astype(int)
@@ -341,7 +358,7 @@ def run(args: argparse.Namespace) -> Dict:
                           flow_span=cfg.flow_span) if args.model == "bteb" else None
 
     def bteb_stages(models):
-        return [Stage("flow", ["flow"], bteb_flow_step, flow_ds, collate, cfg.flow_epochs),
+        return [Stage("flow", ["flow"], bteb_flow_step, flow_ds, collate, cfg.flow_epochs, shared=True),
                 Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate, cfg.bteb_epochs)]
 
     return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
@@ -362,7 +379,8 @@ def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
                 rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": "LPIPS",
                              "reference": "unavailable", **{v: "unavailable (no local AlexNet weights)" for v in results}})
                 continue
-            rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": metric,
+            label = f"{metric} (affine-fitted)" if args.model == "bteb" else metric  # see ALIGNMENT
+            rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": label,
                          "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()}})
     return rows
 

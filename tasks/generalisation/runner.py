@@ -4,6 +4,7 @@ and ``python -m tasks generalisation`` (all six pairs on the synthetic defaults,
 Output folder (``runs/<experiment>/<dataset>-<model>-<preset>/``)::
 
     config.json, table.md, metrics.json          # both variants, Table 3 layout
+    <stage>.ckpt                                 # a stage shared by both variants (BTEB flow)
     baseline/ | ep2t/                            # per variant
         last.ckpt (atomic, exact resume), log.jsonl, metrics.json, figures (*.png)
 """
@@ -31,6 +32,9 @@ class Stage:
     dataset: Any
     collate: Callable
     epochs: Optional[int] = None  # None: the config's epochs
+    # the stage's models are the same in both variants (e.g. BTEB's flow network, which does
+    # not take EP2T): trained once, checkpointed in the experiment folder, reused by the other
+    shared: bool = False
 
 
 def _public(res: Dict) -> Dict:
@@ -63,13 +67,13 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
             stage_list = stages(models) if stages is not None else [Stage("train", list(models), step, train_ds, collate)]
             t0 = time.perf_counter()
             for st in stage_list:
-                ckpt = vdir / (f"{st.name}.ckpt" if len(stage_list) > 1 else "last.ckpt")
+                ckpt = (out if st.shared else vdir) / (f"{st.name}.ckpt" if len(stage_list) > 1 else "last.ckpt")
                 ecfg = common.engine_config(cfg, args)
                 if st.epochs is not None:
                     ecfg = dataclasses.replace(ecfg, epochs=st.epochs)
                 spec = TaskSpec({k: models[k] for k in st.models}, {k: opts[k] for k in st.models}, st.step, st.dataset, st.collate,
                                 {k: scheds[k] for k in st.models if k in scheds},
-                                config={"experiment": name, "model": args.model, "variant": v, "dataset": args.dataset,
+                                config={"experiment": name, "model": args.model, "variant": "shared" if st.shared else v, "dataset": args.dataset,
                                         "stage": st.name, "seed": args.seed, "cfg": dataclasses.asdict(cfg)},
                                 on_epoch_end=on_epoch_end(models, vdir) if on_epoch_end is not None else None)
                 if args.action == "train":
@@ -130,8 +134,10 @@ def run_all(args: argparse.Namespace) -> Dict:
     from ..__main__ import main as tasks_main
 
     rows: List[Dict] = []
+    walls: List[str] = []
     t0 = time.perf_counter()
     for exp, model, dataset in PAIRS:
+        t_pair = time.perf_counter()
         out = Path(args.out) / exp / f"{dataset}-{model}" if args.out else None
         argv = [exp, "train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work)]
         if out is not None:
@@ -140,7 +146,10 @@ def run_all(args: argparse.Namespace) -> Dict:
         tasks_main(argv)
         res_dir = out or Path("runs") / exp / f"{dataset}-{model}-{args.preset}"
         rows += json.loads((res_dir / "metrics.json").read_text())["rows"]
+        walls.append(f"| {exp} | {model} | {dataset} | {time.perf_counter() - t_pair:.0f} |")
     table = common.table3(rows)
+    table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet)\n"
+              "| experiment | model | dataset | wall s |\n|---|---|---|---|\n" + "\n".join(walls))
     dest = Path(args.out or "runs/generalisation")
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "table.md").write_text(f"generalisation, {args.preset} preset, seed {args.seed}, {time.perf_counter() - t0:.0f} s\n\n" + table + "\n")
