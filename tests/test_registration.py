@@ -5,6 +5,7 @@ import argparse
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, triplet_hardest
@@ -92,3 +93,19 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
 
     state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
     assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run
+
+
+def test_paper_profile_builds_paper_sized_models():
+    """``--profile paper`` (GPU-sized): EP2T with 30x30x5 centres and k = 64, 4096-point map
+    patches, 8192 events per window, 50 epochs; both frameworks' models construct."""
+    from tasks.registration import DeepI2PModel, LCDModel, Profile
+
+    prof = Profile.get("paper")
+    assert (prof.centres, prof.k, prof.points, prof.ep2t_points, prof.epochs, prof.deepi2p_epochs) == ((30, 30, 5), 64, 4096, 8192, 50, 50)
+    lcd = LCDModel("ep2t", prof)
+    assert lcd.ep2t.config.centres == (30, 30, 5) and lcd.ep2t.config.k == 64 and lcd.ep2t.out_channels == 77
+    assert lcd.pointnet.n_out == 4096
+    d = DeepI2PModel("ep2t", prof)
+    assert d.ep2t.config.k == 64
+    with pytest.raises(ValueError, match="quick"):
+        Profile.get("huge")
