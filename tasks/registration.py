@@ -491,7 +491,7 @@ def run(args: argparse.Namespace) -> Dict:
             build(raw, cache, {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                                "test_challenging": ["indoor_flying4_challenging"]}, fen=prof.fen, n_points=prof.points, seed=args.seed,
                   train_stride=prof.fen // 4,  # overlapping windows: a denser gallery
-                  strides={"test": prof.fen // 4})  # and 4x the normal test queries (60 disjoint windows are too few to rank methods)
+                  strides={"test": prof.fen // 2})  # and 2x the normal test queries (60 disjoint windows are too few to rank methods)
         dist.barrier()  # the data is ready for the other ranks
     splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
     if "train" not in splits or "test" not in splits:
