@@ -47,9 +47,12 @@ class FlowConfig:
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
     loss: str = "auto"  # auto | supervised | photometric
-    # Weight each window's supervised loss by 1/dt: a dt=4 window's errors are ~4x larger, and
-    # without it the short windows (the dt=1 metric) hardly shape the training.
-    dt_weight: bool = True
+    # Scale each window's supervised error by 1/dt (None: the model's default). A dt=4 window's
+    # errors are ~4x larger, and without it the cGAN (L1 on a max-normalised event stack that
+    # hides the window length) fitted the long windows only: seed 0, CPU preset, dt=1 AEE 1.52
+    # unweighted vs 0.56 weighted (zero flow 1.11). EV-FlowNet does not need it (its dt=1 AEE
+    # 0.998 -> 0.975, but dt=4 2.15 -> 3.53), so its default is off.
+    dt_weight: Optional[bool] = None
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
 
@@ -166,13 +169,14 @@ def make_step(name: str, cfg: FlowConfig):
     from adapters.evflownet import epe_loss, photometric_loss
 
     supervised = cfg.loss in ("auto", "supervised")
+    weighted = cfg.dt_weight if cfg.dt_weight is not None else name == "cgan"
 
     def step(ctx, b) -> Dict[str, float]:
         net = ctx.models["net"]
         valid = torch.isfinite(b["flow"]).all(1, keepdim=True)
         gt = torch.nan_to_num(b["flow"])
         # per-window scale of the supervised error (1/dt, or 1): see FlowConfig.dt_weight
-        scale = 1.0 / b["dt"].to(gt)[:, None, None, None] if cfg.dt_weight else torch.ones_like(gt[:, :1, :1, :1])
+        scale = 1.0 / b["dt"].to(gt)[:, None, None, None] if weighted else torch.ones_like(gt[:, :1, :1, :1])
         with ctx.autocast():
             out = net(b["events"], ep2t_events=b["ep2t_events"])
         if name == "evflownet":
