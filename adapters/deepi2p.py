@@ -100,12 +100,14 @@ def focal_loss(logits: Tensor, labels: Tensor, alpha: float = 0.5, gamma: float 
     return (-w * (1 - lp.exp()) ** gamma * lp).mean()
 
 
-def deepi2p_loss(frustum: Tensor, cells: Tensor, inside: Tensor, cell_idx: Tensor, alpha: Optional[float] = None) -> Tensor:
+def deepi2p_loss(frustum: Tensor, cells: Tensor, inside: Tensor, cell_idx: Tensor, alpha: Optional[float] = 0.5) -> Tensor:
     """Focal loss on the frustum labels + cross-entropy of the cell on inside points.
 
-    ``alpha`` (the weight of the "inside" class) defaults to the batch's outside fraction,
-    clamped to [0.5, 0.95]: only ~10 % of a scene's points lie in the frustum, and with
-    alpha = 0.5 a short training run settles on "everything outside".
+    ``alpha`` is the weight of the "inside" class; ``None`` uses the batch's outside fraction,
+    clamped to [0.5, 0.95] (only ~10 % of a scene's points lie in the frustum, and with
+    alpha = 0.5 a short training run settles on "everything outside"). The registration
+    benchmark keeps 0.5: with the balanced weight its quick profile classified more points
+    inside but the poses solved from them were worse than the prior (see the README).
     """
     if alpha is None:
         alpha = float((1 - inside.float().mean()).clamp(0.5, 0.95))

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 from typing import Dict, List, Tuple
@@ -309,26 +308,21 @@ def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, c
 @torch.no_grad()
 def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: int = 0) -> Tuple[Dict[str, float], np.ndarray]:
     """Per query: predicted frustum/cell labels -> robust SE(3) solve. Returns metrics over all
-    queries. Points with p(inside) >= 0.5 are the inside set; where fewer than 5 % pass, the
-    5 % most likely are used instead (``ranked``: the share of such queries). A failed solve
-    counts as the prior pose with yaw 0."""
-    from adapters.deepi2p import select_inside
+    queries (a failed solve, e.g. no point labelled inside, counts as the prior pose with yaw 0)."""
     from adapters.deepi2p_solver import solve_pose
 
     model.eval()
     ds = _Split(items, prof, seed, False)
-    preds, acc, solved, ranked, t_net, t_solve = [], [], [], [], 0.0, 0.0
+    preds, acc, solved, t_net, t_solve = [], [], [], 0.0, 0.0
     for s in range(0, len(items), prof.batch):
         chunk = [ds[i] for i in range(s, min(s + prof.batch, len(items)))]
         b = _collate_deepi2p(prof)(chunk)
         t0 = time.perf_counter()
         fr, cells = model(b)
         t_net += time.perf_counter() - t0
-        p_in = fr.float().softmax(-1)[..., 1]
-        acc.append(((p_in >= 0.5) == b["inside"]).float().mean().item())
-        ranked.append(((p_in >= 0.5).sum(1) < math.ceil(0.05 * p_in.shape[1])).float().mean().item() * len(chunk))
-        inside = select_inside(p_in).numpy()
+        inside = fr.argmax(-1).bool().numpy()
         cell = cells.argmax(-1).numpy()
+        acc.append((inside == b["inside"].numpy()).mean())
         for j, it in enumerate(chunk):
             t0 = time.perf_counter()
             pts = it["scene_points"].astype(np.float64)
@@ -348,8 +342,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
     re, te = pose_errors(T_gt, T_pred)
     ok = (te < 0.5) & (re < 5.0)
     return ({"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
-             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "solved": float(np.mean(solved)),
-             "ranked": float(np.sum(ranked) / max(len(items), 1)), "queries": len(items),
+             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "solved": float(np.mean(solved)), "queries": len(items),
              "ms_per_query": 1e3 * (t_net + t_solve) / max(len(items), 1)}, T_pred)
 
 
@@ -437,17 +430,17 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
 
 
 def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "ranked %", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "solved %", "ms/query"]
     lines = []
     for split, per_rep in results.items():
         lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries;"
-                     " ranked % = queries where under 5 % of the points reached p(inside) >= 0.5, so the 5 % most likely stood in)")
+                     " solved % = queries with at least one point classified inside, the others fall back to the prior)")
         lines.append("| representation | " + " | ".join(cols) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
         for rep, m in per_rep.items():
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
                    f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
-                   f"{100 * m['ranked']:.1f}" if "ranked" in m else "-", f"{m['ms_per_query']:.1f}"]
+                   f"{100 * m['solved']:.1f}" if "solved" in m else "-", f"{m['ms_per_query']:.1f}"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 

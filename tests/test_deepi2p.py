@@ -46,14 +46,14 @@ def test_network_fits_frustum_labels():
 
 
 def test_balanced_alpha_weights_the_rare_inside_class():
-    """Default alpha = the batch's outside fraction: with 10 % inside points, a miss on an
+    """alpha=None: the batch's outside fraction: with 10 % inside points, a miss on an
     inside point costs 9x a false alarm on an outside point (alpha 0.5 would cost the same)."""
     inside = torch.zeros(1, 10, dtype=torch.bool)
     inside[0, 0] = True
     cells = torch.zeros(1, 10, 4)
     logits = torch.zeros(1, 10, 2)
     logits[0, :, 0] = 2.0  # every point predicted outside
-    miss = deepi2p_loss(logits, cells, inside, torch.zeros(1, 10, dtype=torch.long)) - torch.log(torch.tensor(4.0))
+    miss = deepi2p_loss(logits, cells, inside, torch.zeros(1, 10, dtype=torch.long), alpha=None) - torch.log(torch.tensor(4.0))
     torch.testing.assert_close(miss, focal_loss(logits, inside, 0.9))
     ref = focal_loss(logits, inside, 0.5)
     assert float(miss) > 1.5 * float(ref)
