@@ -39,12 +39,11 @@ def make_lpips(path: Optional[Path] = None, device: str = "cpu") -> Tuple[Option
     except ImportError as e:  # pragma: no cover - lpips is a dependency
         return None, f"the lpips package cannot be imported ({e})"
     import warnings
-    from pathlib import Path as _P
 
     # both weight files are local: lpips' own linear layers ship inside the package, and the
     # backbone is built empty (pnet_rand=True, i.e. torchvision alexnet(weights=None)) and
     # filled from ``weights`` below; nothing touches the network
-    lin = _P(lpips.__file__).parent / "weights" / "v0.1" / "alex.pth"
+    lin = Path(lpips.__file__).parent / "weights" / "v0.1" / "alex.pth"
     if not lin.is_file():
         return None, f"the lpips package lacks its linear-layer weights ({lin})"
     with warnings.catch_warnings():
