@@ -345,6 +345,23 @@ class EventBatch:
             self.width,
         )
 
+    def downsample(self, factor: int) -> "EventBatch":
+        """The same events on a sensor ``factor`` times coarser (as tonic's ``Downsample``).
+
+        Pixel ``(x, y)`` becomes ``(x // factor, y // factor)`` on a
+        ``ceil(H / factor) x ceil(W / factor)`` sensor; times and polarities are kept.
+        A count image of the result is the count image of ``self`` sum-pooled over
+        ``factor x factor`` blocks. Used where a network reads a small grid anyway: the
+        tensorisers then never build the full-resolution one. ``factor=1`` returns ``self``.
+        """
+        if not isinstance(factor, (int, np.integer)) or isinstance(factor, bool) or factor < 1:
+            raise ValueError(f"downsample: factor must be a positive int, got {factor!r}")
+        if factor == 1:
+            return self
+        xy = torch.div(self.events[..., :2], factor, rounding_mode="floor") * self.mask.unsqueeze(-1)
+        ev = torch.cat([xy, self.events[..., 2:]], -1)
+        return EventBatch._trusted(ev, self.mask, -(-self.height // factor), -(-self.width // factor))
+
     def __len__(self) -> int:
         return self.batch_size
 

@@ -23,15 +23,22 @@ DeepI2P (``--frameworks``, default ``lcd,deepi2p``) is trained with the grid rep
 on the samples' scene points (map points near a position prior, inside and outside the
 frustum) and evaluated by the robust SE(3) solve of ``adapters.deepi2p_solver``. Both tables
 carry trivial references: random retrieval and the position prior with a random heading.
+
+What the quick profile changes to fit 2 CPU cores (``Profile``; the paper profile keeps the
+paper's choices): event grids are built at 64x64 (``EventBatch.downsample``: PatchNet reads
+64x64 anyway), EP2T uses 8x8x3 centres and 1024 events per window, and DeepI2P + EP2T reads
+the EP2T trained with LCD, frozen, instead of training a second one jointly.
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -68,11 +75,23 @@ class Profile:
     solver_trans: int = 2
     solver_refine: int = 3  # restarts optimised (lowest initial cost); the rest are dropped after one evaluation
     solver_points: int = 1024  # points the solver uses (random subset)
+    grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see _collate
+    # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
+    # trained with LCD in the same run, frozen (a fixed learned tensoriser: the CPU budget)
+    deepi2p_ep2t: str = "joint"
+
+    def __post_init__(self) -> None:
+        if self.deepi2p_ep2t not in ("joint", "lcd"):
+            raise ValueError(f"deepi2p_ep2t={self.deepi2p_ep2t!r} must be 'joint' or 'lcd'")
+        if self.grid < 0 or (self.grid and self.grid % 16):
+            raise ValueError(f"grid={self.grid} must be 0 (the crop's size) or a positive multiple of 16 (PatchNet's strides)")
 
     @staticmethod
     def get(name: str) -> "Profile":
         if name == "quick":
-            return Profile("quick", 3.0, 20000, 512, 2048, (12, 12, 3), 16, 5, 8, 1e-3, 64, max_train=160)
+            # grid 64: EP2T/E-Statistic tensorise at PatchNet's input size; 8x8x3 centres and 1024
+            # events per window: an EP2T step costs ~0.5 s on 2 cores, so 16 epochs fit the budget
+            return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 16, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd")
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=24, solver_trans=3,
                            solver_refine=8, solver_points=2048)
@@ -176,15 +195,21 @@ class _Split(torch.utils.data.Dataset):
         return dict(it, events_sub=it["events"][pick])
 
 
-def _collate(items: List[Dict]) -> Dict:
-    """``collate_e2p`` batch; ``events`` is EP2T's subset, ``events_full`` all events, ``points_n`` unit-sphere points."""
+def _collate(items: List[Dict], grid: int = 0) -> Dict:
+    """``collate_e2p`` batch; ``events`` is EP2T's subset, ``events_full`` all events, ``points_n`` unit-sphere points.
+
+    ``grid`` > 0: both event batches are downsampled to a ``grid``-pixel-wide sensor
+    (``EventBatch.downsample``), so EP2T and E-Statistic tensorise straight at the size
+    the 2D networks read (PatchNet pools every input to ``Profile.patch`` anyway)."""
     from adapters.lcd import normalise_points
 
     from .data.e2p import collate_e2p, e2p_events
 
     b = collate_e2p(items)
-    b["events_full"] = b["events"]
-    b["events"] = e2p_events([it["events_sub"] for it in items], items[0]["frame"].shape)
+    crop = items[0]["frame"].shape[1]
+    factor = max(1, crop // grid) if grid else 1
+    b["events_full"] = b["events"].downsample(factor)
+    b["events"] = e2p_events([it["events_sub"] for it in items], items[0]["frame"].shape).downsample(factor)
     b["points_n"] = normalise_points(b["points"])
     b.pop("seq")
     return b
@@ -208,8 +233,11 @@ def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckp
     torch.manual_seed(seed)
     model = LCDModel(rep, prof)
     opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
-    spec = TaskSpec({"lcd": model}, {"lcd": opt}, _lcd_step, _Split(train_items, prof, seed, True), _collate,
-                    config={"experiment": "registration", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
+    # cosine decay over the epochs: the last epochs move the model little, so the evaluated
+    # model does not depend on where in a noisy trajectory training happened to stop
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))
+    spec = TaskSpec({"lcd": model}, {"lcd": opt}, _lcd_step, _Split(train_items, prof, seed, True), functools.partial(_collate, grid=prof.grid),
+                    schedulers={"lcd": sched}, config={"experiment": "registration", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
     fit(spec, EngineConfig(epochs=prof.epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"registration {rep}", bar=bar)
     return model
 
@@ -220,7 +248,7 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
     ds = _Split(items, prof, seed, False)
     out, t_total = [], 0.0
     for s in range(0, len(items), prof.batch):
-        b = _collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))])
+        b = _collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid)
         t0 = time.perf_counter()
         d = model.encode_2d(b)[0] if side == "2d" else model.pointnet(b["points_n"])[0]
         t_total += time.perf_counter() - t0
@@ -236,20 +264,32 @@ CELL_GRID = (8, 8)
 class DeepI2PModel(nn.Module):
     """Representation (as in :class:`LCDModel`) -> grid resized to ``prof.patch`` -> DeepI2P network."""
 
-    def __init__(self, rep: str, prof: Profile) -> None:
+    def __init__(self, rep: str, prof: Profile, frozen_ep2t: Optional[nn.Module] = None) -> None:
+        """``frozen_ep2t``: an already trained EP2T (the LCD one) used as a fixed tensoriser
+        (no gradients, kept in eval mode); ``None`` trains a new EP2T jointly (the paper)."""
         super().__init__()
         from adapters.deepi2p import DeepI2PNet
         from ep2t import EP2T, EP2TConfig, EStatistic
 
         if rep not in DEEPI2P_REPS:
             raise ValueError(f"DeepI2P takes a grid representation, one of {DEEPI2P_REPS}")
-        self.rep, self.patch = rep, prof.patch
+        self.rep, self.patch, self.ep2t_frozen = rep, prof.patch, False
         if rep == "estat":
             self.estat = EStatistic()
         if rep == "ep2t":
-            self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
-        c = {"gray": 1, "estat": 13, "ep2t": 77}[rep]
+            if frozen_ep2t is not None:
+                self.ep2t = copy.deepcopy(frozen_ep2t).requires_grad_(False).eval()
+                self.ep2t_frozen = True
+            else:
+                self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
+        c = {"gray": 1, "estat": 13, "ep2t": self.ep2t.out_channels if rep == "ep2t" else 0}[rep]
         self.net = DeepI2PNet(c, CELL_GRID, width=16)
+
+    def train(self, mode: bool = True) -> "DeepI2PModel":
+        super().train(mode)
+        if self.ep2t_frozen:  # a fixed tensoriser keeps its batch-norm statistics
+            self.ep2t.eval()
+        return self
 
     def forward(self, b: Dict):
         x = b["frame"] if self.rep == "gray" else (self.estat(b["events_full"]) if self.rep == "estat" else self.ep2t(b["events"]))
@@ -275,7 +315,7 @@ def _scene_labels(b: Dict, items: List[Dict], prof: Profile) -> None:
 
 def _collate_deepi2p(prof: Profile):
     def fn(items: List[Dict]) -> Dict:
-        b = _collate(items)
+        b = _collate(items, prof.grid)
         _scene_labels(b, items, prof)
         return b
 
@@ -293,14 +333,16 @@ def _deepi2p_step(ctx, b) -> Dict[str, float]:
     return {"loss": loss.item(), "frustum_acc": acc}
 
 
-def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None, dist=None, amp: str = "off"):
+def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None, dist=None, amp: str = "off",
+                  frozen_ep2t: Optional[nn.Module] = None):
     from .engine import EngineConfig, TaskSpec, fit
 
     torch.manual_seed(seed)
-    model = DeepI2PModel(rep, prof)
-    opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
+    model = DeepI2PModel(rep, prof, frozen_ep2t)
+    opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.deepi2p_epochs, 1))
     spec = TaskSpec({"deepi2p": model}, {"deepi2p": opt}, _deepi2p_step, _Split(train_items, prof, seed, True), _collate_deepi2p(prof),
-                    config={"experiment": "registration-deepi2p", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
+                    schedulers={"deepi2p": sched}, config={"experiment": "registration-deepi2p", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
     fit(spec, EngineConfig(epochs=prof.deepi2p_epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"deepi2p {rep}", bar=bar)
     return model
 
@@ -313,7 +355,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
 
     model.eval()
     ds = _Split(items, prof, seed, False)
-    preds, acc, solved, t_net, t_solve = [], [], [], 0.0, 0.0
+    preds, acc, solved, scores, labels, t_net, t_solve = [], [], [], [], [], 0.0, 0.0
     for s in range(0, len(items), prof.batch):
         chunk = [ds[i] for i in range(s, min(s + prof.batch, len(items)))]
         b = _collate_deepi2p(prof)(chunk)
@@ -323,6 +365,8 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
         inside = fr.argmax(-1).bool().numpy()
         cell = cells.argmax(-1).numpy()
         acc.append((inside == b["inside"].numpy()).mean())
+        scores.append(fr.float().softmax(-1)[..., 1].numpy().ravel())
+        labels.append(b["inside"].numpy().ravel())
         for j, it in enumerate(chunk):
             t0 = time.perf_counter()
             pts = it["scene_points"].astype(np.float64)
@@ -343,7 +387,23 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
     ok = (te < 0.5) & (re < 5.0)
     return ({"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
              "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "solved": float(np.mean(solved)), "queries": len(items),
+             "frustum_auc": roc_auc(np.concatenate(scores), np.concatenate(labels)),
              "ms_per_query": 1e3 * (t_net + t_solve) / max(len(items), 1)}, T_pred)
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores [N]`` for bool ``labels [N]`` (Mann-Whitney U, ties
+    counted half): 0.5 = no ranking ability, 1 = every inside point scored above every outside
+    one. Unlike accuracy it is not fooled by the ~90 % of points outside the frustum. NaN
+    when one class is absent."""
+    from scipy.stats import rankdata
+
+    labels = np.asarray(labels, bool)
+    n1, n0 = int(labels.sum()), int((~labels).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(scores)
+    return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
 def _prior_pose(prior: np.ndarray, yaw: float) -> np.ndarray:
@@ -430,16 +490,18 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
 
 
 def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "solved %", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "solved %", "ms/query"]
     lines = []
     for split, per_rep in results.items():
         lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries;"
+                     " frustum AUC: 0.5 = no better than chance at ranking points inside;"
                      " solved % = queries with at least one point classified inside, the others fall back to the prior)")
         lines.append("| representation | " + " | ".join(cols) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
         for rep, m in per_rep.items():
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
                    f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
+                   f"{m['frustum_auc']:.3f}" if "frustum_auc" in m else "-",
                    f"{100 * m['solved']:.1f}" if "solved" in m else "-", f"{m['ms_per_query']:.1f}"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
@@ -505,8 +567,11 @@ def run(args: argparse.Namespace) -> Dict:
     results_d: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in results}
     total = (len(reps) * prof.epochs + len(d_reps) * prof.deepi2p_epochs) * (len(train_items) // prof.batch)
     with tqdm(total=total, desc="registration", unit="step", disable=None if dist.main else True) as bar:
+        lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
         for rep in reps:
             model = train_model(rep, train_items, prof, args.seed, out / f"{rep}.ckpt", bar, dist, args.amp)
+            if rep == "ep2t":
+                lcd_ep2t = model.ep2t
             if not dist.main:
                 continue
             g_desc, _ = describe(model, items["train"], prof, "3d")
@@ -530,7 +595,10 @@ def run(args: argparse.Namespace) -> Dict:
                         projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
         for rep in d_reps:
-            model = train_deepi2p(rep, train_items, prof, args.seed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp)
+            frozen = lcd_ep2t if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" else None
+            if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" and frozen is None:
+                print("DeepI2P + EP2T: no LCD-trained EP2T in this run (ep2t not among the LCD representations): training it jointly")
+            model = train_deepi2p(rep, train_items, prof, args.seed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp, frozen)
             if not dist.main:
                 continue
             for split in results_d:

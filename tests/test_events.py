@@ -221,3 +221,20 @@ def test_sample_events_and_select_windows():
     w = fen_windows(np.arange(1000), 10)
     assert len(select_windows(w, 7, "uniform")) == 7
     assert len(select_windows(w, 7, "random", seed=1)) == 7
+
+
+def test_downsample_sum_pools_the_count_image(rng):
+    from ep2t import count_image
+
+    samples = [random_sample(rng, 300, 30, 20), random_sample(rng, 120, 30, 20)]
+    b = EventBatch.from_samples(samples, 30, 20, columns="xytp")
+    small = b.downsample(4)
+    assert (small.height, small.width) == (8, 5)  # ceil(30 / 4), ceil(20 / 4)
+    full = count_image(b)  # [B, 2, 30, 20]
+    padded = torch.nn.functional.pad(full, (0, 0, 0, 2))  # 30 rows -> 32, so 4x4 blocks tile it
+    pooled = torch.nn.functional.avg_pool2d(padded, 4) * 16
+    assert torch.allclose(count_image(small), pooled)
+    assert torch.equal(small.events[..., 2:], b.events[..., 2:]) and torch.equal(small.mask, b.mask)
+    assert b.downsample(1) is b
+    with pytest.raises(ValueError, match="positive int"):
+        b.downsample(0)

@@ -86,6 +86,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     assert set(d) == {"gray", "estat", "ep2t", "prior"}  # DeepI2P takes the grid representations
     for m in d.values():
         assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
+    for rep in ("gray", "estat", "ep2t"):
+        assert 0 <= d[rep]["frustum_auc"] <= 1 or np.isnan(d[rep]["frustum_auc"])
     assert "DeepI2P" in out
     # checkpoints were written atomically and a rerun resumes (no further epochs to train)
     assert (tmp_path / "run" / "ep2t.ckpt").exists() and not list((tmp_path / "run").glob("*.partial"))
@@ -109,3 +111,36 @@ def test_paper_profile_builds_paper_sized_models():
     assert d.ep2t.config.k == 64
     with pytest.raises(ValueError, match="quick"):
         Profile.get("huge")
+
+
+def test_roc_auc():
+    from tasks.registration import roc_auc
+
+    y = np.array([0, 0, 1, 1], bool)
+    assert roc_auc(np.array([0.1, 0.2, 0.8, 0.9]), y) == 1.0
+    assert roc_auc(np.array([0.9, 0.8, 0.2, 0.1]), y) == 0.0
+    assert roc_auc(np.full(4, 0.3), y) == 0.5  # ties count half: a constant score ranks nothing
+    assert np.isnan(roc_auc(np.ones(3), np.zeros(3, bool)))
+
+
+def test_deepi2p_reuses_a_frozen_lcd_ep2t():
+    """The quick profile's DeepI2P + EP2T reads the LCD-trained EP2T as a fixed tensoriser:
+    a copy, no gradients, kept in eval mode by ``train()``; only DeepI2P's own layers train."""
+    from tasks.registration import DeepI2PModel, LCDModel, Profile
+
+    prof = Profile.get("quick")
+    assert prof.deepi2p_ep2t == "lcd" and prof.grid == 64
+    lcd = LCDModel("ep2t", prof)
+    d = DeepI2PModel("ep2t", prof, frozen_ep2t=lcd.ep2t).train()
+    assert d.ep2t is not lcd.ep2t and not d.ep2t.training
+    assert not any(q.requires_grad for q in d.ep2t.parameters()) and any(q.requires_grad for q in d.net.parameters())
+    for a, b in zip(d.ep2t.state_dict().values(), lcd.ep2t.state_dict().values()):
+        assert torch.equal(a, b)
+    joint = DeepI2PModel("ep2t", prof)  # the paper: a new EP2T trained with DeepI2P
+    assert all(q.requires_grad for q in joint.ep2t.parameters())
+    import dataclasses
+
+    with pytest.raises(ValueError, match="deepi2p_ep2t"):
+        dataclasses.replace(prof, deepi2p_ep2t="shared")
+    with pytest.raises(ValueError, match="multiple of 16"):
+        dataclasses.replace(prof, grid=50)
