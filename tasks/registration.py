@@ -90,8 +90,8 @@ class Profile:
     def get(name: str) -> "Profile":
         if name == "quick":
             # grid 64: EP2T/E-Statistic tensorise at PatchNet's input size; 8x8x3 centres and 1024
-            # events per window: an EP2T step costs ~0.5 s on 2 cores, so 16 epochs fit the budget
-            return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 16, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd")
+            # events per window: an EP2T step costs ~0.6 s on 2 cores, so 12 epochs (240 steps) fit the budget
+            return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd")
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=24, solver_trans=3,
                            solver_refine=8, solver_points=2048)
