@@ -18,7 +18,7 @@ The classification network that predicts the labels is :mod:`adapters.deepi2p`.
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -68,10 +68,69 @@ def cell_labels(pts: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, he
     return inside, np.where(inside, cy * grid[0] + cx, -1)
 
 
+# world->camera rotation of a camera at yaw 0: z forward along world +x (horizontal), y down (world z up)
+_BASE = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def oriented_pose(position: np.ndarray, yaw: float, pitch: float = 0.0) -> np.ndarray:
+    """``T_cw`` of a camera at world ``position`` looking along ``yaw`` (about world z), tilted
+    by ``pitch`` (about its own x axis; positive looks down)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("x", pitch).as_matrix() @ _BASE @ Rotation.from_euler("z", yaw).as_matrix().T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.asarray(position, np.float64)
+    return T
+
+
+def frustum_score(pts: np.ndarray, logit: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, height: int, tau: float) -> float:
+    """How well a pose's frustum agrees with per-point ``logit [N]`` (log-odds of "inside"):
+    the sum of ``logit - tau`` over the points the pose puts inside the frustum.
+
+    This is the log-likelihood ratio of the pose against "every point outside" for a
+    classifier whose log-odds are shifted by ``-tau``; a per-query ``tau`` (see
+    :func:`search_orientation`) makes it indifferent to how confident the classifier is."""
+    inside, _ = cell_labels(pts, T_cw, K, width, height)
+    return float((np.asarray(logit, np.float64)[inside] - tau).sum())
+
+
+def search_orientation(pts: np.ndarray, p_inside: np.ndarray, K: np.ndarray, width: int, height: int, position: np.ndarray,
+                       inside_fraction: float, n_yaw: int = 72, pitches: Sequence[float] = (-0.2, 0.0, 0.2),
+                       top: int = 1) -> List[Tuple[np.ndarray, float, float]]:
+    """Exhaustive orientation search at a known ``position`` (a position prior): the ``top``
+    of ``n_yaw x len(pitches)`` orientations with the highest :func:`frustum_score`, best
+    first, as ``(T_cw, score, tau)``.
+
+    ``tau`` is the ``1 - inside_fraction`` quantile of the query's log-odds (``inside_fraction``:
+    the share of points inside the frustum in training, ~0.1), so a pose gains by covering the
+    query's most likely ``inside_fraction`` of the points and loses by covering the others.
+    A plain likelihood would not do: a cautious classifier (every p < 0.5) makes "look at as
+    few points as possible" the most likely pose. Unlike thresholded labels this uses the
+    whole ranking, so it gives a heading even when no point reaches p = 0.5."""
+    if not 0 < inside_fraction < 1:
+        raise ValueError(f"inside_fraction must be in (0, 1), got {inside_fraction}")
+    p = np.clip(np.asarray(p_inside, np.float64), 1e-6, 1 - 1e-6)
+    logit = np.log(p) - np.log1p(-p)
+    tau = float(np.quantile(logit, 1 - inside_fraction))
+    poses = np.stack([oriented_pose(position, yaw, pitch) for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False) for pitch in pitches])
+    # all candidate poses at once: camera coordinates [M, N, 3]; the same test as cell_labels
+    X = np.asarray(pts, np.float64) @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
+    z = X[..., 2]
+    front = z > 0.1
+    zs = np.where(front, z, 1.0)
+    u = K[0, 0] * X[..., 0] / zs + K[0, 2]
+    v = K[1, 1] * X[..., 1] / zs + K[1, 2]
+    inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    scores = (inside * (logit - tau)).sum(1)
+    order = np.argsort(-scores, kind="stable")[:top]
+    return [(poses[i], float(scores[i]), tau) for i in order]
+
+
 def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, height: int,
                cells: Optional[np.ndarray] = None, grid=(8, 8), n_yaw: int = 12, n_trans: int = 3,
                seed: int = 0, f_scale: float = 10.0, prior: Optional[np.ndarray] = None, refine_top: Optional[int] = None,
-               max_points: Optional[int] = None, max_nfev: int = 200) -> Tuple[np.ndarray, float]:
+               max_points: Optional[int] = None, max_nfev: int = 200, init: Optional[Sequence[np.ndarray]] = None) -> Tuple[np.ndarray, float]:
     """``T_cw`` (4x4) and its final cost from labels; restarts over yaw (about the world z
     axis, a camera looking horizontally) and translations.
 
@@ -80,6 +139,8 @@ def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, h
     optimises only the restarts with the lowest initial cost (the others are dropped after
     one cost evaluation); ``max_points`` solves on a random subset of the points. Both trade
     a little robustness for a large speed-up; the defaults optimise every restart on all points.
+    ``init``: start poses ``T_cw`` to use instead of the yaw x translation restarts (e.g. from
+    :func:`search_orientation`).
     """
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
@@ -94,10 +155,9 @@ def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, h
         if inside.sum() == 0:
             raise ValueError("solve_pose: no point is labelled inside the frustum in the subset; raise max_points")
     centre = pts[inside].mean(0)
-    # camera axes: z forward (horizontal), y down; world z up
-    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # world->camera for yaw 0 (looking +x)
-    starts = []
-    for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False):
+    base = _BASE
+    starts = [] if init is None else [np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]) for T in init]
+    for yaw in np.linspace(0, 2 * np.pi, n_yaw if init is None else 0, endpoint=False):
         R = base @ Rotation.from_euler("z", yaw).as_matrix().T  # camera looking along (cos yaw, sin yaw, 0)
         fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         for k in range(n_trans):

@@ -71,9 +71,13 @@ class Profile:
     max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
     deepi2p_epochs: int = 5
     scene_radius: float = 4.0  # DeepI2P scene points: the map within this radius of the position prior
-    solver_yaw: int = 12  # DeepI2P pose restarts (yaw x translation), all starting at the position prior
-    solver_trans: int = 2
-    solver_refine: int = 3  # restarts optimised (lowest initial cost); the rest are dropped after one evaluation
+    # DeepI2P pose: an orientation search at the position prior (solver_yaw headings x 3 pitches,
+    # ranked by agreement with the classifier: search_orientation), then least-squares refinement from the best
+    # solver_refine of them, kept only if it stays within solver_max_shift m of the prior and
+    # does not lower that agreement (0: no refinement)
+    solver_yaw: int = 72
+    solver_refine: int = 3
+    solver_max_shift: float = 1.0
     solver_points: int = 1024  # points the solver uses (random subset)
     grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see _collate
     # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
@@ -91,9 +95,10 @@ class Profile:
         if name == "quick":
             # grid 64: EP2T/E-Statistic tensorise at PatchNet's input size; 8x8x3 centres and 1024
             # events per window: an EP2T step costs ~0.6 s on 2 cores, so 12 epochs (240 steps) fit the budget
-            return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd")
+            return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd",
+                           solver_refine=0)  # measured: a refinement was never kept at this scale and cost ~0.5 s per query
         if name == "paper":
-            return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=24, solver_trans=3,
+            return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
                            solver_refine=8, solver_points=2048)
         raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")
 
@@ -299,18 +304,23 @@ class DeepI2PModel(nn.Module):
 
 def _scene_labels(b: Dict, items: List[Dict], prof: Profile) -> None:
     """Add ``scene_n`` (points relative to the prior / radius), ``inside`` and ``cell`` labels to a batch."""
-    from adapters.deepi2p_solver import cell_labels
-
     if "scene_points" not in items[0]:
         raise SystemExit("this E2P cache has no scene_points (DeepI2P needs map points inside and outside the frustum); "
                          "rebuild it with python -m tasks e2p-build, or use --frameworks lcd")
     pts = np.stack([it["scene_points"] for it in items]).astype(np.float64)
     prior = np.stack([it["scene_prior"] for it in items]).astype(np.float64)
-    crop = items[0]["frame"].shape[0]
-    labels = [cell_labels(p, it["T_cw"].astype(np.float64), it["K"].astype(np.float64), crop, crop, CELL_GRID) for p, it in zip(pts, items)]
+    labels = [_scene_labels_of(it) for it in items]
     b["scene_n"] = torch.from_numpy(((pts - prior[:, None]) / prof.scene_radius).astype(np.float32))
     b["inside"] = torch.from_numpy(np.stack([l[0] for l in labels]))
     b["cell"] = torch.from_numpy(np.stack([np.maximum(l[1], 0) for l in labels]).astype(np.int64))
+
+
+def _scene_labels_of(it: Dict):
+    """GT ``(inside [P], cell [P])`` of one sample's scene points."""
+    from adapters.deepi2p_solver import cell_labels
+
+    crop = it["frame"].shape[0]
+    return cell_labels(it["scene_points"].astype(np.float64), it["T_cw"].astype(np.float64), it["K"].astype(np.float64), crop, crop, CELL_GRID)
 
 
 def _collate_deepi2p(prof: Profile):
@@ -348,37 +358,47 @@ def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, c
 
 
 @torch.no_grad()
-def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: int = 0) -> Tuple[Dict[str, float], np.ndarray]:
-    """Per query: predicted frustum/cell labels -> robust SE(3) solve. Returns metrics over all
-    queries (a failed solve, e.g. no point labelled inside, counts as the prior pose with yaw 0)."""
-    from adapters.deepi2p_solver import solve_pose
+def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, inside_fraction: float, seed: int = 0) -> Tuple[Dict[str, float], np.ndarray]:
+    """Per query: the network's per-point p(inside) and cells -> pose (see ``Profile.solver_*``):
+    :func:`~adapters.deepi2p_solver.search_orientation` at the position prior, then
+    :func:`~adapters.deepi2p_solver.solve_pose` (robust least squares on the thresholded labels
+    and cells) from the best orientations. The refined pose replaces the searched one only if
+    its camera stays within ``solver_max_shift`` of the prior and its score is not lower
+    ("refined %"; with no point at p >= 0.5 there is nothing to refine). ``inside_fraction``:
+    the training split's share of scene points inside the frustum. Metrics over all queries."""
+    from adapters.deepi2p_solver import frustum_score, search_orientation, solve_pose
 
     model.eval()
     ds = _Split(items, prof, seed, False)
-    preds, acc, solved, scores, labels, t_net, t_solve = [], [], [], [], [], 0.0, 0.0
+    preds, acc, refined, scores, labels, t_net, t_solve = [], [], [], [], [], 0.0, 0.0
     for s in range(0, len(items), prof.batch):
         chunk = [ds[i] for i in range(s, min(s + prof.batch, len(items)))]
         b = _collate_deepi2p(prof)(chunk)
         t0 = time.perf_counter()
         fr, cells = model(b)
         t_net += time.perf_counter() - t0
-        inside = fr.argmax(-1).bool().numpy()
+        prob = fr.float().softmax(-1)[..., 1].numpy().astype(np.float64)
+        inside = prob >= 0.5
         cell = cells.argmax(-1).numpy()
         acc.append((inside == b["inside"].numpy()).mean())
-        scores.append(fr.float().softmax(-1)[..., 1].numpy().ravel())
+        scores.append(prob.ravel())
         labels.append(b["inside"].numpy().ravel())
         for j, it in enumerate(chunk):
             t0 = time.perf_counter()
-            pts = it["scene_points"].astype(np.float64)
-            crop = it["frame"].shape[0]
-            try:
-                T, _ = solve_pose(pts, inside[j], it["K"].astype(np.float64), crop, crop, cells=cell[j], grid=CELL_GRID,
-                                  n_yaw=prof.solver_yaw, n_trans=prof.solver_trans, seed=seed, prior=it["scene_prior"],
-                                  refine_top=prof.solver_refine, max_points=prof.solver_points, max_nfev=100)
-                solved.append(True)
-            except ValueError:  # no point predicted inside: nothing to solve from; the prior with heading 0 stands in
-                T = _prior_pose(it["scene_prior"], 0.0)
-                solved.append(False)
+            pts, K = it["scene_points"].astype(np.float64), it["K"].astype(np.float64)
+            crop, prior = it["frame"].shape[0], it["scene_prior"].astype(np.float64)
+            cands = search_orientation(pts, prob[j], K, crop, crop, prior, inside_fraction, n_yaw=prof.solver_yaw, top=max(prof.solver_refine, 1))
+            T, score, tau = cands[0]
+            logit = np.log(np.clip(prob[j], 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(prob[j], 1e-6, 1 - 1e-6))
+            ok_refine = False
+            if prof.solver_refine and inside[j].any():
+                T1, _ = solve_pose(pts, inside[j], K, crop, crop, cells=cell[j], grid=CELL_GRID, seed=seed,
+                                   max_points=prof.solver_points, max_nfev=100, init=[c[0] for c in cands])
+                centre = -T1[:3, :3].T @ T1[:3, 3]
+                if (np.linalg.norm(centre - prior) <= prof.solver_max_shift
+                        and frustum_score(pts, logit, T1, K, crop, crop, tau) >= score):
+                    T, ok_refine = T1, True
+            refined.append(ok_refine)
             t_solve += time.perf_counter() - t0
             preds.append(T)
     T_pred = np.stack(preds)
@@ -386,7 +406,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, seed: in
     re, te = pose_errors(T_gt, T_pred)
     ok = (te < 0.5) & (re < 5.0)
     return ({"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
-             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "solved": float(np.mean(solved)), "queries": len(items),
+             "success": float(ok.mean()), "frustum_acc": float(np.mean(acc)), "refined": float(np.mean(refined)) if prof.solver_refine else float("nan"), "queries": len(items),
              "frustum_auc": roc_auc(np.concatenate(scores), np.concatenate(labels)),
              "ms_per_query": 1e3 * (t_net + t_solve) / max(len(items), 1)}, T_pred)
 
@@ -408,14 +428,9 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 def _prior_pose(prior: np.ndarray, yaw: float) -> np.ndarray:
     """World->camera pose at ``prior`` looking horizontally along ``yaw`` (camera z forward, y down, world z up)."""
-    from scipy.spatial.transform import Rotation
+    from adapters.deepi2p_solver import oriented_pose
 
-    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    R = base @ Rotation.from_euler("z", yaw).as_matrix().T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ np.asarray(prior, np.float64)
-    return T
+    return oriented_pose(prior, yaw)
 
 
 def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) -> Dict[str, Dict[str, float]]:
@@ -490,19 +505,20 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
 
 
 def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "solved %", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "refined %", "ms/query"]
     lines = []
     for split, per_rep in results.items():
         lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries;"
                      " frustum AUC: 0.5 = no better than chance at ranking points inside;"
-                     " solved % = queries with at least one point classified inside, the others fall back to the prior)")
+                     " pose = orientation search at the position prior ranked by the classifier, refined % = queries where"
+                     " the least-squares refinement was kept)")
         lines.append("| representation | " + " | ".join(cols) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
         for rep, m in per_rep.items():
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
                    f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
                    f"{m['frustum_auc']:.3f}" if "frustum_auc" in m else "-",
-                   f"{100 * m['solved']:.1f}" if "solved" in m else "-", f"{m['ms_per_query']:.1f}"]
+                   ("off" if np.isnan(m["refined"]) else f"{100 * m['refined']:.1f}") if "refined" in m else "-", f"{m['ms_per_query']:.1f}"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -594,6 +610,8 @@ def run(args: argparse.Namespace) -> Dict:
                         re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
                         projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+        if d_reps:  # the share of scene points inside the frustum over the training samples (the orientation search's prior)
+            inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in train_items]))
         for rep in d_reps:
             frozen = lcd_ep2t if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" else None
             if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" and frozen is None:
@@ -602,7 +620,7 @@ def run(args: argparse.Namespace) -> Dict:
             if not dist.main:
                 continue
             for split in results_d:
-                m, T_pred = eval_deepi2p(model, items[split], prof, args.seed)
+                m, T_pred = eval_deepi2p(model, items[split], prof, inside_fraction, args.seed)
                 results_d[split][rep] = m
                 if not args.data:
                     seq = items[split][0]["seq"]

@@ -65,3 +65,46 @@ def test_solver_with_prior_and_pruned_restarts():
     T, _ = solve_pose(pts, inside, K, 128, 128, cells=cells, n_yaw=12, n_trans=2, prior=prior, refine_top=3, max_nfev=100)
     re, te = pose_errors(T_cw, T)
     assert re < 5.0 and te < 0.3, (re, te)
+
+
+def test_orientation_search_finds_the_heading_from_cautious_probabilities():
+    """A cautious classifier (p in 0.2-0.4 inside, 0.01-0.1 outside: no point reaches 0.5)
+    still fixes the heading: the GT pose scores best, where a plain likelihood would prefer
+    the pose that sees the fewest points."""
+    from adapters.deepi2p_solver import frustum_score, oriented_pose, search_orientation
+
+    pts, K, _ = _scene(2)
+    C = np.array([0.3, -0.2, 1.5])
+    T_cw = oriented_pose(C, np.deg2rad(40.0), 0.0)
+    assert np.allclose(-T_cw[:3, :3].T @ T_cw[:3, 3], C)  # the camera sits at C
+    assert np.allclose(T_cw[:3, :3].T @ [0, 0, 1], [np.cos(np.deg2rad(40)), np.sin(np.deg2rad(40)), 0])  # looking along yaw 40
+    inside, _ = cell_labels(pts, T_cw, K, 128, 128)
+    rng = np.random.default_rng(0)
+    p = np.where(inside, rng.uniform(0.2, 0.4, len(pts)), rng.uniform(0.01, 0.1, len(pts)))
+    (T, score, tau), second = search_orientation(pts, p, K, 128, 128, C, inside.mean(), n_yaw=72, top=2)
+    re, te = pose_errors(T_cw, T)
+    assert re < 1e-6 and te < 1e-9  # 40 deg is on the 5-deg grid
+    logit = np.log(p / (1 - p))
+    assert np.isclose(score, frustum_score(pts, logit, T_cw, K, 128, 128, tau)) and score > second[1]
+    # the vectorised search scores every candidate as the per-pose reference does
+    every = search_orientation(pts, p, K, 128, 128, C, inside.mean(), n_yaw=24, top=10 ** 6)
+    assert len(every) == 72
+    assert np.allclose([c[1] for c in every], [frustum_score(pts, logit, c[0], K, 128, 128, tau) for c in every])
+    # inverted probabilities turn the camera away
+    (T_bad, _, _), = search_orientation(pts, 1 - p, K, 128, 128, C, inside.mean(), n_yaw=72)
+    assert pose_errors(T_cw, T_bad)[0] > 30
+    with pytest.raises(ValueError, match="inside_fraction"):
+        search_orientation(pts, p, K, 128, 128, C, 0.0)
+
+
+def test_solver_refines_from_given_starts():
+    from adapters.deepi2p_solver import oriented_pose
+
+    pts, K, T_cw = _scene()
+    inside, cells = cell_labels(pts, T_cw, K, 128, 128)
+    C = -T_cw[:3, :3].T @ T_cw[:3, 3]
+    fwd = T_cw[:3, :3].T @ [0, 0, 1]
+    start = oriented_pose(C + [0.2, 0.1, 0.0], np.arctan2(fwd[1], fwd[0]) + np.deg2rad(8))  # 8 deg and 0.22 m off
+    T, _ = solve_pose(pts, inside, K, 128, 128, cells=cells, init=[start], max_nfev=200)
+    re, te = pose_errors(T_cw, T)
+    assert re < 2.0 and te < 0.15, (re, te)
