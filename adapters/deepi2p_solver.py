@@ -14,6 +14,11 @@ pixels:
 
 At the true pose every residual is zero (tested).
 
+With a position prior and a classifier too weak to label any point inside with p >= 0.5,
+:func:`search_orientation` gives the heading instead: every orientation on a grid at the
+prior, scored by the classifier's log-odds over the points it would see (vectorised;
+:func:`frustum_score` is the per-pose reference). Its best poses can seed ``solve_pose(init=...)``.
+
 The classification network that predicts the labels is :mod:`adapters.deepi2p`.
 """
 from __future__ import annotations
