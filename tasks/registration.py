@@ -568,7 +568,9 @@ def run(args: argparse.Namespace) -> Dict:
     if "train" not in splits or "test" not in splits:
         raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
     items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
-    config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "data": str(cache),
+    # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
+    tseed = args.seed if getattr(args, "train_seed", None) is None else args.train_seed
+    config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "train_seed": tseed, "data": str(cache),
               "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name}
     (out / "config.json").write_text(json.dumps(config, indent=2))
     results: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in items if s != "train"}
@@ -585,7 +587,7 @@ def run(args: argparse.Namespace) -> Dict:
     with tqdm(total=total, desc="registration", unit="step", disable=None if dist.main else True) as bar:
         lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
         for rep in reps:
-            model = train_model(rep, train_items, prof, args.seed, out / f"{rep}.ckpt", bar, dist, args.amp)
+            model = train_model(rep, train_items, prof, tseed, out / f"{rep}.ckpt", bar, dist, args.amp)
             if rep == "ep2t":
                 lcd_ep2t = model.ep2t
             if not dist.main:
@@ -616,7 +618,7 @@ def run(args: argparse.Namespace) -> Dict:
             frozen = lcd_ep2t if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" else None
             if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" and frozen is None:
                 print("DeepI2P + EP2T: no LCD-trained EP2T in this run (ep2t not among the LCD representations): training it jointly")
-            model = train_deepi2p(rep, train_items, prof, args.seed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp, frozen)
+            model = train_deepi2p(rep, train_items, prof, tseed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp, frozen)
             if not dist.main:
                 continue
             for split in results_d:
@@ -667,7 +669,8 @@ def add_parser(sub) -> None:
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
     p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the synthetic world's seed (and the training seed unless --train-seed)")
+    p.add_argument("--train-seed", type=int, default=None, help="initialisation / sampling seed on the same data (run-to-run spread)")
     p.add_argument("--frameworks", default="lcd,deepi2p", help="lcd (retrieval), deepi2p (classification + pose solve), or both")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.set_defaults(fn=run)

@@ -74,8 +74,9 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
                                                  "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32, scene_points=128)
     args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / "run"), work=str(tmp_path),
-                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False, amp="off")
+                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False, amp="off", train_seed=3)
     run(args)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train_seed"] == 3  # the data seed stays 0
     out = capsys.readouterr().out
     assert "Grayscale image" in out and "EP2T w/o TR" in out and "official top10-min" in out
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["results"]["test"]
