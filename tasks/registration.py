@@ -125,6 +125,8 @@ def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray
            "TE_mean": float(te[:, 0].mean()), "TE_median": float(np.median(te[:, 0])),
            "success": float(ok[:, 0].mean()), "R@1": float(ok[:, :1].any(1).mean()),
            "R@5": float(ok[:, :5].any(1).mean()), "R@10": float(ok[:, :10].any(1).mean()), "queries": int(len(q_desc))}
+    # retrieval collapse ("hubs"): how many different gallery samples the queries' top-1 hits
+    out["distinct_top1"] = int(len(np.unique(order[:, 0])))
     # the best any retrieval could do: some gallery pose within the thresholds
     re_all, te_all = pose_errors(q_pose[:, None], g_pose[None])
     out["oracle_success"] = float(((te_all < te_thr) & (re_all < re_thr)).any(1).mean())
@@ -486,7 +488,7 @@ def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np
 
 
 def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "R@1", "R@5", "R@10", "oracle %", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "R@1", "R@5", "R@10", "oracle %", "distinct top-1", "ms/query"]
     if official:
         cols += ["official top10-min RE", "TE"]
     lines = []
@@ -497,7 +499,8 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
         for rep, m in per_rep.items():
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}",
                    f"{100 * m['success']:.1f}", f"{100 * m['R@1']:.1f}", f"{100 * m['R@5']:.1f}", f"{100 * m['R@10']:.1f}",
-                   f"{100 * m['oracle_success']:.1f}", f"{m['ms_per_query']:.1f}"]
+                   f"{100 * m['oracle_success']:.1f}", f"{m['distinct_top1']} / {m['queries']}" if "distinct_top1" in m else "-",
+                   f"{m['ms_per_query']:.1f}"]
             if official:
                 row += [f"{m['official_top10_min_RE']:.2f}", f"{m['official_top10_min_TE']:.3f}"] if "official_top10_min_RE" in m else ["-", "-"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
@@ -647,6 +650,7 @@ def run(args: argparse.Namespace) -> Dict:
     if d_reps:
         table += "\n" + format_deepi2p_table(results_d)
     table += ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
+              " distinct top-1 = different gallery samples retrieved first over all queries (few = collapse onto 'hub' descriptors);"
               " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
               " DeepI2P: grayscale 7.922 / 0.370, E-Statistic 6.748 / 0.250, EP2T 5.127 / 0.164")
     wall = time.perf_counter() - t_start

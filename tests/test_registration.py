@@ -39,6 +39,9 @@ def test_retrieval_metrics_perfect_and_shuffled():
     m2 = retrieval_metrics(g[perm], g, g_pose.copy(), g_pose)
     assert m2["success"] == np.mean(perm == np.arange(20))
     assert m2["R@10"] >= m2["R@5"] >= m2["R@1"]
+    assert m["distinct_top1"] == 20
+    hub = retrieval_metrics(np.repeat(g[:1], 20, 0), g, g_pose.copy(), g_pose)  # every query retrieves gallery item 0
+    assert hub["distinct_top1"] == 1 and hub["success"] == 1 / 20
 
 
 def test_lcd_modules_and_losses():
