@@ -394,12 +394,16 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, inside_f
             logit = np.log(np.clip(prob[j], 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(prob[j], 1e-6, 1 - 1e-6))
             ok_refine = False
             if prof.solver_refine and inside[j].any():
-                T1, _ = solve_pose(pts, inside[j], K, crop, crop, cells=cell[j], grid=CELL_GRID, seed=seed,
-                                   max_points=prof.solver_points, max_nfev=100, init=[c[0] for c in cands])
-                centre = -T1[:3, :3].T @ T1[:3, 3]
-                if (np.linalg.norm(centre - prior) <= prof.solver_max_shift
-                        and frustum_score(pts, logit, T1, K, crop, crop, tau) >= score):
-                    T, ok_refine = T1, True
+                try:
+                    T1, _ = solve_pose(pts, inside[j], K, crop, crop, cells=cell[j], grid=CELL_GRID, seed=seed,
+                                       max_points=prof.solver_points, max_nfev=100, init=[c[0] for c in cands])
+                except ValueError:  # the solver's random point subset kept no inside-labelled point
+                    T1 = None
+                if T1 is not None:
+                    centre = -T1[:3, :3].T @ T1[:3, 3]
+                    if (np.linalg.norm(centre - prior) <= prof.solver_max_shift
+                            and frustum_score(pts, logit, T1, K, crop, crop, tau) >= score):
+                        T, ok_refine = T1, True
             refined.append(ok_refine)
             t_solve += time.perf_counter() - t0
             preds.append(T)

@@ -92,6 +92,28 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
         assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
     for rep in ("gray", "estat", "ep2t"):
         assert 0 <= d[rep]["frustum_auc"] <= 1 or np.isnan(d[rep]["frustum_auc"])
+    assert all(np.isnan(d[rep]["refined"]) for rep in ("gray", "estat", "ep2t"))  # the quick profile does not refine
+    # the pose stage end to end with an oracle classifier (the GT labels as confident logits):
+    # the orientation search plus the guarded least-squares refinement of the paper profile
+    import dataclasses
+
+    from tasks.data.e2p import E2PDataset
+    from tasks.registration import Profile, eval_deepi2p
+
+    class Oracle(torch.nn.Module):
+        def forward(self, b):
+            sign = 2.0 * b["inside"].float() - 1.0  # +1 inside, -1 outside
+            fr = torch.stack([-4.0 * sign, 4.0 * sign], -1)
+            return fr, torch.nn.functional.one_hot(b["cell"], 64).float() * 8.0
+
+    prof = dataclasses.replace(Profile.get("quick"), solver_refine=2)
+    test = E2PDataset(tmp_path / "cache" / "test.h5")
+    # the tiny world's 128 scene points near the prior all lie outside the 32-px view: add the
+    # sample's 64 frustum points so that a third of the scene is inside
+    items = [dict(it, scene_points=np.concatenate([it["points"], it["scene_points"]])) for it in (test[i] for i in range(min(4, len(test))))]
+    m, T_pred = eval_deepi2p(Oracle(), items, prof, inside_fraction=1 / 3)
+    assert m["frustum_auc"] == 1.0 and m["refined"] > 0  # GT labels: the refinement is kept
+    assert m["RE_median"] < 5.0 and m["TE_median"] < 0.5, m
     assert "DeepI2P" in out
     # checkpoints were written atomically and a rerun resumes (no further epochs to train)
     assert (tmp_path / "run" / "ep2t.ckpt").exists() and not list((tmp_path / "run").glob("*.partial"))
