@@ -96,7 +96,7 @@ class Profile:
             # grid 64: EP2T/E-Statistic tensorise at PatchNet's input size; 8x8x3 centres and 1024
             # events per window: an EP2T step costs ~0.6 s on 2 cores, so 12 epochs (240 steps) fit the budget
             return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd",
-                           solver_refine=0)  # measured: a refinement was never kept at this scale and cost ~0.5 s per query
+                           solver_refine=0)  # measured (likelihood acceptance): never kept at this scale, ~0.5 s per query
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
                            solver_refine=8, solver_points=2048)
