@@ -94,6 +94,9 @@ def test_lpips_loads_a_local_alexnet_file(tmp_path, monkeypatch):
     sd = torchvision.models.alexnet(weights=None).state_dict()
     torch.save(sd, tmp_path / "alexnet-owt-local.pth")
     monkeypatch.setattr(torch.hub, "load_state_dict_from_url", lambda *a, **k: pytest.fail("LPIPS tried to download"))
+    import socket
+
+    monkeypatch.setattr(socket.socket, "connect", lambda *a, **k: pytest.fail("LPIPS opened a network connection"))
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "empty_hub"))
     fn, why = lpips_metric.make_lpips(tmp_path / "alexnet-owt-local.pth")
     assert fn is not None, why

@@ -40,15 +40,23 @@ def make_lpips(path: Optional[Path] = None, device: str = "cpu") -> Tuple[Option
         return None, f"the lpips package cannot be imported ({e})"
     import warnings
 
-    # both weight files are local: lpips' own linear layers ship inside the package, and the
-    # backbone is built empty (pnet_rand=True, i.e. torchvision alexnet(weights=None)) and
-    # filled from ``weights`` below; nothing touches the network
+    # Built with nothing pretrained (pretrained=False: no linear layers loaded; pnet_rand=True:
+    # torchvision alexnet(weights=None)), then filled from two local files: lpips' linear
+    # layers, which ship inside the package, and the backbone from ``weights``. No code path
+    # here can reach the network.
     lin = Path(lpips.__file__).parent / "weights" / "v0.1" / "alex.pth"
     if not lin.is_file():
         return None, f"the lpips package lacks its linear-layer weights ({lin})"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # torchvision's deprecation note for pretrained=False
-        model = lpips.LPIPS(net="alex", pretrained=True, pnet_rand=True, model_path=str(lin), verbose=False)
+        model = lpips.LPIPS(net="alex", pretrained=False, pnet_rand=True, verbose=False)
+    lin_sd = torch.load(lin, map_location="cpu", weights_only=True)
+    # ``lin0..lin4`` are the layers; ``lins.*`` names the same modules again, and the
+    # scaling layer's constants are set in the constructor
+    missing = [k for k in model.state_dict() if k.startswith("lin") and not k.startswith("lins.") and k not in lin_sd]
+    if missing:
+        return None, f"{lin}: not lpips' linear-layer weights (missing {missing[0]})"
+    model.load_state_dict(lin_sd, strict=False)  # the backbone's keys are not in this file
     sd = torch.load(weights, map_location="cpu", weights_only=True)
     # lpips keeps torchvision's AlexNet feature layers in slices named by their original index
     mapped = {}
