@@ -107,7 +107,7 @@ def deepi2p_loss(frustum: Tensor, cells: Tensor, inside: Tensor, cell_idx: Tenso
     clamped to [0.5, 0.95] (only ~10 % of a scene's points lie in the frustum, and with
     alpha = 0.5 a short training run settles on "everything outside"). The registration
     benchmark keeps 0.5: with the balanced weight its quick profile classified more points
-    inside but the poses solved from them were worse than the prior (see the README).
+    inside but the poses solved from them were worse than the prior.
     """
     if alpha is None:
         alpha = float((1 - inside.float().mean()).clamp(0.5, 0.95))

@@ -89,6 +89,12 @@ def oriented_pose(position: np.ndarray, yaw: float, pitch: float = 0.0) -> np.nd
     return T
 
 
+def log_odds(p_inside: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """``log(p / (1 - p))`` of probabilities clipped to ``[eps, 1 - eps]``."""
+    p = np.clip(np.asarray(p_inside, np.float64), eps, 1 - eps)
+    return np.log(p) - np.log1p(-p)
+
+
 def frustum_score(pts: np.ndarray, logit: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, height: int, tau: float) -> float:
     """How well a pose's frustum agrees with per-point ``logit [N]`` (log-odds of "inside"):
     the sum of ``logit - tau`` over the points the pose puts inside the frustum.
@@ -115,8 +121,7 @@ def search_orientation(pts: np.ndarray, p_inside: np.ndarray, K: np.ndarray, wid
     whole ranking, so it gives a heading even when no point reaches p = 0.5."""
     if not 0 < inside_fraction < 1:
         raise ValueError(f"inside_fraction must be in (0, 1), got {inside_fraction}")
-    p = np.clip(np.asarray(p_inside, np.float64), 1e-6, 1 - 1e-6)
-    logit = np.log(p) - np.log1p(-p)
+    logit = log_odds(p_inside)
     tau = float(np.quantile(logit, 1 - inside_fraction))
     poses = np.stack([oriented_pose(position, yaw, pitch) for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False) for pitch in pitches])
     # all candidate poses at once: camera coordinates [M, N, 3]; the same test as cell_labels

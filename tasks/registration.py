@@ -289,7 +289,7 @@ class DeepI2PModel(nn.Module):
                 self.ep2t_frozen = True
             else:
                 self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
-        c = {"gray": 1, "estat": 13, "ep2t": self.ep2t.out_channels if rep == "ep2t" else 0}[rep]
+        c = self.ep2t.out_channels if rep == "ep2t" else {"gray": 1, "estat": 13}[rep]
         self.net = DeepI2PNet(c, CELL_GRID, width=16)
 
     def train(self, mode: bool = True) -> "DeepI2PModel":
@@ -368,7 +368,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, inside_f
     its camera stays within ``solver_max_shift`` of the prior and its score is not lower
     ("refined %"; with no point at p >= 0.5 there is nothing to refine). ``inside_fraction``:
     the training split's share of scene points inside the frustum. Metrics over all queries."""
-    from adapters.deepi2p_solver import frustum_score, search_orientation, solve_pose
+    from adapters.deepi2p_solver import frustum_score, log_odds, search_orientation, solve_pose
 
     model.eval()
     ds = _Split(items, prof, seed, False)
@@ -391,7 +391,6 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, inside_f
             crop, prior = it["frame"].shape[0], it["scene_prior"].astype(np.float64)
             cands = search_orientation(pts, prob[j], K, crop, crop, prior, inside_fraction, n_yaw=prof.solver_yaw, top=max(prof.solver_refine, 1))
             T, score, tau = cands[0]
-            logit = np.log(np.clip(prob[j], 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(prob[j], 1e-6, 1 - 1e-6))
             ok_refine = False
             if prof.solver_refine and inside[j].any():
                 try:
@@ -402,7 +401,7 @@ def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, inside_f
                 if T1 is not None:
                     centre = -T1[:3, :3].T @ T1[:3, 3]
                     if (np.linalg.norm(centre - prior) <= prof.solver_max_shift
-                            and frustum_score(pts, logit, T1, K, crop, crop, tau) >= score):
+                            and frustum_score(pts, log_odds(prob[j]), T1, K, crop, crop, tau) >= score):
                         T, ok_refine = T1, True
             refined.append(ok_refine)
             t_solve += time.perf_counter() - t0
@@ -432,13 +431,6 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
-def _prior_pose(prior: np.ndarray, yaw: float) -> np.ndarray:
-    """World->camera pose at ``prior`` looking horizontally along ``yaw`` (camera z forward, y down, world z up)."""
-    from adapters.deepi2p_solver import oriented_pose
-
-    return oriented_pose(prior, yaw)
-
-
 def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) -> Dict[str, Dict[str, float]]:
     """Trivial references: uniformly random retrieval (exact expectation over the gallery) and
     the position prior with a random heading (DeepI2P's input without any learning)."""
@@ -451,8 +443,10 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
            "oracle_success": float(ok.any(1).mean()), "queries": len(q_items), "ms_per_query": 0.0}
     out = {"random": rnd}
     if "scene_prior" in q_items[0]:
+        from adapters.deepi2p_solver import oriented_pose
+
         rng = np.random.default_rng(seed)
-        T = np.stack([_prior_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
+        T = np.stack([oriented_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
         re, te = pose_errors(q_pose, T)
         out["prior"] = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()),
                         "TE_median": float(np.median(te)), "success": float(((te < 0.5) & (re < 5.0)).mean()), "queries": len(q_items),
