@@ -9,7 +9,8 @@
   decoder FC D->1024->1024->N*3. Input: point patches normalised to the unit sphere.
 * :func:`lcd_loss`: MSE(2D reconstruction) + Chamfer(3D reconstruction) + triplet loss
   (margin 0.2, squared distances, hardest negative in the batch) between the two
-  descriptor sets.
+  descriptor sets; other views of the same place (:func:`same_place_mask`) are not
+  negatives.
 * :class:`PointFeatureEncoder`: the "EP2T w/o TR" 2D side: EP2T point features, max-pool
   over events, linear to D (no tensorisation, no decoder).
 """
@@ -94,24 +95,51 @@ def chamfer(a: Tensor, b: Tensor) -> Tensor:
     return d.amin(2).mean() + d.amin(1).mean()
 
 
-def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2) -> Tensor:
+def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None) -> Tensor:
     """Triplet loss on squared distances; positives are matching rows, the hardest negative
-    is taken over the batch in both directions (2D anchor -> 3D, 3D anchor -> 2D)."""
+    is taken over the batch in both directions (2D anchor -> 3D, 3D anchor -> 2D).
+
+    ``same_place`` ``[B, B]`` bool marks pairs that are *not* negatives although they are
+    different samples: views of the same place (e.g. two flights past one spot, or
+    overlapping windows), whose retrieval counts as correct. Without it the hardest
+    "negative" is often such a view and the loss pushes apart what should match. An
+    anchor with no true negative left contributes nothing.
+    """
     dist = torch.cdist(d2d, d3d) ** 2  # [B, B]
     pos = dist.diagonal()
     b = dist.shape[0]
-    if b < 2:
-        return dist.new_zeros(())
-    off = dist + torch.eye(b, device=dist.device, dtype=dist.dtype) * 1e6
-    hard_a = off.amin(dim=1)
-    hard_b = off.amin(dim=0)
-    return (F.relu(pos - hard_a + margin) + F.relu(pos - hard_b + margin)).mean() / 2
+    excluded = torch.eye(b, device=dist.device, dtype=torch.bool)
+    if same_place is not None:
+        if same_place.shape != (b, b):
+            raise ValueError(f"same_place must be [{b}, {b}], got {tuple(same_place.shape)}")
+        excluded = excluded | same_place.to(dist.device, torch.bool)
+    off = dist.masked_fill(excluded, float("inf"))
+    terms = []
+    for hard in (off.amin(dim=1), off.amin(dim=0)):  # 2D anchors, then 3D anchors
+        valid = torch.isfinite(hard)
+        terms.append(F.relu(pos - hard + margin)[valid])
+    t = torch.cat(terms)
+    return t.mean() if t.numel() else dist.new_zeros(()) * dist.sum()
+
+
+def same_place_mask(T_cw: Tensor, te_thr: float = 0.5, re_thr: float = 5.0) -> Tensor:
+    """``[B, B]`` bool: pairs of world->camera poses ``[B, 4, 4]`` within ``te_thr`` m
+    (camera centres) and ``re_thr`` degrees (geodesic), i.e. where retrieving one for the
+    other would count as a success; the diagonal is True."""
+    T = T_cw.double()
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    C = -(R.transpose(1, 2) @ t.unsqueeze(-1)).squeeze(-1)  # camera centres
+    te = torch.cdist(C, C)
+    cos = ((torch.einsum("aji,bjk->abik", R, R).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    re = torch.rad2deg(torch.arccos(cos))
+    return (te < te_thr) & (re < re_thr)
 
 
 def lcd_loss(desc2d: Tensor, desc3d: Tensor, recon2d: Optional[Tensor], target2d: Optional[Tensor],
-             recon3d: Tensor, points: Tensor, margin: float = 0.2) -> Dict[str, Tensor]:
-    """The LCD objective; returns the terms and their sum under ``"loss"``."""
-    out = {"triplet": triplet_hardest(desc2d, desc3d, margin), "chamfer": chamfer(recon3d, points)}
+             recon3d: Tensor, points: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None) -> Dict[str, Tensor]:
+    """The LCD objective; returns the terms and their sum under ``"loss"``
+    (``same_place``: see :func:`triplet_hardest`)."""
+    out = {"triplet": triplet_hardest(desc2d, desc3d, margin, same_place), "chamfer": chamfer(recon3d, points)}
     out["recon2d"] = F.mse_loss(recon2d, target2d) if recon2d is not None else desc2d.new_zeros(())
     out["loss"] = out["triplet"] + out["chamfer"] + out["recon2d"]
     return out

@@ -83,6 +83,12 @@ class Profile:
     # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
     # trained with LCD in the same run, frozen (a fixed learned tensoriser: the CPU budget)
     deepi2p_ep2t: str = "joint"
+    # LCD's triplet: other views of the same place in a batch (within the success thresholds)
+    # are not negatives (adapters.lcd.same_place_mask); False = every other sample is one
+    same_place: bool = True
+    # per-pixel refractory filter (s) on every stream before the FEN windows (tasks.data.filters):
+    # bursts at HDR emitter edges would otherwise fill the challenging flight's windows
+    refractory: float = 1e-3
 
     def __post_init__(self) -> None:
         if self.deepi2p_ep2t not in ("joint", "lcd"):
@@ -222,12 +228,15 @@ def _collate(items: List[Dict], grid: int = 0) -> Dict:
     return b
 
 
-def _lcd_step(ctx, b) -> Dict[str, float]:
-    from adapters.lcd import lcd_loss
+def _lcd_step(ctx, b, same_place: bool = True) -> Dict[str, float]:
+    from adapters.lcd import lcd_loss, same_place_mask
 
     with ctx.autocast():
         d2, rec2, tgt2, d3, rec3 = ctx.models["lcd"](b)
-    loss = lcd_loss(d2.float(), d3.float(), rec2 if rec2 is None else rec2.float(), tgt2, rec3.float(), b["points_n"])["loss"]
+    # samples of one place (the flights share a path; windows overlap) are not each other's negatives
+    same = same_place_mask(b["T_cw"]) if same_place else None
+    loss = lcd_loss(d2.float(), d3.float(), rec2 if rec2 is None else rec2.float(), tgt2, rec3.float(), b["points_n"],
+                    same_place=same)["loss"]
     ctx.backward_step(loss, "lcd")
     return {"loss": loss.item()}
 
@@ -243,7 +252,7 @@ def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckp
     # cosine decay over the epochs: the last epochs move the model little, so the evaluated
     # model does not depend on where in a noisy trajectory training happened to stop
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))
-    spec = TaskSpec({"lcd": model}, {"lcd": opt}, _lcd_step, _Split(train_items, prof, seed, True), functools.partial(_collate, grid=prof.grid),
+    spec = TaskSpec({"lcd": model}, {"lcd": opt}, functools.partial(_lcd_step, same_place=prof.same_place), _Split(train_items, prof, seed, True), functools.partial(_collate, grid=prof.grid),
                     schedulers={"lcd": sched}, config={"experiment": "registration", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
     fit(spec, EngineConfig(epochs=prof.epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"registration {rep}", bar=bar)
     return model
@@ -263,7 +272,7 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
     return np.concatenate(out), t_total / max(len(items), 1)
 
 
-CACHE_NAME = "cache_v5"  # bump when the E2P sample format changes (v4: scene points for DeepI2P; v5: overlapping test windows)
+CACHE_NAME = "cache_v6"  # bump when the E2P sample format changes (v4: scene points for DeepI2P; v5: overlapping test windows; v6: 1 ms refractory filter, overlapping challenging windows)
 DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
 CELL_GRID = (8, 8)
 
@@ -524,6 +533,19 @@ def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str
     return "\n".join(lines)
 
 
+def data_fingerprint(raw: Path) -> Optional[str]:
+    """One hex string for the generated sequences (their ``events_sha1`` in the manifest):
+    two runs with equal fingerprints trained and tested on bit-identical events."""
+    import hashlib
+
+    try:
+        seqs = json.loads((raw / "manifest.json").read_text())["sequences"]
+        parts = [f"{name}:{seqs[name]['events_sha1']}" for name in sorted(seqs)]
+    except (OSError, KeyError, ValueError):
+        return None  # data made by an older generator (no fingerprints)
+    return hashlib.sha1(",".join(parts).encode()).hexdigest()[:12]
+
+
 def run(args: argparse.Namespace) -> Dict:
     from tqdm import tqdm
 
@@ -547,7 +569,7 @@ def run(args: argparse.Namespace) -> Dict:
     out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v3"  # raw simulator output  # bump when the generator changes
+    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v4"  # raw simulator output; bump when the generator changes (v4: BLAS-free rendering)
     if args.data:
         cache = Path(args.data)
     elif not dist.main:  # rank 0 generates the data; the others wait for it
@@ -563,7 +585,8 @@ def run(args: argparse.Namespace) -> Dict:
             build(raw, cache, {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                                "test_challenging": ["indoor_flying4_challenging"]}, fen=prof.fen, n_points=prof.points, seed=args.seed,
                   train_stride=prof.fen // 4,  # overlapping windows: a denser gallery
-                  strides={"test": prof.fen // 2})  # and 2x the normal test queries (60 disjoint windows are too few to rank methods)
+                  strides={"test": prof.fen // 2, "test_challenging": prof.fen // 2},  # 2x the test queries (60 disjoint windows are too few to rank methods)
+                  refractory=prof.refractory)
         dist.barrier()  # the data is ready for the other ranks
     splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
     if "train" not in splits or "test" not in splits:
@@ -571,7 +594,9 @@ def run(args: argparse.Namespace) -> Dict:
     items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
     # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
     tseed = args.seed if getattr(args, "train_seed", None) is None else args.train_seed
+    fingerprint = data_fingerprint(data_root / "raw") if not args.data else None
     config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "train_seed": tseed, "data": str(cache),
+              "data_fingerprint": fingerprint,
               "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name}
     (out / "config.json").write_text(json.dumps(config, indent=2))
     results: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in items if s != "train"}
@@ -655,7 +680,8 @@ def run(args: argparse.Namespace) -> Dict:
     (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "wall_s": wall, "config": config}, indent=2))
     (out / "table.md").write_text(table + "\n")
     print(f"\nE2P registration, {config['label']}: {len(train_items)} training samples, {len(items['train'])} in the gallery, "
-          + ", ".join(f"{len(items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all")
+          + ", ".join(f"{len(items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"
+          + (f"; data fingerprint {fingerprint}" if fingerprint else ""))
     print(table)
     print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
     return {"results": results, "results_deepi2p": results_d, "out": str(out)}

@@ -267,3 +267,39 @@ def test_e2p_build_cache_dataset_collate(tmp_path):
     rep2 = build(tmp_path / "syn", tmp_path / "cli2", {"test": ["indoor_flying4"]}, fen=500, n_points=64, crop=32, strides={"test": 250})
     n1, n2 = rep["splits"]["test"]["samples"], rep2["splits"]["test"]["samples"]
     assert 2 * n1 - 2 <= n2 <= 2 * n1
+    # a refractory filter before windowing: fewer events, so no more windows than before
+    rep3 = build(tmp_path / "syn", tmp_path / "cli3", {"test": ["indoor_flying4"]}, fen=500, n_points=64, crop=32, refractory=0.02)
+    assert 0 < rep3["refractory_kept"]["indoor_flying4"] < 1 and rep3["refractory_s"] == 0.02
+    assert 0 < rep3["splits"]["test"]["samples"] <= n1
+
+
+def test_refractory_filter_matches_the_reference_and_wraps_a_sequence(mvsec_dir):
+    from tasks.data.filters import RefractoryFiltered, refractory_mask, refractory_mask_reference
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    x, y = rng.integers(0, 6, n), rng.integers(0, 5, n)  # few pixels: long per-pixel runs
+    t = np.sort(rng.uniform(0, 0.05, n))
+    t[100:110] = t[100]  # equal times (a simulator burst) on one pixel
+    x[100:110], y[100:110] = 7, 3  # a pixel no other event uses
+    for period in (0.0, 1e-4, 1e-3, 1e-2):
+        np.testing.assert_array_equal(refractory_mask(x, y, t, period), refractory_mask_reference(x, y, t, period))
+    keep = refractory_mask(x, y, t, 1e-3)
+    assert 0 < keep.sum() < n and keep[100] and not keep[101:110].any()  # one event per burst
+    for px in {(a, b) for a, b in zip(x, y)}:  # kept events of a pixel are >= period apart
+        sel = keep & (x == px[0]) & (y == px[1])
+        assert (np.diff(t[sel]) >= 1e-3).all()
+    assert refractory_mask(x[:0], y[:0], t[:0], 1e-3).shape == (0,)
+    with pytest.raises(ValueError, match="period"):
+        refractory_mask(x, y, t, -1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        refractory_mask(x, y, np.where(np.arange(n) == 5, np.nan, t), 1e-3)
+    # the wrapper: filtered events, everything else from the sequence
+    root = mvsec_dir[0]
+    seq = MVSECSequence(root / "seqA_data.hdf5")
+    f = RefractoryFiltered(seq, 0.05)
+    ev = seq.events()
+    np.testing.assert_array_equal(f.events(), ev[refractory_mask(ev[:, 0], ev[:, 1], ev[:, 2], 0.05)])
+    assert 0 < len(f) < len(seq) and f.kept_fraction == len(f) / len(seq)
+    assert f.name == seq.name and f.calib is seq.calib and len(f.times()) == len(f)
+    np.testing.assert_array_equal(f.events_between(0.2, 0.4), f.events()[(f.times() >= 0.2) & (f.times() < 0.4)])

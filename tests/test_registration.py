@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, triplet_hardest
+from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, same_place_mask, triplet_hardest
 from tasks.registration import pose_errors, retrieval_metrics
 
 
@@ -66,6 +66,32 @@ def test_lcd_modules_and_losses():
     mask = torch.tensor([[True] * 5, [False] * 5])
     out = enc(feats, mask)
     assert torch.isfinite(out).all() and out.shape == (2, 16)
+
+
+def test_same_place_views_are_not_negatives():
+    # samples 0 and 1: one place (0.3 m, 2 deg apart); 2: 1 m away; 3: at 0's spot, turned 10 deg
+    # _pose(yaw, t) is T_cw with translation t: camera centres 0, 0.3, 1.0 and 0 m from the origin
+    T = torch.from_numpy(np.stack([_pose(0, [0, 0, 0]), _pose(2, [0.3, 0, 0]), _pose(0, [1.0, 0, 0]), _pose(10, [0, 0, 0])]))
+    same = same_place_mask(T)
+    expect = torch.eye(4, dtype=torch.bool)
+    expect[0, 1] = expect[1, 0] = True
+    assert torch.equal(same, expect)
+    re, te = pose_errors(T[:, None].numpy(), T[None].numpy())  # agrees with the evaluation's thresholds
+    assert torch.equal(same, torch.from_numpy((re < 5) & (te < 0.5)))
+    # 2D and 3D descriptors of samples 0 and 1 are identical (they see the same place):
+    # every other pair is well separated, so only the 0<->1 "negative" violates the margin
+    e = torch.eye(4)
+    e[1] = e[0]
+    assert triplet_hardest(e, e).item() > 0
+    assert triplet_hardest(e, e, same_place=same).item() == 0.0
+    # an anchor whose every other sample is the same place has no negative: no term, no NaN
+    all_same = torch.ones(4, 4, dtype=torch.bool)
+    d = torch.randn(4, 8, requires_grad=True)
+    loss = triplet_hardest(d, d.detach(), same_place=all_same)
+    loss.backward()
+    assert loss.item() == 0.0 and torch.isfinite(d.grad).all()
+    with pytest.raises(ValueError, match="same_place"):
+        triplet_hardest(e, e, same_place=torch.ones(3, 3, dtype=torch.bool))
 
 
 def test_tiny_registration_end_to_end(tmp_path, capsys):

@@ -246,6 +246,34 @@ def test_ncars_dat_layout(tmp_path):
     np.testing.assert_array_equal((rec["a"] & 0x10000000) >> 28, (p > 0).astype(int))
 
 
+def test_render_is_bit_identical_across_threads_and_memory_layout(scene):
+    """The event simulator turns last-bit intensity differences into different events, so a
+    render must not depend on the thread count or on where the inputs sit in memory."""
+    from tasks.synthetic.geometry import apply_linear
+
+    r = Renderer(scene, Pinhole(width=64, height=48, fx=50, fy=50, cx=32, cy=24))
+    lo, hi = scene.free_space()
+    T = np.eye(4)
+    T[:3, 3] = (lo + hi) / 2
+    n = torch.get_num_threads()
+    try:
+        out = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            out.append(r.render(T)["irradiance"])
+    finally:
+        torch.set_num_threads(n)
+    np.testing.assert_array_equal(out[0], out[1])
+    x = torch.randn(1001, 3)
+    M = torch.randn(5, 3)
+    buf = torch.empty(1001 * 3 + 1)
+    shifted = buf[1:].view(1001, 3)  # the same values at another alignment
+    shifted.copy_(x)
+    assert torch.equal(apply_linear(x, M), apply_linear(shifted, M))
+    torch.testing.assert_close(apply_linear(x, M), x @ M.T)
+    np.testing.assert_allclose(apply_linear(x.numpy().astype(np.float64), M.numpy().astype(np.float64)), x.numpy() @ M.numpy().T, rtol=1e-5, atol=1e-5)
+
+
 def test_tiny_presets_run_deterministically(tmp_path):
     from tasks.synthetic.cli import run_preset
 
@@ -265,6 +293,9 @@ def test_tiny_presets_run_deterministically(tmp_path):
         assert g["davis/left/pose"].shape[1:] == (4, 4) and g["davis/left/flow_dist"].shape[1] == 2
     manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
     assert manifest["sequences"]["indoor_flying1"]["events"] == len(ea) > 0
+    again = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    fps = {n: q["events_sha1"] for n, q in manifest["sequences"].items()}
+    assert fps == {n: q["events_sha1"] for n, q in again["sequences"].items()} and len(set(fps.values())) == len(fps)
     assert (tmp_path / "a" / "indoor_flying1.png").stat().st_size > 1000
     with h5py.File(tmp_path / "a" / "vector" / "synthetic_room1.synced.left_event.hdf5") as v:
         assert v["events/t"].dtype == np.int64 and set(np.unique(v["events/p"][:])) <= {0, 1}

@@ -20,18 +20,20 @@ DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"
 
 def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000, n_points: int = 4096, max_windows: int = 0,
           seed: int = 0, voxel: float = 0.05, crop: int = 256, train_stride: Optional[int] = None, scene_points: int = 1024,
-          strides: Optional[Dict[str, int]] = None) -> Dict:
+          strides: Optional[Dict[str, int]] = None, refractory: float = 0.0) -> Dict:
     """Write ``<split>.h5`` E2P caches. Windows are ``fen`` events, disjoint unless the split has a
     stride: ``train_stride`` for "train", ``strides[split]`` for any (overlapping windows give a
-    denser gallery, or more test queries)."""
+    denser gallery, or more test queries). ``refractory`` > 0 (seconds) passes every stream
+    through a per-pixel refractory filter first (:mod:`tasks.data.filters`)."""
     from tqdm import tqdm
 
     from .e2p import build_samples, map_from_scans, sample_figure, write_cache
+    from .filters import RefractoryFiltered
     from .mvsec import MVSECSequence
 
     data, out = Path(data), Path(out)
     t0 = time.perf_counter()
-    report: Dict = {"data": str(data), "fen": fen, "points": n_points, "splits": {}}
+    report: Dict = {"data": str(data), "fen": fen, "points": n_points, "refractory_s": refractory, "splits": {}}
     plans = []
     for split, names in splits.items():
         seqs = []
@@ -41,7 +43,11 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 if split == "test_challenging" and splits is DEFAULT_SPLITS:
                     continue  # only the synthetic preset has it
                 raise FileNotFoundError(f"{f} not found: split '{split}' needs sequence '{name}'; check --data/--split")
-            seqs.append(MVSECSequence(f))
+            seq = MVSECSequence(f)
+            if refractory > 0:
+                seq = RefractoryFiltered(seq, refractory)
+                report.setdefault("refractory_kept", {})[name] = round(seq.kept_fraction, 4)
+            seqs.append(seq)
         if seqs:
             plans.append((split, seqs))
     stride_of = {"train": train_stride, **(strides or {})}
@@ -58,7 +64,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
                                          seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update,
                                          stride=stride_of.get(split), scene_points=scene_points)
-            path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "sequences": ",".join(x.name for x in seqs)})
+            path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "refractory_s": refractory, "sequences": ",".join(x.name for x in seqs)})
             pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
             if pick:
                 sample_figure(out / f"samples_{split}.png", pick, f"E2P {split}: events | frame | frustum points (GT pose)")
@@ -84,6 +90,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-windows", type=int, default=0, help="per sequence, evenly spread (0 = all)")
     p.add_argument("--voxel", type=float, default=0.05, help="map voxel size in metres")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--refractory-ms", type=float, default=0.0,
+                   help="per-pixel refractory filter on every stream before windowing, in ms (0 = off; the synthetic benchmark uses 1)")
 
     def run(a):
         splits = DEFAULT_SPLITS
@@ -94,6 +102,6 @@ def add_parser(sub) -> None:
                     raise SystemExit(f"--split {s!r}: expected NAME=seq1,seq2")
                 k, v = s.split("=", 1)
                 splits[k] = [x for x in v.split(",") if x]
-        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop)
+        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop, refractory=a.refractory_ms / 1e3)
 
     p.set_defaults(fn=run)

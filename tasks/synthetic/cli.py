@@ -17,6 +17,7 @@ Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequenc
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -62,7 +63,14 @@ def _seq_info(rec: Dict, cond: Conditions) -> Dict:
             "events_per_s": round(len(ev) / dur), "frames": int(len(rec["frames"])),
             "lidar_scans": len(rec["scans"]), "sim_wall_s": round(rec["stats"]["sim_wall_s"], 1),
             "render_samples": rec["stats"]["accepted"] + rec["stats"]["rejected"],
-            "contrast": cond.sim.contrast, "sigma": cond.sim.sigma, "refractory_s": cond.sim.refractory}
+            "contrast": cond.sim.contrast, "sigma": cond.sim.sigma, "refractory_s": cond.sim.refractory,
+            # the same seed must give the same events on every machine: compare these to check
+            "events_sha1": events_fingerprint(ev)}
+
+
+def events_fingerprint(events: np.ndarray) -> str:
+    """SHA-1 (first 16 hex digits) of an event array's bytes: equal iff the events are bit-identical."""
+    return hashlib.sha1(np.ascontiguousarray(events).tobytes()).hexdigest()[:16]
 
 
 def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None) -> Dict:

@@ -11,6 +11,21 @@ from typing import Tuple
 import numpy as np
 
 
+def apply_linear(x, M):
+    """``x @ M.T`` for ``x`` ``[N, k]`` and ``M`` ``[m, k]`` with small ``k``, as explicit
+    multiply-adds (numpy arrays or torch tensors).
+
+    Why not ``@``: BLAS may pick kernels by thread count, load or memory alignment, and a
+    last-bit difference in a rendered intensity moves a threshold crossing of the event
+    simulator, so the same seed could give different events. Elementwise products and sums
+    are exact IEEE operations done in the same order every time.
+    """
+    out = x[:, 0:1] * M[:, 0][None]
+    for j in range(1, M.shape[1]):
+        out = out + x[:, j : j + 1] * M[:, j][None]
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class Pinhole:
     """Pinhole intrinsics for a ``width x height`` sensor (defaults: MVSEC DAVIS 346x260)."""

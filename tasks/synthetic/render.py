@@ -6,7 +6,7 @@ from typing import Dict
 import numpy as np
 import torch
 
-from .geometry import Pinhole, invert
+from .geometry import Pinhole, apply_linear, invert
 from .scene import Scene
 
 
@@ -25,7 +25,7 @@ class Renderer:
     def render(self, T_wc: np.ndarray) -> Dict[str, np.ndarray]:
         T = torch.from_numpy(np.asarray(T_wc, dtype=np.float64)).float().to(self.device)
         R, t = T[:3, :3], T[:3, 3]
-        dirs_w = self._rays @ R.T
+        dirs_w = apply_linear(self._rays, R)  # rays rotated into the world (not @: see apply_linear)
         norm = dirs_w.norm(dim=1, keepdim=True)
         hit = self.scene.intersect(t.expand_as(dirs_w), dirs_w / norm)
         irr = self.scene.shade(hit)

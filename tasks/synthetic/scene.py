@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .geometry import apply_linear
+
 
 @dataclasses.dataclass
 class Box:
@@ -111,7 +113,7 @@ class Scene:
         scenes are: most pixels see little texture, edges are where events come from.
         """
         w = self._waves.to(p.device)
-        waves = torch.sin(p @ w.T + self._phase.to(p.device)) * self._amp.to(p.device)
+        waves = torch.sin(apply_linear(p, w) + self._phase.to(p.device)) * self._amp.to(p.device)
         field = waves.sum(1)  # ~[-1, 1]
         patch = torch.sigmoid(10 * (waves[:, 4:8].sum(1) * 2 - self.patch_level))  # ~25% of the area
         stripes = 0.5 + 0.5 * torch.tanh(self.stripe_sharpness * torch.sin(p[:, 0] * 9.0 + p[:, 1] * 6.0 + p[:, 2] * 7.5 + 2 * field))

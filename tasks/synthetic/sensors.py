@@ -7,6 +7,7 @@ from typing import Callable, Tuple
 import numpy as np
 import torch
 
+from .geometry import apply_linear
 from .scene import Scene
 
 
@@ -77,7 +78,7 @@ class Lidar:
     def scan(self, T_wc: np.ndarray) -> np.ndarray:
         """float32 ``[P, 4]`` (x, y, z in the LiDAR frame, intensity) for camera pose ``T_wc``."""
         T_wl = T_wc @ self.T_cam_lidar
-        d = torch.from_numpy(self.dirs @ T_wl[:3, :3].T).float()
+        d = torch.from_numpy(apply_linear(self.dirs, T_wl[:3, :3])).float()
         o = torch.from_numpy(T_wl[:3, 3]).float().expand_as(d)
         hit = self.scene.intersect(o, d)
         r = hit["t"].numpy().astype(np.float64) + self.rng.normal(0, self.cfg.range_noise, len(d))
