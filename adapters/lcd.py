@@ -95,9 +95,18 @@ def chamfer(a: Tensor, b: Tensor) -> Tensor:
     return d.amin(2).mean() + d.amin(1).mean()
 
 
-def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None) -> Tensor:
-    """Triplet loss on squared distances; positives are matching rows, the hardest negative
-    is taken over the batch in both directions (2D anchor -> 3D, 3D anchor -> 2D).
+def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None,
+                    mining: str = "hardest") -> Tensor:
+    """Triplet loss on squared distances between 2D and 3D descriptors; positives are
+    matching rows, negatives the other rows, in both directions (2D anchor -> 3D, 3D anchor
+    -> 2D).
+
+    ``mining``: ``"hardest"`` takes each anchor's hardest negative in the batch;
+    ``"all"`` averages the hinge over every (anchor, negative) pair that still violates the
+    margin ("batch all", Hermans et al. 2017). Hardest-only mining can settle in a
+    collapsed embedding, every descriptor nearly the same vector, where the loss stays at
+    about the margin (Schroff et al. 2015 report the same); batch-all keeps a gradient
+    from every violating pair.
 
     ``same_place`` ``[B, B]`` bool marks pairs that are *not* negatives although they are
     different samples: views of the same place (e.g. two flights past one spot, or
@@ -105,6 +114,8 @@ def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: O
     "negative" is often such a view and the loss pushes apart what should match. An
     anchor with no true negative left contributes nothing.
     """
+    if mining not in ("hardest", "all"):
+        raise ValueError(f"mining={mining!r} must be 'hardest' or 'all'")
     dist = torch.cdist(d2d, d3d) ** 2  # [B, B]
     pos = dist.diagonal()
     b = dist.shape[0]
@@ -113,6 +124,11 @@ def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: O
         if same_place.shape != (b, b):
             raise ValueError(f"same_place must be [{b}, {b}], got {tuple(same_place.shape)}")
         excluded = excluded | same_place.to(dist.device, torch.bool)
+    if mining == "all":
+        # rows: 2D anchor i against 3D negative j; columns: 3D anchor j against 2D negative i
+        hinge = torch.cat([F.relu(pos[:, None] - dist + margin)[~excluded], F.relu(pos[None, :] - dist + margin)[~excluded]])
+        active = hinge > 0
+        return hinge[active].mean() if active.any() else dist.new_zeros(()) * dist.sum()
     off = dist.masked_fill(excluded, float("inf"))
     terms = []
     for hard in (off.amin(dim=1), off.amin(dim=0)):  # 2D anchors, then 3D anchors
@@ -136,10 +152,11 @@ def same_place_mask(T_cw: Tensor, te_thr: float = 0.5, re_thr: float = 5.0) -> T
 
 
 def lcd_loss(desc2d: Tensor, desc3d: Tensor, recon2d: Optional[Tensor], target2d: Optional[Tensor],
-             recon3d: Tensor, points: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None) -> Dict[str, Tensor]:
+             recon3d: Tensor, points: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None,
+             mining: str = "hardest") -> Dict[str, Tensor]:
     """The LCD objective; returns the terms and their sum under ``"loss"``
-    (``same_place``: see :func:`triplet_hardest`)."""
-    out = {"triplet": triplet_hardest(desc2d, desc3d, margin, same_place), "chamfer": chamfer(recon3d, points)}
+    (``same_place``, ``mining``: see :func:`triplet_hardest`)."""
+    out = {"triplet": triplet_hardest(desc2d, desc3d, margin, same_place, mining), "chamfer": chamfer(recon3d, points)}
     out["recon2d"] = F.mse_loss(recon2d, target2d) if recon2d is not None else desc2d.new_zeros(())
     out["loss"] = out["triplet"] + out["chamfer"] + out["recon2d"]
     return out

@@ -86,11 +86,14 @@ class Profile:
     # LCD's triplet: other views of the same place in a batch (within the success thresholds)
     # are not negatives (adapters.lcd.same_place_mask); False = every other sample is one
     same_place: bool = True
+    mining: str = "all"  # LCD triplet negatives: "all" violating pairs, or the "hardest" per anchor (adapters.lcd.triplet_hardest)
     # per-pixel refractory filter (s) on every stream before the FEN windows (tasks.data.filters):
     # bursts at HDR emitter edges would otherwise fill the challenging flight's windows
     refractory: float = 1e-3
 
     def __post_init__(self) -> None:
+        if self.mining not in ("all", "hardest"):
+            raise ValueError(f"mining={self.mining!r} must be 'all' or 'hardest'")
         if self.deepi2p_ep2t not in ("joint", "lcd"):
             raise ValueError(f"deepi2p_ep2t={self.deepi2p_ep2t!r} must be 'joint' or 'lcd'")
         if self.grid < 0 or (self.grid and self.grid % 16):
@@ -143,6 +146,22 @@ def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray
 
 
 # ---------------------------------------------------------------- models
+def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.ndarray, ref_pose: np.ndarray,
+                          te_thr: float = 0.5, re_thr: float = 5.0) -> Dict[str, float]:
+    """Does a representation look the same under other conditions? For each query (e.g. a
+    challenging-flight window) take the nearest *reference query* (e.g. a normal-flight window)
+    in the 2D descriptor space; ``xcond_success`` = share whose poses agree within the
+    thresholds. No point cloud is involved: this separates "the 2D branch is
+    condition-invariant" from "the 2D-3D alignment works". ``xcond_oracle``: share with
+    any agreeing reference; ``xcond_random``: the expected share for a random pick."""
+    nn_idx = ((q_desc[:, None, :] - ref_desc[None]) ** 2).sum(-1).argmin(1)
+    re, te = pose_errors(q_pose, ref_pose[nn_idx])
+    re_all, te_all = pose_errors(q_pose[:, None], ref_pose[None])
+    ok_all = (te_all < te_thr) & (re_all < re_thr)
+    return {"xcond_success": float(((te < te_thr) & (re < re_thr)).mean()), "xcond_oracle": float(ok_all.any(1).mean()),
+            "xcond_random": float(ok_all.mean())}
+
+
 class LCDModel(nn.Module):
     """2D branch (representation -> PatchNet or point-feature encoder) + PointNet AE."""
 
@@ -228,7 +247,7 @@ def _collate(items: List[Dict], grid: int = 0) -> Dict:
     return b
 
 
-def _lcd_step(ctx, b, same_place: bool = True) -> Dict[str, float]:
+def _lcd_step(ctx, b, same_place: bool = True, mining: str = "hardest") -> Dict[str, float]:
     from adapters.lcd import lcd_loss, same_place_mask
 
     with ctx.autocast():
@@ -236,7 +255,7 @@ def _lcd_step(ctx, b, same_place: bool = True) -> Dict[str, float]:
     # samples of one place (the flights share a path; windows overlap) are not each other's negatives
     same = same_place_mask(b["T_cw"]) if same_place else None
     loss = lcd_loss(d2.float(), d3.float(), rec2 if rec2 is None else rec2.float(), tgt2, rec3.float(), b["points_n"],
-                    same_place=same)["loss"]
+                    same_place=same, mining=mining)["loss"]
     ctx.backward_step(loss, "lcd")
     return {"loss": loss.item()}
 
@@ -252,7 +271,7 @@ def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckp
     # cosine decay over the epochs: the last epochs move the model little, so the evaluated
     # model does not depend on where in a noisy trajectory training happened to stop
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))
-    spec = TaskSpec({"lcd": model}, {"lcd": opt}, functools.partial(_lcd_step, same_place=prof.same_place), _Split(train_items, prof, seed, True), functools.partial(_collate, grid=prof.grid),
+    spec = TaskSpec({"lcd": model}, {"lcd": opt}, functools.partial(_lcd_step, same_place=prof.same_place, mining=prof.mining), _Split(train_items, prof, seed, True), functools.partial(_collate, grid=prof.grid),
                     schedulers={"lcd": sched}, config={"experiment": "registration", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
     fit(spec, EngineConfig(epochs=prof.epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"registration {rep}", bar=bar)
     return model
@@ -495,7 +514,7 @@ def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np
 
 
 def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "R@1", "R@5", "R@10", "oracle %", "distinct top-1", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "R@1", "R@5", "R@10", "oracle %", "distinct top-1", "2D->2D %", "ms/query"]
     if official:
         cols += ["official top10-min RE", "TE"]
     lines = []
@@ -507,7 +526,7 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}",
                    f"{100 * m['success']:.1f}", f"{100 * m['R@1']:.1f}", f"{100 * m['R@5']:.1f}", f"{100 * m['R@10']:.1f}",
                    f"{100 * m['oracle_success']:.1f}", f"{m['distinct_top1']} / {m['queries']}" if "distinct_top1" in m else "-",
-                   f"{m['ms_per_query']:.1f}"]
+                   f"{100 * m['xcond_success']:.1f}" if "xcond_success" in m else "-", f"{m['ms_per_query']:.1f}"]
             if official:
                 row += [f"{m['official_top10_min_RE']:.2f}", f"{m['official_top10_min_TE']:.3f}"] if "official_top10_min_RE" in m else ["-", "-"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
@@ -620,8 +639,10 @@ def run(args: argparse.Namespace) -> Dict:
                 continue
             g_desc, _ = describe(model, items["train"], prof, "3d")
             g_pose = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
+            q_descs = {}
             for split in results:
                 q_desc, t_q = describe(model, items[split], prof, "2d")
+                q_descs[split] = q_desc
                 q_pose = np.stack([it["T_cw"] for it in items[split]]).astype(np.float64)
                 m = retrieval_metrics(q_desc, g_desc, q_pose, g_pose, official=args.protocol == "official-top10-min")
                 t0 = time.perf_counter()
@@ -638,6 +659,10 @@ def run(args: argparse.Namespace) -> Dict:
                         re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
                         projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+            if "test_challenging" in q_descs and "test" in q_descs:
+                poses = {sp: np.stack([it["T_cw"] for it in items[sp]]).astype(np.float64) for sp in ("test", "test_challenging")}
+                results["test_challenging"][rep].update(cross_condition_match(q_descs["test_challenging"], poses["test_challenging"],
+                                                                              q_descs["test"], poses["test"]))
         if d_reps:  # the share of scene points inside the frustum over the training samples (the orientation search's prior)
             inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in train_items]))
         for rep in d_reps:
@@ -663,6 +688,9 @@ def run(args: argparse.Namespace) -> Dict:
         refs = reference_metrics(items[split], g_pose_all, args.seed)
         if reps:
             results[split]["random"] = refs["random"]
+            x = next((m for m in results[split].values() if "xcond_random" in m), None)
+            if x is not None:  # a random pick among the normal-split queries
+                results[split]["random"]["xcond_success"] = x["xcond_random"]
         if d_reps and "prior" in refs:
             results_d[split]["prior"] = refs["prior"]
     if not dist.main:
@@ -674,6 +702,9 @@ def run(args: argparse.Namespace) -> Dict:
         table += "\n" + format_deepi2p_table(results_d)
     table += ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
               " distinct top-1 = different gallery samples retrieved first over all queries (few = collapse onto 'hub' descriptors);"
+              " 2D->2D % (challenging split) = challenging queries whose nearest normal-split query in the 2D descriptor space is within"
+              " the success thresholds: does the representation look the same under the challenging conditions (no point cloud involved;"
+              " random row: a random normal-split query);"
               " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
               " DeepI2P: grayscale 7.922 / 0.370, E-Statistic 6.748 / 0.250, EP2T 5.127 / 0.164")
     wall = time.perf_counter() - t_start

@@ -44,6 +44,42 @@ def test_retrieval_metrics_perfect_and_shuffled():
     assert hub["distinct_top1"] == 1 and hub["success"] == 1 / 20
 
 
+def test_cross_condition_match():
+    from tasks.registration import cross_condition_match
+
+    rng = np.random.default_rng(1)
+    ref_pose = np.stack([_pose(10 * i, [i, 0, 0]) for i in range(12)])
+    ref = rng.normal(size=(12, 8))
+    q_pose = ref_pose[[3, 7, 7, 0]]
+    # queries whose descriptors equal the references' at the same place: all match
+    m = cross_condition_match(ref[[3, 7, 7, 0]] + 1e-3, q_pose, ref, ref_pose)
+    assert m["xcond_success"] == 1.0 == m["xcond_oracle"] and m["xcond_random"] == 1 / 12
+    # descriptors pointing at the wrong places: none match
+    m = cross_condition_match(ref[[4, 8, 9, 1]], q_pose, ref, ref_pose)
+    assert m["xcond_success"] == 0.0 and m["xcond_oracle"] == 1.0
+
+
+def test_batch_all_triplet_equals_a_loop_over_pairs():
+    torch.manual_seed(0)
+    a, b = torch.randn(5, 4), torch.randn(5, 4)
+    same = torch.zeros(5, 5, dtype=torch.bool)
+    same[0, 2] = same[2, 0] = True
+    d = torch.cdist(a, b) ** 2
+    hinges = []
+    for i in range(5):
+        for j in range(5):
+            if i != j and not same[i, j]:
+                hinges.append(max(0.0, d[i, i].item() - d[i, j].item() + 0.5))  # 2D anchor i, 3D negative j
+                hinges.append(max(0.0, d[j, j].item() - d[i, j].item() + 0.5))  # 3D anchor j, 2D negative i
+    active = [h for h in hinges if h > 0]
+    got = triplet_hardest(a, b, margin=0.5, same_place=same, mining="all").item()
+    assert abs(got - sum(active) / len(active)) < 1e-5
+    e = torch.eye(4)
+    assert triplet_hardest(e, e, mining="all").item() == 0.0  # nothing violates the margin
+    with pytest.raises(ValueError, match="mining"):
+        triplet_hardest(e, e, mining="semi")
+
+
 def test_lcd_modules_and_losses():
     torch.manual_seed(0)
     grid = torch.randn(3, 13, 48, 40)
