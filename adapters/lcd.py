@@ -8,9 +8,9 @@
 * :class:`PointNetAE`: shared MLP 64-64 | 64-128-1024, max-pool, FC to D (L2-normalised);
   decoder FC D->1024->1024->N*3. Input: point patches normalised to the unit sphere.
 * :func:`lcd_loss`: MSE(2D reconstruction) + Chamfer(3D reconstruction) + triplet loss
-  (margin 0.2, squared distances, hardest negative in the batch) between the two
-  descriptor sets; other views of the same place (:func:`same_place_mask`) are not
-  negatives.
+  (margin 0.2, squared distances; every margin-violating negative in the batch, or the
+  hardest only) between the two descriptor sets; other views of the same place
+  (:func:`same_place_mask`) are not negatives.
 * :class:`PointFeatureEncoder`: the "EP2T w/o TR" 2D side: EP2T point features, max-pool
   over events, linear to D (no tensorisation, no decoder).
 """
@@ -95,8 +95,8 @@ def chamfer(a: Tensor, b: Tensor) -> Tensor:
     return d.amin(2).mean() + d.amin(1).mean()
 
 
-def triplet_hardest(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None,
-                    mining: str = "hardest") -> Tensor:
+def triplet_loss(d2d: Tensor, d3d: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None,
+                 mining: str = "all") -> Tensor:
     """Triplet loss on squared distances between 2D and 3D descriptors; positives are
     matching rows, negatives the other rows, in both directions (2D anchor -> 3D, 3D anchor
     -> 2D).
@@ -153,10 +153,10 @@ def same_place_mask(T_cw: Tensor, te_thr: float = 0.5, re_thr: float = 5.0) -> T
 
 def lcd_loss(desc2d: Tensor, desc3d: Tensor, recon2d: Optional[Tensor], target2d: Optional[Tensor],
              recon3d: Tensor, points: Tensor, margin: float = 0.2, same_place: Optional[Tensor] = None,
-             mining: str = "hardest") -> Dict[str, Tensor]:
+             mining: str = "all") -> Dict[str, Tensor]:
     """The LCD objective; returns the terms and their sum under ``"loss"``
-    (``same_place``, ``mining``: see :func:`triplet_hardest`)."""
-    out = {"triplet": triplet_hardest(desc2d, desc3d, margin, same_place, mining), "chamfer": chamfer(recon3d, points)}
+    (``same_place``, ``mining``: see :func:`triplet_loss`)."""
+    out = {"triplet": triplet_loss(desc2d, desc3d, margin, same_place, mining), "chamfer": chamfer(recon3d, points)}
     out["recon2d"] = F.mse_loss(recon2d, target2d) if recon2d is not None else desc2d.new_zeros(())
     out["loss"] = out["triplet"] + out["chamfer"] + out["recon2d"]
     return out

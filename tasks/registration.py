@@ -86,7 +86,7 @@ class Profile:
     # LCD's triplet: other views of the same place in a batch (within the success thresholds)
     # are not negatives (adapters.lcd.same_place_mask); False = every other sample is one
     same_place: bool = True
-    mining: str = "all"  # LCD triplet negatives: "all" violating pairs, or the "hardest" per anchor (adapters.lcd.triplet_hardest)
+    mining: str = "all"  # LCD triplet negatives: "all" violating pairs, or the "hardest" per anchor (adapters.lcd.triplet_loss)
     # per-pixel refractory filter (s) on every stream before the FEN windows (tasks.data.filters):
     # bursts at HDR emitter edges would otherwise fill the challenging flight's windows
     refractory: float = 1e-3
@@ -247,7 +247,7 @@ def _collate(items: List[Dict], grid: int = 0) -> Dict:
     return b
 
 
-def _lcd_step(ctx, b, same_place: bool = True, mining: str = "hardest") -> Dict[str, float]:
+def _lcd_step(ctx, b, same_place: bool = True, mining: str = "all") -> Dict[str, float]:
     from adapters.lcd import lcd_loss, same_place_mask
 
     with ctx.autocast():

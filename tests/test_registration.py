@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, same_place_mask, triplet_hardest
+from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, same_place_mask, triplet_loss
 from tasks.registration import pose_errors, retrieval_metrics
 
 
@@ -72,12 +72,12 @@ def test_batch_all_triplet_equals_a_loop_over_pairs():
                 hinges.append(max(0.0, d[i, i].item() - d[i, j].item() + 0.5))  # 2D anchor i, 3D negative j
                 hinges.append(max(0.0, d[j, j].item() - d[i, j].item() + 0.5))  # 3D anchor j, 2D negative i
     active = [h for h in hinges if h > 0]
-    got = triplet_hardest(a, b, margin=0.5, same_place=same, mining="all").item()
+    got = triplet_loss(a, b, margin=0.5, same_place=same, mining="all").item()
     assert abs(got - sum(active) / len(active)) < 1e-5
     e = torch.eye(4)
-    assert triplet_hardest(e, e, mining="all").item() == 0.0  # nothing violates the margin
+    assert triplet_loss(e, e, mining="all").item() == 0.0  # nothing violates the margin
     with pytest.raises(ValueError, match="mining"):
-        triplet_hardest(e, e, mining="semi")
+        triplet_loss(e, e, mining="semi")
 
 
 def test_lcd_modules_and_losses():
@@ -93,8 +93,9 @@ def test_lcd_modules_and_losses():
     assert chamfer(pts, pts).item() < 1e-6
     # perfectly matched, well separated descriptors: zero triplet loss
     e = torch.eye(4)
-    assert triplet_hardest(e, e).item() == 0.0
-    assert triplet_hardest(e, e.roll(1, 0)).item() > 0
+    for mining in ("all", "hardest"):
+        assert triplet_loss(e, e, mining=mining).item() == 0.0
+        assert triplet_loss(e, e.roll(1, 0), mining=mining).item() > 0
     loss = lcd_loss(d, d3, rec, tgt, rec3, pts)
     loss["loss"].backward()
     enc = PointFeatureEncoder(8, 16)
@@ -118,16 +119,16 @@ def test_same_place_views_are_not_negatives():
     # every other pair is well separated, so only the 0<->1 "negative" violates the margin
     e = torch.eye(4)
     e[1] = e[0]
-    assert triplet_hardest(e, e).item() > 0
-    assert triplet_hardest(e, e, same_place=same).item() == 0.0
+    assert triplet_loss(e, e).item() > 0
+    assert triplet_loss(e, e, same_place=same).item() == 0.0
     # an anchor whose every other sample is the same place has no negative: no term, no NaN
     all_same = torch.ones(4, 4, dtype=torch.bool)
     d = torch.randn(4, 8, requires_grad=True)
-    loss = triplet_hardest(d, d.detach(), same_place=all_same)
+    loss = triplet_loss(d, d.detach(), same_place=all_same)
     loss.backward()
     assert loss.item() == 0.0 and torch.isfinite(d.grad).all()
     with pytest.raises(ValueError, match="same_place"):
-        triplet_hardest(e, e, same_place=torch.ones(3, 3, dtype=torch.bool))
+        triplet_loss(e, e, same_place=torch.ones(3, 3, dtype=torch.bool))
 
 
 def test_tiny_registration_end_to_end(tmp_path, capsys):
