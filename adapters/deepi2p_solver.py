@@ -60,14 +60,20 @@ def _residuals(x, pts, inside, K, width, height, cells, grid, z_min=0.1) -> np.n
     return np.concatenate([r, cell_r])
 
 
+def _in_view(X: np.ndarray, K: np.ndarray, width: int, height: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points ``X [..., 3]`` -> (inside the frustum [...], u [...], v [...]);
+    u, v are meaningful only where inside (points at z <= 0.1 m are never inside)."""
+    z = X[..., 2]
+    front = z > 0.1
+    zs = np.where(front, z, 1.0)
+    u = K[0, 0] * X[..., 0] / zs + K[0, 2]
+    v = K[1, 1] * X[..., 1] / zs + K[1, 2]
+    return front & (u >= 0) & (u < width) & (v >= 0) & (v < height), u, v
+
+
 def cell_labels(pts: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, height: int, grid=(8, 8)) -> Tuple[np.ndarray, np.ndarray]:
     """Ground-truth labels: bool ``[N]`` inside the frustum and int ``[N]`` cell index (-1 outside)."""
-    X = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = X[:, 2]
-    zs = np.where(z > 1e-6, z, 1e-6)
-    u = K[0, 0] * X[:, 0] / zs + K[0, 2]
-    v = K[1, 1] * X[:, 1] / zs + K[1, 2]
-    inside = (z > 0.1) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    inside, u, v = _in_view(pts @ T_cw[:3, :3].T + T_cw[:3, 3], K, width, height)
     cx = np.clip((u / width * grid[0]).astype(int), 0, grid[0] - 1)
     cy = np.clip((v / height * grid[1]).astype(int), 0, grid[1] - 1)
     return inside, np.where(inside, cy * grid[0] + cx, -1)
@@ -124,14 +130,9 @@ def search_orientation(pts: np.ndarray, p_inside: np.ndarray, K: np.ndarray, wid
     logit = log_odds(p_inside)
     tau = float(np.quantile(logit, 1 - inside_fraction))
     poses = np.stack([oriented_pose(position, yaw, pitch) for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False) for pitch in pitches])
-    # all candidate poses at once: camera coordinates [M, N, 3]; the same test as cell_labels
+    # all candidate poses at once: camera coordinates [M, N, 3]
     X = np.asarray(pts, np.float64) @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
-    z = X[..., 2]
-    front = z > 0.1
-    zs = np.where(front, z, 1.0)
-    u = K[0, 0] * X[..., 0] / zs + K[0, 2]
-    v = K[1, 1] * X[..., 1] / zs + K[1, 2]
-    inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    inside, _, _ = _in_view(X, K, width, height)
     scores = (inside * (logit - tau)).sum(1)
     order = np.argsort(-scores, kind="stable")[:top]
     return [(poses[i], float(scores[i]), tau) for i in order]
@@ -165,10 +166,9 @@ def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, h
         if inside.sum() == 0:
             raise ValueError("solve_pose: no point is labelled inside the frustum in the subset; raise max_points")
     centre = pts[inside].mean(0)
-    base = _BASE
     starts = [] if init is None else [np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]) for T in init]
     for yaw in np.linspace(0, 2 * np.pi, n_yaw if init is None else 0, endpoint=False):
-        R = base @ Rotation.from_euler("z", yaw).as_matrix().T  # camera looking along (cos yaw, sin yaw, 0)
+        R = _BASE @ Rotation.from_euler("z", yaw).as_matrix().T  # camera looking along (cos yaw, sin yaw, 0)
         fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         for k in range(n_trans):
             if prior is not None:

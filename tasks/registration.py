@@ -639,11 +639,11 @@ def run(args: argparse.Namespace) -> Dict:
                 continue
             g_desc, _ = describe(model, items["train"], prof, "3d")
             g_pose = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
-            q_descs = {}
+            queries = {}  # split -> (2D descriptors, poses), for the cross-condition match below
             for split in results:
                 q_desc, t_q = describe(model, items[split], prof, "2d")
-                q_descs[split] = q_desc
                 q_pose = np.stack([it["T_cw"] for it in items[split]]).astype(np.float64)
+                queries[split] = (q_desc, q_pose)
                 m = retrieval_metrics(q_desc, g_desc, q_pose, g_pose, official=args.protocol == "official-top10-min")
                 t0 = time.perf_counter()
                 ((q_desc[:, None] - g_desc[None]) ** 2).sum(-1).argmin(1)
@@ -659,10 +659,8 @@ def run(args: argparse.Namespace) -> Dict:
                         re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
                         projection_figure(out / f"fig_{split}_{rep}_{qi}.png", items[split][qi], g_pose[d[qi]], world_maps[seq],
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
-            if "test_challenging" in q_descs and "test" in q_descs:
-                poses = {sp: np.stack([it["T_cw"] for it in items[sp]]).astype(np.float64) for sp in ("test", "test_challenging")}
-                results["test_challenging"][rep].update(cross_condition_match(q_descs["test_challenging"], poses["test_challenging"],
-                                                                              q_descs["test"], poses["test"]))
+            if "test_challenging" in queries and "test" in queries:
+                results["test_challenging"][rep].update(cross_condition_match(*queries["test_challenging"], *queries["test"]))
         if d_reps:  # the share of scene points inside the frustum over the training samples (the orientation search's prior)
             inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in train_items]))
         for rep in d_reps:

@@ -28,10 +28,37 @@ def refractory_mask_reference(x: np.ndarray, y: np.ndarray, t: np.ndarray, perio
     return keep
 
 
+def refractory_keep(pix: np.ndarray, t: np.ndarray, period: float, last: Optional[np.ndarray] = None) -> np.ndarray:
+    """The refractory rule on integer pixel ids ``pix [N]`` (>= 0): keep an event iff its
+    pixel's last kept event is at least ``period`` earlier. Vectorised across pixels: events
+    are grouped by pixel in time order (ties: input order) and the r-th event of every pixel
+    is decided in one step, so the loop runs as often as the busiest pixel has events.
+
+    ``last`` (float, indexed by pixel id): each pixel's last kept time before these events,
+    updated in place (a simulator carries it from step to step); ``None``: no earlier events.
+    Returns a bool mask ``[N]``."""
+    order = np.lexsort((np.arange(len(t)), t, pix))
+    p, ts = pix[order], t[order]
+    first = np.ones(len(p), bool)
+    first[1:] = p[1:] != p[:-1]
+    rank = np.arange(len(p)) - np.nonzero(first)[0][np.cumsum(first) - 1]
+    if last is None:
+        last = np.full(int(p.max()) + 1, -np.inf)
+    keep_sorted = np.zeros(len(p), bool)
+    by_rank = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[by_rank], np.arange(int(rank.max()) + 2))
+    for r in range(int(rank.max()) + 1):
+        sel = by_rank[bounds[r] : bounds[r + 1]]  # at most one event per pixel
+        ok = ts[sel] - last[p[sel]] >= period
+        keep_sorted[sel[ok]] = True
+        last[p[sel[ok]]] = ts[sel[ok]]
+    keep = np.zeros(len(t), bool)
+    keep[order] = keep_sorted
+    return keep
+
+
 def refractory_mask(x: np.ndarray, y: np.ndarray, t: np.ndarray, period: float) -> np.ndarray:
-    """:func:`refractory_mask_reference`, vectorised across pixels: events are grouped by
-    pixel in time order and the r-th event of every pixel is decided in one step
-    (r = 0, 1, ...), so the loop runs as many times as the busiest pixel has events."""
+    """:func:`refractory_mask_reference`, vectorised (:func:`refractory_keep`), with input checks."""
     x, y, t = np.asarray(x), np.asarray(y), np.asarray(t, np.float64)
     if not (len(x) == len(y) == len(t)):
         raise ValueError(f"x, y, t must have one length, got {len(x)}, {len(y)}, {len(t)}")
@@ -41,25 +68,7 @@ def refractory_mask(x: np.ndarray, y: np.ndarray, t: np.ndarray, period: float) 
         return np.ones(len(t), bool)
     if not np.isfinite(t).all():
         raise ValueError("event times contain NaN or inf; drop those events first")
-    pix = y.astype(np.int64) * (int(x.max()) + 1) + x.astype(np.int64)
-    order = np.lexsort((np.arange(len(t)), t, pix))  # by pixel, then time (ties: input order)
-    p, ts = pix[order], t[order]
-    first = np.ones(len(p), bool)
-    first[1:] = p[1:] != p[:-1]
-    group = np.cumsum(first) - 1
-    rank = np.arange(len(p)) - np.nonzero(first)[0][group]
-    last = np.full(int(group[-1]) + 1, -np.inf)
-    keep_sorted = np.zeros(len(p), bool)
-    by_rank = np.argsort(rank, kind="stable")
-    bounds = np.searchsorted(rank[by_rank], np.arange(int(rank.max()) + 2))
-    for r in range(int(rank.max()) + 1):
-        sel = by_rank[bounds[r] : bounds[r + 1]]
-        ok = ts[sel] - last[group[sel]] >= period
-        keep_sorted[sel[ok]] = True
-        last[group[sel[ok]]] = ts[sel[ok]]
-    keep = np.zeros(len(t), bool)
-    keep[order] = keep_sorted
-    return keep
+    return refractory_keep(y.astype(np.int64) * (int(x.max()) + 1) + x.astype(np.int64), t, period)
 
 
 class RefractoryFiltered:

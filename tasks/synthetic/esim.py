@@ -30,6 +30,8 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from tasks.data.filters import refractory_keep
+
 
 @dataclasses.dataclass
 class SimulatorConfig:
@@ -124,19 +126,12 @@ class EventSimulator:
         ts = np.concatenate([c[1] for c in chunks])
         ps = np.concatenate([c[2] for c in chunks])
         if self.cfg.refractory > 0:
-            # per pixel, in time order, keep an event only if the pixel's last kept event
-            # is at least `refractory` earlier (sequential per pixel, vectorised across)
+            # per pixel, keep an event only if the pixel's last kept event (possibly from an
+            # earlier step: self.last_t) is at least `refractory` earlier; the output stays in
+            # (pixel, time) order, which the stable time sort in step() breaks ties by
             order = np.lexsort((ts, pix))
             pix, ts, ps = pix[order], ts[order], ps[order]
-            first = np.ones(len(pix), bool)
-            first[1:] = pix[1:] != pix[:-1]
-            rank = np.arange(len(pix)) - np.maximum.accumulate(np.where(first, np.arange(len(pix)), 0))
-            keep = np.zeros(len(pix), bool)
-            for r in range(int(rank.max()) + 1):
-                sel = np.nonzero(rank == r)[0]
-                ok = ts[sel] - self.last_t[pix[sel]] >= self.cfg.refractory
-                keep[sel[ok]] = True
-                self.last_t[pix[sel[ok]]] = ts[sel[ok]]
+            keep = refractory_keep(pix, ts, self.cfg.refractory, self.last_t)
             pix, ts, ps = pix[keep], ts[keep], ps[keep]
         out = np.empty(len(pix), EVENT_DTYPE)
         out["x"], out["y"], out["t"], out["p"] = pix % self.w, pix // self.w, ts, ps
