@@ -3,12 +3,17 @@ own compact implementation of the design (the pose stage is :mod:`adapters.deepi
 
 * :class:`GridEncoder`: a ResNet-style CNN on the C-channel grid (1 grayscale, 13
   E-Statistic, 77 EP2T) giving feature maps at strides 16 and 32 and a global vector.
-* :class:`PointEncoder`: per-point shared MLP on (xyz - prior) / radius, a max-pooled global
-  feature concatenated back to every point, a second shared MLP (a PointNet with global
-  context; the paper uses an SO-Net-style hierarchy).
-* Fusion: each point attends over the stride-16 image cells (dot-product attention, point
-  feature as the query), and the attended image feature, the image's global vector and the
-  point feature are concatenated.
+* :class:`PointEncoder`: per-point shared MLP on :func:`point_features` of (xyz - prior) /
+  radius (coordinates plus range and azimuth), a max-pooled global feature concatenated
+  back to every point, a second shared MLP (a PointNet with global context; the paper uses
+  an SO-Net-style hierarchy).
+* Fusion: the image's global vector modulates every point feature (FiLM: a per-channel scale
+  and shift computed from it), then each point attends over the stride-16 image cells
+  (dot-product attention, point feature as the query), and the attended image feature, the
+  image's global vector and the point feature are concatenated. The paper's network
+  concatenates the image's global feature into the point branch; the multiplicative form
+  lets "which directions are in view" depend on the image directly (measured on the
+  synthetic E2P data, grayscale, 200 steps: test frustum AUC 0.90 with it, 0.80 without).
 * Heads, per point: in-frustum logits (2; :func:`focal_loss`, alpha 0.5, gamma 2) and coarse
   image-cell logits (``grid[0] * grid[1]``; cross-entropy on inside points only).
 
@@ -25,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["GridEncoder", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss", "select_inside"]
+__all__ = ["GridEncoder", "point_features", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss", "select_inside"]
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -53,16 +58,28 @@ class GridEncoder(nn.Module):
         return f16, f32, f32.mean((2, 3))
 
 
+def point_features(pts: Tensor, eps: float = 1e-3) -> Tensor:
+    """``pts [..., 3]`` (relative to the camera's position prior, z up) -> ``[..., 7]``: x, y, z,
+    horizontal range, cos and sin of the azimuth, 3D range.
+
+    Whether a point is in the frustum is, at a known position, a function of its direction
+    (azimuth against the heading, elevation against the pitch), so the direction is given
+    explicitly. From raw xyz alone the small MLP learnt it slowly: on the synthetic E2P data,
+    300 steps reached a test frustum AUC of 0.77 without these features and 0.91 with them."""
+    r_h = pts[..., :2].norm(dim=-1, keepdim=True).clamp_min(eps)
+    return torch.cat([pts, r_h, pts[..., :2] / r_h, pts.norm(dim=-1, keepdim=True)], -1)
+
+
 class PointEncoder(nn.Module):
     """``points [B, P, 3] -> (per-point [B, P, c], global [B, c])``."""
 
     def __init__(self, c: int = 128) -> None:
         super().__init__()
-        self.mlp1 = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, c), nn.ReLU())
+        self.mlp1 = nn.Sequential(nn.Linear(7, 64), nn.ReLU(), nn.Linear(64, c), nn.ReLU())
         self.mlp2 = nn.Sequential(nn.Linear(2 * c, c), nn.ReLU(), nn.Linear(c, c), nn.ReLU())
 
     def forward(self, pts: Tensor) -> Tuple[Tensor, Tensor]:
-        f = self.mlp1(pts)
+        f = self.mlp1(point_features(pts))
         g = f.amax(1)
         f = self.mlp2(torch.cat([f, g[:, None].expand_as(f)], -1))
         return f, f.amax(1)
@@ -76,6 +93,7 @@ class DeepI2PNet(nn.Module):
         self.image = GridEncoder(in_channels, width)
         self.points = PointEncoder(point_c)
         c16, c32 = self.image.channels
+        self.film = nn.Linear(c32, 2 * point_c)  # image global vector -> (scale, shift) of the point features
         self.q = nn.Linear(point_c, c16)
         self.head = nn.Sequential(nn.Linear(point_c + c16 + c32 + point_c, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU())
         self.frustum = nn.Linear(128, 2)
@@ -85,6 +103,8 @@ class DeepI2PNet(nn.Module):
     def forward(self, x: Tensor, pts: Tensor) -> Tuple[Tensor, Tensor]:
         f16, _, g_img = self.image(x)
         fp, g_pts = self.points(pts)
+        scale, shift = self.film(g_img)[:, None].chunk(2, -1)  # [B, 1, point_c] each
+        fp = fp * (1 + scale) + shift
         keys = f16.flatten(2).transpose(1, 2)  # [B, cells16, c16]
         attn = torch.softmax(self.q(fp) @ keys.transpose(1, 2) / keys.shape[-1] ** 0.5, -1)  # [B, P, cells16]
         fused = torch.cat([fp, attn @ keys, g_img[:, None].expand(-1, fp.shape[1], -1), g_pts[:, None].expand_as(fp)], -1)

@@ -95,6 +95,13 @@ def oriented_pose(position: np.ndarray, yaw: float, pitch: float = 0.0) -> np.nd
     return T
 
 
+def camera_pitch(T_cw: np.ndarray) -> float:
+    """The pitch of a camera (rad, positive looking down, as in :func:`oriented_pose`): the
+    elevation of its optical axis below the horizontal (world z up)."""
+    forward = np.asarray(T_cw, np.float64)[:3, :3][2]  # camera z axis in world coordinates
+    return float(np.arcsin(np.clip(-forward[2], -1.0, 1.0)))
+
+
 def log_odds(p_inside: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """``log(p / (1 - p))`` of probabilities clipped to ``[eps, 1 - eps]``."""
     p = np.clip(np.asarray(p_inside, np.float64), eps, 1 - eps)
@@ -119,16 +126,20 @@ def search_orientation(pts: np.ndarray, p_inside: np.ndarray, K: np.ndarray, wid
     of ``n_yaw x len(pitches)`` orientations with the highest :func:`frustum_score`, best
     first, as ``(T_cw, score, tau)``.
 
-    ``tau`` is the ``1 - inside_fraction`` quantile of the query's log-odds (``inside_fraction``:
-    the share of points inside the frustum in training, ~0.1), so a pose gains by covering the
-    query's most likely ``inside_fraction`` of the points and loses by covering the others.
+    ``tau`` is about the ``1 - f`` quantile of the query's log-odds (``f = inside_fraction``: the
+    share of points inside the frustum in training, ~0.1), so a pose gains by covering the
+    query's most likely ``f`` of the points and loses by covering the others. Precisely it is
+    the midpoint of the ``1 - 1.5 f`` and ``1 - 0.5 f`` quantiles: with confident, tied
+    log-odds (e.g. ground-truth labels) a plain quantile lands on one of the tied values,
+    which then counts for nothing, and the search prefers to cover no point at all whenever
+    the query has more inside points than ``f``; the midpoint falls between the ties.
     A plain likelihood would not do: a cautious classifier (every p < 0.5) makes "look at as
     few points as possible" the most likely pose. Unlike thresholded labels this uses the
     whole ranking, so it gives a heading even when no point reaches p = 0.5."""
     if not 0 < inside_fraction < 1:
         raise ValueError(f"inside_fraction must be in (0, 1), got {inside_fraction}")
     logit = log_odds(p_inside)
-    tau = float(np.quantile(logit, 1 - inside_fraction))
+    tau = float(np.quantile(logit, [max(0.0, 1 - 1.5 * inside_fraction), 1 - 0.5 * inside_fraction]).mean())
     poses = np.stack([oriented_pose(position, yaw, pitch) for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False) for pitch in pitches])
     # all candidate poses at once: camera coordinates [M, N, 3]
     X = np.asarray(pts, np.float64) @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]

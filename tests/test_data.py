@@ -242,6 +242,13 @@ def test_e2p_build_cache_dataset_collate(tmp_path):
     assert (pc[:, 2] > 0).all() and (uv >= -0.5 - 1e-3).all() and (uv <= 31.5 + 1e-3).all()
     train = build_samples(seq, world, fen=400, crop=32, n_points=128, mode="train", seed=1)
     assert len({tuple(x["crop"]) for x in train}) > 1  # random crops
+    # DeepI2P's scene settings draw from their own random stream: crops and map points stay
+    train2 = build_samples(seq, world, fen=400, crop=32, n_points=128, mode="train", seed=1, scene_points=64, scene_radius=2.0)
+    for a, b in zip(train, train2):
+        np.testing.assert_array_equal(a["crop"], b["crop"])
+        np.testing.assert_array_equal(a["points"], b["points"])
+        assert b["scene_points"].shape == (64, 3)
+    assert not np.array_equal(train[0]["scene_points"][:64], train2[0]["scene_points"])
     path = write_cache(tmp_path / "cache" / "test.h5", samples)
     ds = E2PDataset(path)
     assert len(ds) == len(samples)

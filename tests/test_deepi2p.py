@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from adapters.deepi2p import DeepI2PNet, deepi2p_loss, focal_loss, select_inside
+from adapters.deepi2p import DeepI2PNet, deepi2p_loss, focal_loss, point_features, select_inside
 
 
 def test_shapes_and_errors():
@@ -13,6 +13,16 @@ def test_shapes_and_errors():
     assert fr.shape == (2, 50, 2) and cells.shape == (2, 50, 16)
     with pytest.raises(ValueError, match="divisible by 32"):
         net(torch.randn(1, 13, 40, 64), torch.randn(1, 5, 3))
+
+
+def test_point_features_add_range_and_azimuth():
+    pts = torch.tensor([[3.0, 4.0, 12.0], [0.0, -2.0, 0.0], [0.0, 0.0, 1.0]])
+    f = point_features(pts)
+    assert f.shape == (3, 7)
+    torch.testing.assert_close(f[0], torch.tensor([3.0, 4.0, 12.0, 5.0, 0.6, 0.8, 13.0]))
+    torch.testing.assert_close(f[1, 3:6], torch.tensor([2.0, 0.0, -1.0]))
+    assert torch.isfinite(f[2]).all()  # straight above the prior: no azimuth, no NaN
+    assert point_features(torch.randn(2, 5, 3)).shape == (2, 5, 7)
 
 
 def test_focal_loss_values():

@@ -150,7 +150,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     for m in metrics.values():
         assert 0 <= m["success"] <= m["R@1"] + 1e-9 <= 1 and m["queries"] > 0
     d = json.loads((tmp_path / "run" / "metrics.json").read_text())["results_deepi2p"]["test"]
-    assert set(d) == {"gray", "estat", "ep2t", "prior"}  # DeepI2P takes the grid representations
+    assert set(d) == {"gray", "estat", "ep2t", "prior", "gt_labels"}  # DeepI2P takes the grid representations
     for m in d.values():
         assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
     for rep in ("gray", "estat", "ep2t"):
@@ -161,7 +161,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     import dataclasses
 
     from tasks.data.e2p import E2PDataset
-    from tasks.registration import Profile, eval_deepi2p
+    from tasks.registration import Profile, eval_deepi2p, pitch_grid
 
     class Oracle(torch.nn.Module):
         def forward(self, b):
@@ -174,7 +174,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     # the tiny world's 128 scene points near the prior all lie outside the 32-px view: add the
     # sample's 64 frustum points so that a third of the scene is inside
     items = [dict(it, scene_points=np.concatenate([it["points"], it["scene_points"]])) for it in (test[i] for i in range(min(4, len(test))))]
-    m, T_pred = eval_deepi2p(Oracle(), items, prof, inside_fraction=1 / 3)
+    pitches = pitch_grid(np.stack([it["T_cw"] for it in items]).astype(np.float64), 3)
+    m, T_pred = eval_deepi2p(Oracle(), items, prof, inside_fraction=1 / 3, pitches=pitches)
     assert m["frustum_auc"] == 1.0 and m["refined"] > 0  # GT labels: the refinement is kept
     assert m["RE_median"] < 5.0 and m["TE_median"] < 0.5, m
     assert "DeepI2P" in out
@@ -200,6 +201,18 @@ def test_paper_profile_builds_paper_sized_models():
     assert d.ep2t.config.k == 64
     with pytest.raises(ValueError, match="quick"):
         Profile.get("huge")
+
+
+def test_pitch_grid_spans_the_training_pitches():
+    from adapters.deepi2p_solver import camera_pitch, oriented_pose
+    from tasks.registration import pitch_grid
+
+    pitches = np.linspace(0.0, 0.4, 41)
+    T = np.stack([oriented_pose(np.zeros(3), 0.7 * i, p) for i, p in enumerate(pitches)])
+    assert np.allclose([camera_pitch(t) for t in T], pitches)
+    grid = pitch_grid(T, 4)
+    assert len(grid) == 4 and np.allclose(grid, np.linspace(0.02, 0.38, 4))
+    assert pitch_grid(T, 1) == (0.2,)
 
 
 def test_roc_auc():

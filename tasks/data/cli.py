@@ -20,11 +20,13 @@ DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"
 
 def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000, n_points: int = 4096, max_windows: int = 0,
           seed: int = 0, voxel: float = 0.05, crop: int = 256, train_stride: Optional[int] = None, scene_points: int = 1024,
-          strides: Optional[Dict[str, int]] = None, refractory: float = 0.0) -> Dict:
+          strides: Optional[Dict[str, int]] = None, refractory: float = 0.0, scene_radius: float = 6.0) -> Dict:
     """Write ``<split>.h5`` E2P caches. Windows are ``fen`` events, disjoint unless the split has a
     stride: ``train_stride`` for "train", ``strides[split]`` for any (overlapping windows give a
     denser gallery, or more test queries). ``refractory`` > 0 (seconds) passes every stream
-    through a per-pixel refractory filter first (:mod:`tasks.data.filters`)."""
+    through a per-pixel refractory filter first (:mod:`tasks.data.filters`). ``scene_points`` /
+    ``scene_radius``: DeepI2P's map points per sample and their radius around the position
+    prior (see :func:`~tasks.data.e2p.build_samples`)."""
     from tqdm import tqdm
 
     from .e2p import build_samples, map_from_scans, sample_figure, write_cache
@@ -33,7 +35,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
 
     data, out = Path(data), Path(out)
     t0 = time.perf_counter()
-    report: Dict = {"data": str(data), "fen": fen, "points": n_points, "refractory_s": refractory, "splits": {}}
+    report: Dict = {"data": str(data), "fen": fen, "points": n_points, "refractory_s": refractory, "scene_radius_m": scene_radius, "splits": {}}
     plans = []
     for split, names in splits.items():
         seqs = []
@@ -63,7 +65,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 world = map_from_scans(s, voxel)
                 samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
                                          seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update,
-                                         stride=stride_of.get(split), scene_points=scene_points)
+                                         stride=stride_of.get(split), scene_points=scene_points, scene_radius=scene_radius)
             path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "refractory_s": refractory, "sequences": ",".join(x.name for x in seqs)})
             pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
             if pick:
@@ -93,6 +95,8 @@ def add_parser(sub) -> None:
     p.add_argument("--refractory-ms", type=float, default=0.0,
                    help="per-pixel refractory filter on every stream before windowing, in ms (0 = off; the synthetic benchmark uses 1)")
 
+    p.add_argument("--scene-radius", type=float, default=6.0, help="DeepI2P scene points: the map within this many metres of the position prior")
+
     def run(a):
         splits = DEFAULT_SPLITS
         if a.split:
@@ -102,6 +106,6 @@ def add_parser(sub) -> None:
                     raise SystemExit(f"--split {s!r}: expected NAME=seq1,seq2")
                 k, v = s.split("=", 1)
                 splits[k] = [x for x in v.split(",") if x]
-        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop, refractory=a.refractory_ms / 1e3)
+        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop, refractory=a.refractory_ms / 1e3, scene_radius=a.scene_radius)
 
     p.set_defaults(fn=run)

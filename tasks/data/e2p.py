@@ -109,7 +109,7 @@ def map_from_scans(seq, voxel: float = 0.05) -> np.ndarray:
 def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256, n_points: int = 4096,
                   mode: str = "eval", seed: int = 0, max_windows: Optional[int] = None, near: float = 0.1,
                   far: float = 50.0, skip_empty: bool = False, progress=None, stride: Optional[int] = None,
-                  scene_points: int = 1024, scene_radius: float = 4.0, prior_noise: float = 0.5) -> List[Dict]:
+                  scene_points: int = 1024, scene_radius: float = 6.0, prior_noise: float = 0.5) -> List[Dict]:
     """E2P samples of one sequence (list of dicts of numpy arrays), see the module docstring.
 
     ``stride`` (events between window starts, default ``fen``) < ``fen`` gives overlapping
@@ -119,7 +119,9 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
     (``[scene_points, 3]`` world points, inside *and* outside the frustum): the map within
     ``scene_radius`` m of ``scene_prior``, a position prior = the camera centre plus Gaussian
     noise (``prior_noise`` m horizontally, a fifth of it vertically), as a coarse GPS/odometry
-    fix would give. ``scene_points=0`` leaves them out.
+    fix would give. ``scene_points=0`` leaves them out. The radius must reach what the camera
+    sees from the true position: with 4 m, in a synthetic 8 x 6 m room, 7 of 119 test
+    windows had no scene point in view at all (the faced wall lay beyond the radius).
     """
     from ep2t import fen_windows
 
@@ -128,6 +130,9 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
     if mode not in ("train", "eval"):
         raise ValueError(f"mode={mode!r} must be 'train' (random crops) or 'eval' (centre crop)")
     rng = np.random.default_rng(seed)
+    # the prior and the scene points draw from their own stream: changing DeepI2P's scene
+    # settings must not change the crops and map points every other method sees
+    rng_scene = np.random.default_rng([seed, 1])
     K = seq.calib["K"]
     W, H = seq.calib["resolution"]
     if W < crop or H < crop:
@@ -166,11 +171,11 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
         extra = {}
         if scene_points:
             C = invert(T_cw)[:3, 3]
-            prior = C + rng.normal(0, prior_noise, 3) * np.array([1.0, 1.0, 0.2])
+            prior = C + rng_scene.normal(0, prior_noise, 3) * np.array([1.0, 1.0, 0.2])
             near_idx = np.nonzero(np.linalg.norm(world_map - prior, axis=1) < scene_radius)[0]
             if len(near_idx) == 0:
                 near_idx = np.argsort(np.linalg.norm(world_map - prior, axis=1))[:scene_points]
-            sp = rng.choice(near_idx, scene_points, replace=len(near_idx) < scene_points)
+            sp = rng_scene.choice(near_idx, scene_points, replace=len(near_idx) < scene_points)
             extra = {"scene_points": world_map[sp].astype(np.float32), "scene_prior": prior.astype(np.float32)}
         out.append({**extra, "events": events, "frame": np.asarray(frames[fi])[y0 : y0 + crop, x0 : x0 + crop],
                     "points": world_map[pick].astype(np.float32), "T_cw": T_cw.astype(np.float32),
