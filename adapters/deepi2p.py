@@ -13,7 +13,7 @@ own compact implementation of the design (the pose stage is :mod:`adapters.deepi
   image's global vector and the point feature are concatenated. The paper's network
   concatenates the image's global feature into the point branch; the multiplicative form
   lets "which directions are in view" depend on the image directly (measured on the
-  synthetic E2P data, grayscale, 200 steps: test frustum AUC 0.90 with it, 0.80 without).
+  synthetic E2P data, grayscale, 200 steps: test frustum AUC 0.90 with it, 0.85 without).
 * Heads, per point: in-frustum logits (2; :func:`focal_loss`, alpha 0.5, gamma 2) and coarse
   image-cell logits (``grid[0] * grid[1]``; cross-entropy on inside points only).
 

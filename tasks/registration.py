@@ -75,7 +75,7 @@ class Profile:
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
     # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
     scene_radius: float = 6.0
-    # DeepI2P pose: an orientation search at the position prior (solver_yaw headings x 3 pitches,
+    # DeepI2P pose: an orientation search at the position prior (solver_yaw headings x solver_pitches pitches,
     # ranked by agreement with the classifier: search_orientation), then least-squares refinement from the best
     # solver_refine of them, kept only if it stays within solver_max_shift m of the prior and
     # does not lower that agreement (0: no refinement)
@@ -112,7 +112,7 @@ class Profile:
             # DeepI2P: 15 epochs (300 steps); at 100 the classifier had not learnt the heading yet
             return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd",
                            deepi2p_epochs=15,
-                           solver_refine=0)  # measured (likelihood acceptance): never kept at this scale, ~0.5 s per query
+                           solver_refine=0)  # measured: kept for 0-3 % of the queries at this scale, no gain; ~0.15 s per query
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
                            solver_refine=8, solver_points=2048)
