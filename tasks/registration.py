@@ -162,10 +162,9 @@ def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.n
     condition-invariant" from "the 2D-3D alignment works". ``xcond_oracle``: share with
     any agreeing reference; ``xcond_random``: the expected share for a random pick."""
     nn_idx = ((q_desc[:, None, :] - ref_desc[None]) ** 2).sum(-1).argmin(1)
-    re, te = pose_errors(q_pose, ref_pose[nn_idx])
     re_all, te_all = pose_errors(q_pose[:, None], ref_pose[None])
-    ok_all = (te_all < te_thr) & (re_all < re_thr)
-    return {"xcond_success": float(((te < te_thr) & (re < re_thr)).mean()), "xcond_oracle": float(ok_all.any(1).mean()),
+    ok_all = (te_all < te_thr) & (re_all < re_thr)  # [queries, references]
+    return {"xcond_success": float(ok_all[np.arange(len(q_desc)), nn_idx].mean()), "xcond_oracle": float(ok_all.any(1).mean()),
             "xcond_random": float(ok_all.mean())}
 
 
@@ -521,10 +520,7 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
 
         rng = np.random.default_rng(seed)
         T = np.stack([oriented_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
-        re, te = pose_errors(q_pose, T)
-        out["prior"] = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()),
-                        "TE_median": float(np.median(te)), "success": float(((te < 0.5) & (re < 5.0)).mean()), "queries": len(q_items),
-                        "ms_per_query": 0.0}
+        out["prior"] = {**_pose_metrics(q_items, T), "ms_per_query": 0.0}
     return out
 
 
