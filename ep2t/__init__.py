@@ -3,8 +3,11 @@
 Learned (EP2T, from E2PNet, NeurIPS 2023) and hand-crafted (E-Statistic) tensorisation of
 event-camera streams into ``[B, C, H, W]`` grids. Depends on torch and numpy only.
 """
+from . import transforms
 from .attention import STA, OffsetAttention
+from .collate import EventCollate
 from .events import EventBatch, Windows, fen_windows, fit_windows, sample_events, select_windows
+from .inject import InjectedNetwork, inject
 from .model import EP2T, EP2TConfig
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
 from .tensorize import (
@@ -18,7 +21,7 @@ from .tensorize import (
     voxel_grid,
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "EP2T",
@@ -29,6 +32,10 @@ __all__ = [
     "centre_knn",
     "event_centre_knn",
     "EventBatch",
+    "EventCollate",
+    "inject",
+    "InjectedNetwork",
+    "transforms",
     "Windows",
     "fen_windows",
     "fit_windows",

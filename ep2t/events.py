@@ -4,7 +4,7 @@ The one container of the library is :class:`EventBatch`: a padded float32 tensor
 ``events`` of shape ``[B, N, 4]`` with columns ``(x, y, t, p)``, a bool ``mask`` of shape
 ``[B, N]`` saying which rows are real events, and the sensor ``height`` / ``width``.
 
-Conventions (see ``shared/notes/ecosystem.md``):
+Conventions (those of tonic, EST and E2VID where they agree):
 
 * ``x``, ``y`` are pixel coordinates, ``0 <= x < width``, ``0 <= y < height``.
 * ``t`` is in **seconds relative to the window start**. Absolute stamps (MVSEC float64
@@ -21,6 +21,7 @@ the constructors that take Python lists of samples.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -40,6 +41,8 @@ ArrayLike = Union[np.ndarray, Tensor]
 
 _TIME_SCALE = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _POLARITY_MODES = ("auto", "01", "pm1", "bool")
+# share of distinct neighbouring stamps that may merge in the float32 cast (see _relative_time)
+_MAX_MERGED = 0.05
 
 
 # --------------------------------------------------------------------------------------
@@ -47,15 +50,24 @@ _POLARITY_MODES = ("auto", "01", "pm1", "bool")
 # --------------------------------------------------------------------------------------
 def _to_tensor(a: ArrayLike, name: str) -> Tensor:
     if isinstance(a, Tensor):
+        if a.is_complex():
+            raise ValueError(f"{name}: complex values are not supported; pass a real-valued array")
         return a.detach()
     a = np.asarray(a)
-    if a.dtype == object:
-        raise ValueError(f"{name}: object arrays are not supported; pass a numeric array")
-    if a.dtype == np.uint64:
+    if a.dtype == object or a.dtype.kind in "USVc":
+        kind = {"U": "string", "S": "bytes", "V": "void", "c": "complex", "O": "object"}[a.dtype.kind]
+        raise ValueError(f"{name}: {kind} arrays (dtype {a.dtype}) are not supported; pass a numeric array")
+    if a.dtype.kind == "u" and a.dtype.itemsize >= 4:
+        if a.dtype == np.uint64 and a.size and int(a.max()) > np.iinfo(np.int64).max:
+            raise ValueError(f"{name}: uint64 values up to {int(a.max())} do not fit int64; subtract the stream's "
+                             "start (in uint64) before building the batch")
         a = a.astype(np.int64)
-    elif a.dtype.kind == "u" and a.dtype.itemsize >= 4:
-        a = a.astype(np.int64)
-    return torch.from_numpy(np.ascontiguousarray(a))
+    # a strided one-element view (a field of a packed structured array) counts as contiguous
+    # for numpy but not for torch.from_numpy: copy whenever a stride is not a multiple of the item size
+    a = np.ascontiguousarray(a)
+    if any(st % a.itemsize for st in a.strides):
+        a = a.copy()
+    return torch.from_numpy(a)
 
 
 def _map_polarity(p: Tensor, mode: str, where: str) -> Tensor:
@@ -99,24 +111,72 @@ def _map_polarity(p: Tensor, mode: str, where: str) -> Tensor:
     return p.to(torch.float32)
 
 
-def _relative_time(t: Tensor, t0: Optional[float], scale: float, where: str) -> Tensor:
-    """Subtract the window start in 64-bit, then scale to seconds and cast to float32."""
+def _relative_time(t: Tensor, t0: Optional[float], time_unit: str, where: str, structured: bool = False) -> Tensor:
+    """Subtract the window start in 64-bit, then scale to seconds and cast to float32.
+
+    Raises when the float32 result cannot resolve the stamps: when more than
+    ``_MAX_MERGED`` of the adjacent, distinct 64-bit stamps become equal after the cast
+    (absolute stamps with ``t0=0``: 1.5e9 s or ns since the epoch all collapse). A few
+    merges are tolerated on purpose: a simulator's stamps can lie nanoseconds apart, below
+    float32's step, without the time channels being wrong.
+    """
+    scale = _TIME_SCALE[time_unit]
     if t.dtype == torch.bool:
         raise ValueError(f"{where}: timestamps are bool; pass numeric timestamps")
+    if t.dtype in (torch.float16, torch.bfloat16):
+        raise ValueError(f"{where}: timestamps are {t.dtype}, which resolves only 8-11 bits (0.5 s steps at 1000 s); "
+                         "pass float64 seconds or int64 ticks")
     wide = t.to(torch.float64) if t.is_floating_point() else t.to(torch.int64)
     if wide.is_floating_point() and not torch.isfinite(wide).all():
         raise ValueError(f"{where}: timestamps contain NaN or inf; drop those events first")
-    if t0 is None:
-        start = wide.min() if wide.numel() else wide.new_zeros(())
+    if wide.numel() == 0:
+        return wide.to(torch.float32)
+    lo, hi = wide.min(), wide.max()
+    if wide.is_floating_point():
+        start = float(lo) if t0 is None else float(t0)
+        rel = (wide - start) * scale
     else:
-        start = torch.as_tensor(t0, dtype=wide.dtype, device=wide.device)
-    rel = (wide - start).to(torch.float64) * scale
-    if rel.numel() and rel.min() < 0:
+        lo_i, hi_i = int(lo), int(hi)
+        t0f = float(lo_i) if t0 is None else float(t0)
+        base = lo_i if t0 is None else int(np.floor(t0f))
+        if hi_i - base > np.iinfo(np.int64).max or lo_i - base < np.iinfo(np.int64).min:
+            raise ValueError(f"{where}: integer stamps {lo_i}..{hi_i} minus t0={t0!r} overflow int64; "
+                             "pass a t0 close to the stamps (e.g. the window's first stamp)")
+        # a fractional t0 on integer stamps: subtract its integer part exactly, the rest in float64
+        rel = ((wide - base).to(torch.float64) - (t0f - base)) * scale
+        if time_unit == "s" and hi_i - lo_i > 1000:
+            warnings.warn(f"{where}: integer timestamps span {hi_i - lo_i} with time_unit='s' (over 1000 s in one "
+                          "batch); if they are microseconds pass time_unit='us'", stacklevel=4)
+    if structured and wide.is_floating_point() and time_unit != "s":
+        span = float(hi - lo)
+        limit = 1.0 if time_unit in ("us", "ns") else 1e-3
+        if 0 < span < limit:
+            warnings.warn(f"{where}: float timestamps span only {span:g} {time_unit} (time_unit={time_unit!r}); "
+                          "if they are seconds pass time_unit='s'", stacklevel=4)
+    neg = rel < 0
+    if bool(neg.any()):
         raise ValueError(
-            f"{where}: {int((rel < 0).sum())} events lie before the window start t0; "
+            f"{where}: {int(neg.sum())} events lie before the window start t0={t0!r} (first stamp {float(lo)!r}); "
             "pass a t0 at or before the first event"
         )
-    return rel.to(torch.float32)
+    out = rel.to(torch.float32)
+    if rel.numel() > 1:
+        ordered = bool((rel[1:] >= rel[:-1]).all())  # the usual case: no sort needed
+        srt = rel if ordered else torch.sort(rel).values
+        distinct = srt[1:] > srt[:-1]
+        n_distinct = int(distinct.sum())
+        if n_distinct:
+            s32 = srt.to(torch.float32)
+            merged = int((distinct & (s32[1:] == s32[:-1])).sum())
+            if merged > _MAX_MERGED * n_distinct:
+                top = float(srt[-1])
+                raise ValueError(
+                    f"{where}: float32 cannot resolve these timestamps: relative times reach {top:g} s, where float32's "
+                    f"step is {float(np.spacing(np.float32(top))):g} s, and {merged} of {n_distinct} distinct "
+                    "neighbouring stamps would become equal; pass the window start as t0 (absolute stamps such "
+                    "as 1.5e9 s or ns since the epoch), or the right time_unit"
+                )
+    return out
 
 
 def _prepare_sample(
@@ -131,6 +191,7 @@ def _prepare_sample(
     polarity: str,
     sort: bool,
     where: str,
+    structured: bool = False,
 ) -> Tensor:
     """Columns of one sample -> validated float32 ``[n, 4]`` (x, y, t, p), time-sorted."""
     if time_unit not in _TIME_SCALE:
@@ -157,7 +218,7 @@ def _prepare_sample(
             f"{float(ys.min()):g}..{float(ys.max()):g}); pass the right height/width "
             "(tonic sensor_size is (W, H, P)) or crop the events first"
         )
-    ts = _relative_time(tt, t0, _TIME_SCALE[time_unit], where)
+    ts = _relative_time(tt, t0, time_unit, where, structured)
     ps = _map_polarity(pt, polarity, where)
     out = torch.empty(n, 4, dtype=torch.float32, device=xs.device)
     out[:, 0], out[:, 1], out[:, 2], out[:, 3] = xs, ys, ts, ps
@@ -182,6 +243,9 @@ def _split_columns(arr: ArrayLike, columns: str, where: str) -> Tuple[ArrayLike,
     if isinstance(arr, Tensor):
         a = arr.detach()
     else:
+        if isinstance(arr, Mapping) or (isinstance(arr, np.ndarray) and arr.dtype.names is not None):
+            raise ValueError(f"{where}: a structured array or dict of columns (fields x, y, t, p) is tonic's layout; "
+                             "use EventBatch.from_tonic(events, sensor_size=(W, H, 2)) for it")
         a = np.asarray(arr)
     if a.ndim != 2 or a.shape[1] != 4:
         raise ValueError(
@@ -213,6 +277,20 @@ def _compiling() -> bool:
     # value checks sync with the host; skip them while torch.compile traces (torch >= 2.3)
     fn = getattr(getattr(torch, "compiler", None), "is_compiling", None)
     return bool(fn()) if fn is not None else False
+
+
+def require_batch(obj: Any, where: str) -> "EventBatch":
+    """``obj`` if it is an :class:`EventBatch`, else a ``TypeError`` that says how to build one."""
+    if isinstance(obj, EventBatch):
+        return obj
+    hint = ""
+    if isinstance(obj, np.ndarray) and obj.dtype.names is not None:
+        hint = "ep2t.EventBatch.from_tonic(events, sensor_size=(W, H, 2))"
+    elif isinstance(obj, (np.ndarray, Tensor)):
+        hint = "ep2t.EventBatch.from_array(events, height=H, width=W, columns='xytp', time_unit='s')"
+    else:
+        hint = "ep2t.EventBatch.from_samples / from_array / from_tonic"
+    raise TypeError(f"{where} expects an ep2t.EventBatch, got {type(obj).__module__}.{type(obj).__name__}; build one with {hint}")
 
 
 # --------------------------------------------------------------------------------------
@@ -344,6 +422,10 @@ class EventBatch:
             self.height,
             self.width,
         )
+
+    def pin_memory(self) -> "EventBatch":
+        """The same batch in page-locked host memory (``DataLoader(pin_memory=True)`` calls this)."""
+        return EventBatch._trusted(self.events.pin_memory(), self.mask.pin_memory(), self.height, self.width)
 
     def downsample(self, factor: int) -> "EventBatch":
         """The same events on a sensor ``factor`` times coarser (as tonic's ``Downsample``).
@@ -539,7 +621,11 @@ class EventBatch:
             sensor_size: tonic's ``(W, H, P)``.
             t0: optional per-sample window start in microseconds.
         """
-        if len(sensor_size) < 2:
+        if sensor_size is None:
+            raise ValueError("from_tonic: sensor_size is None (tonic datasets whose sample sizes vary, such as "
+                             "NCALTECH101, have no fixed sensor_size); pass (W, H, 2) yourself, e.g. the largest "
+                             "frame of the dataset, or (int(ev['x'].max()) + 1, int(ev['y'].max()) + 1, 2) per sample")
+        if not isinstance(sensor_size, (tuple, list)) or len(sensor_size) < 2:
             raise ValueError(f"sensor_size must be tonic's (W, H, P), got {sensor_size!r}")
         width, height = int(sensor_size[0]), int(sensor_size[1])
         if isinstance(samples, Mapping) or (isinstance(samples, np.ndarray) and samples.dtype.names is not None):
@@ -551,7 +637,8 @@ class EventBatch:
             where = f"sample {i}"
             cols = _fields(s, where)
             prepared.append(
-                _prepare_sample(*cols, height, width, time_unit, None if t0 is None else t0[i], polarity, sort, where)
+                _prepare_sample(*cols, height, width, time_unit, None if t0 is None else t0[i], polarity, sort, where,
+                                structured=True)
             )
         return cls.from_tensors(prepared, height, width, max_events, trusted=True)
 

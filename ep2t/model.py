@@ -10,8 +10,7 @@ Data flow for ``B`` windows of ``N`` (padded) events, ``M`` aggregation centres:
                              + per-event weight in (0, 1) [B, N]
       tensorisers         -> grid [B, 64 + 13, H, W]               (``forward``)
 
-Choices where the paper and the published code differ or are silent (see
-``shared/notes/official-code-pitfalls.md``):
+Choices where the paper and the published code differ or are silent:
 
 * x, y and t are all normalised, and centres live in the same space (the code normalised
   x only, collapsing every neighbourhood).
@@ -37,13 +36,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .attention import STA
-from .events import EventBatch
+from .events import EventBatch, require_batch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
 from .tensorize import EStatistic, feature_image, normalized_time
 
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
 
 TENSORIZERS = ("feature", "stack", "voxel", "count", "time")
+# config fields stored by earlier versions and never read: dropped on load
+_DROPPED_FIELDS = ("height", "width")
 
 
 @dataclasses.dataclass
@@ -51,7 +52,6 @@ class EP2TConfig:
     """Configuration of :class:`EP2T`; the defaults are the paper's settings.
 
     Attributes:
-        height, width: nominal input size (the paper crops 256x256); any size is accepted.
         centres: aggregation-centre grid ``(nx, ny, nt)``; ``centre_margin`` its margin
             (``None``: centres at cell centres).
         k: neighbours per centre in LA.
@@ -72,8 +72,6 @@ class EP2TConfig:
             path's memory bounds.
     """
 
-    height: int = 256
-    width: int = 256
     centres: Tuple[int, int, int] = (30, 30, 5)
     centre_margin: Optional[Tuple[float, float, float]] = None
     k: int = 64
@@ -143,11 +141,24 @@ class EP2TConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Dict) -> "EP2TConfig":
+    def from_dict(cls, d: Dict, require_all: bool = False) -> "EP2TConfig":
+        """Config from plain data; ``require_all`` refuses a dict that lacks a field (a
+        saved model must not silently take today's defaults for what it was trained with)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"EP2TConfig.from_dict needs a dict, got {type(d).__name__}")
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - fields
         if unknown:
             raise ValueError(f"unknown EP2TConfig fields {sorted(unknown)}")
+        missing = fields - set(d)
+        if require_all and missing:
+            raise ValueError(f"EP2TConfig lacks fields {sorted(missing)}; a saved config must hold every field")
+        d = dict(d)
+        for k in ("centres", "la_channels", "fp_channels", "tensorizers", "centre_margin", "radius_space", "radius_time"):
+            if isinstance(d.get(k), list):
+                d[k] = tuple(d[k])
+        if isinstance(d.get("branch_weights"), (list, tuple)):
+            d["branch_weights"] = tuple(tuple(p) for p in d["branch_weights"])
         return cls(**d)
 
 
@@ -417,7 +428,14 @@ class EP2T(nn.Module):
 
     @classmethod
     def load(cls, path, map_location="cpu") -> "EP2T":
-        """The model saved by :meth:`save` (config and weights together)."""
+        """The model saved by :meth:`save` (config and weights together).
+
+        Every config field must be in the file: a field missing there (a file from an older
+        version) is an error naming it, never filled with today's default. The one migration:
+        ``height`` and ``width``, stored by version 0.1 and never read, are dropped.
+        Raises ``FileNotFoundError`` or ``ValueError`` (unreadable file, no config, weights
+        that do not fit the config).
+        """
         try:
             blob = torch.load(path, map_location=map_location, weights_only=True)
         except FileNotFoundError:
@@ -426,19 +444,24 @@ class EP2T(nn.Module):
             raise ValueError(f"{path}: not a readable EP2T file ({type(e).__name__}: {e}); save it with EP2T.save") from None
         if not isinstance(blob, dict) or blob.get("format") != "ep2t-v1":
             raise ValueError(f"{path}: not an EP2T file (missing format tag); save it with EP2T.save")
-        cfg = blob["config"]
-        for k in ("centres", "la_channels", "fp_channels", "tensorizers", "centre_margin", "radius_space", "radius_time"):
-            if isinstance(cfg.get(k), list):
-                cfg[k] = tuple(cfg[k])
-        cfg["branch_weights"] = tuple(tuple(p) for p in cfg["branch_weights"])
-        model = cls(EP2TConfig.from_dict(cfg))
-        model.load_state_dict(blob["state_dict"])
+        for key in ("config", "state_dict"):
+            if not isinstance(blob.get(key), dict):
+                raise ValueError(f"{path}: the EP2T file has no '{key}' entry; save it with EP2T.save")
+        cfg = {k: v for k, v in blob["config"].items() if k not in _DROPPED_FIELDS}
+        try:
+            config = EP2TConfig.from_dict(cfg, require_all=True)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
+        model = cls(config)
+        try:
+            model.load_state_dict(blob["state_dict"])
+        except RuntimeError as e:
+            raise ValueError(f"{path}: the weights do not fit the stored config ({str(e).splitlines()[0]} ...)") from None
         return model
 
     def forward(self, batch: EventBatch, impl: Optional[str] = None) -> Tensor:
         """``[B, out_channels, H, W]``; ``impl`` overrides ``config.impl`` for this call."""
-        if not isinstance(batch, EventBatch):
-            raise ValueError(f"EP2T expects an ep2t.EventBatch, got {type(batch).__name__}; build one with EventBatch.from_*")
+        require_batch(batch, "EP2T")
         cfg = self.config
         feats, weights = self._features_and_weights(batch, impl) if cfg.learned else (None, None)
         blocks = [feature_image(batch, feats) if t == "feature" else self.estat.block(t, batch, weights) for t in cfg.tensorizers]

@@ -22,10 +22,11 @@ from __future__ import annotations
 
 from typing import List, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .events import EventBatch
+from .events import EventBatch, require_batch
 
 __all__ = [
     "normalized_time",
@@ -45,7 +46,16 @@ VOXEL_SCALINGS = ("bilinear", "tonic", "centered")
 # --------------------------------------------------------------------------------------
 # shared pieces
 # --------------------------------------------------------------------------------------
-def _check_values(batch: EventBatch, values: Optional[Tensor], allow_features: bool = False) -> Optional[Tensor]:
+def _count(v, name: str) -> int:
+    """``v`` as an int >= 1 (``bins``, ``frames``), or a ValueError naming it."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+    return int(v)
+
+
+def _check_values(batch: EventBatch, values: Optional[Tensor], allow_features: bool = False,
+                  where: str = "this tensoriser") -> Optional[Tensor]:
+    require_batch(batch, where)
     if values is None:
         return None
     if not isinstance(values, Tensor):
@@ -64,6 +74,7 @@ def normalized_time(batch: EventBatch) -> Tensor:
 
     ``(t - t_min) / (t_max - t_min)``; constant-time windows give 0 everywhere.
     """
+    require_batch(batch, "normalized_time")
     # a contiguous copy first: reductions over the strided column are ~20x slower on CPU
     t, m = batch.t.contiguous(), batch.mask
     if t.shape[1] == 0:
@@ -168,7 +179,7 @@ def count_image(batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
     Returns:
         float32 ``[B, 2, H, W]``, channels ``[negative, positive]``.
     """
-    values = _check_values(batch, values)
+    values = _check_values(batch, values, where="count_image")
     hw = batch.height * batch.width
     base = _base_index(batch, 2)
     idx = torch.add(base, _polarity_index(batch, base.dtype), alpha=hw).reshape(-1)
@@ -196,7 +207,7 @@ def timestamp_image(batch: EventBatch, values: Optional[Tensor] = None) -> Tenso
         float32 ``[B, 2, H, W]``, channels ``[negative, positive]``, values in ``[0, 1]``
         without ``values``; 0 where no event fell.
     """
-    values = _check_values(batch, values)
+    values = _check_values(batch, values, where="timestamp_image")
     bsz, n = batch.mask.shape
     size = bsz * 2 * batch.height * batch.width
     tn = normalized_time(batch).reshape(-1)
@@ -255,9 +266,8 @@ def voxel_grid(
     Returns:
         float32 ``[B, 2 * bins, H, W]``: ``[neg bins..., pos bins...]``.
     """
-    if bins < 1:
-        raise ValueError(f"bins must be >= 1, got {bins}")
-    values = _check_values(batch, values)
+    values = _check_values(batch, values, where="voxel_grid")
+    bins = _count(bins, "voxel_grid: bins")
     hw = batch.height * batch.width
     ch = 2 * bins
     lower_f, frac = _time_bins(normalized_time(batch), bins, scaling)
@@ -299,9 +309,8 @@ def stack_by_time(batch: EventBatch, frames: int = 3, values: Optional[Tensor] =
     Returns:
         float32 ``[B, frames, H, W]`` (signed).
     """
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    values = _check_values(batch, values)
+    values = _check_values(batch, values, where="stack_by_time")
+    frames = _count(frames, "stack_by_time: frames")
     frame = (normalized_time(batch) * frames).to(torch.int64).clamp_(0, frames - 1)
     return _signed_stack(batch, frame, frames, values)
 
@@ -317,9 +326,8 @@ def stack_by_count(batch: EventBatch, frames: int = 3, values: Optional[Tensor] 
     Returns:
         float32 ``[B, frames, H, W]`` (signed).
     """
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    values = _check_values(batch, values)
+    values = _check_values(batch, values, where="stack_by_count")
+    frames = _count(frames, "stack_by_count: frames")
     m = batch.mask.to(torch.int64)
     rank = m.cumsum(dim=1) - 1
     n = m.sum(dim=1, keepdim=True).clamp_min(1)
@@ -336,7 +344,7 @@ def feature_image(batch: EventBatch, features: Tensor) -> Tensor:
         ``[B, C, H, W]`` in the dtype of ``features``; 0 where no event fell.
         Differentiable in ``features``.
     """
-    features = _check_values(batch, features, allow_features=True)
+    features = _check_values(batch, features, allow_features=True, where="feature_image")
     if features.ndim != 3:
         raise ValueError(f"features must be [B, N, C], got {tuple(features.shape)}")
     bsz, n, c = features.shape
@@ -398,6 +406,7 @@ class EStatistic(nn.Module):
         blocks: Tuple[str, ...] = BLOCKS,
     ) -> None:
         super().__init__()
+        frames, bins = _count(frames, "EStatistic: frames"), _count(bins, "EStatistic: bins")
         if stacking not in ("time", "count"):
             raise ValueError(f"stacking={stacking!r} must be 'time' or 'count'")
         if scaling not in VOXEL_SCALINGS:
@@ -443,6 +452,7 @@ class EStatistic(nn.Module):
 
     def forward(self, batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
         """``[B, 13, H, W]`` (for the defaults); ``values``: optional ``[B, N]`` weights."""
+        require_batch(batch, "EStatistic")
         return torch.cat([self.block(b, batch, values) for b in self.blocks], dim=1)
 
     def extra_repr(self) -> str:

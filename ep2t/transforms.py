@@ -19,7 +19,7 @@ from torch import Tensor
 from .events import EventBatch, sample_events
 from .tensorize import EStatistic, count_image, voxel_grid
 
-__all__ = ["ToEventBatch", "SampleEvents", "ToEStatistic", "ToCountImage", "ToVoxelGrid"]
+__all__ = ["ToEventBatch", "SampleEvents", "ToEStatistic", "ToCountImage", "ToVoxelGrid", "ToSplitVoxelGrid"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,7 +82,26 @@ class ToCountImage:
 
 @dataclasses.dataclass(frozen=True)
 class ToVoxelGrid:
-    """Structured array -> float32 ``[2 * bins, H, W]`` voxel grid (see ``ep2t.voxel_grid``)."""
+    """Structured array -> float32 ``[n_time_bins, 1, H, W]``, as ``tonic.transforms.ToVoxelGrid``.
+
+    tonic's layout and arithmetic: one signed channel per bin (``pos - neg``), time scaled by
+    ``n_time_bins`` (the ``"tonic"`` scaling of :func:`ep2t.voxel_grid`: the last event's
+    mass falls off the grid, as in tonic). Unlike tonic, bool polarity keeps its sign. For
+    one grid per polarity use :class:`ToSplitVoxelGrid`.
+    """
+
+    sensor_size: Tuple[int, int, int]
+    n_time_bins: int
+
+    def __call__(self, events) -> Tensor:
+        v = voxel_grid(_batch(events, self.sensor_size), self.n_time_bins, scaling="tonic")[0]
+        return (v[self.n_time_bins :] - v[: self.n_time_bins]).unsqueeze(1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ToSplitVoxelGrid:
+    """Structured array -> float32 ``[2 * bins, H, W]`` per-polarity voxel grid (``[neg..., pos...]``,
+    see :func:`ep2t.voxel_grid`; ``scaling="bilinear"`` keeps every event's mass)."""
 
     sensor_size: Tuple[int, int, int]
     bins: int = 3

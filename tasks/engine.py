@@ -33,6 +33,8 @@ from typing import Any, Callable, Dict, List, Optional
 import torch
 from torch import nn
 
+from .progress import progress
+
 __all__ = ["EngineConfig", "TaskSpec", "StepContext", "Dist", "CheckpointError", "save_atomic", "load_checkpoint", "fit", "derive_seed"]
 
 
@@ -257,8 +259,6 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
     The models in ``spec.models`` are trained in place (and left unwrapped). ``bar``: an
     outer tqdm bar to advance one per step instead of this call's own bar.
     """
-    from tqdm import tqdm
-
     dist = dist or Dist(cfg.device)
     device = dist.device
     raw = {k: m.to(device) for k, m in spec.models.items()}
@@ -309,7 +309,7 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
 
     own_bar = bar is None
     if own_bar:
-        bar = tqdm(total=total, initial=done, desc=desc, unit="step", disable=None if dist.main else True, leave=False)
+        bar = progress(total, desc, unit="step", initial=done, disable=not dist.main, leave=False)
     else:
         bar.update(done)
     try:

@@ -46,6 +46,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .progress import progress
+
 REPRESENTATIONS = ("gray", "estat", "ep2t", "ep2t_wo_tr")
 # Table 2: EP2T with parts switched off (LCD); "w/o all" is E-Statistic by construction
 ABLATIONS = ("ep2t", "ep2t_nosep", "ep2t_nosta", "ep2t_nolafp", "ep2t_none")
@@ -608,8 +610,6 @@ def data_fingerprint(raw: Path) -> Optional[str]:
 
 
 def run(args: argparse.Namespace) -> Dict:
-    from tqdm import tqdm
-
     from .data.cli import build
     from .data.e2p import E2PDataset, map_from_scans
     from .data.mvsec import MVSECSequence
@@ -671,7 +671,7 @@ def run(args: argparse.Namespace) -> Dict:
         reps = []
     results_d: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in results}
     total = (len(reps) * prof.epochs + len(d_reps) * prof.deepi2p_epochs) * (len(train_items) // prof.batch)
-    with tqdm(total=total, desc="registration", unit="step", disable=None if dist.main else True) as bar:
+    with progress(total, "registration", unit="step", disable=not dist.main) as bar:
         lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
         for rep in reps:
             model = train_model(rep, train_items, prof, tseed, out / f"{rep}.ckpt", bar, dist, args.amp)

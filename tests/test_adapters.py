@@ -11,7 +11,8 @@ from adapters.bteb import RecurrentReconstruction, contrast_loss, normalise_imag
 from adapters.cgan import PatchDiscriminator, UNetGenerator
 from adapters.est import KernelMLP, QuantizationLayer, est_classifier, quantize_reference
 from adapters.evflownet import EVFlowNet, epe_loss, photometric_loss, warp
-from adapters.inject import Injected, widen_input_conv
+from adapters.inject import Injected
+from ep2t.inject import widen_input_conv
 from adapters.representations import CountTimestamp, EventStack, VoxelGrid
 from ep2t import EP2T, EP2TConfig, EventBatch
 
@@ -23,7 +24,7 @@ def _batch(rng, b=2, n=300, h=32, w=32):
 
 
 def _small_ep2t(h=32, w=32):
-    return EP2T(EP2TConfig(height=h, width=w, centres=(3, 3, 2), k=4))
+    return EP2T(EP2TConfig(centres=(3, 3, 2), k=4))
 
 
 CASES = [

@@ -20,7 +20,7 @@ def _grid_error(device: str, dtype) -> tuple:
     rng = np.random.default_rng(0)
     b = EventBatch.from_samples([random_sample(rng, 2000, 64, 64) for _ in range(2)], 64, 64).to(device)
     torch.manual_seed(0)
-    m = EP2T(EP2TConfig(height=64, width=64, centres=(8, 8, 2), k=16)).to(device).eval()
+    m = EP2T(EP2TConfig(centres=(8, 8, 2), k=16)).to(device).eval()
     with torch.no_grad():
         ref = m(b)
         with torch.autocast(device, dtype=dtype):
@@ -44,7 +44,7 @@ def test_ep2t_autocast_cuda(dtype):
 def test_ep2t_trains_under_bf16():
     rng = np.random.default_rng(1)
     b = EventBatch.from_samples([random_sample(rng, 500, 32, 32) for _ in range(2)], 32, 32)
-    m = EP2T(EP2TConfig(height=32, width=32, centres=(3, 3, 2), k=4))
+    m = EP2T(EP2TConfig(centres=(3, 3, 2), k=4))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         loss = m(b).float().square().mean()
     loss.backward()

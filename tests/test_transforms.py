@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
 from ep2t import EStatistic, EventBatch, count_image, voxel_grid
-from ep2t.transforms import SampleEvents, ToCountImage, ToEStatistic, ToEventBatch, ToVoxelGrid
+from ep2t.transforms import SampleEvents, ToCountImage, ToEStatistic, ToEventBatch, ToSplitVoxelGrid, ToVoxelGrid
 from tests.conftest import tonic_sample
 
 tonic_t = pytest.importorskip("tonic.transforms")
@@ -22,7 +23,12 @@ def test_transforms_compose_with_tonic(rng):
     torch.testing.assert_close(out, ref)
     assert ToCountImage(sensor)(ev).shape == (2, 12, 16)
     torch.testing.assert_close(ToCountImage(sensor)(ev), count_image(EventBatch.from_tonic(ev, sensor))[0])
-    torch.testing.assert_close(ToVoxelGrid(sensor, bins=4)(ev), voxel_grid(EventBatch.from_tonic(ev, sensor), 4)[0])
+    torch.testing.assert_close(ToSplitVoxelGrid(sensor, bins=4)(ev), voxel_grid(EventBatch.from_tonic(ev, sensor), 4)[0])
+    # the transform named after tonic's returns tonic's shape and values
+    ours = ToVoxelGrid(sensor, n_time_bins=4)(ev)
+    theirs = tonic_t.ToVoxelGrid(sensor_size=sensor, n_time_bins=4)(ev.copy())
+    assert tuple(ours.shape) == theirs.shape == (4, 1, 12, 16)
+    np.testing.assert_allclose(ours.numpy(), theirs, atol=2e-4)
     b = ToEventBatch(sensor, max_events=512)(ev)
     assert b.max_events == 512 and int(b.lengths) == 400
 

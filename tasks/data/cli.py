@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
+from ..progress import progress
+
 DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                   "test_challenging": ["indoor_flying4_challenging"]}
 
@@ -27,8 +29,6 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
     through a per-pixel refractory filter first (:mod:`tasks.data.filters`). ``scene_points`` /
     ``scene_radius``: DeepI2P's map points per sample and their radius around the position
     prior (see :func:`~tasks.data.e2p.build_samples`)."""
-    from tqdm import tqdm
-
     from .e2p import build_samples, map_from_scans, sample_figure, write_cache
     from .filters import RefractoryFiltered
     from .mvsec import MVSECSequence
@@ -58,7 +58,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
         for s in seqs:
             n = len(s) // fen * (fen // stride_of[split] if stride_of.get(split) else 1)
             total += min(n, max_windows) if max_windows else n
-    with tqdm(total=total, desc="E2P samples", unit="window", disable=None) as bar:  # no bar when not a terminal
+    with progress(total, "E2P samples", unit="window") as bar:
         for split, seqs in plans:
             samples = []
             for k, s in enumerate(seqs):

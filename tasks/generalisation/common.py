@@ -100,11 +100,11 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     return root
 
 
-def make_ep2t(cfg: Any, height: int, width: int):
-    """The EP2T of a preset (``cfg.ep2t_centres``, ``cfg.ep2t_k``) for a ``height x width`` grid."""
+def make_ep2t(cfg: Any):
+    """The EP2T of a preset (``cfg.ep2t_centres``, ``cfg.ep2t_k``); it works on any grid size."""
     from ep2t import EP2T, EP2TConfig
 
-    return EP2T(EP2TConfig(height=height, width=width, centres=tuple(cfg.ep2t_centres), k=cfg.ep2t_k))
+    return EP2T(EP2TConfig(centres=tuple(cfg.ep2t_centres), k=cfg.ep2t_k))
 
 
 def subsample(ev: np.ndarray, n: int, seed: int) -> np.ndarray:

@@ -151,7 +151,7 @@ def build_model(name: str, cfg: FlowConfig, with_ep2t: bool) -> Dict[str, nn.Mod
     from adapters.inject import Injected
     from adapters.representations import CountTimestamp, EventStack
 
-    ep2t = common.make_ep2t(cfg, cfg.crop, cfg.crop) if with_ep2t else None
+    ep2t = common.make_ep2t(cfg) if with_ep2t else None
     if name == "evflownet":
         return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, norm=cfg.norm), ep2t)}
     native = EventStack(3, "time")

@@ -104,7 +104,7 @@ def build_model(cfg: RecogConfig, classes: int, height: int, width: int, with_ep
     from adapters.inject import Injected
 
     q = QuantizationLayer(cfg.bins)
-    ep2t = common.make_ep2t(cfg, height, width) if with_ep2t else None
+    ep2t = common.make_ep2t(cfg) if with_ep2t else None
     net = est_classifier(q.out_channels, classes, cfg.input_size, cfg.weights or None, cfg.width)
     return {"net": Injected(q, net, ep2t)}
 

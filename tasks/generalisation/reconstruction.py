@@ -179,7 +179,7 @@ def build_model(name: str, cfg: ReconConfig, with_ep2t: bool) -> Dict[str, nn.Mo
     from adapters.inject import Injected
     from adapters.representations import EventStack, VoxelGrid
 
-    ep2t = common.make_ep2t(cfg, cfg.crop, cfg.crop) if with_ep2t else None
+    ep2t = common.make_ep2t(cfg) if with_ep2t else None
     if name == "cgan":
         return {"net": Injected(EventStack(3, "time"), UNetGenerator(3, 1, cfg.base, cfg.cgan_depth, output="image", norm=cfg.cgan_norm), ep2t),
                 "disc": PatchDiscriminator(1 + 3, cfg.base)}

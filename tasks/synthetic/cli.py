@@ -24,6 +24,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from ..progress import progress
 from .geometry import Pinhole
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
@@ -38,9 +39,8 @@ def _tiny_camera() -> Pinhole:
 
 
 def _bar(total: float, desc: str):
-    from tqdm import tqdm
-
-    return tqdm(total=round(total, 3), desc=desc, unit="sim s", disable=None, bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
+    return progress(round(total, 3), desc, unit="sim s", fmt="{:.2f}",
+                    bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
 
 
 def _record(scene, camera, cond, seed, desc, base_seed=None) -> Dict:
@@ -130,16 +130,14 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
         info["T_cam_lidar"] = T_CAM_LIDAR.tolist()
         info["pose_convention"] = "davis/left/pose holds T_world_cam (camera-to-world), 100 Hz"
     else:
-        from tqdm import tqdm
-
         from .recognition import write_ncaltech_like, write_ncars_like
 
         n_cls, per = (3, 4) if tiny else (10, 30)
         size = (48, 36) if tiny else (240, 180)
-        with tqdm(total=n_cls * per, desc="N-Caltech101-like", disable=None) as bar:
+        with progress(n_cls * per, "N-Caltech101-like", unit="sample") as bar:
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
         tr, te = (4, 1) if tiny else (100, 30)
-        with tqdm(total=2 * (tr + te), desc="N-Cars-like", disable=None) as bar:
+        with progress(2 * (tr + te), "N-Cars-like", unit="sample") as bar:
             info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
         _recognition_figure(out)
     info["wall_s"] = round(time.perf_counter() - t_start, 1)
