@@ -1,13 +1,13 @@
 """``python -m tasks <command>``: the experiments and tools of the project.
 
     python -m tasks registration                           # E2P registration benchmark (LCD + DeepI2P): the README's main job
-    python -m tasks flow train --model evflownet           # optical flow, baseline vs + EP2T (issue 6)
-    python -m tasks reconstruction train --model cgan      # event-to-image reconstruction (issue 6)
-    python -m tasks recognition train --dataset ncaltech101  # EST object recognition (issue 6)
+    python -m tasks flow train --model evflownet           # optical flow, baseline vs + EP2T
+    python -m tasks reconstruction train --model cgan      # event-to-image reconstruction
+    python -m tasks recognition train --dataset ncaltech101  # EST object recognition
     python -m tasks generalisation                         # all six (baseline, + EP2T) pairs, one table
     python -m tasks demo                                   # one synthetic second end to end (figures)
-    python -m tasks synth --preset e2p --out data/e2p      # synthetic data (issue 4)
-    python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches (issue 5)
+    python -m tasks synth --preset e2p --out data/e2p      # synthetic data
+    python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
 """
 from __future__ import annotations

@@ -1,9 +1,14 @@
-"""``python -m tasks.benchmark ep2t``: EP2T fast path vs dense reference (issue 3).
+"""``python -m tasks.benchmark ep2t``: EP2T fast path vs dense reference.
 
 Paper settings: B = 1, 8192 events sampled from a 20000-event window, 256x256, 4500
 centres, K = 64, inference (eval, no autograd). Reported: median latency and peak memory
 of both implementations in one process, and their ratios; the fast path's time for
 growing N; the paper's Table 5 sweep (sampling points, FEN).
+
+``--train``: the training step users pay for (train mode, forward +
+``out.pow(2).mean().backward()``) of both implementations at B = 1 and 4. Each
+configuration runs in a process of its own, so its peak RSS increase (the process's peak
+resident memory minus its resident memory before the first step) belongs to it alone.
 
 Two event distributions: "uniform" (events uniform in x, y, t) and "edges" (events
 along a dozen moving edges plus 10% noise, the structure real event windows have).
@@ -11,6 +16,10 @@ along a dozen moving edges plus 10% noise, the structure real event windows have
 from __future__ import annotations
 
 import argparse
+import json
+import resource
+import subprocess
+import sys
 from typing import Dict, List
 
 import numpy as np
@@ -55,9 +64,76 @@ def _batch(kind: str, fen: int, points: int, size: int, seed: int = 0):
     return EventBatch.from_array(window[idx], size, size)
 
 
+def _rss_now() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+
+def train_step_child(impl: str, batch_size: int, repeats: int, device: str) -> Dict[str, float]:
+    """One configuration's train-step time (median) and peak memory increase, in this process."""
+    from ep2t import EP2T, EP2TConfig, EventBatch
+
+    torch.manual_seed(0)
+    dev = torch.device(device)
+    model = EP2T(EP2TConfig()).train().to(dev)
+    one = _batch("edges", 20_000, 8192, 256)
+    batch = EventBatch.from_tensors([one.events[0]] * batch_size, 256, 256).to(dev)
+
+    def step():
+        model.zero_grad(set_to_none=True)
+        model(batch, impl=impl).pow(2).mean().backward()
+
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+        base = torch.cuda.memory_allocated(dev)
+    else:
+        base = _rss_now()
+    t = median_time(step, repeats, warmup=1, device=dev)
+    if dev.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(dev) - base
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base  # ru_maxrss is in KiB on Linux
+    return {"seconds": t, "peak_bytes": float(peak)}
+
+
+def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
+    """Fast vs dense train step at B = 1 and 4, one process per configuration."""
+    print(f"EP2T train step on {args.device}, paper settings (30x30x5 centres, K=64, 8192 events, 256x256), "
+          f"{torch.get_num_threads()} CPU threads; each configuration in its own process")
+    res: Dict[tuple, Dict[str, float]] = {}
+    for b in args.batches:
+        for impl in ("fast", "dense"):
+            if impl == "dense" and args.skip_dense:
+                continue
+            reps = args.repeats if impl == "fast" else args.dense_repeats
+            cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device,
+                   "--train-child", impl, str(b), str(reps)]
+            out = subprocess.run(cmd, capture_output=True, text=True)
+            if out.returncode != 0:
+                raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+            res[(impl, b)] = json.loads(out.stdout.strip().splitlines()[-1])
+    rows: List[Dict[str, object]] = []
+    for b in args.batches:
+        f, d = res[("fast", b)], res.get(("dense", b))
+        row = {"B": b, "fast s": f"{f['seconds']:.2f}", "fast MB": f"{f['peak_bytes'] / 2**20:.0f}"}
+        if d is not None:
+            row.update({"dense s": f"{d['seconds']:.2f}", "dense MB": f"{d['peak_bytes'] / 2**20:.0f}",
+                        "speed-up": f"{d['seconds'] / f['seconds']:.2f}x",
+                        "memory ratio (dense/fast)": f"{d['peak_bytes'] / max(f['peak_bytes'], 1):.2f}x"})
+        rows.append(row)
+    print(format_table(rows, list(rows[0].keys())))
+    return rows
+
+
 def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
     from ep2t import EP2T, EP2TConfig
 
+    if args.train_child:
+        impl, b, reps = args.train_child
+        print(json.dumps(train_step_child(impl, int(b), int(reps), args.device)))
+        return []
+    if args.train:
+        return bench_train(args)
     torch.manual_seed(0)
     dev = torch.device(args.device)
     model = EP2T(EP2TConfig()).eval().to(dev)
@@ -119,4 +195,7 @@ def add_parser(sub) -> None:
     p.add_argument("--skip-dense", action="store_true")
     p.add_argument("--scaling", type=int, nargs="*", default=[2048, 8192, 32768, 131072])
     p.add_argument("--no-sweep", dest="sweep", action="store_false")
+    p.add_argument("--train", action="store_true", help="train step (forward + backward) instead of inference")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 4], help="batch sizes of --train")
+    p.add_argument("--train-child", nargs=3, metavar=("IMPL", "B", "REPEATS"), help=argparse.SUPPRESS)
     p.set_defaults(fn=bench_ep2t)

@@ -1,4 +1,4 @@
-"""``python -m tasks.benchmark frustum``: frustum selection of map points (issue 5).
+"""``python -m tasks.benchmark frustum``: frustum selection of map points.
 
 Half-space frustum test (four side planes through the crop corners + near/far, one
 matmul) against projecting every point (vectorised) and against the per-point loop.

@@ -1,9 +1,9 @@
 """Speed and memory benchmarks: reference and candidate in one process, ratios printed.
 
     python -m tasks.benchmark tensorize      # ep2t vs tonic, count image and voxel grid
-    python -m tasks.benchmark ep2t           # EP2T fast path vs dense reference (issue 3)
-    python -m tasks.benchmark synth          # event simulator throughput (issue 4)
-    python -m tasks.benchmark frustum        # E2P frustum selection vs projection (issue 5)
+    python -m tasks.benchmark ep2t           # EP2T fast path vs dense reference
+    python -m tasks.benchmark synth          # event simulator throughput
+    python -m tasks.benchmark frustum        # E2P frustum selection vs projection
 """
 from __future__ import annotations
 

@@ -5,8 +5,8 @@ FEN windows of 20000 events -> 8192 sampled -> 256x256 centre crop (MVSEC offset
 x=45, y=2) -> E-Statistic (13 ch) and EP2T (77 ch, untrained: shows the data path and
 the cost, not a learned representation) -> a figure and a table.
 
-This stands in for the README's main job until the registration experiment
-(``python -m tasks registration``) exists.
+It runs in well under a minute on 2 CPU cores at the default ``--seconds``; the table
+states what each step cost.
 """
 from __future__ import annotations
 
@@ -18,8 +18,11 @@ import torch
 
 from .timing import format_table
 
+# enough simulated time for a few 20000-event windows
+DEFAULT_SECONDS = 0.25
 
-def run_demo(out: Path, seconds: float = 1.0, seed: int = 0) -> None:
+
+def run_demo(out: Path, seconds: float = DEFAULT_SECONDS, seed: int = 0) -> None:
     import h5py
     import matplotlib
 
@@ -97,7 +100,10 @@ def run_demo(out: Path, seconds: float = 1.0, seed: int = 0) -> None:
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="end-to-end: synthetic sequence -> MVSEC file -> EventBatch -> E-Statistic / EP2T grids")
-    p.add_argument("--out", type=Path, default=Path("runs/demo"))
-    p.add_argument("--seconds", type=float, default=1.0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("runs/demo"),
+                   help="folder for the MVSEC-layout files and the two figures (default: runs/demo)")
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
+                   help=f"simulated duration of the drone flight in seconds (default: {DEFAULT_SECONDS}; "
+                        "simulation costs most of the run, roughly proportional to this)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic room and flight (default: 0)")
     p.set_defaults(fn=lambda a: run_demo(a.out, a.seconds, a.seed))

@@ -26,7 +26,8 @@ import dataclasses
 import hashlib
 import json
 import os
-import time
+import signal
+import zipfile
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
@@ -59,7 +60,6 @@ class EngineConfig:
     device: str = "auto"
     workers: int = 0
     max_steps_per_epoch: int = 0  # 0 = the whole epoch
-    sleep_per_step: float = 0.0  # fault-injection tests only: slow steps so a signal lands mid-epoch
     dump_rank_weights: str = ""  # DDP tests only: every rank writes its final weights to this folder
 
     def __post_init__(self) -> None:
@@ -183,9 +183,25 @@ def save_atomic(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def verify_zip(path: Path) -> None:
+    """Check every member's CRC-32 of a ``torch.save`` file (a zip archive): ``torch.load``
+    does not, so a flipped byte inside a weight would load silently."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise CheckpointError(f"{path}: checkpoint is truncated or corrupt (not a whole zip archive: {e}); "
+                              "delete it to start over, or restore a copy") from None
+    if bad is not None:
+        raise CheckpointError(f"{path}: checkpoint is corrupt (CRC mismatch in '{bad}'); delete it to start over, "
+                              "or restore a copy")
+
+
 def load_checkpoint(path: Path) -> Dict[str, Any]:
     """Load a checkpoint written by :func:`save_atomic`; a damaged file raises :class:`CheckpointError`."""
     path = Path(path)
+    if path.is_file():
+        verify_zip(path)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises RuntimeError/EOFError/pickle errors on truncation
@@ -196,8 +212,32 @@ def load_checkpoint(path: Path) -> Dict[str, Any]:
     return state
 
 
-def _unwrap(m: nn.Module) -> nn.Module:
-    return m.module if isinstance(m, nn.parallel.DistributedDataParallel) else m
+# Fault injection for the kill-and-resume tests: EP2T_ENGINE_KILL_AT="<point>:<epoch>:<step>"
+# makes the process SIGKILL itself there. Points: "step" (after a step and its checkpoint, if
+# one was due), "log" (after an epoch's log row, before its checkpoint), "ckpt" (after the
+# end-of-epoch checkpoint). Unset (always, outside the tests) it costs one dict lookup.
+_KILL_ENV = "EP2T_ENGINE_KILL_AT"
+
+
+def _fault_point(point: str, epoch: int, step: int) -> None:
+    if os.environ.get(_KILL_ENV) == f"{point}:{epoch}:{step}":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _write_log(log: Path, history: List[Dict[str, float]]) -> None:
+    """``log.jsonl`` rewritten whole from the checkpoint's history (atomically): after a resume
+    it holds exactly one row per finished epoch, whatever point the interruption hit."""
+    tmp = log.with_name(log.name + ".partial")
+    tmp.write_text("".join(json.dumps(row) + "\n" for row in history))
+    os.replace(tmp, log)
+
+
+def _numerics(cfg: "EngineConfig", dist: "Dist", models: Dict[str, nn.Module]) -> Dict[str, Any]:
+    """The engine options that change the numbers a run computes; a resume must match them."""
+    return {"amp": cfg.amp, "batch": cfg.batch, "seed": cfg.seed, "world_size": dist.world,
+            "max_steps_per_epoch": cfg.max_steps_per_epoch, "device_type": dist.device.type,
+            "dtypes": {k: str(next(m.parameters()).dtype) if any(True for _ in m.parameters()) else "none"
+                       for k, m in models.items()}}
 
 
 def _convert_sync_bn(module: nn.Module) -> nn.Module:
@@ -274,6 +314,11 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
         if state.get("task_config") != json.loads(json.dumps(spec.config)):
             raise CheckpointError(f"{ckpt}: written for another configuration; use a new --out or delete it\n"
                                   f"  checkpoint: {state.get('task_config')}\n  now:        {spec.config}")
+        now = json.loads(json.dumps(_numerics(cfg, dist, raw)))
+        if state.get("numerics") != now:
+            diff = {k: (state.get("numerics", {}).get(k), v) for k, v in now.items() if state.get("numerics", {}).get(k) != v}
+            raise CheckpointError(f"{ckpt}: written with other engine options {diff} (checkpoint, now); resume with the "
+                                  "same options (--amp, --batch, the number of processes), or use a new --out")
         for k, m in raw.items():
             m.load_state_dict(state["models"][k])
         for k, o in spec.optimizers.items():
@@ -282,8 +327,13 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
             s.load_state_dict(state["schedulers"][k])
         start_epoch, start_step = int(state["epoch"]), int(state["step"])
         history = list(state.get("history", []))
+        partial = state.get("partial_sums") or {"sums": {}, "steps": 0}
         torch.set_rng_state(state["rng_torch"])
         resumed = (start_epoch, start_step)
+    else:
+        partial = {"sums": {}, "steps": 0}
+    if log is not None and dist.main:
+        _write_log(Path(log), history)
     models = raw
     if dist.distributed:
         ddp_kw = {"device_ids": [device.index]} if device.type == "cuda" else {}
@@ -298,10 +348,13 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
     done = sum(len(p) for p in plan[:start_epoch]) + start_step
     steps_here = 0
 
-    def checkpoint(epoch: int, step: int) -> None:
+    numerics = _numerics(cfg, dist, raw)
+
+    def checkpoint(epoch: int, step: int, sums: Dict[str, float], n_done: int) -> None:
         if ckpt is None or not dist.main:
             return
-        save_atomic({"format": "ep2t-train-v1", "task_config": json.loads(json.dumps(spec.config)),
+        save_atomic({"format": "ep2t-train-v1", "task_config": json.loads(json.dumps(spec.config)), "numerics": numerics,
+                     "partial_sums": {"sums": dict(sums), "steps": n_done},
                      "models": {k: m.state_dict() for k, m in raw.items()},
                      "optimizers": {k: o.state_dict() for k, o in spec.optimizers.items()},
                      "schedulers": {k: s.state_dict() for k, s in spec.schedulers.items()},
@@ -320,7 +373,11 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
                 m.train()
             batches = plan[epoch][start_step if epoch == start_epoch else 0 :]
             first = start_step if epoch == start_epoch else 0
-            sums: Dict[str, float] = {}
+            # the running epoch's sums come back from the checkpoint, so its logged mean is
+            # the same whether or not the epoch was interrupted
+            resumed_here = epoch == start_epoch and first > 0
+            sums: Dict[str, float] = dict(partial["sums"]) if resumed_here else {}
+            n_done = int(partial["steps"]) if resumed_here else 0
             loader = torch.utils.data.DataLoader(spec.dataset, batch_sampler=batches, collate_fn=spec.collate,
                                                  num_workers=cfg.workers)
             for i, batch in enumerate(loader):
@@ -330,17 +387,16 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
                 metrics = spec.train_step(ctx, _to_device(batch, device))
                 for k, v in metrics.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
+                n_done += 1
                 steps_here += 1
                 bar.update(1)
                 bar.set_postfix(run=desc, epoch=epoch, **{k: f"{v:.3g}" for k, v in list(metrics.items())[:3]})
-                if cfg.sleep_per_step:
-                    time.sleep(cfg.sleep_per_step)
                 if cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0 and step + 1 < len(plan[epoch]):
-                    checkpoint(epoch, step + 1)
+                    checkpoint(epoch, step + 1, sums, n_done)
+                _fault_point("step", epoch, step)
             for s in spec.schedulers.values():
                 s.step()
-            n_steps = max(len(batches), 1)
-            row = dist.mean({k: v / n_steps for k, v in sums.items()})
+            row = dist.mean({k: v / max(n_done, 1) for k, v in sums.items()})
             row["epoch"] = epoch
             if spec.on_epoch_end is not None and dist.main:
                 for m in models.values():
@@ -351,7 +407,9 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
             if log is not None and dist.main:
                 with open(log, "a") as f:
                     f.write(json.dumps(row) + "\n")
-            checkpoint(epoch + 1, 0)
+            _fault_point("log", epoch, 0)
+            checkpoint(epoch + 1, 0, {}, 0)
+            _fault_point("ckpt", epoch, 0)
             dist.barrier()
     finally:
         if own_bar:

@@ -10,7 +10,7 @@ The quick profile (the README's main job) runs end to end on a 2-core CPU:
    trained with its representation (EP2T's parameters train jointly);
 4. retrieval evaluation: the gallery is point-cloud descriptors of the training
    trajectories' samples (their GT poses), queries are test event windows; the predicted
-   pose is the top-1 gallery pose. Reported over all queries (protocols.md): mean/median
+   pose is the top-1 gallery pose. Reported over all queries: mean/median
    RE (deg) and TE (m), success rate (TE < 0.5 m and RE < 5 deg), Recall@1/5/10 with the
    same joint threshold, runtime per query; on the normal and the challenging test split;
 5. a table in the paper's layout, ``metrics.json``, ``config.json`` and figures (map points

@@ -1,4 +1,4 @@
-"""In-process timing and memory helpers shared by the benchmarks (protocols.md, Timing)."""
+"""In-process timing and memory helpers shared by the benchmarks: medians after a warm-up, device-synchronised."""
 from __future__ import annotations
 
 import gc

@@ -250,7 +250,7 @@ def test_e2p_build_cache_dataset_collate(tmp_path):
         assert b["scene_points"].shape == (64, 3)
     assert not np.array_equal(train[0]["scene_points"][:64], train2[0]["scene_points"])
     path = write_cache(tmp_path / "cache" / "test.h5", samples)
-    ds = E2PDataset(path)
+    ds = E2PDataset(path, standalone=True)
     assert len(ds) == len(samples)
     np.testing.assert_array_equal(ds[1]["events"], samples[1]["events"])
     batch = collate_e2p([ds[0], ds[1]])
@@ -261,7 +261,7 @@ def test_e2p_build_cache_dataset_collate(tmp_path):
     with h5py.File(tmp_path / "cache" / "half.h5", "w") as f:
         f.create_dataset("t", data=np.zeros(1))
     with pytest.raises(ValueError, match="incomplete cache"):
-        E2PDataset(tmp_path / "cache" / "half.h5")
+        E2PDataset(tmp_path / "cache" / "half.h5", standalone=True)
     # an empty frustum names the time
     with pytest.raises(ValueError, match="empty frustum at t="):
         build_samples(seq, world + 1000.0, fen=500, crop=32, n_points=16)

@@ -6,11 +6,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Dict
 
 import pytest
 import torch
@@ -152,38 +154,73 @@ def _weights(path: Path):
     return load_checkpoint(path)["models"]
 
 
-def test_kill_mid_epoch_and_resume_is_bit_identical(work, tmp_path):
-    """SIGKILL a training subprocess mid-epoch, resume from its last checkpoint, and compare
-    every weight with an uninterrupted run: they must be equal bit for bit."""
-    cfg = tmp_path / "cfg.json"
+def _timeless(path: Path) -> Dict:
+    """A variant's metrics.json without its wall-clock fields (the one thing a resume may change)."""
+    return {k: v for k, v in json.loads(path.read_text()).items() if not k.endswith("wall_s")}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(work, tmp_path_factory):
+    out = tmp_path_factory.mktemp("uninterrupted")
+    cfg = out / "cfg.json"
     cfg.write_text(json.dumps({"max_steps": 5}))
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    ref = tmp_path / "ref"
-    subprocess.run(_cmd(work, ref, "--config", str(cfg)), check=True, env=env, cwd=ROOT, capture_output=True)
+    subprocess.run(_cmd(work, out / "run", "--config", str(cfg)), check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                   cwd=ROOT, capture_output=True)
+    return out / "run", cfg
+
+
+@pytest.mark.parametrize("kill_at", ["step:1:2", "log:0:0", "ckpt:0:0"], ids=["mid-epoch", "between-log-and-checkpoint", "after-checkpoint"])
+def test_sigkill_and_resume_is_byte_identical(work, tmp_path, uninterrupted, kill_at):
+    """SIGKILL a training subprocess at one of three points (mid-epoch, two steps after its last
+    checkpoint; after an epoch's log row but before its checkpoint; right after a checkpoint),
+    rerun the same command: weights, log.jsonl and the metrics equal an uninterrupted run's."""
+    ref, cfg = uninterrupted
     out = tmp_path / "killed"
-    proc = subprocess.Popen(_cmd(work, out, "--config", str(cfg), "--ckpt-every", "1", "--sleep-per-step", "0.5"), env=env, cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ck = out / "baseline" / "last.ckpt"
-    deadline = time.time() + 120
-    state = None
-    while time.time() < deadline:
-        if ck.exists():
-            state = load_checkpoint(ck)
-            if state["epoch"] == 1 and state["step"] >= 2:  # inside the second epoch
-                break
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert state is not None and state["step"] > 0, "the kill did not land mid-epoch"
-    assert proc.returncode == -signal.SIGKILL
-    assert not list(out.glob("baseline/*.partial")) or load_checkpoint(ck)  # the last complete file is still loadable
+    env = dict(os.environ, PYTHONPATH=str(ROOT), EP2T_ENGINE_KILL_AT=kill_at)
+    proc = subprocess.run(_cmd(work, out, "--config", str(cfg), "--ckpt-every", "2"), env=env, cwd=ROOT, capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-1000:]
+    state = load_checkpoint(out / "baseline" / "last.ckpt")
+    if kill_at.startswith("step"):
+        assert (state["epoch"], state["step"]) == (1, 2)   # the interrupted epoch's third step must be redone
+        assert state["partial_sums"]["steps"] == 2
+    else:
+        assert (state["epoch"], state["step"]) == ((0, 4) if kill_at.startswith("log") else (1, 0))
+    env.pop("EP2T_ENGINE_KILL_AT")
     subprocess.run(_cmd(work, out, "--config", str(cfg)), check=True, env=env, cwd=ROOT, capture_output=True)
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["train"]["baseline/train"]["resumed_from"][0] == 1
     a, b = _weights(ref / "baseline" / "last.ckpt"), _weights(out / "baseline" / "last.ckpt")
     for net in a:
         for k in a[net]:
             assert torch.equal(a[net][k], b[net][k]), f"{net}.{k} differs after resume"
+    assert (out / "baseline" / "log.jsonl").read_bytes() == (ref / "baseline" / "log.jsonl").read_bytes()
+    assert len((ref / "baseline" / "log.jsonl").read_text().splitlines()) == 2
+    assert _timeless(out / "baseline" / "metrics.json") == _timeless(ref / "baseline" / "metrics.json")
+
+
+def test_resume_refuses_other_engine_options(work, tmp_path, uninterrupted):
+    ref, cfg = uninterrupted
+    out = tmp_path / "run"
+    shutil.copytree(ref, out)
+    ck = out / "baseline" / "last.ckpt"
+    state = load_checkpoint(ck)
+    state["epoch"] = 1  # pretend the run stopped after one epoch
+    torch.save(state, ck)
+    r = subprocess.run(_cmd(work, out, "--config", str(cfg), "--batch", "4"), env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode != 0 and "other engine options" in r.stderr and "'batch': (2, 4)" in r.stderr, r.stderr[-800:]
+
+
+def test_checkpoint_with_a_flipped_byte_is_refused(tmp_path):
+    from tasks.engine import save_atomic
+
+    ck = tmp_path / "c.ckpt"
+    save_atomic({"format": "ep2t-train-v1", "models": {"w": torch.arange(4096, dtype=torch.float32)}}, ck)
+    raw = bytearray(ck.read_bytes())
+    blob = torch.arange(4096, dtype=torch.float32).numpy().tobytes()
+    i = bytes(raw).index(blob[4000:4016]) + 5   # a byte inside the weight's stored data
+    raw[i] ^= 0x01
+    ck.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="CRC mismatch"):
+        load_checkpoint(ck)
 
 
 def test_ddp_two_gloo_processes(work, tmp_path):

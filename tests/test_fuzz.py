@@ -1,4 +1,9 @@
-"""Bad input, fuzzed: every case ends in a result or a documented error, never a crash."""
+"""Bad input, fuzzed: every case ends in a result or a documented error, never a crash.
+
+A documented error is a specific exception type whose message matches one of the messages
+the code documents for that input (``_documented``); any other exception, a ``ValueError``
+with an unexpected text included (numpy's or torch's own), fails the test.
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +17,24 @@ import ep2t
 from ep2t import EP2T, EP2TConfig, EStatistic, EventBatch
 from tasks.data.recognition import read_ncaltech_bin, read_ncars_dat
 
-DOCUMENTED = (ValueError, FileNotFoundError, KeyError)
+import re
+
+DOCUMENTED = (ValueError, FileNotFoundError, KeyError, TypeError)
+
+# the messages each entry point documents
+EVENTS = [r"outside \[0, ", r"NaN or inf", r"polarity", r"not sorted", r"expected an \[N, 4\] array", r"float32 cannot resolve",
+          r"before the window start", r"timestamps are bool", r"column [xy] is bool", r"overflow int64", r"do not fit int64",
+          r"columns=.* must be a permutation", r"must be a positive int"]
+READERS = [r"not a readable HDF5 file", r"missing key", r"malformed", r"columns?, expected", r"truncated", r"not sorted",
+           r"non-finite", r"cannot be read", r"header", r"event size", r"PCD", r"expected float64", r"expected integer",
+           r"shape", r"ms_to_idx", r"quaternion", r"pose \d+", r"polarity values", r"not a \.dat file", r"no poses",
+           r"not found"]
+
+
+def _documented(err: Exception, patterns) -> None:
+    """Re-raise ``err`` unless it is a documented type with a documented message."""
+    if not isinstance(err, DOCUMENTED) or not any(re.search(p, str(err)) for p in patterns):
+        raise err
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
@@ -23,7 +45,8 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 def test_from_array_fuzz(arr, h, w, cols, sort):
     try:
         b = EventBatch.from_array(arr, h, w, columns=cols, sort=sort)
-    except DOCUMENTED:
+    except Exception as e:
+        _documented(e, EVENTS)
         return
     # accepted input is valid: finite, inside the sensor, +-1 polarity, non-negative time
     v = b.events[b.mask]
@@ -44,7 +67,8 @@ def test_from_tonic_fuzz(rows, xy_dtype):
         ev[i] = (max(x, 0) if xy_dtype == np.uint16 else x, max(y, 0) if xy_dtype == np.uint16 else y, t, int(p))
     try:
         b = EventBatch.from_tonic(ev, (64, 48, 2), sort=True)
-    except DOCUMENTED:
+    except Exception as e:
+        _documented(e, EVENTS)
         return
     assert ep2t.count_image(b).sum() == int(b.lengths.sum())
 
@@ -75,7 +99,8 @@ def test_readers_fuzz_random_bytes(tmp_path_factory, data):
         p.write_bytes(data)
         try:
             ev = reader(p)
-        except DOCUMENTED:
+        except Exception as e:
+            _documented(e, READERS)
             continue
         assert ev.dtype.names == ("x", "y", "t", "p") and len(ev) >= 0
     p = d / "x.pcd"
@@ -84,8 +109,8 @@ def test_readers_fuzz_random_bytes(tmp_path_factory, data):
 
     try:
         read_pcd(p)
-    except DOCUMENTED:
-        pass
+    except Exception as e:
+        _documented(e, READERS)
 
 
 @settings(max_examples=40, deadline=None)
@@ -109,8 +134,8 @@ def test_mvsec_reader_fuzz_truncated_files(tmp_path_factory, cut):
     try:
         s = MVSECSequence(files["data"])
         s.events_between(s.t_start, s.t_end)
-    except DOCUMENTED + (OSError,):  # h5py reports a truncated file as OSError naming the file
-        pass
+    except Exception as e:
+        _documented(e, READERS)
 
 
 _cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32).map(repr), st.integers(-5, 400).map(str),
@@ -127,7 +152,8 @@ def test_ecd_reader_fuzz_text(tmp_path_factory, rows):
     (d / "events.txt").write_text("\n".join(" ".join(r) for r in rows))
     try:
         s = ECDSequence(d)
-    except DOCUMENTED:
+    except Exception as e:
+        _documented(e, READERS)
         return
     ev = s.events()
     assert ev.shape[1] == 4 and np.isfinite(ev).all()
@@ -159,9 +185,10 @@ def test_vector_reader_fuzz_truncated_and_garbage(tmp_path_factory, cut, gt_byte
         s = VECtorSequence(files["events"], files["gt"])
         e = s.events_between(s.events(0, 1)[0, 2], s.events(len(s) - 1)[-1, 2] + 1e-3) if len(s) else np.zeros((0, 4))
         assert e.shape[1] == 4
-    except DOCUMENTED + (OSError,):
+    except Exception as err:
+        _documented(err, READERS)
         return
     try:
         s.poses
-    except DOCUMENTED + (UnicodeDecodeError,):
-        pass
+    except Exception as err:
+        _documented(err, READERS)

@@ -8,7 +8,7 @@ import torch
 from ep2t import EP2T, EP2TConfig, EStatistic, EventBatch
 from tests.conftest import random_sample
 
-TINY = dict(height=16, width=16, centres=(4, 4, 2), k=8, la_channels=(4, 8, 8), fp_channels=(8, 8),
+TINY = dict(centres=(4, 4, 2), k=8, la_channels=(4, 8, 8), fp_channels=(8, 8),
             head_hidden=16, feature_dim=8, attention_chunk=7, knn_chunk=5)
 
 
@@ -163,7 +163,7 @@ def test_config_errors():
     with pytest.raises(ValueError, match="unknown"):
         EP2TConfig.from_dict({"kk": 3})
     assert EP2TConfig.from_dict(EP2TConfig().to_dict()) == EP2TConfig()
-    with pytest.raises(ValueError, match="EventBatch"):
+    with pytest.raises(TypeError, match="EventBatch"):
         tiny()(torch.zeros(1, 5, 4))
 
 

@@ -10,7 +10,9 @@ synthetic preset wrote it. Each sequence's map accumulates its own LiDAR scans.
 from __future__ import annotations
 
 import json
+import os
 import time
+import uuid
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -35,7 +37,8 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
 
     data, out = Path(data), Path(out)
     t0 = time.perf_counter()
-    report: Dict = {"data": str(data), "fen": fen, "points": n_points, "refractory_s": refractory, "scene_radius_m": scene_radius, "splits": {}}
+    build_id = uuid.uuid4().hex
+    report: Dict = {"build_id": build_id, "data": str(data), "fen": fen, "points": n_points, "refractory_s": refractory, "scene_radius_m": scene_radius, "splits": {}}
     plans = []
     for split, names in splits.items():
         seqs = []
@@ -58,6 +61,12 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
         for s in seqs:
             n = len(s) // fen * (fen // stride_of[split] if stride_of.get(split) else 1)
             total += min(n, max_windows) if max_windows else n
+    for split, seqs in plans:
+        for s in seqs:
+            if len(s) < fen:
+                raise ValueError(f"{getattr(s, 'data_path', s.name)}: {len(s)} events, fewer than one {fen}-event window: "
+                                 f"split '{split}' would get no sample from it; lower --fen or drop the sequence")
+    _start_rebuild(out)
     with progress(total, "E2P samples", unit="window") as bar:
         for split, seqs in plans:
             samples = []
@@ -66,7 +75,11 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
                                          seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update,
                                          stride=stride_of.get(split), scene_points=scene_points, scene_radius=scene_radius)
-            path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "refractory_s": refractory, "sequences": ",".join(x.name for x in seqs)})
+            if not samples:
+                raise ValueError(f"split '{split}' ({', '.join(x.name for x in seqs)}) yielded no window with map points "
+                                 "in view; check the poses and the map, or the split's sequences")
+            path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "refractory_s": refractory,
+                                                              "sequences": ",".join(x.name for x in seqs), "build_id": build_id})
             pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
             if pick:
                 sample_figure(out / f"samples_{split}.png", pick, f"E2P {split}: events | frame | frustum points (GT pose)")
@@ -74,11 +87,29 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                                        "mean_events_in_crop": round(float(sum(len(x["events"]) for x in samples) / max(len(samples), 1))),
                                        "mean_points_in_frustum": round(float(sum(x["n_in_frustum"] for x in samples) / max(len(samples), 1)))}
     report["wall_s"] = round(time.perf_counter() - t0, 1)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "manifest.json").write_text(json.dumps(report, indent=2))
+    # the manifest last, atomically: its presence (and its build id) says the build finished
+    tmp = out / "manifest.json.partial"
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, out / "manifest.json")
     for split, r in report["splits"].items():
         print(f"{split:>17}: {r['samples']:5d} samples from {', '.join(r['sequences'])} -> {r['file']}")
     return report
+
+
+def _start_rebuild(out: Path) -> None:
+    """Remove the old manifest first (so nothing reads the folder as complete while it is
+    rewritten), and the split files it listed (a split the new build lacks must not linger)."""
+    out.mkdir(parents=True, exist_ok=True)
+    old = out / "manifest.json"
+    if old.exists():
+        try:
+            files = [Path(r["file"]) for r in json.loads(old.read_text()).get("splits", {}).values()]
+        except (OSError, ValueError, KeyError, TypeError):
+            files = []
+        old.unlink()
+        for f in files:
+            if f.parent.resolve() == out.resolve() and f.suffix == ".h5":
+                f.unlink(missing_ok=True)
 
 
 def add_parser(sub) -> None:

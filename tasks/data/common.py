@@ -17,6 +17,46 @@ def require_file(path, what: str, fix: str = "") -> Path:
     return p
 
 
+def open_h5(path: Path, what: str):
+    """``h5py.File(path, "r")``, or ValueError naming the file when it is empty, truncated or not HDF5."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        size = path.stat().st_size if path.exists() else 0
+        raise ValueError(f"{path}: the {what} is not a readable HDF5 file ({size} bytes; {e}); "
+                         "it may be truncated or of another format: copy or download it again") from None
+
+
+def check_sorted_column(ds, where: str, col: Optional[int] = None, chunk: int = 1 << 20) -> None:
+    """Check that a (column of an) HDF5 time dataset is finite and non-decreasing, in chunks.
+
+    The readers' binary searches rely on it; an unsorted stream would give silently empty or
+    wrong windows. Reads the column once, ``chunk`` rows at a time.
+    """
+    n = ds.shape[0]
+    prev = None
+    for a in range(0, n, chunk):
+        try:
+            v = np.asarray(ds[a : a + chunk, col] if col is not None else ds[a : a + chunk])
+        except OSError as e:  # h5py's word for a dataset whose bytes are missing (a truncated file)
+            raise ValueError(f"{where}: rows {a}..{min(a + chunk, n)} cannot be read ({e}); the file is truncated or "
+                             "damaged: copy or download it again") from None
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
+            i = a + int(np.argmax(~np.isfinite(v)))
+            raise ValueError(f"{where}: non-finite time at row {i}; the file is damaged")
+        bad = np.flatnonzero(np.diff(v) < 0)
+        if prev is not None and len(v) and v[0] < prev:
+            bad = np.concatenate([[-1], bad])
+        if len(bad):
+            i = a + int(bad[0]) + 1
+            raise ValueError(f"{where}: times are not sorted (row {i} goes back in time); sort the events by time "
+                             "(stable) and rewrite the file")
+        if len(v):
+            prev = v[-1]
+
+
 def h5_dataset(f, key: str, path: Path):
     """Dataset ``key`` of the open HDF5 file ``f``, or KeyError naming the file and the key."""
     if key not in f:
@@ -38,15 +78,36 @@ def h5_searchsorted(ds, value: float, col: Optional[int] = None, side: str = "le
 
 
 # ---------------------------------------------------------------- SE(3)
-def quat_to_rot(q: np.ndarray) -> np.ndarray:
-    """``[..., 4]`` (qx, qy, qz, qw) -> ``[..., 3, 3]``."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+def quat_to_rot(q: np.ndarray, where: str = "quaternions") -> np.ndarray:
+    """``[..., 4]`` (qx, qy, qz, qw) -> ``[..., 3, 3]``; ValueError for a non-finite or zero quaternion."""
+    q = np.asarray(q, dtype=np.float64)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    bad = ~(np.isfinite(norm[..., 0]) & (norm[..., 0] > 1e-9))
+    if bad.any():
+        i = int(np.flatnonzero(bad.reshape(-1))[0])
+        raise ValueError(f"{where}: quaternion {i} is {q.reshape(-1, 4)[i].tolist()} (zero or not finite); "
+                         "it encodes no rotation: fix or drop that pose")
+    q = q / norm
     x, y, z, w = np.moveaxis(q, -1, 0)
     return np.stack([
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
         np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
     ], -2)
+
+
+def check_poses(T: np.ndarray, where: str, tol: float = 1e-3) -> None:
+    """ValueError unless every ``[P, 4, 4]`` pose is finite with a proper rotation (R^T R = I, det +1)."""
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"{where}: poses have shape {T.shape}, expected [P, 4, 4]")
+    finite = np.isfinite(T).all((1, 2))
+    R = np.where(finite[:, None, None], T[:, :3, :3], np.eye(3))
+    err = np.abs(np.einsum("pji,pjk->pik", R, R) - np.eye(3)).max((1, 2))
+    bad = ~finite | (err > tol) | (np.linalg.det(R) < 0)
+    if bad.any():
+        i = int(np.argmax(bad))
+        why = "is not finite" if not finite[i] else f"has a rotation block that is not a rotation (|R^T R - I| = {err[i]:.3g}, det {np.linalg.det(R[i]):.3g})"
+        raise ValueError(f"{where}: pose {i} {why}; the ground truth is damaged: fix or drop that pose")
 
 
 class PoseTrack:
@@ -63,6 +124,7 @@ class PoseTrack:
             order = np.argsort(ts, kind="stable")
             ts, poses = ts[order], poses[order]
         self.ts, self.poses, self.name = ts, np.asarray(poses, dtype=np.float64), name
+        check_poses(self.poses, name)
         self.quats = rotation_to_quaternion(self.poses[:, :3, :3])
         # keep consecutive quaternions in one hemisphere so slerp takes the short way
         for i in range(1, len(self.quats)):

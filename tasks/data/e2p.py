@@ -5,12 +5,13 @@ at the window's middle time, a 256x256 crop (intrinsics shifted; random for trai
 the MVSEC centre crop for evaluation), the grayscale frame nearest in time with the same
 crop, and the map points inside the crop's viewing frustum, sampled to a fixed count.
 
-Conventions: ``T_cw`` maps world to camera coordinates (protocols.md); points are stored in
+Conventions: ``T_cw`` maps world to camera coordinates; points are stored in
 the world frame; events as float32 (x, y in crop pixels, t seconds from the window start,
 p in {-1, +1}).
 """
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -187,6 +188,23 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
 
 
 # ---------------------------------------------------------------- the cache
+def check_build_id(path: Path, file_id) -> None:
+    """Refuse a split whose build id differs from its folder's ``manifest.json`` (see E2PDataset)."""
+    manifest = path.parent / "manifest.json"
+    if not manifest.is_file():
+        raise ValueError(f"{path}: no manifest.json beside it: the build that wrote this folder did not finish; "
+                         "rebuild it with python -m tasks e2p-build (or read a lone file with standalone=True)")
+    try:
+        want = json.loads(manifest.read_text()).get("build_id")
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{manifest}: unreadable manifest ({e}); rebuild the cache") from None
+    if isinstance(file_id, bytes):
+        file_id = file_id.decode()
+    if want is None or file_id != want:
+        raise ValueError(f"{path}: written by build {file_id!r}, but {manifest} is build {want!r}: the folder mixes "
+                         "two builds (an interrupted rebuild); rebuild it")
+
+
 def write_cache(path, samples: Sequence[Dict], attrs: Optional[Dict] = None) -> Path:
     """All samples of a split in one HDF5 file, written to ``<path>.partial`` then renamed."""
     import h5py
@@ -213,17 +231,30 @@ def write_cache(path, samples: Sequence[Dict], attrs: Optional[Dict] = None) -> 
 
 
 class E2PDataset(torch.utils.data.Dataset):
-    """Samples of an E2P cache file; items are dicts of numpy arrays (see ``build_samples``)."""
+    """Samples of an E2P cache file; items are dicts of numpy arrays (see ``build_samples``).
 
-    def __init__(self, path) -> None:
+    A split written by a build (``python -m tasks e2p-build``) carries the build's id, and so
+    does the folder's ``manifest.json``, which the build removes first and writes last: a
+    split is read only when both ids agree, so a folder left half-rebuilt (new ``train.h5``,
+    old ``test.h5``, no manifest or an old one) is refused, never mixed. ``standalone=True``
+    reads a file written by :func:`write_cache` on its own, outside any build.
+    """
+
+    def __init__(self, path, standalone: bool = False) -> None:
         import h5py
 
         self.path = require_file(path, "E2P cache", "build it with: python -m tasks e2p-build")
-        with h5py.File(self.path, "r") as f:
+        try:
+            f = h5py.File(self.path, "r")
+        except OSError as e:
+            raise ValueError(f"{self.path}: not a readable HDF5 file ({e}); delete it and rebuild") from None
+        with f:
             if not f.attrs.get("complete", False):
                 raise ValueError(f"{self.path}: incomplete cache (interrupted build); delete it and rebuild")
             self._n = int(f["t"].shape[0])
             self.attrs = dict(f.attrs)
+        if not standalone:
+            check_build_id(self.path, self.attrs.get("build_id"))
         self._f = None
 
     def __len__(self) -> int:

@@ -29,6 +29,10 @@ class ECDSequence:
         if len(ev) > 1 and (np.diff(ev[:, 0]) < 0).any():
             raise ValueError(f"{ev_path}: timestamps decrease at line {int(np.argmax(np.diff(ev[:, 0]) < 0)) + 2}; "
                              "ECD events must be in time order (sort the file by its first column)")
+        pol = np.unique(ev[:, 3])
+        if not (set(pol.tolist()) <= {0.0, 1.0} or set(pol.tolist()) <= {-1.0, 1.0}):
+            raise ValueError(f"{ev_path}: polarity values {pol[:6].tolist()} are not 0/1 (ECD) or -1/+1; "
+                             "the fourth column must be the polarity")
         self._t = ev[:, 0]
         self._xyp = ev[:, 1:]
         self._poses: Optional[PoseTrack] = None
@@ -50,9 +54,20 @@ class ECDSequence:
 
     def frames(self):
         """(list of image paths, float64 timestamps); load one with ``load_frame``."""
-        lines = require_file(self.folder / "images.txt", "ECD images.txt").read_text().split("\n")
-        rows = [l.split() for l in lines if l.strip()]
-        return [self.folder / r[1] for r in rows], np.array([float(r[0]) for r in rows])
+        path = require_file(self.folder / "images.txt", "ECD images.txt")
+        ts, files = [], []
+        for n, line in enumerate(path.read_text().split("\n"), 1):
+            r = line.split()
+            if not r:
+                continue
+            try:
+                if len(r) != 2:
+                    raise ValueError(f"{len(r)} columns")
+                ts.append(float(r[0]))
+            except ValueError as e:
+                raise ValueError(f"{path}: line {n} {line.strip()!r} ({e}); expected 'timestamp images/frame_XXXXXXXX.png'") from None
+            files.append(self.folder / r[1])
+        return files, np.array(ts)
 
     @staticmethod
     def load_frame(path) -> np.ndarray:
@@ -63,15 +78,28 @@ class ECDSequence:
     @property
     def poses(self) -> PoseTrack:
         if self._poses is None:
-            gt = np.loadtxt(require_file(self.folder / "groundtruth.txt", "ECD groundtruth.txt"), ndmin=2)
+            path = require_file(self.folder / "groundtruth.txt", "ECD groundtruth.txt")
+            try:
+                gt = np.loadtxt(path, ndmin=2)
+            except ValueError as e:
+                raise ValueError(f"{path}: malformed line ({e}); expected 'timestamp px py pz qx qy qz qw'") from None
+            if gt.shape[1] != 8:
+                raise ValueError(f"{path}: {gt.shape[1]} columns, expected 8 (timestamp px py pz qx qy qz qw)")
+            if not np.isfinite(gt).all():
+                raise ValueError(f"{path}: non-finite value on line {int(np.argmax(~np.isfinite(gt).all(1))) + 1}")
             T = np.tile(np.eye(4), (len(gt), 1, 1))
-            T[:, :3, :3] = quat_to_rot(gt[:, 4:8])
+            T[:, :3, :3] = quat_to_rot(gt[:, 4:8], str(path))
             T[:, :3, 3] = gt[:, 1:4]
             self._poses = PoseTrack(gt[:, 0], T, str(self.folder / "groundtruth.txt"))
         return self._poses
 
     def calibration(self) -> dict:
-        v = np.loadtxt(require_file(self.folder / "calib.txt", "ECD calib.txt"), ndmin=1)
-        if v.size < 4:
-            raise ValueError(f"{self.folder / 'calib.txt'}: expected 'fx fy cx cy k1 k2 p1 p2 k3'")
+        path = require_file(self.folder / "calib.txt", "ECD calib.txt")
+        try:
+            v = np.loadtxt(path, ndmin=1)
+        except ValueError as e:
+            raise ValueError(f"{path}: not numbers ({e}); expected one line 'fx fy cx cy k1 k2 p1 p2 k3'") from None
+        if v.ndim != 1 or not 4 <= v.size <= 9 or not np.isfinite(v).all() or v[0] <= 0 or v[1] <= 0:
+            raise ValueError(f"{path}: {v.reshape(-1)[:9].tolist()} is not a calibration: expected one line "
+                             "'fx fy cx cy k1 k2 p1 p2 k3' (4 to 9 finite numbers, fx and fy > 0)")
         return {"K": np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]]), "distortion": v[4:]}

@@ -10,7 +10,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from .common import PoseTrack, h5_dataset, h5_searchsorted, parse_simple_yaml, require_file
+from .common import PoseTrack, check_sorted_column, h5_dataset, h5_searchsorted, open_h5, parse_simple_yaml, require_file
 
 EV = "davis/left/events"
 
@@ -25,20 +25,24 @@ class MVSECSequence:
     """
 
     def __init__(self, data, gt=None, calib=None) -> None:
-        import h5py
-
         self.data_path = require_file(data, "MVSEC data file", "pass the <seq>_data.hdf5 path")
         name = self.data_path.name
         if not name.endswith("_data.hdf5"):
             raise ValueError(f"{self.data_path}: expected a name ending in _data.hdf5")
         self.name = name[: -len("_data.hdf5")]
         self.gt_path = Path(gt) if gt is not None else self.data_path.with_name(f"{self.name}_gt.hdf5")
-        self._f = h5py.File(self.data_path, "r")
+        self._f = open_h5(self.data_path, "MVSEC data file")
         self._ev = h5_dataset(self._f, EV, self.data_path)
         if self._ev.ndim != 2 or self._ev.shape[1] != 4:
             raise ValueError(f"{self.data_path}: '{EV}' has shape {self._ev.shape}, expected [N, 4] (x, y, t, p)")
+        if self._ev.dtype != np.float64:
+            # float32 resolves ROS-epoch seconds (1.5e9) only to 128 s; integers hold whole seconds
+            raise ValueError(f"{self.data_path}: '{EV}' is {self._ev.dtype}, expected float64 (x, y, t ROS-epoch "
+                             "seconds, p) as MVSEC stores it: at 1.5e9 s float32 keeps 128 s steps and integers whole "
+                             "seconds; rewrite the events as float64 from the source")
+        check_sorted_column(self._ev, f"{self.data_path}:{EV} column t", col=2)
         if gt is not None or self.gt_path.exists():
-            self._g = h5py.File(require_file(self.gt_path, "MVSEC ground-truth file", "pass gt=<seq>_gt.hdf5"), "r")
+            self._g = open_h5(require_file(self.gt_path, "MVSEC ground-truth file", "pass gt=<seq>_gt.hdf5"), "MVSEC ground-truth file")
         else:
             self._g = None  # events-only use is fine; ground-truth calls will say what is missing
         if calib is None:
@@ -109,7 +113,7 @@ class MVSECSequence:
         return self._gt("davis/left/flow_dist"), self._gt("davis/left/flow_dist_ts")[:]
 
     def gt_flow(self, t0: float, t1: float) -> np.ndarray:
-        """Flow ``[2, H, W]`` from ``t0`` to ``t1`` (protocols.md, dt=1 / dt=4).
+        """Flow ``[2, H, W]`` from ``t0`` to ``t1`` (dt=1 / dt=4: one or four frame intervals).
 
         Inside one GT interval the GT flow is scaled by the fraction of the interval (as
         EV-FlowNet's evaluation does); across intervals consecutive flows are chained:

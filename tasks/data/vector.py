@@ -8,7 +8,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from .common import PoseTrack, h5_dataset, parse_simple_yaml, quat_to_rot, require_file
+from .common import PoseTrack, check_sorted_column, h5_dataset, open_h5, parse_simple_yaml, quat_to_rot, require_file
 
 
 class VECtorSequence:
@@ -19,18 +19,45 @@ class VECtorSequence:
     """
 
     def __init__(self, events_h5, gt_txt=None, calib_dir=None, map_pcd=None) -> None:
-        import h5py
-
         self.events_path = require_file(events_h5, "VECtor events file", "pass <seq>1.synced.left_event.hdf5")
-        self._f = h5py.File(self.events_path, "r")
+        self._f = open_h5(self.events_path, "VECtor events file")
         for k in ("events/x", "events/y", "events/t", "events/p", "t_offset"):
             h5_dataset(self._f, k, self.events_path)
+        t = self._f["events/t"]
+        if t.dtype.kind not in "iu":
+            raise ValueError(f"{self.events_path}: 'events/t' is {t.dtype}, expected integer microseconds (int64) as "
+                             "VECtor stores them; float32 stamps lose microseconds after 16.7 s")
+        n = t.shape[0]
+        for k in ("events/x", "events/y", "events/p"):
+            if self._f[k].shape != (n,):
+                raise ValueError(f"{self.events_path}: '{k}' has shape {self._f[k].shape}, but 'events/t' has {n} "
+                                 "entries: the columns must have one entry per event")
+        check_sorted_column(t, f"{self.events_path}:events/t")
         self.t_offset = int(self._f["t_offset"][()])
         self._ms = self._f["ms_to_idx"][:] if "ms_to_idx" in self._f else None
+        if self._ms is not None:
+            self._check_ms_to_idx(t)
         self.gt_path = Path(gt_txt) if gt_txt else None
         self.calib_dir = Path(calib_dir) if calib_dir else self.events_path.parent
         self.map_path = Path(map_pcd) if map_pcd else None
         self._poses: Optional[PoseTrack] = None
+
+    def _check_ms_to_idx(self, t) -> None:
+        """``ms_to_idx[i]`` must be the first event with ``t >= 1000 i``: checked at 64 spread
+        entries and the last (the windows are located through it)."""
+        ms, n, where = self._ms, t.shape[0], f"{self.events_path}:ms_to_idx"
+        if ms.ndim != 1 or ms.dtype.kind not in "iu":
+            raise ValueError(f"{where}: {ms.dtype} {ms.shape}, expected a 1-D integer table")
+        if len(ms) == 0:
+            return
+        if (np.diff(ms.astype(np.int64)) < 0).any() or int(ms.min()) < 0 or int(ms.max()) > n:
+            raise ValueError(f"{where}: entries must be non-decreasing event indices in [0, {n}]; the table is damaged")
+        for i in sorted(set(np.linspace(0, len(ms) - 1, 64).astype(int).tolist())):
+            k = int(ms[i])
+            ok = (k == n or int(t[k]) >= 1000 * i) and (k == 0 or int(t[k - 1]) < 1000 * i)
+            if not ok:
+                raise ValueError(f"{where}: entry {i} is {k}, which is not the first event at or after {i} ms "
+                                 f"(t[{min(k, n - 1)}] = {int(t[min(k, n - 1)])} us); rebuild the table from events/t")
 
     def __len__(self) -> int:
         return int(self._f["events/t"].shape[0])
@@ -70,7 +97,7 @@ class VECtorSequence:
                 raise FileNotFoundError("VECtor: no gt.txt given; pass gt_txt=<seq>1.synced.gt.txt")
             gt = read_gt_txt(self.gt_path)
             T = np.tile(np.eye(4), (len(gt), 1, 1))
-            T[:, :3, :3] = quat_to_rot(gt[:, 4:8])
+            T[:, :3, :3] = quat_to_rot(gt[:, 4:8], str(self.gt_path))
             T[:, :3, 3] = gt[:, 1:4]
             self._poses = PoseTrack(gt[:, 0], T, str(self.gt_path))
         return self._poses
@@ -105,8 +132,9 @@ def read_gt_txt(path) -> np.ndarray:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an empty file is reported below, by column count
             gt = np.loadtxt(p, skiprows=2, ndmin=2)
-    except ValueError as e:
-        raise ValueError(f"{p}: malformed ground truth ({e}); expected 2 header lines then 'ts x y z qx qy qz qw'") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: malformed ground truth ({type(e).__name__}: {str(e)[:80]}); expected 2 header lines "
+                         "then 'ts x y z qx qy qz qw'") from None
     if gt.shape[1] != 8:
         raise ValueError(f"{p}: {gt.shape[1]} columns, expected 8 (ts x y z qx qy qz qw)")
     if not np.isfinite(gt).all():
@@ -120,7 +148,9 @@ def read_pcd(path) -> np.ndarray:
     raw = p.read_bytes()
     header, pos = {}, 0
     while True:
-        end = raw.index(b"\n", pos)
+        end = raw.find(b"\n", pos)
+        if end < 0:
+            raise ValueError(f"{p}: PCD header has no DATA line; expected the header lines (FIELDS, SIZE, POINTS, DATA) then the points")
         line = raw[pos:end].decode("ascii", "replace").strip()
         pos = end + 1
         if line.startswith("#") or not line:
@@ -132,7 +162,13 @@ def read_pcd(path) -> np.ndarray:
     fields = header.get("FIELDS", [])
     if fields[:3] != ["x", "y", "z"]:
         raise ValueError(f"{p}: PCD fields {fields} do not start with x y z")
-    n = int(header["POINTS"][0])
+    for key in ("POINTS", "SIZE") if header["DATA"][:1] == ["binary"] else ("POINTS",):
+        if not header.get(key):
+            raise ValueError(f"{p}: PCD header lacks {key}; expected FIELDS, SIZE, POINTS and DATA")
+    try:
+        n = int(header["POINTS"][0])
+    except ValueError:
+        raise ValueError(f"{p}: PCD POINTS {header['POINTS'][0]!r} is not a count") from None
     if header["DATA"][0] == "ascii":
         pts = np.loadtxt(raw[pos:].decode().splitlines(), ndmin=2)[:, :3]
     elif header["DATA"][0] == "binary":

@@ -46,7 +46,6 @@ def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets:
     p.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm under torchrun (CUDA)")
     p.add_argument("--device", default="auto")
     p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps (default: each epoch)")
-    p.add_argument("--sleep-per-step", type=float, default=0.0, help=argparse.SUPPRESS)  # fault-injection tests
     p.add_argument("--dump-rank-weights", default="", help=argparse.SUPPRESS)  # DDP tests: each rank's final weights
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
     p.add_argument("--work", type=Path, default=Path("runs/data"), help="where synthetic data is generated and reused")
@@ -78,7 +77,7 @@ def engine_config(cfg: Any, args: argparse.Namespace):
     from ..engine import EngineConfig
 
     return EngineConfig(epochs=cfg.epochs, batch=cfg.batch, seed=args.seed, ckpt_every=args.ckpt_every, amp=args.amp,
-                        sync_bn=args.sync_bn, device=args.device, sleep_per_step=args.sleep_per_step,
+                        sync_bn=args.sync_bn, device=args.device,
                         dump_rank_weights=getattr(args, "dump_rank_weights", ""),
                         max_steps_per_epoch=getattr(cfg, "max_steps", 0))
 

@@ -7,7 +7,7 @@ Data: MVSEC-layout sequences with GT flow (``davis/left/flow_dist``). Synthetic 
 Samples are the events between grayscale frames ``i`` and ``i + dt`` (dt = 1 and dt = 4
 frame intervals, both used for training), cropped (random crop + horizontal flip for
 training, the centre crop for evaluation; MVSEC's y=2, x=45 when the crop is 256 on a
-346x260 sensor). Metrics (protocols.md): AEE over valid pixels (an event in the window, GT
+346x260 sensor). Metrics (the EV-FlowNet protocol): AEE over valid pixels (an event in the window, GT
 finite and non-zero), per frame then averaged; outliers = EE > 3 px. Reference: zero flow.
 
 Losses: supervised multi-scale EPE where GT exists (the synthetic default, ``--loss auto``)

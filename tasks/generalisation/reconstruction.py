@@ -15,7 +15,7 @@ fast motion, HDR, low light); real data: ``--dataset ecd --data DIR --train-seqs
   to [0, 1] per image by its 1st/99th percentiles. Reconstructions are matched to frames
   exactly (windows end at frame timestamps, well within the protocol's 1 ms).
 
-Metrics (protocols.md): MSE on [0, 1], SSIM (``skimage.metrics.structural_similarity``,
+Metrics (the E2VID protocol): MSE on [0, 1], SSIM (``skimage.metrics.structural_similarity``,
 ``data_range=1``, per image), LPIPS (AlexNet; "unavailable" without local ImageNet weights,
 see :mod:`.lpips_metric`). Reference: the mean training frame.
 """

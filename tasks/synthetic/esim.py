@@ -1,4 +1,4 @@
-"""ESIM-style event simulator (parameters: ``shared/notes/simulator.md``).
+"""ESIM-style event simulator (log-intensity contrast thresholds, per-pixel reference levels).
 
 Each pixel keeps a reference log intensity ``ref``. Between two render samples ``(t0, L0)``
 and ``(t1, L1)`` of ``L = log(I + eps)``, every crossing of the levels

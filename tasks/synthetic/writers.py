@@ -1,4 +1,4 @@
-"""Writers to the real dataset layouts (``shared/notes/formats.md``).
+"""Writers to the real dataset layouts (MVSEC, VECtor, ECD, N-Caltech101, N-Cars).
 
 Every writer writes to a temporary name and renames when done, so a partial file is never
 mistaken for a complete one.
