@@ -69,14 +69,26 @@ def _rss_now() -> int:
         return int(f.read().split()[1]) * 4096
 
 
-def train_step_child(impl: str, batch_size: int, repeats: int, device: str) -> Dict[str, float]:
+def _config(args: argparse.Namespace):
+    from ep2t import EP2TConfig
+
+    return EP2TConfig(centres=tuple(args.centres), k=args.k)
+
+
+def _setting(args: argparse.Namespace) -> str:
+    paper = tuple(args.centres) == (30, 30, 5) and args.k == 64 and args.points == 8192
+    return (f"{'paper' if paper else 'custom'} settings: {'x'.join(map(str, args.centres))} centres, K={args.k}, "
+            f"{args.points} of 20000 events, 256x256")
+
+
+def train_step_child(args: argparse.Namespace, impl: str, batch_size: int, repeats: int) -> Dict[str, float]:
     """One configuration's train-step time (median) and peak memory increase, in this process."""
-    from ep2t import EP2T, EP2TConfig, EventBatch
+    from ep2t import EP2T, EventBatch
 
     torch.manual_seed(0)
-    dev = torch.device(device)
-    model = EP2T(EP2TConfig()).train().to(dev)
-    one = _batch("edges", 20_000, 8192, 256)
+    dev = torch.device(args.device)
+    model = EP2T(_config(args)).train().to(dev)
+    one = _batch("edges", 20_000, args.points, 256)
     batch = EventBatch.from_tensors([one.events[0]] * batch_size, 256, 256).to(dev)
 
     def step():
@@ -98,16 +110,16 @@ def train_step_child(impl: str, batch_size: int, repeats: int, device: str) -> D
 
 def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
     """Fast vs dense train step at B = 1 and 4, one process per configuration."""
-    print(f"EP2T train step on {args.device}, paper settings (30x30x5 centres, K=64, 8192 events, 256x256), "
-          f"{torch.get_num_threads()} CPU threads; each configuration in its own process")
+    print(f"EP2T train step on {args.device}, {_setting(args)}, {torch.get_num_threads()} CPU threads; "
+          "each configuration in its own process")
     res: Dict[tuple, Dict[str, float]] = {}
     for b in args.batches:
         for impl in ("fast", "dense"):
             if impl == "dense" and args.skip_dense:
                 continue
             reps = args.repeats if impl == "fast" else args.dense_repeats
-            cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device,
-                   "--train-child", impl, str(b), str(reps)]
+            cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device, "--k", str(args.k),
+                   "--points", str(args.points), "--centres", *map(str, args.centres), "--train-child", impl, str(b), str(reps)]
             out = subprocess.run(cmd, capture_output=True, text=True)
             if out.returncode != 0:
                 raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
@@ -130,13 +142,13 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
 
     if args.train_child:
         impl, b, reps = args.train_child
-        print(json.dumps(train_step_child(impl, int(b), int(reps), args.device)))
+        print(json.dumps(train_step_child(args, impl, int(b), int(reps))))
         return []
     if args.train:
         return bench_train(args)
     torch.manual_seed(0)
     dev = torch.device(args.device)
-    model = EP2T(EP2TConfig()).eval().to(dev)
+    model = EP2T(_config(args)).eval().to(dev)
     rows: List[Dict[str, object]] = []
 
     def measure(batch, impl, repeats):
@@ -146,10 +158,9 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
             mem = peak_memory(lambda: model(batch, impl=impl), device=dev)
         return t, mem
 
-    print(f"EP2T benchmark on {dev} ({torch.get_num_threads()} CPU threads), paper settings: "
-          "B=1, 8192 of 20000 events, 256x256, 30x30x5 centres, K=64, inference")
+    print(f"EP2T benchmark on {dev} ({torch.get_num_threads()} CPU threads), {_setting(args)}, B=1, inference")
     for kind in args.kinds:
-        b = _batch(kind, 20_000, 8192, 256)
+        b = _batch(kind, 20_000, args.points, 256)
         t_f, m_f = measure(b, "fast", args.repeats)
         if args.skip_dense:
             t_d = m_d = float("nan")
@@ -195,6 +206,10 @@ def add_parser(sub) -> None:
     p.add_argument("--skip-dense", action="store_true")
     p.add_argument("--scaling", type=int, nargs="*", default=[2048, 8192, 32768, 131072])
     p.add_argument("--no-sweep", dest="sweep", action="store_false")
+    p.add_argument("--centres", type=int, nargs=3, default=[30, 30, 5], metavar=("NX", "NY", "NT"),
+                   help="centre grid (default: the paper's 30 30 5)")
+    p.add_argument("--k", type=int, default=64, help="LA neighbours per centre (default: the paper's 64)")
+    p.add_argument("--points", type=int, default=8192, help="events sampled from each 20000-event window (default: 8192)")
     p.add_argument("--train", action="store_true", help="train step (forward + backward) instead of inference")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4], help="batch sizes of --train")
     p.add_argument("--train-child", nargs=3, metavar=("IMPL", "B", "REPEATS"), help=argparse.SUPPRESS)

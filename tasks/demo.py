@@ -18,8 +18,8 @@ import torch
 
 from .timing import format_table
 
-# enough simulated time for a few 20000-event windows
-DEFAULT_SECONDS = 0.25
+# three 20000-event windows of the synthetic flight; about 40 s on 2 CPU cores in all
+DEFAULT_SECONDS = 1.0
 
 
 def run_demo(out: Path, seconds: float = DEFAULT_SECONDS, seed: int = 0) -> None:
