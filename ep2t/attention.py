@@ -140,17 +140,17 @@ class STA(nn.Module):
     sets are summed and pass one offset attention block.
     """
 
-    def __init__(self, channels: int = 64, separated: bool = True, chunk: int = 1024) -> None:
+    def __init__(self, channels: int = 64, separated: bool = True, chunk: int = 1024, qk_ratio: int = 4) -> None:
         super().__init__()
         self.separated = separated
         if separated:
-            self.att_st = OffsetAttention(channels, chunk=chunk)
-            self.att_t = OffsetAttention(channels, chunk=chunk)
-            self.att_s = OffsetAttention(channels, chunk=chunk)
-            self.cross_t = OffsetAttention(channels, chunk=chunk)
-            self.cross_s = OffsetAttention(channels, chunk=chunk)
+            self.att_st = OffsetAttention(channels, qk_ratio, chunk)
+            self.att_t = OffsetAttention(channels, qk_ratio, chunk)
+            self.att_s = OffsetAttention(channels, qk_ratio, chunk)
+            self.cross_t = OffsetAttention(channels, qk_ratio, chunk)
+            self.cross_s = OffsetAttention(channels, qk_ratio, chunk)
         else:
-            self.att = OffsetAttention(channels, chunk=chunk)
+            self.att = OffsetAttention(channels, qk_ratio, chunk)
 
     def forward(self, f_s: Tensor, f_t: Tensor, f_st: Tensor, mask: Optional[Tensor] = None, impl: str = "fast") -> Tensor:
         if not self.separated:

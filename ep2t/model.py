@@ -18,8 +18,11 @@ Choices where the paper and the published code differ or are silent:
   (the code used a hard ball). A neighbour is then replaced by the centre's nearest event
   when ``d_space >= radius_space`` or ``d_time >= radius_time``: by default the radii
   equal the branch weights, as the paper writes; they are separate parameters.
-* FP uses the ``fp_k`` nearest centres (default 4) with ``w = 1 / max(d^2, 1e-5)``;
-  ``fp_k=None`` uses all centres, the paper's formula.
+* FP uses the ``fp_k`` nearest centres (default 4, the published code's choice) with
+  ``w = 1 / max(d^2, 1e-5)``; ``fp_k=None`` uses all centres, the paper's formula.
+* Where the published code differs and the paper is silent, the defaults are ours and the
+  published choice is a switch: ``qk_ratio`` (ours 4, published 1), ``shared_la_mlp``
+  (ours False, published True), ``head_last_bn`` (ours True, published False).
 * The feature image is the per-pixel *mean* of point features: deterministic, no noise.
 * The learned per-event weight reaches every hand-crafted channel; those blocks are
   max-normalised per sample (differentiable) as in :class:`ep2t.EStatistic`.
@@ -49,7 +52,8 @@ _DROPPED_FIELDS = ("height", "width")
 
 @dataclasses.dataclass
 class EP2TConfig:
-    """Configuration of :class:`EP2T`; the defaults are the paper's settings.
+    """Configuration of :class:`EP2T`; the defaults are the paper's sizes (see each field
+    for where a default is the published code's choice or ours).
 
     Attributes:
         centres: aggregation-centre grid ``(nx, ny, nt)``; ``centre_margin`` its margin
@@ -60,11 +64,19 @@ class EP2TConfig:
         radius_space, radius_time: per-branch replacement thresholds on the mean squared
             spatial / temporal distance; ``None`` = the branch weights (the paper).
         la_channels: LA shared MLP widths (input is 7: dx, dy, dt, x, y, t, p).
-        fp_k: centres per event in FP (``None`` = all centres); fp_channels: FP MLP.
+        fp_k: centres per event in FP: ``None`` = all centres (the paper's formula); 4 (the
+            default) is the published code's choice, much cheaper; fp_channels: FP MLP.
         head_hidden, feature_dim: head ``fp_channels[-1] -> head_hidden -> feature_dim``.
         tensorizers: which grids to emit, from ``"feature"`` (``feature_dim`` channels),
             ``"stack"`` (``frames``), ``"voxel"`` (``2 * bins``), ``"count"`` (2), ``"time"`` (2).
         stacking: ``"time"`` (SBT) or ``"count"`` (SBN); voxel_scaling: see ``voxel_grid``.
+        qk_ratio: ``C / d`` of STA's shared query/key projection. Ours: 4 (PCT's C -> C/4);
+            the published EP2T code: 1 (C -> C); the paper does not say.
+        shared_la_mlp: one LA MLP shared by the three branches (the published code) instead
+            of one per branch (ours: the branches see differently shaped neighbourhoods;
+            the paper does not say).
+        head_last_bn: BatchNorm on the head's last layer (ours) or a plain biased Linear
+            there (the published code); the paper does not say.
         use_la_fp, use_sta, sta_separation: ablation switches (paper Table 2). Without LA+FP,
             a per-event MLP embeds each event and STA runs over events; with neither,
             EP2T reduces to E-Statistic (13 channels, nothing learned).
@@ -88,6 +100,9 @@ class EP2TConfig:
     bins: int = 3
     stacking: str = "time"
     voxel_scaling: str = "bilinear"
+    qk_ratio: int = 4
+    shared_la_mlp: bool = False
+    head_last_bn: bool = True
     use_la_fp: bool = True
     use_sta: bool = True
     sta_separation: bool = True
@@ -186,21 +201,27 @@ class MaskedBatchNorm(nn.BatchNorm1d):
 
 class SharedMLP(nn.Module):
     """Linear + MaskedBatchNorm + ReLU per layer on rows ``[R, C_in] -> [R, C_out]``
-    (a 1x1 convolution over points, written as a matmul)."""
+    (a 1x1 convolution over points, written as a matmul). ``last_norm=False``: the last
+    layer is a plain biased Linear, without BatchNorm."""
 
-    def __init__(self, c_in: int, widths: Sequence[int], last_act: bool = True) -> None:
+    def __init__(self, c_in: int, widths: Sequence[int], last_act: bool = True, last_norm: bool = True) -> None:
         super().__init__()
         self.linears = nn.ModuleList()
         self.norms = nn.ModuleList()
         c = c_in
-        for w in widths:
-            self.linears.append(nn.Linear(c, w, bias=False))
-            self.norms.append(MaskedBatchNorm(w))
+        for i, w in enumerate(widths):
+            plain = i == len(widths) - 1 and not last_norm
+            self.linears.append(nn.Linear(c, w, bias=plain))
+            if not plain:
+                self.norms.append(MaskedBatchNorm(w))
             c = w
-        self.last_act = last_act
+        self.last_act, self.last_norm = last_act, last_norm
 
     def _affine(self, i: int, x: Tensor, mask: Optional[Tensor], bias: bool = True) -> Tensor:
-        lin, bn = self.linears[i], self.norms[i]
+        lin = self.linears[i]
+        if i == len(self.linears) - 1 and not self.last_norm:
+            return lin(x) if bias else x @ lin.weight.t()
+        bn = self.norms[i]
         if self.training:
             return bn(lin(x), mask)
         # inference: BatchNorm is an affine map; fold it into the matmul (a separate BN
@@ -212,6 +233,8 @@ class SharedMLP(nn.Module):
         return F.linear(x, w, bn.bias - bn.running_mean * scale)
 
     def _bias(self, i: int) -> Tensor:
+        if i == len(self.linears) - 1 and not self.last_norm:
+            return self.linears[i].bias
         bn = self.norms[i]
         return bn.bias - bn.running_mean * bn.weight * torch.rsqrt(bn.running_var + bn.eps)
 
@@ -252,12 +275,13 @@ class LocalAggregation(nn.Module):
     """
 
     def __init__(self, w_space: float, w_time: float, radius_space: float, radius_time: float, k: int,
-                 channels: Sequence[int] = (16, 32, 64), knn_chunk: int = 2048) -> None:
+                 channels: Sequence[int] = (16, 32, 64), knn_chunk: int = 2048, mlp: Optional["SharedMLP"] = None) -> None:
         super().__init__()
         self.w_space, self.w_time = w_space, w_time
         self.radius_space, self.radius_time = radius_space, radius_time
         self.k, self.knn_chunk = k, knn_chunk
-        self.mlp = SharedMLP(7, channels)
+        # ``mlp`` given: a module shared with other branches (the published code's choice)
+        self.mlp = mlp if mlp is not None else SharedMLP(7, channels)
 
     def neighbours(self, points: Tensor, mask: Tensor, centres: Tensor, impl: str) -> Tensor:
         """int64 ``[B, M, K]`` neighbour indices after the radius replacement."""
@@ -344,8 +368,9 @@ class EP2T(nn.Module):
         self.grid = CentreGrid(cfg.centres, cfg.centre_margin)
         width = cfg.la_channels[-1]
         if cfg.use_la_fp:
+            shared = SharedMLP(7, cfg.la_channels) if cfg.shared_la_mlp else None
             self.la = nn.ModuleList(
-                LocalAggregation(ws, wt, rs, rt, cfg.k, cfg.la_channels, cfg.knn_chunk)
+                LocalAggregation(ws, wt, rs, rt, cfg.k, cfg.la_channels, cfg.knn_chunk, mlp=shared)
                 for (ws, wt), (rs, rt) in zip(cfg.branch_weights, cfg.radii())
             )
             self.fp = FeaturePropagation(self.grid, width, cfg.fp_channels, cfg.fp_k)
@@ -355,9 +380,9 @@ class EP2T(nn.Module):
             self.embed = nn.ModuleList(SharedMLP(4, cfg.la_channels) for _ in range(3))
             head_in = width
         if cfg.use_sta:
-            self.sta = STA(width, cfg.sta_separation, cfg.attention_chunk)
+            self.sta = STA(width, cfg.sta_separation, cfg.attention_chunk, qk_ratio=cfg.qk_ratio)
         if cfg.learned:
-            self.head = SharedMLP(head_in, (cfg.head_hidden, cfg.feature_dim), last_act=False)
+            self.head = SharedMLP(head_in, (cfg.head_hidden, cfg.feature_dim), last_act=False, last_norm=cfg.head_last_bn)
             self.weight_head = nn.Linear(cfg.feature_dim, 1)
         # the hand-crafted channels (weighted by the learned per-event scalar when learned)
         self.estat = EStatistic(cfg.frames, cfg.bins, cfg.stacking, cfg.voxel_scaling,

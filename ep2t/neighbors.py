@@ -206,11 +206,19 @@ def _default_cells(rho: float, ws: float, wt: float, per_extent: float = 2.0) ->
 
 
 def _bucket(points: Tensor, mask: Tensor, cells: Tuple[int, int, int]):
-    """Sort events by (sample, t-cell, y-cell, x-cell); CSR starts/counts per cell."""
+    """Sort events by (sample, t-cell, y-cell, x-cell); CSR starts/counts per cell.
+
+    The cell index is computed in float64, like the search boxes of :func:`_grid_pass`:
+    a float32 coordinate times a grid size below 2**29 is exact in float64, so
+    ``floor(p * g)`` is the true cell of ``p``. In float32 the product rounds, and a point
+    within an ulp below a cell boundary (``p = float32(0.7)``, ``g = 10``: ``p * g`` rounds
+    to 7.0) would land in the next cell, outside a box whose edge falls in that band: a
+    neighbour missed, while the ball test still declared the search exact.
+    """
     b, n, _ = points.shape
     gx, gy, gt = cells
     g = torch.tensor([gx, gy, gt], device=points.device)
-    ci = (points * g.to(points.dtype)).floor().to(torch.int64)
+    ci = (points.to(torch.float64) * g.to(torch.float64)).floor().to(torch.int64)
     ci = torch.minimum(ci.clamp_min(0), g - 1)
     per_sample = gx * gy * gt
     bidx = torch.arange(b, device=points.device).unsqueeze(1)
@@ -253,7 +261,7 @@ def _centre_knn_grid(points, mask, centres, k, ws, wt, cells, chunk):
         for s in range(0, todo.numel(), chunk):
             qi = todo[s : s + chunk]
             keys, resolved = _grid_pass(
-                points.dtype, pts_sorted, idx_sorted, starts, counts, centres[q_m[qi]], q_b[qi],
+                pts_sorted, idx_sorted, starts, counts, centres[q_m[qi]], q_b[qi],
                 rho[qi] * (GROWTH**level), k, ws, wt, cells,
             )
             out_key[qi[resolved]] = keys[resolved]
@@ -273,7 +281,8 @@ def _local_rho(counts, cells, q, qb, rho, k, ws, wt, rounds: int = 2) -> Tensor:
 
     The density is read off a summed-area table of the bucket counts over the ball's
     bounding box; the ball is then resized to hold ``HEADROOM * k`` events at that
-    density. Only the speed depends on this guess, never the result.
+    density. Only the speed depends on this guess, never the result (the cell index of
+    :func:`_bucket` is exact, see there; a test forces tiny balls against the boundary).
     """
     gx, gy, gt = cells
     b = int(qb.max()) + 1 if qb.numel() else 1
@@ -311,7 +320,7 @@ def _scan_keys(points, mask, q, qb, k, ws, wt) -> Tensor:
     return top
 
 
-def _grid_pass(dtype, pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, cells):
+def _grid_pass(pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, cells):
     """One box search for queries ``q`` [Q, 3]; returns their k smallest keys and which are exact."""
     dev = q.device
     gx, gy, gt = cells

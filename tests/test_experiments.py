@@ -155,8 +155,13 @@ def _weights(path: Path):
 
 
 def _timeless(path: Path) -> Dict:
-    """A variant's metrics.json without its wall-clock fields (the one thing a resume may change)."""
-    return {k: v for k, v in json.loads(path.read_text()).items() if not k.endswith("wall_s")}
+    """A variant's metrics.json without its timings (the one thing a resume may change)."""
+    def strip(d):
+        if isinstance(d, dict):
+            return {k: strip(v) for k, v in d.items() if not (k.endswith("wall_s") or k.startswith("ms_per"))}
+        return d
+
+    return strip(json.loads(path.read_text()))
 
 
 @pytest.fixture(scope="module")
@@ -204,9 +209,10 @@ def test_resume_refuses_other_engine_options(work, tmp_path, uninterrupted):
     state = load_checkpoint(ck)
     state["epoch"] = 1  # pretend the run stopped after one epoch
     torch.save(state, ck)
-    r = subprocess.run(_cmd(work, out, "--config", str(cfg), "--batch", "4"), env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    # --amp changes the numerics but not the task's configuration: the engine's own check refuses it
+    r = subprocess.run(_cmd(work, out, "--config", str(cfg), "--amp", "bf16"), env=dict(os.environ, PYTHONPATH=str(ROOT)),
                        cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode != 0 and "other engine options" in r.stderr and "'batch': (2, 4)" in r.stderr, r.stderr[-800:]
+    assert r.returncode != 0 and "other engine options" in r.stderr and "'amp': ('off', 'bf16')" in r.stderr, r.stderr[-800:]
 
 
 def test_checkpoint_with_a_flipped_byte_is_refused(tmp_path):

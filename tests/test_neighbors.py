@@ -112,3 +112,32 @@ def test_centre_grid():
         CentreGrid((0, 2, 2))
     with pytest.raises(ValueError, match="margin"):
         CentreGrid((2, 2, 2), margin=(0.6, 0, 0))
+
+
+def test_fast_knn_exact_at_a_cell_boundary_with_a_tiny_ball(monkeypatch):
+    """A point one ulp below a cell boundary (float32(0.7) < 0.7, with 10 cells along x) and a
+    first ball whose edge falls between it and the boundary: the fast path must still find it.
+
+    With the cell index computed in float32, ``0.69999999 * 10`` rounds to 7.0 and the point
+    sits in cell 7, which the box (cells up to 6) never reads; the second neighbour is then a
+    farther point still inside the ball, so the wrong answer passes the exactness test.
+    """
+    from ep2t import neighbors
+
+    c = torch.tensor([[0.699, 0.5, 0.001]])
+    p = torch.tensor([0.7, 0.5, 0.001])            # float32(0.7) = 0.69999999
+    a = torch.tensor([0.6985, 0.5, 0.001])         # the nearest
+    c64 = c.double()[0]
+    e = 0.7 - float(c64[0]) - 1e-12                # the ball's x half-extent: its edge just below 0.7
+    rho = e * e / 2                                 # w_space = 1: d = (dx^2 + dy^2) / 2
+    d_p = float(((p.double() - c64)[0]) ** 2 / 2)
+    assert d_p < rho * (1 - 1e-5)                   # p is well inside the ball
+    dq = (d_p + rho * (1 - 1e-5)) / 2               # q: farther than p, inside the acceptance band
+    q = torch.tensor([0.699, 0.5, 0.001 + dq ** 0.5])
+    points = torch.stack([q, p, a])[None]           # [1, 3, 3]
+    mask = torch.ones(1, 3, dtype=torch.bool)
+    monkeypatch.setattr(neighbors, "_local_rho", lambda counts, cells, qq, qb, r, *args: torch.full_like(r, rho))
+    fast = centre_knn(points, mask, c, 2, 1.0, 1.0, impl="fast", cells=(10, 1, 1))
+    dense = centre_knn(points, mask, c, 2, 1.0, 1.0, impl="dense")
+    assert dense[0].tolist() == [[[2, 1]]]          # a, then p
+    assert torch.equal(fast[0], dense[0]) and torch.equal(fast[1], dense[1])
