@@ -300,8 +300,9 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
 
 
 # bump when the E2P samples change (v4: scene points for DeepI2P; v5: overlapping test windows;
-# v6: 1 ms refractory filter, overlapping challenging windows; v8: 6 m scene radius, scene points from their own random stream)
-CACHE_NAME = "cache_v8"
+# v6: 1 ms refractory filter, overlapping challenging windows; v8: 6 m scene radius, scene points from their own random stream;
+# v9: the same samples, with the build id that readers check)
+CACHE_NAME = "cache_v9"
 DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
 CELL_GRID = (8, 8)
 
