@@ -4,6 +4,7 @@
     python -m tasks.benchmark ep2t           # EP2T fast path vs dense reference
     python -m tasks.benchmark synth          # event simulator throughput
     python -m tasks.benchmark frustum        # E2P frustum selection vs projection
+    python -m tasks.benchmark gpu            # on a CUDA machine: CUDA tests, EP2T at B=1/8, bf16 steps
 """
 from __future__ import annotations
 
@@ -84,11 +85,13 @@ def main(argv: List[str] | None = None) -> int:
     p.set_defaults(fn=bench_tensorize)
     from .bench_ep2t import add_parser as add_ep2t
     from .bench_frustum import add_parser as add_frustum
+    from .bench_gpu import add_parser as add_gpu
     from .bench_synth import add_parser as add_synth
 
     add_ep2t(sub)
     add_synth(sub)
     add_frustum(sub)
+    add_gpu(sub)
     args = parser.parse_args(argv)
     args.fn(args)
     return 0

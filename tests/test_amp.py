@@ -34,6 +34,7 @@ def test_ep2t_bf16_autocast_cpu():
     assert rel < 0.02 and mx < 0.05, (rel, mx)
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_ep2t_autocast_cuda(dtype):

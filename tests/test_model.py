@@ -167,6 +167,7 @@ def test_config_errors():
         tiny()(torch.zeros(1, 5, 4))
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_cuda_matches_cpu():
     batch = make_batch("random")

@@ -216,6 +216,7 @@ def test_nan_in_padding_does_not_leak(rng):
         assert torch.isfinite(fn(b, vals)).all(), name
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_cuda_matches_cpu(rng):
     b = EventBatch.from_samples([random_sample(rng, 300, 16, 16) for _ in range(2)], 16, 16)

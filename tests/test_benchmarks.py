@@ -1,0 +1,30 @@
+"""The benchmark scripts stay runnable: the GPU script's CPU-checkable parts."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+def test_gpu_benchmark_without_cuda_says_so_and_exits_0():
+    r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "gpu"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "no CUDA device here" in r.stdout and "nothing was measured" in r.stdout
+
+
+def test_gpu_benchmark_models_take_a_bf16_step_on_cpu():
+    """Every experiment model the GPU script builds runs one autocast train step (here on CPU)."""
+    from tasks.bench_gpu import _experiment_models
+
+    models = _experiment_models(torch.device("cpu"))
+    assert len(models) == 7
+    for name, fwd in models.items():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            loss = fwd()
+        loss.backward()
+        assert torch.isfinite(loss.detach()), name
