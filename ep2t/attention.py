@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .recompute import recompute
+
 __all__ = ["offset_attention_weights", "OffsetAttention", "STA", "ATTENTION_IMPLS"]
 
 ATTENTION_IMPLS = ("fast", "dense")
@@ -151,15 +153,21 @@ class STA(nn.Module):
             self.cross_s = OffsetAttention(channels, qk_ratio, chunk)
         else:
             self.att = OffsetAttention(channels, qk_ratio, chunk)
+        self.recompute = False  # recompute each block in the backward pass (see ep2t.recompute)
+
+    def _block(self, att: OffsetAttention, x: Tensor, q_src: Optional[Tensor], mask: Optional[Tensor], impl: str) -> Tensor:
+        if self.recompute and self.training:
+            return recompute(lambda x_, q_: att(x_, q_src=q_, mask=mask, impl=impl), x, q_src)
+        return att(x, q_src=q_src, mask=mask, impl=impl)
 
     def forward(self, f_s: Tensor, f_t: Tensor, f_st: Tensor, mask: Optional[Tensor] = None, impl: str = "fast") -> Tensor:
         if not self.separated:
-            return self.att(f_s + f_t + f_st, mask=mask, impl=impl)
-        g = self.att_st(f_st, mask=mask, impl=impl)
-        t = self.att_t(f_t, mask=mask, impl=impl)
-        s = self.att_s(f_s, mask=mask, impl=impl)
-        tc = self.cross_t(f_t, q_src=f_s, mask=mask, impl=impl)
-        sc = self.cross_s(f_s, q_src=f_t, mask=mask, impl=impl)
+            return self._block(self.att, f_s + f_t + f_st, None, mask, impl)
+        g = self._block(self.att_st, f_st, None, mask, impl)
+        t = self._block(self.att_t, f_t, None, mask, impl)
+        s = self._block(self.att_s, f_s, None, mask, impl)
+        tc = self._block(self.cross_t, f_t, f_s, mask, impl)
+        sc = self._block(self.cross_s, f_s, f_t, mask, impl)
         sg = torch.sigmoid(g)
         r = torch.sigmoid(torch.tanh(t * torch.sigmoid(tc)) * sg + torch.tanh(s * torch.sigmoid(sc)) * sg)
         return f_st + r * torch.tanh(g)

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from .attention import STA
 from .events import EventBatch, require_batch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
+from .recompute import recompute, statistics_frozen
 from .tensorize import EStatistic, feature_image, normalized_time
 
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
@@ -82,6 +83,9 @@ class EP2TConfig:
             EP2T reduces to E-Statistic (13 channels, nothing learned).
         impl: ``"fast"`` or ``"dense"`` (reference); attention_chunk, knn_chunk: the fast
             path's memory bounds.
+        recompute: in training, keep only the inputs of each LA branch's MLP and of each
+            attention block and recompute them in the backward pass (``ep2t.recompute``):
+            the same gradients for less memory and more time (see the README's table).
     """
 
     centres: Tuple[int, int, int] = (30, 30, 5)
@@ -107,6 +111,7 @@ class EP2TConfig:
     use_sta: bool = True
     sta_separation: bool = True
     impl: str = "fast"
+    recompute: bool = False
     attention_chunk: int = 256
     knn_chunk: int = 2048
 
@@ -188,14 +193,20 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     """
 
     def forward(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:  # type: ignore[override]
+        # a recomputation (ep2t.recompute) runs the same operations on copies of the running
+        # statistics, so the buffers are updated once per step and the saved tensors match
+        frozen = self.training and statistics_frozen()
+        rm, rv = (self.running_mean.clone(), self.running_var.clone()) if frozen else (self.running_mean, self.running_var)
         if mask is None or bool(mask.all()):
             if self.training and x.shape[0] < 2:
-                return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+                return F.batch_norm(x, rm, rv, self.weight, self.bias, False, 0.0, self.eps)
+            if frozen:
+                return F.batch_norm(x, rm, rv, self.weight, self.bias, True, self.momentum, self.eps)
             return super().forward(x)
         out = torch.zeros_like(x)
         xv = x[mask]
         train = self.training and xv.shape[0] >= 2
-        out[mask] = F.batch_norm(xv, self.running_mean, self.running_var, self.weight, self.bias, train, self.momentum, self.eps)
+        out[mask] = F.batch_norm(xv, rm, rv, self.weight, self.bias, train, self.momentum, self.eps)
         return out
 
 
@@ -282,6 +293,7 @@ class LocalAggregation(nn.Module):
         self.k, self.knn_chunk = k, knn_chunk
         # ``mlp`` given: a module shared with other branches (the published code's choice)
         self.mlp = mlp if mlp is not None else SharedMLP(7, channels)
+        self.recompute = False  # set by EP2T from its config: see ep2t.recompute
 
     def neighbours(self, points: Tensor, mask: Tensor, centres: Tensor, impl: str) -> Tensor:
         """int64 ``[B, M, K]`` neighbour indices after the radius replacement."""
@@ -299,15 +311,24 @@ class LocalAggregation(nn.Module):
         b, n, _ = points.shape
         m = centres.shape[0]
         idx = self.neighbours(points, mask, centres, impl)
+        nonempty = mask.any(1)  # [B]
+        if self.recompute and self.training:
+            # keep only the inputs; the [M * K, C] activations are rebuilt in the backward pass
+            y = recompute(self._aggregate, points, polarity, centres, idx, nonempty)
+        else:
+            y = self._aggregate(points, polarity, centres, idx, nonempty)
+        return y.transpose(1, 2).contiguous()
+
+    def _aggregate(self, points: Tensor, polarity: Tensor, centres: Tensor, idx: Tensor, nonempty: Tensor) -> Tensor:
+        """Gather, shared MLP and max over K: ``[B, M, C]``."""
+        b, m = idx.shape[:2]
         feats = torch.cat([points, polarity.unsqueeze(-1)], -1)  # [B, N, 4]
         nb = _gather_points(feats, idx)  # [B, M, K, 4]
         rel = nb[..., :3] - centres[None, :, None, :]
         x = torch.cat([rel, nb], -1)  # dx, dy, dt, x, y, t, p
-        nonempty = mask.any(1)  # [B]
         row_mask = nonempty[:, None].expand(b, m * self.k).reshape(-1)
         y = self.mlp(x.reshape(-1, 7), row_mask, pool=self.k).reshape(b, m, -1)  # max over K: [B, M, C]
-        y = y * nonempty[:, None, None].to(y.dtype)
-        return y.transpose(1, 2).contiguous()
+        return y * nonempty[:, None, None].to(y.dtype)
 
 
 class FeaturePropagation(nn.Module):
@@ -373,6 +394,8 @@ class EP2T(nn.Module):
                 LocalAggregation(ws, wt, rs, rt, cfg.k, cfg.la_channels, cfg.knn_chunk, mlp=shared)
                 for (ws, wt), (rs, rt) in zip(cfg.branch_weights, cfg.radii())
             )
+            for la in self.la:
+                la.recompute = cfg.recompute
             self.fp = FeaturePropagation(self.grid, width, cfg.fp_channels, cfg.fp_k)
             head_in = cfg.fp_channels[-1]
         elif cfg.use_sta:
@@ -381,6 +404,7 @@ class EP2T(nn.Module):
             head_in = width
         if cfg.use_sta:
             self.sta = STA(width, cfg.sta_separation, cfg.attention_chunk, qk_ratio=cfg.qk_ratio)
+            self.sta.recompute = cfg.recompute
         if cfg.learned:
             self.head = SharedMLP(head_in, (cfg.head_hidden, cfg.feature_dim), last_act=False, last_norm=cfg.head_last_bn)
             self.weight_head = nn.Linear(cfg.feature_dim, 1)

@@ -72,13 +72,13 @@ def _rss_now() -> int:
 def _config(args: argparse.Namespace):
     from ep2t import EP2TConfig
 
-    return EP2TConfig(centres=tuple(args.centres), k=args.k)
+    return EP2TConfig(centres=tuple(args.centres), k=args.k, recompute=getattr(args, "recompute", False))
 
 
 def _setting(args: argparse.Namespace) -> str:
     paper = tuple(args.centres) == (30, 30, 5) and args.k == 64 and args.points == 8192
     return (f"{'paper' if paper else 'custom'} settings: {'x'.join(map(str, args.centres))} centres, K={args.k}, "
-            f"{args.points} of 20000 events, 256x256")
+            f"{args.points} of 20000 events, 256x256" + (", recompute=True" if getattr(args, "recompute", False) else ""))
 
 
 def train_step_child(args: argparse.Namespace, impl: str, batch_size: int, repeats: int) -> Dict[str, float]:
@@ -120,6 +120,8 @@ def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
             reps = args.repeats if impl == "fast" else args.dense_repeats
             cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device, "--k", str(args.k),
                    "--points", str(args.points), "--centres", *map(str, args.centres), "--train-child", impl, str(b), str(reps)]
+            if args.recompute:
+                cmd.append("--recompute")
             out = subprocess.run(cmd, capture_output=True, text=True)
             if out.returncode != 0:
                 raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
@@ -212,5 +214,6 @@ def add_parser(sub) -> None:
     p.add_argument("--points", type=int, default=8192, help="events sampled from each 20000-event window (default: 8192)")
     p.add_argument("--train", action="store_true", help="train step (forward + backward) instead of inference")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4], help="batch sizes of --train")
+    p.add_argument("--recompute", action="store_true", help="EP2TConfig(recompute=True): activations rebuilt in the backward pass")
     p.add_argument("--train-child", nargs=3, metavar=("IMPL", "B", "REPEATS"), help=argparse.SUPPRESS)
     p.set_defaults(fn=bench_ep2t)

@@ -175,3 +175,28 @@ def test_cuda_matches_cpu():
     ref = model(batch)
     out = model.cuda()(batch.to("cuda")).cpu()
     torch.testing.assert_close(out, ref, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("separated", [True, False])
+def test_recompute_gives_the_same_step(kind, separated):
+    """recompute=True (inputs kept, activations rebuilt in backward) against the plain path in
+    train mode: outputs, input and parameter gradients, and BatchNorm running statistics."""
+    batch = make_batch(kind)
+    values = {}
+    for rec in (False, True):
+        m = tiny(recompute=rec, sta_separation=separated).train()
+        pts = batch.events.clone().requires_grad_(True)
+        b = EventBatch._trusted(pts, batch.mask, batch.height, batch.width)
+        out = m(b)
+        (out * torch.linspace(0, 1, out.numel()).reshape(out.shape)).sum().backward()
+        values[rec] = (out.detach(), pts.grad.clone(), {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None},
+                       {n: v.clone() for n, v in m.named_buffers()})
+    (o0, g0, p0, b0), (o1, g1, p1, b1) = values[False], values[True]
+    torch.testing.assert_close(o1, o0, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(g1, g0, atol=1e-5, rtol=1e-5)
+    assert p0.keys() == p1.keys() and p0
+    for n in p0:
+        torch.testing.assert_close(p1[n], p0[n], atol=1e-5, rtol=1e-5, msg=n)
+    for n in b0:  # the recomputation never updates the running statistics a second time
+        torch.testing.assert_close(b1[n], b0[n], atol=0, rtol=0, msg=n)
