@@ -12,13 +12,13 @@ would::
 """
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 from torch import Tensor
 from torch.utils.data import default_collate
 
-from .events import EventBatch, _fields, _prepare_sample, _split_columns
+from .events import EventBatch, _fields, _is_structured, _prepare_sample, _split_columns
 
 __all__ = ["EventCollate"]
 
@@ -57,8 +57,8 @@ class EventCollate:
 
     def _events(self, ev: Any, i: int) -> Tensor:
         where = f"EventCollate sample {i}"
-        structured = isinstance(ev, np.ndarray) and ev.dtype.names is not None
-        cols = _fields(ev, where) if structured or isinstance(ev, dict) else _split_columns(ev, self.columns, where)
+        structured = _is_structured(ev)
+        cols = _fields(ev, where) if structured or isinstance(ev, Mapping) else _split_columns(ev, self.columns, where)
         return _prepare_sample(*cols, self.height, self.width, self.time_unit, None, self.polarity, self.sort, where,
                                structured=structured)
 

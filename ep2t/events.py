@@ -236,6 +236,11 @@ def _prepare_sample(
     return out
 
 
+def _is_structured(x: Any) -> bool:
+    """A numpy structured array (tonic's layout: named fields x, y, t, p)."""
+    return isinstance(x, np.ndarray) and x.dtype.names is not None
+
+
 def _split_columns(arr: ArrayLike, columns: str, where: str) -> Tuple[ArrayLike, ...]:
     cols = columns.lower()
     if sorted(cols) != sorted("xytp"):
@@ -243,7 +248,7 @@ def _split_columns(arr: ArrayLike, columns: str, where: str) -> Tuple[ArrayLike,
     if isinstance(arr, Tensor):
         a = arr.detach()
     else:
-        if isinstance(arr, Mapping) or (isinstance(arr, np.ndarray) and arr.dtype.names is not None):
+        if isinstance(arr, Mapping) or _is_structured(arr):
             raise ValueError(f"{where}: a structured array or dict of columns (fields x, y, t, p) is tonic's layout; "
                              "use EventBatch.from_tonic(events, sensor_size=(W, H, 2)) for it")
         a = np.asarray(arr)
@@ -256,7 +261,7 @@ def _split_columns(arr: ArrayLike, columns: str, where: str) -> Tuple[ArrayLike,
 
 def _fields(sample: Any, where: str) -> Tuple[ArrayLike, ...]:
     """Columns x, y, t, p of a tonic structured array or a mapping of columns."""
-    if isinstance(sample, np.ndarray) and sample.dtype.names is not None:
+    if _is_structured(sample):
         names = sample.dtype.names
         missing = [f for f in "xytp" if f not in names]
         if missing:
@@ -284,7 +289,7 @@ def require_batch(obj: Any, where: str) -> "EventBatch":
     if isinstance(obj, EventBatch):
         return obj
     hint = ""
-    if isinstance(obj, np.ndarray) and obj.dtype.names is not None:
+    if _is_structured(obj):
         hint = "ep2t.EventBatch.from_tonic(events, sensor_size=(W, H, 2))"
     elif isinstance(obj, (np.ndarray, Tensor)):
         hint = "ep2t.EventBatch.from_array(events, height=H, width=W, columns='xytp', time_unit='s')"
@@ -628,7 +633,7 @@ class EventBatch:
         if not isinstance(sensor_size, (tuple, list)) or len(sensor_size) < 2:
             raise ValueError(f"sensor_size must be tonic's (W, H, P), got {sensor_size!r}")
         width, height = int(sensor_size[0]), int(sensor_size[1])
-        if isinstance(samples, Mapping) or (isinstance(samples, np.ndarray) and samples.dtype.names is not None):
+        if isinstance(samples, Mapping) or _is_structured(samples):
             samples = [samples]
         if t0 is not None and len(t0) != len(samples):
             raise ValueError(f"t0 has {len(t0)} entries for {len(samples)} samples")

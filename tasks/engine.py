@@ -236,8 +236,7 @@ def _numerics(cfg: "EngineConfig", dist: "Dist", models: Dict[str, nn.Module]) -
     """The engine options that change the numbers a run computes; a resume must match them."""
     return {"amp": cfg.amp, "batch": cfg.batch, "seed": cfg.seed, "world_size": dist.world,
             "max_steps_per_epoch": cfg.max_steps_per_epoch, "device_type": dist.device.type,
-            "dtypes": {k: str(next(m.parameters()).dtype) if any(True for _ in m.parameters()) else "none"
-                       for k, m in models.items()}}
+            "dtypes": {k: next((str(p.dtype) for p in m.parameters()), "none") for k, m in models.items()}}
 
 
 def _convert_sync_bn(module: nn.Module) -> nn.Module:
