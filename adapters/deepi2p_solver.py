@@ -1,63 +1,23 @@
-"""DeepI2P's pose stage (Li & Lee, CVPR 2021): SE(3) from per-point frustum labels.
+"""DeepI2P's pose stage (Li & Lee, CVPR 2021): SE(3) from per-point frustum and cell labels.
 
-Given world points, a per-point label "inside the camera frustum" and optionally the
-coarse image cell of each inside point, find ``T_cw`` by robust least squares over
-SE(3) (rotation vector + translation; ``scipy.optimize.least_squares`` with a Cauchy
-loss), restarted from many initial poses; the lowest final cost wins. Residuals, in
-pixels:
+:func:`solve_pose` is the inverse camera projection: starting from the best orientations of
+an exhaustive search at a position prior (:func:`search_orientation`), a robust batched
+Levenberg-Marquardt (:mod:`adapters.deepi2p_pose`) solves rotation and translation so that
+the points labelled inside project into the image and into their labelled cells, the points
+labelled outside project outside, and the camera stays near the prior (a weak term).
 
-* an inside-labelled point pays its distance outside the image rectangle, plus a
-  penalty for being behind the camera;
-* an outside-labelled point pays its distance to the nearest border when it projects
-  inside (0 when it projects outside or lies behind);
-* with cell labels, an inside point also pays its distance outside its labelled cell.
-
-At the true pose every residual is zero (tested).
-
-With a position prior and a classifier too weak to label any point inside with p >= 0.5,
-:func:`search_orientation` gives the heading instead: every orientation on a grid at the
-prior, scored by the classifier's log-odds over the points it would see (vectorised;
-:func:`frustum_score` is the per-pose reference). Its best poses can seed ``solve_pose(init=...)``.
+:func:`search_orientation` alone gives a heading even from a classifier too weak to label
+any point inside with p >= 0.5: every orientation on a grid at the prior, scored by the
+classifier's log-odds over the points it would see (vectorised; :func:`frustum_score` is the
+per-pose reference).
 
 The classification network that predicts the labels is :mod:`adapters.deepi2p`.
 """
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
-
-
-def _pose(x: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
-    T[:3, 3] = x[3:]
-    return T
-
-
-def _residuals(x, pts, inside, K, width, height, cells, grid, z_min=0.1) -> np.ndarray:
-    T = _pose(x)
-    X = pts @ T[:3, :3].T + T[:3, 3]
-    z = X[:, 2]
-    zs = np.where(z > z_min, z, z_min)
-    u = K[0, 0] * X[:, 0] / zs + K[0, 2]
-    v = K[1, 1] * X[:, 1] / zs + K[1, 2]
-    out_dist = np.maximum(0, -u) + np.maximum(0, u - width) + np.maximum(0, -v) + np.maximum(0, v - height)
-    behind = np.maximum(0, z_min - z) * K[0, 0]
-    in_rect = (u >= 0) & (u <= width) & (v >= 0) & (v <= height) & (z > z_min)
-    border = np.minimum.reduce([u, width - u, v, height - v])
-    r = np.where(inside, out_dist + behind, np.where(in_rect, border, 0.0))
-    if cells is None:
-        return r
-    gx, gy = grid
-    u0 = (cells % gx) * width / gx
-    v0 = (cells // gx) * height / gy
-    du = np.maximum(0, u0 - u) + np.maximum(0, u - (u0 + width / gx))
-    dv = np.maximum(0, v0 - v) + np.maximum(0, v - (v0 + height / gy))
-    cell_r = np.where(inside, du + dv, 0.0)  # distance outside the labelled cell (0 inside it)
-    return np.concatenate([r, cell_r])
 
 
 def _in_view(X: np.ndarray, K: np.ndarray, width: int, height: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -83,12 +43,21 @@ def cell_labels(pts: np.ndarray, T_cw: np.ndarray, K: np.ndarray, width: int, he
 _BASE = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
+def oriented_rotations(yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """World->camera rotations ``[M, 3, 3]`` of cameras looking along ``yaw [M]`` (about world
+    z), tilted by ``pitch [M]`` (about their own x axis; positive looks down)."""
+    yaw, pitch = np.broadcast_arrays(np.asarray(yaw, np.float64), np.asarray(pitch, np.float64))
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    one, zero = np.ones_like(yaw), np.zeros_like(yaw)
+    Rx = np.stack([one, zero, zero, zero, cp, -sp, zero, sp, cp], -1).reshape(-1, 3, 3)
+    Rz_t = np.stack([cy, sy, zero, -sy, cy, zero, zero, zero, one], -1).reshape(-1, 3, 3)  # Rz(yaw) transposed
+    return Rx @ _BASE @ Rz_t
+
+
 def oriented_pose(position: np.ndarray, yaw: float, pitch: float = 0.0) -> np.ndarray:
     """``T_cw`` of a camera at world ``position`` looking along ``yaw`` (about world z), tilted
     by ``pitch`` (about its own x axis; positive looks down)."""
-    from scipy.spatial.transform import Rotation
-
-    R = Rotation.from_euler("x", pitch).as_matrix() @ _BASE @ Rotation.from_euler("z", yaw).as_matrix().T
+    R = oriented_rotations(np.array([yaw]), np.array([pitch]))[0]
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = -R @ np.asarray(position, np.float64)
@@ -140,7 +109,10 @@ def search_orientation(pts: np.ndarray, p_inside: np.ndarray, K: np.ndarray, wid
         raise ValueError(f"inside_fraction must be in (0, 1), got {inside_fraction}")
     logit = log_odds(p_inside)
     tau = float(np.quantile(logit, [max(0.0, 1 - 1.5 * inside_fraction), 1 - 0.5 * inside_fraction]).mean())
-    poses = np.stack([oriented_pose(position, yaw, pitch) for yaw in np.linspace(0, 2 * np.pi, n_yaw, endpoint=False) for pitch in pitches])
+    yaw, pitch = np.meshgrid(np.linspace(0, 2 * np.pi, n_yaw, endpoint=False), np.asarray(pitches, np.float64), indexing="ij")
+    poses = np.tile(np.eye(4), (yaw.size, 1, 1))
+    poses[:, :3, :3] = oriented_rotations(yaw.ravel(), pitch.ravel())  # yaw-major, as the loop over yaw then pitch
+    poses[:, :3, 3] = -poses[:, :3, :3] @ np.asarray(position, np.float64)
     # all candidate poses at once: camera coordinates [M, N, 3]
     X = np.asarray(pts, np.float64) @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
     inside, _, _ = _in_view(X, K, width, height)
@@ -149,52 +121,54 @@ def search_orientation(pts: np.ndarray, p_inside: np.ndarray, K: np.ndarray, wid
     return [(poses[i], float(scores[i]), tau) for i in order]
 
 
-def solve_pose(pts: np.ndarray, inside: np.ndarray, K: np.ndarray, width: int, height: int,
-               cells: Optional[np.ndarray] = None, grid=(8, 8), n_yaw: int = 12, n_trans: int = 3,
-               seed: int = 0, f_scale: float = 10.0, prior: Optional[np.ndarray] = None, refine_top: Optional[int] = None,
-               max_points: Optional[int] = None, max_nfev: int = 200, init: Optional[Sequence[np.ndarray]] = None) -> Tuple[np.ndarray, float]:
-    """``T_cw`` (4x4) and its final cost from labels; restarts over yaw (about the world z
-    axis, a camera looking horizontally) and translations.
+def solve_pose(pts: np.ndarray, p_inside: np.ndarray, cells: np.ndarray, K: np.ndarray, width: int, height: int, prior: np.ndarray,
+               inside_fraction: float, pitches: Sequence[float] = (0.0,), grid=(8, 8), n_yaw: int = 72, starts: int = 4,
+               iterations: int = 15, cell_scale=None, label_weight: float = 1.0, prior_sigma=(0.5, 0.5, 0.1)) -> Tuple[np.ndarray, float]:
+    """DeepI2P's inverse camera projection from per-point labels: ``(T_cw [4, 4], cost)``.
 
-    Without ``prior`` the camera centres are placed behind the labelled-inside points;
-    with a position ``prior`` (e.g. GPS/odometry) every restart starts there. ``refine_top``
-    optimises only the restarts with the lowest initial cost (the others are dropped after
-    one cost evaluation); ``max_points`` solves on a random subset of the points. Both trade
-    a little robustness for a large speed-up; the defaults optimise every restart on all points.
-    ``init``: start poses ``T_cw`` to use instead of the yaw x translation restarts (e.g. from
-    :func:`search_orientation`).
-    """
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
+    1. :func:`search_orientation` at the position ``prior`` gives the ``starts`` best
+       orientations (the classifier's ranking, ``p_inside [N]``);
+    2. :func:`adapters.deepi2p_pose.refine_poses` refines all of them at once in rotation
+       *and* translation: points with ``p >= 0.5`` should project into their labelled
+       ``cells [N]`` (weight ``p``), the others outside the image (weight ``1 - p``), the
+       camera centre near the prior (``prior_sigma`` m per axis, the prior's noise); the end
+       pose of lowest robust cost wins.
 
-    rng = np.random.default_rng(seed)
-    if inside.sum() == 0:
-        raise ValueError("solve_pose: no point is labelled inside the frustum; the pose is unconstrained")
-    if max_points is not None and len(pts) > max_points:
-        keep = rng.choice(len(pts), max_points, replace=False)
-        pts, inside = pts[keep], inside[keep]
-        cells = cells[keep] if cells is not None else None
-        if inside.sum() == 0:
-            raise ValueError("solve_pose: no point is labelled inside the frustum in the subset; raise max_points")
-    centre = pts[inside].mean(0)
-    starts = [] if init is None else [np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]) for T in init]
-    for yaw in np.linspace(0, 2 * np.pi, n_yaw if init is None else 0, endpoint=False):
-        R = _BASE @ Rotation.from_euler("z", yaw).as_matrix().T  # camera looking along (cos yaw, sin yaw, 0)
-        fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        for k in range(n_trans):
-            if prior is not None:
-                C = np.asarray(prior, np.float64) + (rng.normal(0, 0.25, 3) * [1, 1, 0.2] if k else 0.0)
-            else:
-                dist = np.linalg.norm(pts[inside] - centre, axis=1).mean() * (1.0 + k)
-                C = centre - fwd * dist + rng.normal(0, 0.1, 3)  # camera centre behind the seen points
-            starts.append(np.concatenate([Rotation.from_matrix(R).as_rotvec(), -R @ C]))
-    args = (pts, inside, K, width, height, cells, grid)
-    if refine_top is not None and refine_top < len(starts):
-        cost0 = [np.sum(np.log1p((_residuals(x, *args) / f_scale) ** 2)) for x in starts]
-        starts = [starts[i] for i in np.argsort(cost0)[:refine_top]]
-    best, best_cost = None, np.inf
-    for x0 in starts:
-        res = least_squares(_residuals, x0, loss="cauchy", f_scale=f_scale, max_nfev=max_nfev, args=args)
-        if res.cost < best_cost:
-            best, best_cost = res.x, res.cost
-    return _pose(best), float(best_cost)
+    ``cell_scale`` (px, scalar or per axis): how far a labelled point's projection typically
+    lies from its cell's centre; ``None`` = exact labels (cell size / sqrt(12)). A noisy
+    classifier's scale is wider (measure it, e.g. :func:`cell_error_scale`). ``label_weight``
+    scales every label term against the prior (< 1 when the labels' errors are correlated,
+    so that they count as fewer independent observations than there are points)."""
+    from .deepi2p_pose import cell_targets, refine_poses
+
+    p = np.asarray(p_inside, np.float64)
+    cands = search_orientation(pts, p, K, width, height, prior, inside_fraction, n_yaw=n_yaw, pitches=pitches, top=starts)
+    target, scale = cell_targets(cells, width, height, grid)
+    if cell_scale is not None:
+        scale = np.broadcast_to(np.asarray(cell_scale, np.float64), scale.shape)
+    chosen = p >= 0.5
+    w_in, w_out = label_weight * np.where(chosen, p, 0.0), label_weight * np.where(chosen, 0.0, 1 - p)
+    T, cost = refine_poses(np.stack([c[0] for c in cands]), pts, w_in, target, scale, w_out, K, width, height, grid,
+                           prior=prior, prior_sigma=prior_sigma, iterations=iterations)
+    best = int(np.argmin(cost))
+    return T[best], float(cost[best])
+
+
+def cell_error_scale(pts: Sequence[np.ndarray], T_cw: Sequence[np.ndarray], p_inside: Sequence[np.ndarray], cells: Sequence[np.ndarray],
+                     K: Sequence[np.ndarray], width: int, height: int, grid=(8, 8)) -> np.ndarray:
+    """Root-mean-square pixel offset ``[2]`` (u, v) between the true projections of the points
+    that are in view and labelled inside (``p >= 0.5``) and the centres of their labelled cells,
+    over samples with known poses: the ``cell_scale`` of :func:`solve_pose` for that labeller.
+    Exact labels give about cell size / sqrt(12)."""
+    from .deepi2p_pose import cell_targets
+
+    err = []
+    for P, T, p, c, k in zip(pts, T_cw, p_inside, cells, K):
+        seen, u, v = _in_view(np.asarray(P, np.float64) @ T[:3, :3].T + T[:3, 3], k, width, height)
+        sel = seen & (np.asarray(p) >= 0.5)
+        target, _ = cell_targets(np.asarray(c)[sel], width, height, grid)
+        err.append(np.stack([u[sel], v[sel]], 1) - target)
+    err = np.concatenate(err) if err else np.zeros((0, 2))
+    if len(err) == 0:
+        raise ValueError("cell_error_scale: no point is both in view and labelled inside in these samples")
+    return np.sqrt((err ** 2).mean(0))

@@ -21,10 +21,13 @@ independently over the top-10 retrieved poses), labelled as such.
 
 DeepI2P (``--frameworks``, default ``lcd,deepi2p``) is trained with the grid representations
 on the samples' scene points (map points near a position prior, inside and outside the
-frustum) and evaluated by the pose stage of ``adapters.deepi2p_solver`` (an orientation
-search at the prior; least-squares refinement in the paper profile). Both tables carry
-trivial references: random retrieval and the position prior with a random heading; the
-DeepI2P table also the same pose stage fed the ground-truth frustum labels (its ceiling).
+frustum) and evaluated by the pose stage of ``adapters.deepi2p_solver.solve_pose``: an
+orientation search at the prior, then robust Levenberg-Marquardt in rotation and translation
+(the inverse camera projection). The stage is calibrated per labeller on training-split
+windows the network did not train on (:func:`calibrate_pose_stage`: cell error scale, label
+weight, prior noise). Both tables carry trivial references: random retrieval and the position
+prior with a random heading; the DeepI2P table also the same pose stage fed the ground-truth
+frustum and cell labels (its ceiling).
 
 What the quick profile changes to fit 2 CPU cores (``Profile``; the paper profile keeps the
 paper's choices): event grids are built at 64x64 (``EventBatch.downsample``: PatchNet reads
@@ -56,7 +59,7 @@ ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nos
 LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
           "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",
           "ep2t_none": "EP2T w/o LA+STA+FP", "random": "(reference) random retrieval",
-          "prior": "(reference) position prior, random heading", "gt_labels": "(reference) GT frustum labels, same pose stage"}
+          "prior": "(reference) position prior, random heading", "gt_labels": "(reference) GT frustum + cell labels, same pose stage"}
 
 
 @dataclasses.dataclass
@@ -77,15 +80,18 @@ class Profile:
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
     # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
     scene_radius: float = 6.0
-    # DeepI2P pose: an orientation search at the position prior (solver_yaw headings x solver_pitches pitches,
-    # ranked by agreement with the classifier: search_orientation), then least-squares refinement from the best
-    # solver_refine of them, kept only if it stays within solver_max_shift m of the prior and
-    # does not lower that agreement (0: no refinement)
+    # DeepI2P pose (adapters.deepi2p_solver.solve_pose): an orientation search at the position prior
+    # (solver_yaw headings x solver_pitches pitches spread over the training cameras' pitches: pitch_grid),
+    # then robust LM in rotation and translation from its solver_starts best orientations, solver_iterations steps
     solver_yaw: int = 72
-    solver_pitches: int = 4  # pitch grid of the search: spread over the training cameras' pitches (pitch_grid)
-    solver_refine: int = 3
-    solver_max_shift: float = 1.0
-    solver_points: int = 1024  # points the solver uses (random subset)
+    solver_pitches: int = 4
+    solver_starts: int = 4
+    solver_iterations: int = 15
+    # calibration of the pose stage per labeller, on training-split windows the network did not train on
+    # (solver_calib of them; the training windows when there are none): the cell error scale, and the
+    # label weight among solver_weights with the lowest mean normalised pose error
+    solver_calib: int = 48
+    solver_weights: tuple = (1.0, 0.3, 0.1, 0.03, 0.01)
     grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see _collate
     # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
     # trained with LCD in the same run, frozen (a fixed learned tensoriser: the CPU budget)
@@ -113,11 +119,10 @@ class Profile:
             # events per window: an EP2T step costs ~0.6 s on 2 cores, so 12 epochs (240 steps) fit the budget
             # DeepI2P: 15 epochs (300 steps); at 100 the classifier had not learnt the heading yet
             return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd",
-                           deepi2p_epochs=15,
-                           solver_refine=0)  # measured: kept for 0-3 % of the queries at this scale, no gain; ~0.15 s per query
+                           deepi2p_epochs=15)
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
-                           solver_refine=8, solver_points=2048)
+                           solver_starts=8, solver_iterations=30)
         raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")
 
 
@@ -409,31 +414,31 @@ def pitch_grid(T_cw: np.ndarray, n: int) -> Tuple[float, ...]:
     return tuple(float(p) for p in np.linspace(lo, hi, n)) if n > 1 else (float((lo + hi) / 2),)
 
 
-def _pose_stage(it: Dict, prob: np.ndarray, cell: np.ndarray, prof: Profile, inside_fraction: float, pitches: Tuple[float, ...],
-                seed: int) -> Tuple[np.ndarray, bool]:
-    """One query's pose from per-point ``prob [P]`` (p inside) and ``cell [P]`` (argmax cell):
-    the orientation search at the prior, then (``prof.solver_refine`` > 0) the least-squares
-    refinement, kept only if it stays near the prior and does not lower the search's score.
-    Returns ``(T_cw, refinement kept)``."""
-    from adapters.deepi2p_solver import frustum_score, log_odds, search_orientation, solve_pose
+@dataclasses.dataclass
+class PoseCalibration:
+    """What the pose stage knows about one labeller (a trained network, or the ground truth),
+    measured on training-split data only (:func:`calibrate_pose_stage`): the pixel scale of
+    its cell errors, the weight of its labels against the prior, and the prior's noise."""
 
-    pts, K = it["scene_points"].astype(np.float64), it["K"].astype(np.float64)
-    crop, prior = it["frame"].shape[0], it["scene_prior"].astype(np.float64)
-    cands = search_orientation(pts, prob, K, crop, crop, prior, inside_fraction, n_yaw=prof.solver_yaw,
-                               pitches=pitches, top=max(prof.solver_refine, 1))
-    T, score, tau = cands[0]
-    inside = prob >= 0.5
-    if not (prof.solver_refine and inside.any()):
-        return T, False
-    try:
-        T1, _ = solve_pose(pts, inside, K, crop, crop, cells=cell, grid=CELL_GRID, seed=seed,
-                           max_points=prof.solver_points, max_nfev=100, init=[c[0] for c in cands])
-    except ValueError:  # the solver's random point subset kept no inside-labelled point
-        return T, False
-    centre = -T1[:3, :3].T @ T1[:3, 3]
-    if np.linalg.norm(centre - prior) <= prof.solver_max_shift and frustum_score(pts, log_odds(prob), T1, K, crop, crop, tau) >= score:
-        return T1, True
-    return T, False
+    cell_scale: np.ndarray  # [2] px (u, v)
+    label_weight: float
+    prior_sigma: np.ndarray  # [3] m, per world axis
+    inside_fraction: float  # training share of scene points in view (the search's tau)
+    pitches: Tuple[float, ...]  # the search's pitch grid (pitch_grid)
+
+
+def _pose_stage(it: Dict, prob: np.ndarray, cell: np.ndarray, prof: Profile, cal: PoseCalibration) -> np.ndarray:
+    """One query's ``T_cw`` from per-point ``prob [P]`` (p inside) and ``cell [P]`` (argmax
+    cell): :func:`adapters.deepi2p_solver.solve_pose` (orientation search at the prior, then
+    robust LM in rotation and translation) with the labeller's calibration ``cal``."""
+    from adapters.deepi2p_solver import solve_pose
+
+    crop = it["frame"].shape[0]
+    T, _ = solve_pose(it["scene_points"].astype(np.float64), prob, cell, it["K"].astype(np.float64), crop, crop,
+                      it["scene_prior"].astype(np.float64), cal.inside_fraction, cal.pitches, CELL_GRID, n_yaw=prof.solver_yaw,
+                      starts=prof.solver_starts, iterations=prof.solver_iterations, cell_scale=cal.cell_scale,
+                      label_weight=cal.label_weight, prior_sigma=cal.prior_sigma)
+    return T
 
 
 def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
@@ -444,52 +449,88 @@ def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
             "success": float(((te < 0.5) & (re < 5.0)).mean()), "queries": len(items)}
 
 
-@torch.no_grad()
-def eval_deepi2p(model: DeepI2PModel, items: List[Dict], prof: Profile, inside_fraction: float, pitches: Tuple[float, ...],
-                 seed: int = 0) -> Tuple[Dict[str, float], np.ndarray]:
-    """Per query: the network's per-point p(inside) and cells -> pose by :func:`_pose_stage`
-    (see ``Profile.solver_*``). ``inside_fraction``: the training split's share of scene
-    points inside the frustum; ``pitches``: the search's pitch grid (:func:`pitch_grid`).
-    Metrics over all queries."""
-    model.eval()
-    ds = _Split(items, prof, seed, False)
-    preds, acc, refined, scores, labels, t_net, t_solve = [], [], [], [], [], 0.0, 0.0
-    for s in range(0, len(items), prof.batch):
-        chunk = [ds[i] for i in range(s, min(s + prof.batch, len(items)))]
-        b = _collate_deepi2p(prof)(chunk)
-        t0 = time.perf_counter()
-        fr, cells = model(b)
-        t_net += time.perf_counter() - t0
-        prob = fr.float().softmax(-1)[..., 1].numpy().astype(np.float64)
-        cell = cells.argmax(-1).numpy()
-        acc.append(((prob >= 0.5) == b["inside"].numpy()).mean())
-        scores.append(prob.ravel())
-        labels.append(b["inside"].numpy().ravel())
-        for j, it in enumerate(chunk):
+def gt_labeller(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
+    """The ground-truth labels as a labeller: ``(p [N, P]`` 0.95 inside / 0.05 outside, ``cell [N, P])``."""
+    labels = [_scene_labels_of(it) for it in items]
+    return np.stack([np.where(l[0], 0.95, 0.05) for l in labels]), np.stack([np.maximum(l[1], 0) for l in labels])
+
+
+def network_labeller(model: "DeepI2PModel", prof: Profile, seed: int = 0):
+    """A trained DeepI2P network as a labeller: ``items -> (p [N, P], cell [N, P])``; the
+    seconds spent in the network accumulate in the returned function's ``seconds``."""
+
+    @torch.no_grad()
+    def fn(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
+        model.eval()
+        ds = _Split(items, prof, seed, False)
+        probs, cells = [], []
+        for s in range(0, len(items), prof.batch):
+            b = _collate_deepi2p(prof)([ds[i] for i in range(s, min(s + prof.batch, len(items)))])
             t0 = time.perf_counter()
-            T, kept = _pose_stage(it, prob[j], cell[j], prof, inside_fraction, pitches, seed)
-            t_solve += time.perf_counter() - t0
-            preds.append(T)
-            refined.append(kept)
-    T_pred = np.stack(preds)
-    return ({**_pose_metrics(items, T_pred), "frustum_acc": float(np.mean(acc)),
-             "refined": float(np.mean(refined)) if prof.solver_refine else float("nan"),
-             "frustum_auc": roc_auc(np.concatenate(scores), np.concatenate(labels)),
-             "ms_per_query": 1e3 * (t_net + t_solve) / max(len(items), 1)}, T_pred)
+            fr, cl = model(b)
+            fn.seconds += time.perf_counter() - t0
+            probs.append(fr.float().softmax(-1)[..., 1].numpy().astype(np.float64))
+            cells.append(cl.argmax(-1).numpy())
+        return np.concatenate(probs), np.concatenate(cells)
+
+    fn.seconds = 0.0
+    return fn
 
 
-def gt_label_reference(items: List[Dict], prof: Profile, inside_fraction: float, pitches: Tuple[float, ...], seed: int = 0) -> Dict[str, float]:
-    """The pose stage fed the ground-truth labels (p = 0.95 inside the GT frustum, 0.05
-    outside; GT cells): what a perfect classifier would reach with the same search at the
-    same noisy position prior, i.e. the ceiling of the DeepI2P rows."""
-    preds, refined, t0 = [], [], time.perf_counter()
-    for it in items:
-        inside, cell = _scene_labels_of(it)
-        T, kept = _pose_stage(it, np.where(inside, 0.95, 0.05), np.maximum(cell, 0), prof, inside_fraction, pitches, seed)
-        preds.append(T)
-        refined.append(kept)
-    return {**_pose_metrics(items, np.stack(preds)), "refined": float(np.mean(refined)) if prof.solver_refine else float("nan"),
-            "ms_per_query": 1e3 * (time.perf_counter() - t0) / max(len(items), 1)}
+def calibration_items(train: List[Dict], trained_on: List[Dict], n: int) -> List[Dict]:
+    """Up to ``n`` training-split windows the networks did not train on (evenly spread), for
+    calibrating the pose stage; the training windows themselves when every one was used."""
+    used = {id(it) for it in trained_on}
+    rest = [it for it in train if id(it) not in used] or list(trained_on)
+    return [rest[i] for i in np.unique(np.linspace(0, len(rest) - 1, min(n, len(rest))).round().astype(int))]
+
+
+def calibrate_pose_stage(labeller, calib: List[Dict], train: List[Dict], prof: Profile, inside_fraction: float,
+                         pitches: Tuple[float, ...]) -> PoseCalibration:
+    """Measure the pose stage's settings for one labeller on training-split data (never a test split):
+
+    * ``prior_sigma``: the RMS offset of the position prior from the true camera centre, per
+      axis, over the training windows (what a user knows of their GPS / odometry);
+    * ``cell_scale``: :func:`adapters.deepi2p_solver.cell_error_scale` of the labeller on ``calib``
+      (one cell width when no calibration point is both in view and labelled inside);
+    * ``label_weight``: of ``prof.solver_weights``, the one whose poses on ``calib`` have the
+      lowest mean of ``TE / 0.5 m + RE / 5 deg`` (each clipped at 10: the success thresholds'
+      units); ties keep the first (the largest weight)."""
+    from adapters.deepi2p_solver import cell_error_scale
+
+    C = np.stack([-it["T_cw"][:3, :3].T.astype(np.float64) @ it["T_cw"][:3, 3] for it in train])
+    prior_sigma = np.sqrt(((np.stack([it["scene_prior"] for it in train]).astype(np.float64) - C) ** 2).mean(0))
+    prior_sigma = np.maximum(prior_sigma, 1e-3)
+    prob, cell = labeller(calib)
+    crop = calib[0]["frame"].shape[0]
+    try:
+        scale = cell_error_scale([it["scene_points"] for it in calib], [it["T_cw"].astype(np.float64) for it in calib], prob, cell,
+                                 [it["K"].astype(np.float64) for it in calib], crop, crop, CELL_GRID)
+    except ValueError:  # no calibration point both in view and labelled inside: nothing to measure, one cell width
+        scale = np.array([crop / CELL_GRID[0], crop / CELL_GRID[1]], np.float64)
+    best, best_err = None, np.inf
+    for w in prof.solver_weights:
+        cal = PoseCalibration(scale, float(w), prior_sigma, inside_fraction, pitches)
+        T = np.stack([_pose_stage(it, prob[j], cell[j], prof, cal) for j, it in enumerate(calib)])
+        re, te = pose_errors(np.stack([it["T_cw"] for it in calib]).astype(np.float64), T)
+        err = float((np.minimum(te / 0.5, 10) + np.minimum(re / 5.0, 10)).mean())
+        if err < best_err:
+            best, best_err = cal, err
+    return best
+
+
+def eval_pose_stage(labeller, items: List[Dict], prof: Profile, cal: PoseCalibration) -> Tuple[Dict[str, float], np.ndarray]:
+    """Labels of every query -> pose by :func:`_pose_stage` -> metrics over all queries (and
+    ``T_pred [N, 4, 4]``); with the calibration in the metrics."""
+    t0 = time.perf_counter()
+    prob, cell = labeller(items)
+    T_pred = np.stack([_pose_stage(it, prob[j], cell[j], prof, cal) for j, it in enumerate(items)])
+    m = _pose_metrics(items, T_pred)
+    labels = np.stack([_scene_labels_of(it)[0] for it in items])
+    m.update({"frustum_acc": float(((prob >= 0.5) == labels).mean()), "frustum_auc": roc_auc(prob.ravel(), labels.ravel()),
+              "label_weight": cal.label_weight, "cell_scale_px": [float(x) for x in cal.cell_scale],
+              "prior_sigma_m": [float(x) for x in cal.prior_sigma], "ms_per_query": 1e3 * (time.perf_counter() - t0) / max(len(items), 1)})
+    return m, T_pred
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -579,20 +620,22 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
 
 
 def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
-    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "refined %", "ms/query"]
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "label w", "cell scale px", "ms/query"]
     lines = []
     for split, per_rep in results.items():
-        lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + robust SE(3) solve; all queries;"
+        lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + inverse camera projection; all queries;"
                      " frustum AUC: 0.5 = no better than chance at ranking points inside;"
-                     " pose = orientation search at the position prior ranked by the classifier (the position stays the prior's),"
-                     " refined % = queries where the least-squares refinement was kept; GT frustum labels = the ceiling of this pose stage)")
+                     " pose = orientation search at the position prior, then robust LM in rotation and translation;"
+                     " label w, cell scale = the pose stage's calibration for that labeller, measured on training-split windows;"
+                     " GT frustum labels = the ceiling of this pose stage)")
         lines.append("| representation | " + " | ".join(cols) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
         for rep, m in per_rep.items():
             row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
                    f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
                    f"{m['frustum_auc']:.3f}" if "frustum_auc" in m else "-",
-                   ("off" if np.isnan(m["refined"]) else f"{100 * m['refined']:.1f}") if "refined" in m else "-", f"{m['ms_per_query']:.1f}"]
+                   f"{m['label_weight']:g}" if "label_weight" in m else "-",
+                   " / ".join(f"{x:.0f}" for x in m["cell_scale_px"]) if "cell_scale_px" in m else "-", f"{m['ms_per_query']:.1f}"]
             lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -707,6 +750,7 @@ def run(args: argparse.Namespace) -> Dict:
         if d_reps:  # the share of scene points inside the frustum over the training samples, and their pitches (the search's priors)
             inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in train_items]))
             pitches = pitch_grid(np.stack([it["T_cw"] for it in train_items]).astype(np.float64), prof.solver_pitches)
+            calib = calibration_items(items["train"], train_items, prof.solver_calib)
         for rep in d_reps:
             frozen = lcd_ep2t if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" else None
             if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" and frozen is None:
@@ -714,8 +758,10 @@ def run(args: argparse.Namespace) -> Dict:
             model = train_deepi2p(rep, train_items, prof, tseed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp, frozen)
             if not dist.main:
                 continue
+            labeller = network_labeller(model, prof, args.seed)
+            cal = calibrate_pose_stage(labeller, calib, items["train"], prof, inside_fraction, pitches)
             for split in results_d:
-                m, T_pred = eval_deepi2p(model, items[split], prof, inside_fraction, pitches, args.seed)
+                m, T_pred = eval_pose_stage(labeller, items[split], prof, cal)
                 results_d[split][rep] = m
                 if not args.data:
                     seq = items[split][0]["seq"]
@@ -726,6 +772,7 @@ def run(args: argparse.Namespace) -> Dict:
                     projection_figure(out / f"fig_{split}_deepi2p_{rep}_{qi}.png", items[split][qi], T_pred[qi], world_maps[seq],
                                       f"DeepI2P + {LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
     g_pose_all = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
+    gt_cal = calibrate_pose_stage(gt_labeller, calib, items["train"], prof, inside_fraction, pitches) if d_reps and dist.main else None
     for split in results:
         refs = reference_metrics(items[split], g_pose_all, args.seed)
         if reps:
@@ -734,7 +781,7 @@ def run(args: argparse.Namespace) -> Dict:
             if x is not None:  # a random pick among the normal-split queries
                 results[split]["random"]["xcond_success"] = x["xcond_random"]
         if d_reps and "prior" in refs:
-            results_d[split]["gt_labels"] = gt_label_reference(items[split], prof, inside_fraction, pitches, args.seed)
+            results_d[split]["gt_labels"] = eval_pose_stage(gt_labeller, items[split], prof, gt_cal)[0]
             results_d[split]["prior"] = refs["prior"]
     if not dist.main:
         dist.close()

@@ -155,28 +155,24 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
         assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
     for rep in ("gray", "estat", "ep2t"):
         assert 0 <= d[rep]["frustum_auc"] <= 1 or np.isnan(d[rep]["frustum_auc"])
-    assert all(np.isnan(d[rep]["refined"]) for rep in ("gray", "estat", "ep2t"))  # the quick profile does not refine
-    # the pose stage end to end with an oracle classifier (the GT labels as confident logits):
-    # the orientation search plus the guarded least-squares refinement of the paper profile
-    import dataclasses
-
+    for rep in ("gray", "estat", "ep2t"):  # each labeller's calibration is recorded
+        assert d[rep]["label_weight"] in (1.0, 0.3, 0.1, 0.03, 0.01) and len(d[rep]["cell_scale_px"]) == 2
+    # the pose stage end to end on ground-truth labels, calibrated on training windows
     from tasks.data.e2p import E2PDataset
-    from tasks.registration import Profile, eval_deepi2p, pitch_grid
+    from tasks.registration import PoseCalibration, Profile, calibrate_pose_stage, eval_pose_stage, gt_labeller, pitch_grid
 
-    class Oracle(torch.nn.Module):
-        def forward(self, b):
-            sign = 2.0 * b["inside"].float() - 1.0  # +1 inside, -1 outside
-            fr = torch.stack([-4.0 * sign, 4.0 * sign], -1)
-            return fr, torch.nn.functional.one_hot(b["cell"], 64).float() * 8.0
-
-    prof = dataclasses.replace(Profile.get("quick"), solver_refine=2)
-    test = E2PDataset(tmp_path / "cache" / "test.h5")
+    prof = Profile.get("quick")
     # the tiny world's 128 scene points near the prior all lie outside the 32-px view: add the
     # sample's 64 frustum points so that a third of the scene is inside
-    items = [dict(it, scene_points=np.concatenate([it["points"], it["scene_points"]])) for it in (test[i] for i in range(min(4, len(test))))]
-    pitches = pitch_grid(np.stack([it["T_cw"] for it in items]).astype(np.float64), 3)
-    m, T_pred = eval_deepi2p(Oracle(), items, prof, inside_fraction=1 / 3, pitches=pitches)
-    assert m["frustum_auc"] == 1.0 and m["refined"] > 0  # GT labels: the refinement is kept
+    def with_view(ds):
+        return [dict(it, scene_points=np.concatenate([it["points"], it["scene_points"]])) for it in (ds[i] for i in range(len(ds)))]
+
+    train, test = with_view(E2PDataset(tmp_path / "cache" / "train.h5")), with_view(E2PDataset(tmp_path / "cache" / "test.h5"))[:4]
+    pitches = pitch_grid(np.stack([it["T_cw"] for it in train]).astype(np.float64), 3)
+    cal = calibrate_pose_stage(gt_labeller, train[::4][:8], train, prof, inside_fraction=1 / 3, pitches=pitches)
+    assert isinstance(cal, PoseCalibration) and np.all(cal.cell_scale < 32 / 8)  # exact labels: under a cell (4 px)
+    m, T_pred = eval_pose_stage(gt_labeller, test, prof, cal)
+    assert m["frustum_auc"] == 1.0 and T_pred.shape == (len(test), 4, 4)
     assert m["RE_median"] < 5.0 and m["TE_median"] < 0.5, m
     assert "DeepI2P" in out
     # checkpoints were written atomically and a rerun resumes (no further epochs to train)
