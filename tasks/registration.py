@@ -49,7 +49,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from .data.e2p import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
 from .progress import progress
+from .worlds import WorldBounds
 
 REPRESENTATIONS = ("gray", "estat", "ep2t", "ep2t_wo_tr")
 # Table 2: EP2T with parts switched off (LCD); "w/o all" is E-Statistic by construction
@@ -103,6 +105,8 @@ class Profile:
     # per-pixel refractory filter (s) on every stream before the FEN windows (tasks.data.filters):
     # bursts at HDR emitter edges would otherwise fill the challenging flight's windows
     refractory: float = 1e-3
+    # a synthetic world is accepted only when every test split has this many queries and retrieval oracle (tasks.worlds)
+    world_bounds: WorldBounds = dataclasses.field(default_factory=WorldBounds)
 
     def __post_init__(self) -> None:
         if self.mining not in ("all", "hardest"):
@@ -127,19 +131,8 @@ class Profile:
 
 
 # ---------------------------------------------------------------- metrics
-def pose_errors(T_gt: np.ndarray, T_pred: np.ndarray):
-    """RE (deg, geodesic) and TE (m) between world->camera poses ``[..., 4, 4]``."""
-    R = np.einsum("...ji,...jk->...ik", T_gt[..., :3, :3], T_pred[..., :3, :3])
-    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
-    re = np.degrees(np.arccos(c))
-    # camera centres: C = -R^T t
-    C_gt = -np.einsum("...ji,...j->...i", T_gt[..., :3, :3], T_gt[..., :3, 3])
-    C_pr = -np.einsum("...ji,...j->...i", T_pred[..., :3, :3], T_pred[..., :3, 3])
-    return re, np.linalg.norm(C_gt - C_pr, axis=-1)
-
-
 def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray, g_pose: np.ndarray,
-                      te_thr: float = 0.5, re_thr: float = 5.0, official: bool = False) -> Dict[str, float]:
+                      te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG, official: bool = False) -> Dict[str, float]:
     d = ((q_desc[:, None, :] - g_desc[None]) ** 2).sum(-1)
     order = np.argsort(d, axis=1, kind="stable")
     re, te = pose_errors(q_pose[:, None], g_pose[order[:, :10]])  # [Q, 10]
@@ -161,7 +154,7 @@ def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray
 
 # ---------------------------------------------------------------- models
 def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.ndarray, ref_pose: np.ndarray,
-                          te_thr: float = 0.5, re_thr: float = 5.0) -> Dict[str, float]:
+                          te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> Dict[str, float]:
     """Does a representation look the same under other conditions? For each query (e.g. a
     challenging-flight window) take the nearest *reference query* (e.g. a normal-flight window)
     in the 2D descriptor space; ``xcond_success`` = share whose poses agree within the
@@ -304,10 +297,6 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
     return np.concatenate(out), t_total / max(len(items), 1)
 
 
-# bump when the E2P samples change (v4: scene points for DeepI2P; v5: overlapping test windows;
-# v6: 1 ms refractory filter, overlapping challenging windows; v8: 6 m scene radius, scene points from their own random stream;
-# v9: the same samples, with the build id that readers check)
-CACHE_NAME = "cache_v9"
 DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
 CELL_GRID = (8, 8)
 
@@ -446,7 +435,7 @@ def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
     T_gt = np.stack([it["T_cw"] for it in items]).astype(np.float64)
     re, te = pose_errors(T_gt, T_pred)
     return {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
-            "success": float(((te < 0.5) & (re < 5.0)).mean()), "queries": len(items)}
+            "success": float(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).mean()), "queries": len(items)}
 
 
 def gt_labeller(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
@@ -475,6 +464,22 @@ def network_labeller(model: "DeepI2PModel", prof: Profile, seed: int = 0):
 
     fn.seconds = 0.0
     return fn
+
+
+def pose_stage_context(train: List[Dict], trained_on: List[Dict], prof: Profile) -> Tuple[float, Tuple[float, ...], List[Dict]]:
+    """What the pose stage takes from the training split: the share of scene points in view
+    over the windows trained on (the search's ``inside_fraction``), the search's pitch grid
+    (:func:`pitch_grid` of their cameras) and the calibration windows (:func:`calibration_items`)."""
+    inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in trained_on]))
+    pitches = pitch_grid(np.stack([it["T_cw"] for it in trained_on]).astype(np.float64), prof.solver_pitches)
+    return inside_fraction, pitches, calibration_items(train, trained_on, prof.solver_calib)
+
+
+def training_subset(train: List[Dict], prof: Profile) -> List[Dict]:
+    """The training windows the networks train on: ``prof.max_train`` of them evenly spread (all when 0)."""
+    if prof.max_train and len(train) > prof.max_train:
+        return [train[i] for i in np.linspace(0, len(train) - 1, prof.max_train).round().astype(int)]
+    return list(train)
 
 
 def calibration_items(train: List[Dict], trained_on: List[Dict], n: int) -> List[Dict]:
@@ -513,7 +518,7 @@ def calibrate_pose_stage(labeller, calib: List[Dict], train: List[Dict], prof: P
         cal = PoseCalibration(scale, float(w), prior_sigma, inside_fraction, pitches)
         T = np.stack([_pose_stage(it, prob[j], cell[j], prof, cal) for j, it in enumerate(calib)])
         re, te = pose_errors(np.stack([it["T_cw"] for it in calib]).astype(np.float64), T)
-        err = float((np.minimum(te / 0.5, 10) + np.minimum(re / 5.0, 10)).mean())
+        err = float((np.minimum(te / SUCCESS_TE_M, 10) + np.minimum(re / SUCCESS_RE_DEG, 10)).mean())
         if err < best_err:
             best, best_err = cal, err
     return best
@@ -553,7 +558,7 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
     the position prior with a random heading (DeepI2P's input without any learning)."""
     q_pose = np.stack([it["T_cw"] for it in q_items]).astype(np.float64)
     re, te = pose_errors(q_pose[:, None], g_pose[None])
-    ok = (te < 0.5) & (re < 5.0)
+    ok = (te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)
     rnd = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
            "success": float(ok.mean()), "R@1": float(ok.mean()),
            "R@5": float((1 - (1 - ok.mean(1)) ** 5).mean()), "R@10": float((1 - (1 - ok.mean(1)) ** 10).mean()),
@@ -654,14 +659,16 @@ def data_fingerprint(raw: Path) -> Optional[str]:
 
 
 def run(args: argparse.Namespace) -> Dict:
-    from .data.cli import build
     from .data.e2p import E2PDataset, map_from_scans
     from .data.mvsec import MVSECSequence
-    from .synthetic.cli import run_preset
+    from .worlds import build_kwargs, describe_checks, prepare_world, split_checks
 
     prof = Profile.get(args.profile)
     if args.epochs is not None:
         prof.epochs = args.epochs
+    if getattr(args, "min_queries", None) is not None or getattr(args, "min_oracle", None) is not None:
+        prof.world_bounds = dataclasses.replace(prof.world_bounds, **{k: v for k, v in (("min_queries", getattr(args, "min_queries", None)),
+                                                                                       ("min_oracle", getattr(args, "min_oracle", None))) if v is not None})
     reps = args.reps.split(",") if args.reps else list(ABLATIONS if getattr(args, "ablation", False) else REPRESENTATIONS)
     bad = [r for r in reps if r not in LABELS]
     if bad:
@@ -674,41 +681,31 @@ def run(args: argparse.Namespace) -> Dict:
     out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    data_root = Path(args.work) / f"data_{prof.name}_seed{args.seed}_v4"  # raw simulator output; bump when the generator changes (v4: BLAS-free rendering)
+    world = None
     if args.data:
         cache = Path(args.data)
-    elif not dist.main:  # rank 0 generates the data; the others wait for it
-        cache = data_root / CACHE_NAME
-        dist.barrier()
-    else:
-        raw = data_root / "raw"
-        if not (raw / "manifest.json").exists():
-            print(f"generating synthetic E2P data ({prof.seconds:.0f} s per trajectory) in {raw} ...")
-            run_preset("e2p", raw, seed=args.seed, duration=prof.seconds)
-        cache = data_root / CACHE_NAME
-        if not (cache / "manifest.json").exists():
-            build(raw, cache, {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
-                               "test_challenging": ["indoor_flying4_challenging"]}, fen=prof.fen, n_points=prof.points, seed=args.seed,
-                  train_stride=prof.fen // 4,  # overlapping windows: a denser gallery
-                  strides={"test": prof.fen // 2, "test_challenging": prof.fen // 2},  # 2x the test queries (60 disjoint windows are too few to rank methods)
-                  refractory=prof.refractory, scene_radius=prof.scene_radius)
-        dist.barrier()  # the data is ready for the other ranks
+    else:  # a synthetic world, checked to be a well-posed benchmark (redrawn if not); rank 0 generates it
+        if not dist.main:
+            dist.barrier()
+        world = prepare_world(prof.name, args.seed, Path(args.work), prof.seconds, build_kwargs(prof), prof.world_bounds, generate=dist.main)
+        if dist.main:
+            dist.barrier()  # the data is ready for the other ranks
+        cache = world.cache
     splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
     if "train" not in splits or "test" not in splits:
         raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
     items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
     # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
     tseed = args.seed if getattr(args, "train_seed", None) is None else args.train_seed
-    fingerprint = data_fingerprint(data_root / "raw") if not args.data else None
+    fingerprint = data_fingerprint(world.raw) if world else None
     config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "train_seed": tseed, "data": str(cache),
-              "data_fingerprint": fingerprint,
+              "data_fingerprint": fingerprint, "world_attempt": world.attempt if world else None,
+              "world_checks": world.checks if world else split_checks(cache) if (cache / "manifest.json").exists() else None,
               "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name}
     (out / "config.json").write_text(json.dumps(config, indent=2))
     results: Dict[str, Dict[str, Dict[str, float]]] = {s: {} for s in items if s != "train"}
     world_maps = {}
-    train_items = items["train"]
-    if prof.max_train and len(train_items) > prof.max_train:
-        train_items = [train_items[i] for i in np.linspace(0, len(train_items) - 1, prof.max_train).round().astype(int)]
+    train_items = training_subset(items["train"], prof)
     frameworks = args.frameworks.split(",") if getattr(args, "frameworks", None) else ["lcd", "deepi2p"]
     d_reps = [r for r in reps if r in DEEPI2P_REPS] if "deepi2p" in frameworks and not getattr(args, "ablation", False) else []
     if "lcd" not in frameworks:
@@ -736,10 +733,10 @@ def run(args: argparse.Namespace) -> Dict:
                 m["ms_per_query"] = 1e3 * (t_q + (time.perf_counter() - t0) / max(len(q_desc), 1))
                 results[split][rep] = m
                 # figures: the map with the GT and the predicted pose, first and middle query
-                if not args.data:
+                if world:
                     seq = items[split][0]["seq"]
                     if seq not in world_maps:
-                        world_maps[seq] = map_from_scans(MVSECSequence(data_root / "raw" / f"{seq}_data.hdf5"))
+                        world_maps[seq] = map_from_scans(MVSECSequence(world.raw / f"{seq}_data.hdf5"))
                     d = ((q_desc[:, None] - g_desc[None]) ** 2).sum(-1).argmin(1)
                     for qi in sorted({0, len(q_desc) // 2}):
                         re, te = pose_errors(q_pose[qi], g_pose[d[qi]])
@@ -747,10 +744,8 @@ def run(args: argparse.Namespace) -> Dict:
                                           f"{LABELS[rep]} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
             if "test_challenging" in queries and "test" in queries:
                 results["test_challenging"][rep].update(cross_condition_match(*queries["test_challenging"], *queries["test"]))
-        if d_reps:  # the share of scene points inside the frustum over the training samples, and their pitches (the search's priors)
-            inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in train_items]))
-            pitches = pitch_grid(np.stack([it["T_cw"] for it in train_items]).astype(np.float64), prof.solver_pitches)
-            calib = calibration_items(items["train"], train_items, prof.solver_calib)
+        if d_reps:
+            inside_fraction, pitches, calib = pose_stage_context(items["train"], train_items, prof)
         for rep in d_reps:
             frozen = lcd_ep2t if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" else None
             if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" and frozen is None:
@@ -763,10 +758,10 @@ def run(args: argparse.Namespace) -> Dict:
             for split in results_d:
                 m, T_pred = eval_pose_stage(labeller, items[split], prof, cal)
                 results_d[split][rep] = m
-                if not args.data:
+                if world:
                     seq = items[split][0]["seq"]
                     if seq not in world_maps:
-                        world_maps[seq] = map_from_scans(MVSECSequence(data_root / "raw" / f"{seq}_data.hdf5"))
+                        world_maps[seq] = map_from_scans(MVSECSequence(world.raw / f"{seq}_data.hdf5"))
                     qi = len(items[split]) // 2
                     re, te = pose_errors(items[split][qi]["T_cw"].astype(np.float64), T_pred[qi])
                     projection_figure(out / f"fig_{split}_deepi2p_{rep}_{qi}.png", items[split][qi], T_pred[qi], world_maps[seq],
@@ -802,7 +797,9 @@ def run(args: argparse.Namespace) -> Dict:
     (out / "table.md").write_text(table + "\n")
     print(f"\nE2P registration, {config['label']}: {len(train_items)} training samples, {len(items['train'])} in the gallery, "
           + ", ".join(f"{len(items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"
-          + (f"; data fingerprint {fingerprint}" if fingerprint else ""))
+          + (f"; data fingerprint {fingerprint}" if fingerprint else "")
+          + (f"\nworld seed {args.seed}" + (f" (redraw {world.attempt})" if world and world.attempt else "") + ": "
+             + describe_checks(config["world_checks"]) if config["world_checks"] else ""))
     print(table)
     print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
     return {"results": results, "results_deepi2p": results_d, "out": str(out)}
@@ -820,6 +817,9 @@ def add_parser(sub) -> None:
     p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
     p.add_argument("--seed", type=int, default=0, help="the synthetic world's seed (and the training seed unless --train-seed)")
     p.add_argument("--train-seed", type=int, default=None, help="initialisation / sampling seed on the same data (run-to-run spread)")
+    p.add_argument("--min-queries", type=int, default=None, help="refuse (and redraw) a synthetic world with fewer test queries per split (default 100)")
+    p.add_argument("--min-oracle", type=float, default=None,
+                   help="refuse (and redraw) a synthetic world whose retrieval oracle is below this share on a test split (default 0.5)")
     p.add_argument("--frameworks", default="lcd,deepi2p", help="lcd (retrieval), deepi2p (classification + pose solve), or both")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.set_defaults(fn=run)

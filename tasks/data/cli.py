@@ -16,6 +16,8 @@ import uuid
 from pathlib import Path
 from typing import Dict, List, Optional
 
+import numpy as np
+
 from ..progress import progress
 
 DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
@@ -67,6 +69,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 raise ValueError(f"{getattr(s, 'data_path', s.name)}: {len(s)} events, fewer than one {fen}-event window: "
                                  f"split '{split}' would get no sample from it; lower --fen or drop the sequence")
     _start_rebuild(out)
+    poses: Dict[str, np.ndarray] = {}
     with progress(total, "E2P samples", unit="window") as bar:
         for split, seqs in plans:
             samples = []
@@ -83,9 +86,11 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
             pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
             if pick:
                 sample_figure(out / f"samples_{split}.png", pick, f"E2P {split}: events | frame | frustum points (GT pose)")
+            poses[split] = np.stack([x["T_cw"] for x in samples]).astype(np.float64)
             report["splits"][split] = {"file": str(path), "samples": len(samples), "sequences": [x.name for x in seqs],
                                        "mean_events_in_crop": round(float(sum(len(x["events"]) for x in samples) / max(len(samples), 1))),
                                        "mean_points_in_frustum": round(float(sum(x["n_in_frustum"] for x in samples) / max(len(samples), 1)))}
+    _check_world(report, poses)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     # the manifest last, atomically: its presence (and its build id) says the build finished
     tmp = out / "manifest.json.partial"
@@ -94,6 +99,19 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
     for split, r in report["splits"].items():
         print(f"{split:>17}: {r['samples']:5d} samples from {', '.join(r['sequences'])} -> {r['file']}")
     return report
+
+
+def _check_world(report: Dict, poses: Dict[str, np.ndarray]) -> None:
+    """Per non-train split, into ``report["splits"]``: ``queries`` and ``oracle_success`` (the
+    share of its windows with some training window within both success thresholds: the
+    ceiling of retrieval against the training gallery). Without a train split, nothing."""
+    from .e2p import retrieval_oracle
+
+    if "train" not in poses:
+        return
+    for split, T in poses.items():
+        if split != "train":
+            report["splits"][split].update(queries=int(len(T)), oracle_success=round(retrieval_oracle(T, poses["train"]), 4))
 
 
 def _start_rebuild(out: Path) -> None:

@@ -22,6 +22,31 @@ import torch
 from .common import require_file
 
 
+# ---------------------------------------------------------------- pose errors and the success thresholds
+SUCCESS_TE_M, SUCCESS_RE_DEG = 0.5, 5.0  # a registration succeeds when TE < 0.5 m and RE < 5 deg (the paper's)
+
+
+def pose_errors(T_gt: np.ndarray, T_pred: np.ndarray):
+    """RE (deg, geodesic) and TE (m, between camera centres) of world->camera poses ``[..., 4, 4]``."""
+    R = np.einsum("...ji,...jk->...ik", T_gt[..., :3, :3], T_pred[..., :3, :3])
+    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+    re = np.degrees(np.arccos(c))
+    # camera centres: C = -R^T t
+    C_gt = -np.einsum("...ji,...j->...i", T_gt[..., :3, :3], T_gt[..., :3, 3])
+    C_pr = -np.einsum("...ji,...j->...i", T_pred[..., :3, :3], T_pred[..., :3, 3])
+    return re, np.linalg.norm(C_gt - C_pr, axis=-1)
+
+
+def retrieval_oracle(q_pose: np.ndarray, g_pose: np.ndarray, chunk: int = 256) -> float:
+    """Share of queries ``q_pose [Q, 4, 4]`` for which some gallery pose ``g_pose [G, 4, 4]``
+    meets both success thresholds: the best any retrieval could do."""
+    hits = []
+    for a in range(0, len(q_pose), chunk):
+        re, te = pose_errors(q_pose[a : a + chunk, None], g_pose[None])
+        hits.append(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).any(1))
+    return float(np.concatenate(hits).mean()) if hits else float("nan")
+
+
 # ---------------------------------------------------------------- frustum selection
 def frustum_planes(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Inward normals ``[4, 3]`` of the side planes through the camera centre and the

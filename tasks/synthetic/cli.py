@@ -73,14 +73,22 @@ def events_fingerprint(events: np.ndarray) -> str:
     return hashlib.sha1(np.ascontiguousarray(events).tobytes()).hexdigest()[:16]
 
 
-def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None) -> Dict:
+def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None, attempt: int = 0) -> Dict:
+    """Generate ``preset`` into ``out``; returns the manifest.
+
+    ``attempt`` (e2p only) redraws the flights' paths in the same room, deterministically:
+    attempt ``k`` of seed ``s`` draws its paths from ``s + 100000 k`` (attempt 0 is the seed's
+    own world). A caller that refuses a world (too few queries, no revisited views) asks for
+    the next attempt."""
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} not in {PRESETS}")
+    if attempt and preset != "e2p":
+        raise ValueError(f"attempt={attempt}: only the e2p preset redraws its paths")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     camera = _tiny_camera() if tiny else Pinhole()
-    info: Dict = {"preset": preset, "seed": seed, "tiny": tiny, "sensor": f"{camera.width}x{camera.height}",
+    info: Dict = {"preset": preset, "seed": seed, "tiny": tiny, "sensor": f"{camera.width}x{camera.height}", "attempt": attempt,
                   "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "sequences": {}}
     dur = {"e2p": 10.0, "flow": 5.0, "recon": 5.0}.get(preset, 0.0)
     if tiny:
@@ -94,9 +102,10 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
         texture = dict(patch_level=0.0, stripe_contrast=0.5) if preset == "recon" else {}
         scene = dataclasses.replace(Scene.room(seed), **texture)
         names: List = []
+        paths = seed + 100_000 * attempt  # the seed the flights' paths are drawn from
         if preset == "e2p":
-            names = [(f"indoor_flying{i}", "normal", seed * 10 + i) for i in (1, 2, 3, 4)]
-            names.append(("indoor_flying4_challenging", "challenging", seed * 10 + 4))
+            names = [(f"indoor_flying{i}", "normal", paths * 10 + i) for i in (1, 2, 3, 4)]
+            names.append(("indoor_flying4_challenging", "challenging", paths * 10 + 4))
         elif preset == "flow":
             names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2)]
         else:
@@ -108,7 +117,7 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
             cond = Conditions.preset(cond_name, dur)
             sc = dataclasses.replace(Scene.room(seed, hdr=True), **texture) if cond.hdr else scene
             # E2P sequences are repeated flights along one jittered base path (as MVSEC's)
-            rec = _record(sc, camera, cond, s, name, base_seed=seed * 10 + 7 if preset == "e2p" else None)
+            rec = _record(sc, camera, cond, s, name, base_seed=paths * 10 + 7 if preset == "e2p" else None)
             first = first or rec
             if preset == "recon":
                 write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)

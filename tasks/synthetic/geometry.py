@@ -152,6 +152,23 @@ class Trajectory:
     def poses(self, ts: np.ndarray) -> np.ndarray:
         return np.stack([self.pose(float(t)) for t in ts])
 
+    def arc_length(self, u_end: float, samples: int = 4000) -> float:
+        """Path length (m) from the first waypoint to spline parameter ``u_end`` (in [0, P-1])."""
+        p = _catmull_rom(self.waypoints, np.linspace(0.0, u_end, samples))
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+    def retime(self, length: float, t_flight: float, samples: int = 4000) -> "Trajectory":
+        """Set ``duration`` so that the first ``length`` metres of the path take ``t_flight``
+        seconds (the path itself is unchanged; a path shorter than ``length`` is flown whole
+        in ``t_flight``). Makes the mean speed over a recording independent of how far apart
+        the random waypoints happen to lie."""
+        u = np.linspace(0.0, len(self.waypoints) - 1, samples)
+        p = _catmull_rom(self.waypoints, u)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        u_end = float(np.interp(length, cum, u)) if length < cum[-1] else float(u[-1])
+        self.duration = t_flight * (len(self.waypoints) - 1) / max(u_end, 1e-9)
+        return self
+
     @staticmethod
     def random(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, duration: float, n_waypoints: int,
                max_roll: float = 0.05, look_spread: float = 1.5) -> "Trajectory":

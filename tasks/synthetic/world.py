@@ -40,15 +40,55 @@ class Conditions:
         raise ValueError(f"conditions {name!r} must be 'normal' or 'challenging'")
 
 
+@dataclasses.dataclass(frozen=True)
+class RepeatedFlights:
+    """How the repeated flights of one room (MVSEC's indoor_flying1-4) share a base path.
+
+    Every flight revisits the base path's places *and* orientations: its waypoints move by
+    ``jitter`` m (std), its viewing directions turn by ``angle_jitter`` deg (std, in heading
+    and in pitch, clipped at 2 std), and it looks at a point ``look_distance`` m ahead, so no
+    near target can turn a camera far. Base directions are held between ``pitch_range`` deg
+    (negative looks down). The base path is timed so that a normal-speed flight covers
+    ``speed`` m/s on average, whatever the spacing of its random waypoints."""
+
+    jitter: float = 0.1
+    angle_jitter: float = 1.0
+    look_distance: float = 3.0
+    pitch_range: tuple = (-35.0, 10.0)
+    speed: float = 0.6
+
+
+def _directions(yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    return np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], -1)
+
+
+def repeated_flight(base: Trajectory, rng: Optional[np.random.Generator], lo: np.ndarray, hi: np.ndarray,
+                    flights: RepeatedFlights) -> Trajectory:
+    """One flight along ``base`` (see :class:`RepeatedFlights`); ``rng=None`` gives the base path
+    itself with its normalised look-at targets."""
+    d = base.targets - base.waypoints
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    lo_p, hi_p = np.radians(flights.pitch_range)
+    pitch = np.clip(np.arctan2(d[:, 2], np.linalg.norm(d[:, :2], axis=1)), lo_p, hi_p)
+    way = base.waypoints.copy()
+    if rng is not None:
+        way = np.clip(way + rng.normal(0, flights.jitter, way.shape), lo, hi)
+        a = np.radians(flights.angle_jitter)
+        yaw = yaw + np.clip(rng.normal(0, a, yaw.shape), -2 * a, 2 * a)
+        pitch = pitch + np.clip(rng.normal(0, a, pitch.shape), -2 * a, 2 * a)
+    return Trajectory(way, way + flights.look_distance * _directions(yaw, pitch), base.rolls.copy(), base.duration)
+
+
 def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
                     progress: Optional[Callable[[float], None]] = None, lidar: bool = True,
-                    base_seed: Optional[int] = None, jitter: float = 0.1) -> Dict[str, np.ndarray]:
+                    base_seed: Optional[int] = None, flights: RepeatedFlights = RepeatedFlights()) -> Dict[str, np.ndarray]:
     """Simulate one sequence: events, frames, depth, flow, poses, LiDAR scans.
 
-    With ``base_seed`` the path is a shared base path (drawn from ``base_seed``) with its
-    waypoints and look-at targets jittered by ``jitter`` metres (std) from ``seed``: like
-    MVSEC's indoor_flying1-4, repeated flights through the same room. Returns numpy
-    arrays; times in seconds from the sequence start.
+    With ``base_seed`` the path is a shared base path (drawn from ``base_seed``), flown as
+    one of several repeated flights (:func:`repeated_flight`, jitter drawn from ``seed``):
+    like MVSEC's indoor_flying1-4, repeated flights through the same room, at
+    ``flights.speed`` m/s (times ``conditions.speed``). Returns numpy arrays; times in
+    seconds from the sequence start.
     """
     lo, hi = scene.free_space()
     c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
@@ -57,9 +97,9 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
                              max(conditions.duration, 10.0) / conditions.speed, conditions.n_waypoints,
                              look_spread=conditions.look_spread)
     if base_seed is not None:
-        rng = np.random.default_rng(seed)
-        traj.waypoints = np.clip(traj.waypoints + rng.normal(0, jitter, traj.waypoints.shape), lo, hi)
-        traj.targets = traj.targets + rng.normal(0, jitter, traj.targets.shape)
+        traj.retime(flights.speed * conditions.duration, conditions.duration)
+        traj.duration /= conditions.speed
+        traj = repeated_flight(traj, np.random.default_rng(seed), lo, hi, flights)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}

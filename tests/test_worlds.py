@@ -1,0 +1,96 @@
+"""Synthetic E2P worlds are checked (queries, retrieval oracle per test split) and redrawn
+deterministically when they miss the bounds; repeated flights revisit the base path's views."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tasks.worlds import WorldBounds, prepare_world, world_problems
+
+TINY_BUILD = dict(fen=400, n_points=64, crop=32, scene_points=128, train_stride=200, strides={"test": 200, "test_challenging": 200})
+
+
+def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_then_refused(tmp_path):
+    from tasks.data.e2p import E2PDataset, pose_errors
+
+    w = prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
+    assert w.attempt == 0 and set(w.checks) == {"test", "test_challenging"}
+    # the manifest's oracle is the brute-force one over the cached poses
+    train = E2PDataset(w.cache / "train.h5")
+    g = np.stack([train[i]["T_cw"] for i in range(len(train))]).astype(np.float64)
+    for split, c in w.checks.items():
+        ds = E2PDataset(w.cache / f"{split}.h5")
+        assert c["queries"] == len(ds) > 0
+        hits = [any((lambda e: e[0] < 5.0 and e[1] < 0.5)(pose_errors(ds[i]["T_cw"].astype(np.float64), T)) for T in g) for i in range(len(ds))]
+        assert c["oracle_success"] == pytest.approx(np.mean(hits), abs=1e-4)
+    assert world_problems(w.checks, WorldBounds(min_queries=10 ** 6, min_oracle=0.0))  # the check can fail
+    # bounds no attempt can meet: attempt 0 (already built) is refused, attempt 1 is drawn and refused too
+    logs = []
+    with pytest.raises(SystemExit, match=r"(?s)attempt 0: test: \d+ queries < 1000000.*attempt 1:"):
+        prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=10 ** 6), max_attempts=2, tiny=True, log=logs.append)
+    assert any("redrawing its paths as attempt 1" in m for m in logs)
+    a0 = json.loads((tmp_path / "data_tiny_seed0_v5" / "raw" / "manifest.json").read_text())
+    a1 = json.loads((tmp_path / "data_tiny_seed0_v5_redraw1" / "raw" / "manifest.json").read_text())
+    assert a1["attempt"] == 1 and a0["attempt"] == 0
+    assert a0["sequences"]["indoor_flying4"]["events_sha1"] != a1["sequences"]["indoor_flying4"]["events_sha1"]  # another path
+    # no generation allowed: reading a world that does not exist is a clear error
+    with pytest.raises(SystemExit, match="not generated"):
+        prepare_world("tiny", 5, tmp_path, 1.0, TINY_BUILD, tiny=True, generate=False)
+
+
+def test_repeated_flights_revisit_the_base_views():
+    from tasks.synthetic.geometry import Trajectory
+    from tasks.synthetic.world import RepeatedFlights, repeated_flight
+
+    rng = np.random.default_rng(0)
+    lo, hi = np.array([-3.0, -2.0, 0.5]), np.array([3.0, 2.0, 2.5])
+    base = Trajectory.random(rng, lo / 2, hi / 2, 10.0, 4, look_spread=0.6)
+    base.targets[1] = base.waypoints[1] + [0.05, 0.02, -0.01]  # a target right at the camera: no longer a hazard
+    fl = RepeatedFlights()
+    mean = repeated_flight(base, None, lo, hi, fl)
+    dirs = []
+    for s in range(20):
+        f = repeated_flight(base, np.random.default_rng(s), lo, hi, fl)
+        d = f.targets - f.waypoints
+        assert np.allclose(np.linalg.norm(d, axis=1), fl.look_distance)  # targets at a fixed distance
+        dirs.append(d / fl.look_distance)
+        assert np.abs(f.waypoints - mean.waypoints).max() < 1.0
+    m = (mean.targets - mean.waypoints) / fl.look_distance
+    ang = np.degrees(np.arccos(np.clip((np.stack(dirs) * m).sum(-1), -1, 1)))
+    # heading and pitch each turn by at most 2 std = 2 deg: at most ~2.9 deg from the base
+    assert ang.max() <= 2 * np.sqrt(2) * fl.angle_jitter + 1e-6 and ang.max() > 0.5
+    pitch = np.degrees(np.arcsin(m[:, 2]))
+    assert (pitch >= fl.pitch_range[0] - 1e-9).all() and (pitch <= fl.pitch_range[1] + 1e-9).all()
+
+
+def test_retime_sets_the_mean_speed():
+    from tasks.synthetic.geometry import Trajectory
+
+    base = Trajectory.random(np.random.default_rng(3), np.array([-2.0, -2, 0.5]), np.array([2.0, 2, 2.0]), 10.0, 4)
+    base.retime(1.8, 3.0)
+    p = base.position(np.linspace(0, 3.0, 3001))
+    assert np.linalg.norm(np.diff(p, axis=0), axis=1).sum() == pytest.approx(1.8, rel=1e-3)
+    total = base.arc_length(len(base.waypoints) - 1)
+    base.retime(total * 10, 3.0)  # longer than the path: flown whole in 3 s
+    assert base.duration == pytest.approx(3.0)
+
+
+def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
+    """The main job's path: no --data, the world comes from prepare_world (here a tiny one made
+    beforehand), its checks are printed in the summary and recorded in config.json."""
+    import argparse
+
+    from tasks.registration import run
+
+    prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
+    args = argparse.Namespace(profile="quick", data=None, out=str(tmp_path / "run"), work=str(tmp_path), reps="gray", epochs=1,
+                              protocol="strict", seed=0, ablation=False, amp="off", train_seed=None, frameworks="lcd",
+                              min_queries=1, min_oracle=0.0)
+    run(args)
+    out = capsys.readouterr().out
+    assert "world seed 0: test:" in out and "oracle" in out and "test_challenging:" in out
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["world_attempt"] == 0 and set(config["world_checks"]) == {"test", "test_challenging"}
+    assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map
