@@ -116,7 +116,7 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
         for name, cond_name, s in names:
             cond = Conditions.preset(cond_name, dur)
             sc = dataclasses.replace(Scene.room(seed, hdr=True), **texture) if cond.hdr else scene
-            # E2P sequences are repeated flights along one jittered base path (as MVSEC's)
+            # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
             rec = _record(sc, camera, cond, s, name, base_seed=paths * 10 + 7 if preset == "e2p" else None)
             first = first or rec
             if preset == "recon":
