@@ -79,13 +79,18 @@ def bench_worlds(args: argparse.Namespace) -> List[Dict[str, object]]:
     rows = []
     with progress(len(seeds), "worlds", unit="world") as bar:
         for seed in seeds:
-            rows.append(world_row(seed, prof, work))
+            try:
+                rows.append(world_row(seed, prof, work))
+            except SystemExit as e:  # every attempt refused: a row that says so, and the sweep goes on
+                print(e)
+                rows.append({"seed": seed, "attempt": "refused"})
             bar.update(1)
     b = prof.world_bounds
     print(f"\nsynthetic E2P worlds, {prof.name} profile ({prof.seconds:g} s flights); bounds: >= {b.min_queries} queries and "
           f">= {100 * b.min_oracle:.0f} % retrieval oracle per test split; attempt > 0 = redrawn")
-    print(format_table(rows, list(rows[0].keys())))
-    ok = all(r[f"{s} queries"] >= b.min_queries and r[f"{s} oracle %"] >= 100 * b.min_oracle for r in rows for s in ("normal", "chall."))
+    print(format_table(rows, max((list(r) for r in rows), key=len)))
+    ok = all(r["attempt"] != "refused" and r[f"{s} queries"] >= b.min_queries and r[f"{s} oracle %"] >= 100 * b.min_oracle
+             for r in rows for s in ("normal", "chall."))
     print(f"\nevery world within the bounds: {ok}")
     work.mkdir(parents=True, exist_ok=True)
     (work / "worlds.json").write_text(json.dumps({"profile": prof.name, "rows": rows}, indent=2))

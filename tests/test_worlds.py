@@ -2,6 +2,7 @@
 deterministically when they miss the bounds; repeated flights revisit the base path's views."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -94,3 +95,28 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["world_attempt"] == 0 and set(config["world_checks"]) == {"test", "test_challenging"}
     assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map
+
+
+def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys):
+    """The sweep's figures on a tiny world made beforehand (the quick profile's folder name, so
+    the sweep reuses it): queries and oracle per split, the random floor, the GT-label ceiling."""
+    import argparse
+
+    from tasks.bench_worlds import bench_worlds, parse_seeds
+
+    assert parse_seeds("0-2,7") == [0, 1, 2, 7] and parse_seeds("4") == [4]
+    with pytest.raises(SystemExit, match="--seeds"):
+        parse_seeds("3-1")
+    prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
+    import tasks.registration as reg
+
+    get = reg.Profile.get
+    try:  # the tiny world has far fewer than 100 queries: loosen the quick profile's bounds for this test
+        reg.Profile.get = staticmethod(lambda name: dataclasses.replace(get(name), world_bounds=WorldBounds(min_queries=1, min_oracle=0.0)))
+        rows = bench_worlds(argparse.Namespace(seeds="0", profile="quick", work=str(tmp_path)))
+    finally:
+        reg.Profile.get = get
+    (row,) = rows
+    assert row["attempt"] == 0 and row["normal queries"] > 0 and 0 <= row["normal GT-label %"] <= 100 and 0 <= row["chall. random %"] <= 100
+    out = capsys.readouterr().out
+    assert "every world within the bounds: True" in out and (tmp_path / "worlds.json").exists()
