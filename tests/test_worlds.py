@@ -97,7 +97,7 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map
 
 
-def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys):
+def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys, monkeypatch):
     """The sweep's figures on a tiny world made beforehand (the quick profile's folder name, so
     the sweep reuses it): queries and oracle per split, the random floor, the GT-label ceiling."""
     import argparse
@@ -111,11 +111,9 @@ def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys):
     import tasks.registration as reg
 
     get = reg.Profile.get
-    try:  # the tiny world has far fewer than 100 queries: loosen the quick profile's bounds for this test
-        reg.Profile.get = staticmethod(lambda name: dataclasses.replace(get(name), world_bounds=WorldBounds(min_queries=1, min_oracle=0.0)))
-        rows = bench_worlds(argparse.Namespace(seeds="0", profile="quick", work=str(tmp_path)))
-    finally:
-        reg.Profile.get = get
+    # the tiny world has far fewer than 100 queries: loosen the quick profile's bounds for this test
+    monkeypatch.setattr(reg.Profile, "get", staticmethod(lambda name: dataclasses.replace(get(name), world_bounds=WorldBounds(min_queries=1, min_oracle=0.0))))
+    rows = bench_worlds(argparse.Namespace(seeds="0", profile="quick", work=str(tmp_path)))
     (row,) = rows
     assert row["attempt"] == 0 and row["normal queries"] > 0 and 0 <= row["normal GT-label %"] <= 100 and 0 <= row["chall. random %"] <= 100
     out = capsys.readouterr().out
