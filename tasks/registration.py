@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .data.e2p import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
+from .data.e2p import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors, retrieval_oracle
 from .progress import progress
 from .worlds import WorldBounds
 
@@ -145,8 +145,7 @@ def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray
     # retrieval collapse ("hubs"): how many different gallery samples the queries' top-1 hits
     out["distinct_top1"] = int(len(np.unique(order[:, 0])))
     # the best any retrieval could do: some gallery pose within the thresholds
-    re_all, te_all = pose_errors(q_pose[:, None], g_pose[None])
-    out["oracle_success"] = float(((te_all < te_thr) & (re_all < re_thr)).any(1).mean())
+    out["oracle_success"] = retrieval_oracle(q_pose, g_pose, te_thr, re_thr)
     if official:
         out["official_top10_min_RE"] = float(re.min(1).mean())
         out["official_top10_min_TE"] = float(te.min(1).mean())
@@ -446,8 +445,7 @@ def gt_labeller(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def network_labeller(model: "DeepI2PModel", prof: Profile, seed: int = 0):
-    """A trained DeepI2P network as a labeller: ``items -> (p [N, P], cell [N, P])``; the
-    seconds spent in the network accumulate in the returned function's ``seconds``."""
+    """A trained DeepI2P network as a labeller: ``items -> (p [N, P], cell [N, P])``."""
 
     @torch.no_grad()
     def fn(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
@@ -456,14 +454,11 @@ def network_labeller(model: "DeepI2PModel", prof: Profile, seed: int = 0):
         probs, cells = [], []
         for s in range(0, len(items), prof.batch):
             b = _collate_deepi2p(prof)([ds[i] for i in range(s, min(s + prof.batch, len(items)))])
-            t0 = time.perf_counter()
             fr, cl = model(b)
-            fn.seconds += time.perf_counter() - t0
             probs.append(fr.float().softmax(-1)[..., 1].numpy().astype(np.float64))
             cells.append(cl.argmax(-1).numpy())
         return np.concatenate(probs), np.concatenate(cells)
 
-    fn.seconds = 0.0
     return fn
 
 

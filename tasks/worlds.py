@@ -105,7 +105,6 @@ def prepare_world(name: str, seed: int, work: Path, seconds: float, build_kw: Di
                      + "\nuse another --seed")
 
 
-def describe_checks(world_or_checks) -> str:
+def describe_checks(checks: Dict[str, Dict[str, float]]) -> str:
     """``"test: 119 queries, oracle 52.1 %; ..."`` for a summary line."""
-    checks = world_or_checks.checks if isinstance(world_or_checks, World) else world_or_checks
     return "; ".join(f"{s}: {c['queries']} queries, oracle {100 * c['oracle_success']:.1f} %" for s, c in checks.items())

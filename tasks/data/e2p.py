@@ -37,13 +37,14 @@ def pose_errors(T_gt: np.ndarray, T_pred: np.ndarray):
     return re, np.linalg.norm(C_gt - C_pr, axis=-1)
 
 
-def retrieval_oracle(q_pose: np.ndarray, g_pose: np.ndarray, chunk: int = 256) -> float:
+def retrieval_oracle(q_pose: np.ndarray, g_pose: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG,
+                     chunk: int = 256) -> float:
     """Share of queries ``q_pose [Q, 4, 4]`` for which some gallery pose ``g_pose [G, 4, 4]``
-    meets both success thresholds: the best any retrieval could do."""
+    meets both thresholds (by default the success ones): the best any retrieval could do."""
     hits = []
     for a in range(0, len(q_pose), chunk):
         re, te = pose_errors(q_pose[a : a + chunk, None], g_pose[None])
-        hits.append(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).any(1))
+        hits.append(((te < te_thr) & (re < re_thr)).any(1))
     return float(np.concatenate(hits).mean()) if hits else float("nan")
 
 
