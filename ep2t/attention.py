@@ -28,7 +28,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .recompute import recompute
 
 __all__ = ["offset_attention_weights", "OffsetAttention", "STA", "ATTENTION_IMPLS"]
 
@@ -54,8 +53,12 @@ def _attend_dense(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor]) -> Te
     return out if mask is None else out * mask[:, None, :].to(out.dtype)
 
 
-def _attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int) -> Tensor:
-    """Two-pass chunked evaluation of the same quantity; memory O(B * M * chunk)."""
+def _attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int, normalisers: bool = False):
+    """Two-pass chunked evaluation of the same quantity; memory O(B * M * chunk).
+
+    ``normalisers=True`` (no mask) also returns ``lse`` ``[B, M_i]`` (over keys) and ``col``
+    ``[B, M_j]``, ``col_j = logsumexp_i (E[i, j] - lse_i)``: then ``A = exp(E - lse_i - col_j)``,
+    which is what :class:`_LeanAttention`'s backward rebuilds."""
     b, _, m = q.shape
     qt = q.transpose(1, 2)  # [B, M_i, d]
     neg = _neg(q.dtype)
@@ -81,16 +84,83 @@ def _attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk:
     q_aug = torch.cat([q, bias.unsqueeze(1)], 1)  # [B, d + 1, M_i]
     kt = torch.cat([k, torch.ones_like(k[:, :1])], 1).transpose(1, 2)  # [B, M_j, d + 1]
     vt = v.transpose(1, 2)  # [B, M_i, C]
-    out = []
+    out, col = [], []
     for s in range(0, m, chunk):
         e = torch.bmm(kt[:, s : s + chunk], q_aug)  # [B, c, M_i]
+        mx = e.amax(dim=-1, keepdim=True)
         if e.requires_grad:
-            w = (e - e.amax(dim=-1, keepdim=True)).exp()
+            w = (e - mx).exp()
         else:
-            w = e.sub_(e.amax(dim=-1, keepdim=True)).exp_()
-        out.append(torch.bmm(w, vt) / w.sum(dim=-1, keepdim=True))
+            w = e.sub_(mx).exp_()
+        total = w.sum(dim=-1, keepdim=True)
+        out.append(torch.bmm(w, vt) / total)
+        if normalisers:
+            col.append((mx + total.log()).squeeze(-1))
     out = torch.cat(out, 1).transpose(1, 2)  # [B, C, M_j]
+    if normalisers:
+        return out, -bias, torch.cat(col, 1)
     return out if mask is None else out * mask[:, None, :].to(out.dtype)
+
+
+class _LeanAttention(torch.autograd.Function):
+    """``_attend_fast`` (no mask) whose backward keeps only q, k, v, the output and the two
+    normalisers (``O(B M (d + C))``), never an ``M x M`` block beyond one chunk of queries.
+
+    With ``S = softmax_j(E)``, ``A = exp(E - lse_i - col_j)``, ``G[i, j] = v_i . dr_j`` and
+    ``D_j = dr_j . r_j``: ``dv_i = sum_j A[i, j] dr_j``, ``dF = A (G - D_j)`` (the column
+    softmax), ``dE = dF - S sum_j dF[i, j]`` (the row log-sum-exp), ``dq_i = sum_j dE k_j``,
+    ``dk_j = sum_i dE q_i``. Every sum over ``j`` stays inside a block of query rows, so one
+    pass over query chunks gives all gradients.
+    """
+
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, chunk: int) -> Tensor:
+        r, lse, col = _attend_fast(q, k, v, None, chunk, normalisers=True)
+        ctx.save_for_backward(q, k, v, r, lse, col)
+        ctx.chunk = chunk
+        return r
+
+    @staticmethod
+    def backward(ctx, dr: Tensor):
+        q, k, v, r, lse, col = ctx.saved_tensors
+        dr = dr.contiguous()
+        d_out = (dr * r).sum(1).unsqueeze(1)  # D_j: [B, 1, M_j]
+        dq, dk, dv = torch.empty_like(q), torch.zeros_like(k), torch.empty_like(v)
+        col = col.unsqueeze(1)
+        m = q.shape[2]
+        for s in range(0, m, ctx.chunk):
+            sl = slice(s, s + ctx.chunk)
+            qc = q[:, :, sl]  # [B, d, c]
+            f = torch.bmm(qc.transpose(1, 2), k).sub_(lse[:, sl, None])  # E - lse_i: [B, c, M_j]
+            a = (f - col).exp_()
+            p = f.exp_()  # S (in place of f)
+            g = torch.bmm(v[:, :, sl].transpose(1, 2), dr).sub_(d_out)  # G - D_j
+            dv[:, :, sl] = torch.bmm(dr, a.transpose(1, 2))
+            d_f = a.mul_(g)  # dF (in place of A)
+            d_e = d_f.sub_(p.mul_(d_f.sum(-1, keepdim=True)))  # dF - S sum_j dF
+            dq[:, :, sl] = torch.bmm(k, d_e.transpose(1, 2))
+            dk.baddbmm_(qc, d_e)
+        return dq, dk, dv, None
+
+
+def _attend_lean(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int) -> Tensor:
+    """``_attend_fast``'s values with :class:`_LeanAttention`'s backward. A masked batch is
+    attended sample by sample over its valid positions (masked positions are neither keys
+    nor queries, so dropping them is the same attention) and scattered back as zeros."""
+    with torch.autocast(q.device.type, enabled=False):  # exact arithmetic in one float dtype
+        dtype = torch.promote_types(q.dtype, torch.float32)
+        q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
+        if mask is None:
+            return _LeanAttention.apply(q, k, v, chunk)
+        rows = []
+        for b in range(q.shape[0]):
+            keep = mask[b].nonzero().squeeze(1)
+            r = v.new_zeros(v.shape[1:])
+            if keep.numel():
+                rb = _LeanAttention.apply(q[b : b + 1, :, keep], k[b : b + 1, :, keep], v[b : b + 1, :, keep], chunk)[0]
+                r = r.index_copy(1, keep, rb)
+            rows.append(r)
+        return torch.stack(rows)
 
 
 def offset_attention_weights(q: Tensor, k: Tensor, mask: Optional[Tensor] = None) -> Tensor:
@@ -114,6 +184,8 @@ class OffsetAttention(nn.Module):
         self.v = nn.Conv1d(channels, channels, 1)
         self.trans = nn.Conv1d(channels, channels, 1)
         self.chunk = chunk
+        # fast path with autograd: the lean backward of _LeanAttention (set by EP2T's config)
+        self.lean = False
 
     def forward(self, x: Tensor, q_src: Optional[Tensor] = None, mask: Optional[Tensor] = None, impl: str = "fast") -> Tensor:
         if impl not in ATTENTION_IMPLS:
@@ -121,7 +193,12 @@ class OffsetAttention(nn.Module):
         q = self.qk(x if q_src is None else q_src)
         k = self.qk(x)
         v = self.v(x)
-        r = _attend_dense(q, k, v, mask) if impl == "dense" else _attend_fast(q, k, v, mask, self.chunk)
+        if impl == "dense":
+            r = _attend_dense(q, k, v, mask)
+        elif self.lean and torch.is_grad_enabled():
+            r = _attend_lean(q, k, v, mask, self.chunk).to(v.dtype)
+        else:
+            r = _attend_fast(q, k, v, mask, self.chunk)
         out = x + F.relu(self.trans(x - r))
         return out if mask is None else out * mask[:, None, :].to(out.dtype)
 
@@ -153,21 +230,27 @@ class STA(nn.Module):
             self.cross_s = OffsetAttention(channels, qk_ratio, chunk)
         else:
             self.att = OffsetAttention(channels, qk_ratio, chunk)
-        self.recompute = False  # recompute each block in the backward pass (see ep2t.recompute)
 
-    def _block(self, att: OffsetAttention, x: Tensor, q_src: Optional[Tensor], mask: Optional[Tensor], impl: str) -> Tensor:
-        if self.recompute and self.training:
-            return recompute(lambda x_, q_: att(x_, q_src=q_, mask=mask, impl=impl), x, q_src)
-        return att(x, q_src=q_src, mask=mask, impl=impl)
+    @property
+    def lean(self) -> bool:
+        """Every block's fast path uses the lean attention backward (:class:`_LeanAttention`)."""
+        return all(m.lean for m in self.modules() if isinstance(m, OffsetAttention))
+
+    @lean.setter
+    def lean(self, on: bool) -> None:
+        for m in self.modules():
+            if isinstance(m, OffsetAttention):
+                m.lean = bool(on)
+
 
     def forward(self, f_s: Tensor, f_t: Tensor, f_st: Tensor, mask: Optional[Tensor] = None, impl: str = "fast") -> Tensor:
         if not self.separated:
-            return self._block(self.att, f_s + f_t + f_st, None, mask, impl)
-        g = self._block(self.att_st, f_st, None, mask, impl)
-        t = self._block(self.att_t, f_t, None, mask, impl)
-        s = self._block(self.att_s, f_s, None, mask, impl)
-        tc = self._block(self.cross_t, f_t, f_s, mask, impl)
-        sc = self._block(self.cross_s, f_s, f_t, mask, impl)
+            return self.att(f_s + f_t + f_st, mask=mask, impl=impl)
+        g = self.att_st(f_st, mask=mask, impl=impl)
+        t = self.att_t(f_t, mask=mask, impl=impl)
+        s = self.att_s(f_s, mask=mask, impl=impl)
+        tc = self.cross_t(f_t, q_src=f_s, mask=mask, impl=impl)
+        sc = self.cross_s(f_s, q_src=f_t, mask=mask, impl=impl)
         sg = torch.sigmoid(g)
         r = torch.sigmoid(torch.tanh(t * torch.sigmoid(tc)) * sg + torch.tanh(s * torch.sigmoid(sc)) * sg)
         return f_st + r * torch.tanh(g)

@@ -41,7 +41,7 @@ from torch import Tensor, nn
 from .attention import STA
 from .events import EventBatch, require_batch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
-from .recompute import recompute, statistics_frozen
+from .lean_mlp import mlp_max
 from .tensorize import EStatistic, feature_image, normalized_time
 
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
@@ -83,9 +83,13 @@ class EP2TConfig:
             EP2T reduces to E-Statistic (13 channels, nothing learned).
         impl: ``"fast"`` or ``"dense"`` (reference); attention_chunk, knn_chunk: the fast
             path's memory bounds.
-        recompute: in training, keep only the inputs of each LA branch's MLP and of each
-            attention block and recompute them in the backward pass (``ep2t.recompute``):
-            the same gradients for less memory and more time (see the README's table).
+        recompute: the memory-lean training backward of the fast path (default): LA's
+            MLP + max keeps only its neighbour indices, one layer's pre-activations and the
+            winners of the max, and rebuilds the rest in chunks (``ep2t.lean_mlp``);
+            attention keeps q, k, v, its output and two log-sum-exp vectors and rebuilds each
+            chunk's weights (flash-attention style, ``ep2t.attention``). The same values and
+            gradients as plain autograd (tested against the dense reference); ``False`` is
+            plain autograd through the fast path.
     """
 
     centres: Tuple[int, int, int] = (30, 30, 5)
@@ -111,7 +115,7 @@ class EP2TConfig:
     use_sta: bool = True
     sta_separation: bool = True
     impl: str = "fast"
-    recompute: bool = False
+    recompute: bool = True
     attention_chunk: int = 256
     knn_chunk: int = 2048
 
@@ -193,21 +197,26 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     """
 
     def forward(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:  # type: ignore[override]
-        # a recomputation (ep2t.recompute) runs the same operations on copies of the running
-        # statistics, so the buffers are updated once per step and the saved tensors match
-        frozen = self.training and statistics_frozen()
-        rm, rv = (self.running_mean.clone(), self.running_var.clone()) if frozen else (self.running_mean, self.running_var)
         if mask is None or bool(mask.all()):
             if self.training and x.shape[0] < 2:
-                return F.batch_norm(x, rm, rv, self.weight, self.bias, False, 0.0, self.eps)
-            if frozen:
-                return F.batch_norm(x, rm, rv, self.weight, self.bias, True, self.momentum, self.eps)
+                return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
             return super().forward(x)
         out = torch.zeros_like(x)
         xv = x[mask]
         train = self.training and xv.shape[0] >= 2
-        out[mask] = F.batch_norm(xv, rm, rv, self.weight, self.bias, train, self.momentum, self.eps)
+        out[mask] = F.batch_norm(xv, self.running_mean, self.running_var, self.weight, self.bias, train, self.momentum, self.eps)
         return out
+
+    @torch.no_grad()
+    def update_running(self, mean: Tensor, var: Tensor, rows: int, count_batch: bool) -> None:
+        """Running statistics from a batch's ``mean`` and biased ``var`` over ``rows`` rows, as
+        ``forward`` updates them in training (unbiased variance; ``count_batch``: the batch
+        counter moves too, as it does when every row is valid)."""
+        if count_batch:
+            self.num_batches_tracked += 1
+        f = self.momentum
+        self.running_mean.mul_(1 - f).add_(mean.to(self.running_mean.dtype), alpha=f)
+        self.running_var.mul_(1 - f).add_((var * (rows / (rows - 1))).to(self.running_var.dtype), alpha=f)
 
 
 class SharedMLP(nn.Module):
@@ -293,7 +302,7 @@ class LocalAggregation(nn.Module):
         self.k, self.knn_chunk = k, knn_chunk
         # ``mlp`` given: a module shared with other branches (the published code's choice)
         self.mlp = mlp if mlp is not None else SharedMLP(7, channels)
-        self.recompute = False  # set by EP2T from its config: see ep2t.recompute
+        self.lean = False  # training backward through ep2t.lean_mlp (set by EP2T from config.recompute)
 
     def neighbours(self, points: Tensor, mask: Tensor, centres: Tensor, impl: str) -> Tensor:
         """int64 ``[B, M, K]`` neighbour indices after the radius replacement."""
@@ -312,12 +321,38 @@ class LocalAggregation(nn.Module):
         m = centres.shape[0]
         idx = self.neighbours(points, mask, centres, impl)
         nonempty = mask.any(1)  # [B]
-        if self.recompute and self.training:
-            # keep only the inputs; the [M * K, C] activations are rebuilt in the backward pass
-            y = recompute(self._aggregate, points, polarity, centres, idx, nonempty)
+        if self.lean and self.training and torch.is_grad_enabled() and impl == "fast" and self._lean_ok(idx, nonempty):
+            y = self._aggregate_lean(points, polarity, centres, idx, nonempty)
         else:
             y = self._aggregate(points, polarity, centres, idx, nonempty)
         return y.transpose(1, 2).contiguous()
+
+    def _lean_ok(self, idx: Tensor, nonempty: Tensor) -> bool:
+        """The lean path covers BatchNorm with batch statistics (two rows or more) and a
+        momentum; anything else takes the plain path."""
+        mlp = self.mlp
+        rows = int(nonempty.sum()) * idx.shape[1] * idx.shape[2]
+        return (rows >= 2 and mlp.last_act and mlp.last_norm and len({bn.eps for bn in mlp.norms}) == 1
+                and all(bn.momentum is not None and bn.track_running_stats for bn in mlp.norms))
+
+    def _aggregate_lean(self, points: Tensor, polarity: Tensor, centres: Tensor, idx: Tensor, nonempty: Tensor) -> Tensor:
+        """:meth:`_aggregate` through :func:`ep2t.lean_mlp.mlp_max`: the same values and
+        gradients; only the indices and one layer's pre-activations are kept for backward."""
+        b, m = idx.shape[:2]
+        keep = nonempty.nonzero().squeeze(1)
+        every = keep.numel() == b
+        feats = torch.cat([points, polarity.unsqueeze(-1)], -1)
+        if not every:
+            feats, idx = feats[keep], idx[keep]
+        mlp = self.mlp
+        out, stats = mlp_max(feats, centres, idx, [lin.weight for lin in mlp.linears], [bn.weight for bn in mlp.norms],
+                             [bn.bias for bn in mlp.norms], mlp.norms[0].eps)
+        rows = keep.numel() * m * self.k
+        for bn, (mean, var) in zip(mlp.norms, stats):
+            bn.update_running(mean, var, rows, count_batch=every)
+        if every:
+            return out
+        return out.new_zeros(b, m, out.shape[-1]).index_copy(0, keep, out)
 
     def _aggregate(self, points: Tensor, polarity: Tensor, centres: Tensor, idx: Tensor, nonempty: Tensor) -> Tensor:
         """Gather, shared MLP and max over K: ``[B, M, C]``."""
@@ -395,7 +430,7 @@ class EP2T(nn.Module):
                 for (ws, wt), (rs, rt) in zip(cfg.branch_weights, cfg.radii())
             )
             for la in self.la:
-                la.recompute = cfg.recompute
+                la.lean = cfg.recompute
             self.fp = FeaturePropagation(self.grid, width, cfg.fp_channels, cfg.fp_k)
             head_in = cfg.fp_channels[-1]
         elif cfg.use_sta:
@@ -404,7 +439,7 @@ class EP2T(nn.Module):
             head_in = width
         if cfg.use_sta:
             self.sta = STA(width, cfg.sta_separation, cfg.attention_chunk, qk_ratio=cfg.qk_ratio)
-            self.sta.recompute = cfg.recompute
+            self.sta.lean = cfg.recompute
         if cfg.learned:
             self.head = SharedMLP(head_in, (cfg.head_hidden, cfg.feature_dim), last_act=False, last_norm=cfg.head_last_bn)
             self.weight_head = nn.Linear(cfg.feature_dim, 1)

@@ -6,9 +6,11 @@ of both implementations in one process, and their ratios; the fast path's time f
 growing N; the paper's Table 5 sweep (sampling points, FEN).
 
 ``--train``: the training step users pay for (train mode, forward +
-``out.pow(2).mean().backward()``) of both implementations at B = 1 and 4. Each
-configuration runs in a process of its own, so its peak RSS increase (the process's peak
-resident memory minus its resident memory before the first step) belongs to it alone.
+``out.pow(2).mean().backward()``) at B = 1 and 4, of three variants: ``lean`` (the fast path
+with its memory-lean backward, the default ``EP2TConfig``), ``plain`` (the fast path under
+plain autograd, ``recompute=False``) and ``dense`` (the reference). Each configuration runs
+in a process of its own, so its peak RSS increase (the process's peak resident memory minus
+its resident memory before the first step) belongs to it alone.
 
 Two event distributions: "uniform" (events uniform in x, y, t) and "edges" (events
 along a dozen moving edges plus 10% noise, the structure real event windows have).
@@ -69,25 +71,29 @@ def _rss_now() -> int:
         return int(f.read().split()[1]) * 4096
 
 
-def _config(args: argparse.Namespace):
+TRAIN_VARIANTS = {"lean": ("fast", True), "plain": ("fast", False), "dense": ("dense", False)}  # (impl, recompute)
+
+
+def _config(args: argparse.Namespace, recompute: bool = True):
     from ep2t import EP2TConfig
 
-    return EP2TConfig(centres=tuple(args.centres), k=args.k, recompute=getattr(args, "recompute", False))
+    return EP2TConfig(centres=tuple(args.centres), k=args.k, recompute=recompute)
 
 
 def _setting(args: argparse.Namespace) -> str:
     paper = tuple(args.centres) == (30, 30, 5) and args.k == 64 and args.points == 8192
     return (f"{'paper' if paper else 'custom'} settings: {'x'.join(map(str, args.centres))} centres, K={args.k}, "
-            f"{args.points} of 20000 events, 256x256" + (", recompute=True" if getattr(args, "recompute", False) else ""))
+            f"{args.points} of 20000 events, 256x256")
 
 
-def train_step_child(args: argparse.Namespace, impl: str, batch_size: int, repeats: int) -> Dict[str, float]:
+def train_step_child(args: argparse.Namespace, variant: str, batch_size: int, repeats: int) -> Dict[str, float]:
     """One configuration's train-step time (median) and peak memory increase, in this process."""
     from ep2t import EP2T, EventBatch
 
+    impl, recompute = TRAIN_VARIANTS[variant]
     torch.manual_seed(0)
     dev = torch.device(args.device)
-    model = EP2T(_config(args)).train().to(dev)
+    model = EP2T(_config(args, recompute)).train().to(dev)
     one = _batch("edges", 20_000, args.points, 256)
     batch = EventBatch.from_tensors([one.events[0]] * batch_size, 256, 256).to(dev)
 
@@ -109,31 +115,34 @@ def train_step_child(args: argparse.Namespace, impl: str, batch_size: int, repea
 
 
 def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
-    """Fast vs dense train step at B = 1 and 4, one process per configuration."""
+    """Lean, plain and dense train steps at each batch size, one process per configuration."""
     print(f"EP2T train step on {args.device}, {_setting(args)}, {torch.get_num_threads()} CPU threads; "
           "each configuration in its own process")
+    variants = [v for v in args.variants if not (v == "dense" and args.skip_dense)]
     res: Dict[tuple, Dict[str, float]] = {}
     for b in args.batches:
-        for impl in ("fast", "dense"):
-            if impl == "dense" and args.skip_dense:
-                continue
-            reps = args.repeats if impl == "fast" else args.dense_repeats
+        for v in variants:
+            reps = args.dense_repeats if v == "dense" else args.repeats
             cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device, "--k", str(args.k),
-                   "--points", str(args.points), "--centres", *map(str, args.centres), "--train-child", impl, str(b), str(reps)]
-            if args.recompute:
-                cmd.append("--recompute")
+                   "--points", str(args.points), "--centres", *map(str, args.centres), "--train-child", v, str(b), str(reps)]
             out = subprocess.run(cmd, capture_output=True, text=True)
             if out.returncode != 0:
                 raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
-            res[(impl, b)] = json.loads(out.stdout.strip().splitlines()[-1])
+            res[(v, b)] = json.loads(out.stdout.strip().splitlines()[-1])
     rows: List[Dict[str, object]] = []
     for b in args.batches:
-        f, d = res[("fast", b)], res.get(("dense", b))
-        row = {"B": b, "fast s": f"{f['seconds']:.2f}", "fast MB": f"{f['peak_bytes'] / 2**20:.0f}"}
-        if d is not None:
-            row.update({"dense s": f"{d['seconds']:.2f}", "dense MB": f"{d['peak_bytes'] / 2**20:.0f}",
-                        "speed-up": f"{d['seconds'] / f['seconds']:.2f}x",
-                        "memory ratio (dense/fast)": f"{d['peak_bytes'] / max(f['peak_bytes'], 1):.2f}x"})
+        row: Dict[str, object] = {"B": b}
+        for v in variants:
+            r = res[(v, b)]
+            row[f"{v} s"] = f"{r['seconds']:.2f}"
+            row[f"{v} MB"] = f"{r['peak_bytes'] / 2**20:.0f}"
+        if "lean" in variants:
+            lean = res[("lean", b)]
+            for v in variants:
+                if v != "lean":
+                    r = res[(v, b)]
+                    row[f"{v}/lean time"] = f"{r['seconds'] / lean['seconds']:.2f}x"
+                    row[f"{v}/lean memory"] = f"{r['peak_bytes'] / max(lean['peak_bytes'], 1):.2f}x"
         rows.append(row)
     print(format_table(rows, list(rows[0].keys())))
     return rows
@@ -214,6 +223,7 @@ def add_parser(sub) -> None:
     p.add_argument("--points", type=int, default=8192, help="events sampled from each 20000-event window (default: 8192)")
     p.add_argument("--train", action="store_true", help="train step (forward + backward) instead of inference")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4], help="batch sizes of --train")
-    p.add_argument("--recompute", action="store_true", help="EP2TConfig(recompute=True): activations rebuilt in the backward pass")
-    p.add_argument("--train-child", nargs=3, metavar=("IMPL", "B", "REPEATS"), help=argparse.SUPPRESS)
+    p.add_argument("--variants", nargs="+", default=list(TRAIN_VARIANTS), choices=list(TRAIN_VARIANTS),
+                   help="train-step variants of --train: lean (default config), plain (recompute=False), dense (reference)")
+    p.add_argument("--train-child", nargs=3, metavar=("VARIANT", "B", "REPEATS"), help=argparse.SUPPRESS)
     p.set_defaults(fn=bench_ep2t)

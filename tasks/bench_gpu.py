@@ -121,7 +121,9 @@ def bench_gpu(args: argparse.Namespace) -> List[Dict[str, object]]:
     rows.append({"what": "CUDA tests (pytest -m cuda)", "B": "", "seconds": "", "peak MB": "", "result": last})
 
     torch.manual_seed(0)
-    model = EP2T(EP2TConfig()).to(dev)
+    model = EP2T(EP2TConfig()).to(dev)  # the default: the lean backward
+    torch.manual_seed(0)
+    plain = EP2T(EP2TConfig(recompute=False)).to(dev)
     one = _batch("edges", 20_000, 8192, 256)
     for b in (1, 8):
         batch = EventBatch.from_tensors([one.events[0]] * b, 256, 256).to(dev)
@@ -130,15 +132,16 @@ def bench_gpu(args: argparse.Namespace) -> List[Dict[str, object]]:
             with torch.inference_mode():
                 model.eval()(batch)
 
-        def train():
-            model.train().zero_grad(set_to_none=True)
-            model(batch).pow(2).mean().backward()
+        def train(m=model):
+            m.train().zero_grad(set_to_none=True)
+            m(batch).pow(2).mean().backward()
 
-        for what, fn in (("EP2T inference (paper settings)", infer), ("EP2T train step (paper settings)", train)):
+        for what, fn in (("EP2T inference (paper settings)", infer), ("EP2T train step (paper settings, lean backward)", train),
+                         ("EP2T train step (plain autograd, recompute=False)", lambda: train(plain))):
             t = _cuda_time(fn, args.repeats)
             rows.append({"what": what, "B": b, "seconds": f"{t:.4f}", "peak MB": f"{_peak(fn) / 2**20:.0f}", "result": "ok"})
-        print(format_table(rows[-2:], list(rows[0].keys())), flush=True)
-    del model
+        print(format_table(rows[-3:], list(rows[0].keys())), flush=True)
+    del model, plain
     torch.cuda.empty_cache()
 
     for name, fwd in _experiment_models(dev).items():

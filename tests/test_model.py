@@ -57,8 +57,14 @@ def test_paper_defaults():
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("train", [False, True])
 def test_fast_equals_dense(kind, train):
+    """Values and parameter gradients; in train mode in float64, where the lean backward and
+    the dense reference must agree to rounding (in float32, a sample of one event makes the
+    BatchNorm variance tiny and either path's rounding alone reaches 1e-5; see
+    test_lean_backward_float32_within_rounding)."""
     batch = make_batch(kind)
     model = tiny()
+    if train:
+        model = model.double()
     model.train(train)
     outs, grads = {}, {}
     wgt = torch.randn(batch.batch_size, model.out_channels, 16, 16, generator=torch.Generator().manual_seed(1))
@@ -177,26 +183,48 @@ def test_cuda_matches_cpu():
     torch.testing.assert_close(out, ref, atol=1e-4, rtol=1e-4)
 
 
+def _train_step(model: EP2T, batch: EventBatch, impl=None):
+    """Output, event gradient, parameter gradients and buffers of one weighted-sum step."""
+    pts = batch.events.clone().requires_grad_(True)
+    out = model(EventBatch._trusted(pts, batch.mask, batch.height, batch.width), impl=impl)
+    (out * torch.linspace(0, 1, out.numel(), dtype=out.dtype).reshape(out.shape)).sum().backward()
+    return (out.detach(), pts.grad.clone(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None},
+            {n: v.clone() for n, v in model.named_buffers()})
+
+
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("separated", [True, False])
-def test_recompute_gives_the_same_step(kind, separated):
-    """recompute=True (inputs kept, activations rebuilt in backward) against the plain path in
-    train mode: outputs, input and parameter gradients, and BatchNorm running statistics."""
+def test_lean_backward_gives_the_dense_step(kind, separated):
+    """recompute=True (LA through ep2t.lean_mlp, attention through _LeanAttention) against the
+    plain fast path and the dense reference in train mode, in float64 so that the comparison
+    sees the arithmetic, not float32 rounding: outputs, event and parameter gradients, and the
+    BatchNorm running statistics (updated once per step)."""
     batch = make_batch(kind)
-    values = {}
-    for rec in (False, True):
-        m = tiny(recompute=rec, sta_separation=separated).train()
-        pts = batch.events.clone().requires_grad_(True)
-        b = EventBatch._trusted(pts, batch.mask, batch.height, batch.width)
-        out = m(b)
-        (out * torch.linspace(0, 1, out.numel()).reshape(out.shape)).sum().backward()
-        values[rec] = (out.detach(), pts.grad.clone(), {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None},
-                       {n: v.clone() for n, v in m.named_buffers()})
-    (o0, g0, p0, b0), (o1, g1, p1, b1) = values[False], values[True]
-    torch.testing.assert_close(o1, o0, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(g1, g0, atol=1e-5, rtol=1e-5)
-    assert p0.keys() == p1.keys() and p0
-    for n in p0:
-        torch.testing.assert_close(p1[n], p0[n], atol=1e-5, rtol=1e-5, msg=n)
-    for n in b0:  # the recomputation never updates the running statistics a second time
-        torch.testing.assert_close(b1[n], b0[n], atol=0, rtol=0, msg=n)
+    lean = _train_step(tiny(recompute=True, sta_separation=separated).double().train(), batch)
+    for ref_impl, rec in (("fast", False), ("dense", True)):
+        o0, g0, p0, b0 = _train_step(tiny(recompute=rec, sta_separation=separated).double().train(), batch, impl=ref_impl)
+        o1, g1, p1, b1 = lean
+        torch.testing.assert_close(o1, o0, atol=1e-10, rtol=1e-9)
+        torch.testing.assert_close(g1, g0, atol=1e-8, rtol=1e-9)
+        assert p0.keys() == p1.keys() and p0
+        for n in p0:
+            torch.testing.assert_close(p1[n], p0[n], atol=1e-10, rtol=1e-9, msg=n)
+        for n in b0:
+            torch.testing.assert_close(b1[n], b0[n], atol=1e-12, rtol=1e-12, msg=n)
+
+
+@pytest.mark.parametrize("kind", ["random", "empty", "tied"])
+def test_lean_backward_float32_within_rounding(kind):
+    """In float32 the lean and the plain step differ only by rounding: relative to each
+    gradient's size, the lean step is about as far from the float64 step as the plain one."""
+    batch = make_batch(kind)
+    ref = _train_step(tiny(recompute=False).double().train(), batch)
+
+    def errors(rec):
+        o, g, p, _ = _train_step(tiny(recompute=rec).train(), batch)
+        rel = lambda a, b: float((a.double() - b).abs().max()) / (float(b.abs().max()) + 1e-12)  # noqa: E731
+        return [rel(o, ref[0]), rel(g, ref[1])] + [rel(p[n], ref[2][n]) for n in sorted(p)]
+
+    plain, lean = errors(False), errors(True)
+    for e_plain, e_lean in zip(plain, lean):
+        assert e_lean <= max(2 * e_plain, 2e-5), (plain, lean)
