@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .seeding import independent
+
 __all__ = ["GridEncoder", "point_features", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss", "select_inside"]
 
 
@@ -45,7 +47,9 @@ class GridEncoder(nn.Module):
 
     def __init__(self, in_channels: int, width: int = 32) -> None:
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, width, 3, 2, 1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True))
+        with independent():  # its shape depends on the representation: see adapters.seeding
+            conv = nn.Conv2d(in_channels, width, 3, 2, 1, bias=False)
+        self.stem = nn.Sequential(conv, nn.BatchNorm2d(width), nn.ReLU(inplace=True))
         self.s4, self.s8 = _block(width, width, 2), _block(width, 2 * width, 2)
         self.s16, self.s32 = _block(2 * width, 4 * width, 2), _block(4 * width, 8 * width, 2)
         self.channels = (4 * width, 8 * width)

@@ -42,6 +42,12 @@ class Injected(nn.Module):
         self.net = inject(backbone, ep2t)
         self.ep2t_events = ep2t_events
 
+    def shared_parameters(self):
+        """``(name, tensor)`` that the baseline and the + EP2T variant share: the native
+        representation's parameters and the backbone's (see ``InjectedNetwork.shared_parameters``)."""
+        return [(f"native.{n}", p) for n, p in self.native.named_parameters()] + \
+            [(f"backbone.{n}", p) for n, p in self.net.shared_parameters()]
+
     @property
     def backbone(self) -> nn.Module:
         return self.net.backbone

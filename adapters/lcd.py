@@ -22,6 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .seeding import independent
+
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 4, 2, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
@@ -40,10 +42,18 @@ class PatchNet(nn.Module):
             raise ValueError(f"size must be a multiple of 16, got {size}")
         self.size = size
         w = [width, width * 2, width * 4, width * 8]
-        self.encoder = nn.Sequential(_block(in_channels, w[0]), _block(w[0], w[1]), _block(w[1], w[2]), _block(w[2], w[3]),
+        # the layers whose shape depends on in_channels draw from a stream of their own, so
+        # every other layer starts identical whatever the representation (A/B pairs)
+        with independent():
+            first, last = _block(in_channels, w[0]), nn.ConvTranspose2d(w[0], in_channels, 4, 2, 1)
+        self.encoder = nn.Sequential(first, _block(w[0], w[1]), _block(w[1], w[2]), _block(w[2], w[3]),
                                      nn.Conv2d(w[3], dim, size // 16))
         self.decoder = nn.Sequential(nn.ConvTranspose2d(dim, w[3], size // 16), nn.BatchNorm2d(w[3]), nn.ReLU(inplace=True),
-                                     _up(w[3], w[2]), _up(w[2], w[1]), _up(w[1], w[0]), nn.ConvTranspose2d(w[0], in_channels, 4, 2, 1))
+                                     _up(w[3], w[2]), _up(w[2], w[1]), _up(w[1], w[0]), last)
+
+    def shared_parameters(self):
+        """``(name, tensor)`` of the parameters whose shape does not depend on ``in_channels``."""
+        return [(n, p) for n, p in self.named_parameters() if not n.startswith(("encoder.0.0.", "decoder.6."))]
 
     def forward(self, grid: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         x = F.adaptive_avg_pool2d(grid, self.size)

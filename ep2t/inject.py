@@ -43,9 +43,11 @@ def widen_input_conv(conv: nn.Conv2d, extra: int) -> nn.Conv2d:
         raise ValueError("widening a grouped input convolution is not supported; name an ungrouped conv as input_conv")
     if extra < 0:
         raise ValueError(f"extra must be >= 0, got {extra}")
-    new = nn.Conv2d(conv.in_channels + extra, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
-                    conv.dilation, 1, conv.bias is not None, conv.padding_mode,
-                    device=conv.weight.device, dtype=conv.weight.dtype)
+    # built without initialisation: every value is set below, and no random number is drawn,
+    # so whatever is built after the injection is the same with and without EP2T
+    new = nn.utils.skip_init(nn.Conv2d, conv.in_channels + extra, conv.out_channels, conv.kernel_size, conv.stride,
+                             conv.padding, conv.dilation, 1, conv.bias is not None, conv.padding_mode,
+                             device=conv.weight.device, dtype=conv.weight.dtype)
     with torch.no_grad():
         new.weight.zero_()
         new.weight[:, : conv.in_channels].copy_(conv.weight)
@@ -104,6 +106,19 @@ class InjectedNetwork(nn.Module):
             if not isinstance(extra, int):
                 raise TypeError(f"ep2t must expose an int out_channels, got {type(ep2t).__name__}")
             _set_submodule(backbone, self.input_conv, widen_input_conv(backbone.get_submodule(self.input_conv), extra))
+
+    def shared_parameters(self):
+        """``(name, tensor)`` of the backbone's parameters as the plain backbone has them: the
+        widened input convolution contributes its native input channels only. Equal for an
+        A/B pair that starts identical (the baseline is ``ep2t=None``)."""
+        conv = self.backbone.get_submodule(self.input_conv)
+        native = conv.in_channels - (self.ep2t.out_channels if self.ep2t is not None else 0)
+        out = []
+        for name, p in self.backbone.named_parameters():
+            if name == f"{self.input_conv}.weight":
+                p = p[:, :native]
+            out.append((name, p))
+        return out
 
     def grid(self, native: Tensor, events: Optional[EventBatch]) -> Tensor:
         """The backbone's input ``[B, Cn + Ce, H, W]`` (``[B, Cn, H, W]`` without EP2T)."""

@@ -50,6 +50,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from adapters.seeding import init_digest, seeded
+
 from .data.e2p import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors, retrieval_oracle
 from .progress import progress
 from .worlds import WorldBounds
@@ -171,25 +173,41 @@ def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.n
 class LCDModel(nn.Module):
     """2D branch (representation -> PatchNet or point-feature encoder) + PointNet AE."""
 
-    def __init__(self, rep: str, prof: Profile) -> None:
+    def __init__(self, rep: str, prof: Profile, seed: int = 0) -> None:
+        """Each part draws from its own ``(seed, part)`` stream (``adapters.seeding``), so the
+        parts two representations share start identical (see :meth:`init_digests`)."""
         super().__init__()
         from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE
         from ep2t import EP2T, EP2TConfig, EStatistic
 
         self.rep = rep
-        self.pointnet = PointNetAE(256, n_out=prof.points)
+        with seeded(seed, "pointnet"):
+            self.pointnet = PointNetAE(256, n_out=prof.points)
         if rep.startswith("ep2t"):
             flags = ABLATION_FLAGS.get(rep, {})
-            self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k, **flags))
-        if rep == "gray":
-            self.patch = PatchNet(1, 256, prof.patch)
-        elif rep == "estat":
+            with seeded(seed, "ep2t"):
+                self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k, **flags))
+        if rep == "estat":
             self.estat = EStatistic()
-            self.patch = PatchNet(13, 256, prof.patch)
-        elif rep in ABLATIONS:
-            self.patch = PatchNet(self.ep2t.out_channels, 256, prof.patch)
-        else:
-            self.point_enc = PointFeatureEncoder(self.ep2t.config.feature_dim, 256)
+        with seeded(seed, "image"):
+            if rep == "gray":
+                self.patch = PatchNet(1, 256, prof.patch)
+            elif rep == "estat":
+                self.patch = PatchNet(13, 256, prof.patch)
+            elif rep in ABLATIONS:
+                self.patch = PatchNet(self.ep2t.out_channels, 256, prof.patch)
+            else:
+                self.point_enc = PointFeatureEncoder(self.ep2t.config.feature_dim, 256)
+        self.init_sha256 = self.init_digests()
+
+    def init_digests(self) -> Dict[str, str]:
+        """SHA-256 of the parameters shared across representations: ``backbone`` (the 3D
+        branch, in every row) and ``image_branch`` (PatchNet's layers that do not depend on
+        the input channels; rows with a PatchNet)."""
+        out = {"backbone": init_digest(self.pointnet.named_parameters())}
+        if hasattr(self, "patch"):
+            out["image_branch"] = init_digest(self.patch.shared_parameters())
+        return out
 
     def forward(self, batch: Dict):
         """One call for both branches (DDP wants one forward per backward):
@@ -272,7 +290,7 @@ def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckp
     from .engine import EngineConfig, TaskSpec, fit
 
     torch.manual_seed(seed)
-    model = LCDModel(rep, prof)
+    model = LCDModel(rep, prof, seed)
     opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
     # cosine decay over the epochs: the last epochs move the model little, so the evaluated
     # model does not depend on where in a noisy trajectory training happened to stop
@@ -304,9 +322,11 @@ CELL_GRID = (8, 8)
 class DeepI2PModel(nn.Module):
     """Representation (as in :class:`LCDModel`) -> grid resized to ``prof.patch`` -> DeepI2P network."""
 
-    def __init__(self, rep: str, prof: Profile, frozen_ep2t: Optional[nn.Module] = None) -> None:
+    def __init__(self, rep: str, prof: Profile, frozen_ep2t: Optional[nn.Module] = None, seed: int = 0) -> None:
         """``frozen_ep2t``: an already trained EP2T (the LCD one) used as a fixed tensoriser
-        (no gradients, kept in eval mode); ``None`` trains a new EP2T jointly (the paper)."""
+        (no gradients, kept in eval mode); ``None`` trains a new EP2T jointly (the paper).
+        ``init_sha256["backbone"]``: the initial network without its input convolution, the
+        same for every representation."""
         super().__init__()
         from adapters.deepi2p import DeepI2PNet
         from ep2t import EP2T, EP2TConfig, EStatistic
@@ -321,9 +341,13 @@ class DeepI2PModel(nn.Module):
                 self.ep2t = copy.deepcopy(frozen_ep2t).requires_grad_(False).eval()
                 self.ep2t_frozen = True
             else:
-                self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
+                with seeded(seed, "ep2t"):
+                    self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
         c = self.ep2t.out_channels if rep == "ep2t" else {"gray": 1, "estat": 13}[rep]
-        self.net = DeepI2PNet(c, CELL_GRID, width=16)
+        with seeded(seed, "backbone"):  # its input convolution draws from a stream of its own
+            self.net = DeepI2PNet(c, CELL_GRID, width=16)
+        self.init_sha256 = {"backbone": init_digest((n, p) for n, p in self.net.named_parameters()
+                                                    if n != f"image.{self.net.image.input_conv}.weight")}
 
     def train(self, mode: bool = True) -> "DeepI2PModel":
         super().train(mode)
@@ -383,7 +407,7 @@ def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, c
     from .engine import EngineConfig, TaskSpec, fit
 
     torch.manual_seed(seed)
-    model = DeepI2PModel(rep, prof, frozen_ep2t)
+    model = DeepI2PModel(rep, prof, frozen_ep2t, seed)
     opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
     # a constant rate (no scheduler): with cosine decay the quick profile's 300 steps ended
     # before the classifier had learnt the heading (grayscale test RE mean 39 deg vs 24 deg)
@@ -710,8 +734,10 @@ def run(args: argparse.Namespace) -> Dict:
     total = (len(reps) * prof.epochs + len(d_reps) * prof.deepi2p_epochs) * (len(train_items) // prof.batch)
     with progress(total, "registration", unit="step", disable=not dist.main) as bar:
         lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
+        init_sha: Dict[str, Dict[str, Dict[str, str]]] = {"lcd": {}, "deepi2p": {}}  # initial shared parameters per row
         for rep in reps:
             model = train_model(rep, train_items, prof, tseed, out / f"{rep}.ckpt", bar, dist, args.amp)
+            init_sha["lcd"][rep] = model.init_sha256
             if rep == "ep2t":
                 lcd_ep2t = model.ep2t
             if not dist.main:
@@ -747,6 +773,7 @@ def run(args: argparse.Namespace) -> Dict:
             if rep == "ep2t" and prof.deepi2p_ep2t == "lcd" and frozen is None:
                 print("DeepI2P + EP2T: no LCD-trained EP2T in this run (ep2t not among the LCD representations): training it jointly")
             model = train_deepi2p(rep, train_items, prof, tseed, out / f"deepi2p_{rep}.ckpt", bar, dist, args.amp, frozen)
+            init_sha["deepi2p"][rep] = model.init_sha256
             if not dist.main:
                 continue
             labeller = network_labeller(model, prof, args.seed)
@@ -789,7 +816,8 @@ def run(args: argparse.Namespace) -> Dict:
               " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
               " DeepI2P: grayscale 7.922 / 0.370, E-Statistic 6.748 / 0.250, EP2T 5.127 / 0.164")
     wall = time.perf_counter() - t_start
-    (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "wall_s": wall, "config": config}, indent=2))
+    (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
+                                                      "wall_s": wall, "config": config}, indent=2))
     (out / "table.md").write_text(table + "\n")
     print(f"\nE2P registration, {config['label']}: {len(train_items)} training samples, {len(items['train'])} in the gallery, "
           + ", ".join(f"{len(items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"

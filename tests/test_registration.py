@@ -149,6 +149,9 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     assert set(metrics) == {"gray", "estat", "ep2t", "ep2t_wo_tr", "ep2t_nosta", "random"}
     for m in metrics.values():
         assert 0 <= m["success"] <= m["R@1"] + 1e-9 <= 1 and m["queries"] > 0
+    sha = json.loads((tmp_path / "run" / "metrics.json").read_text())["backbone_init_sha256"]
+    assert len({v["backbone"] for v in sha["lcd"].values()}) == 1 and set(sha["lcd"]) == set(metrics) - {"random"}
+    assert len({v["backbone"] for v in sha["deepi2p"].values()}) == 1 and set(sha["deepi2p"]) == {"gray", "estat", "ep2t"}
     d = json.loads((tmp_path / "run" / "metrics.json").read_text())["results_deepi2p"]["test"]
     assert set(d) == {"gray", "estat", "ep2t", "prior", "gt_labels"}  # DeepI2P takes the grid representations
     for m in d.values():

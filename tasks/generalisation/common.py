@@ -25,6 +25,8 @@ from typing import Any, Dict, List, Sequence
 import numpy as np
 import torch
 
+from adapters.seeding import init_digest, seeded
+
 PRESETS = ("cpu", "tiny", "paper")
 
 
@@ -99,11 +101,25 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     return root
 
 
-def make_ep2t(cfg: Any):
-    """The EP2T of a preset (``cfg.ep2t_centres``, ``cfg.ep2t_k``); it works on any grid size."""
+def make_ep2t(cfg: Any, seed: int):
+    """The EP2T of a preset (``cfg.ep2t_centres``, ``cfg.ep2t_k``); it works on any grid size.
+    Built from its own stream (``adapters.seeding``): the backbone does not see it."""
     from ep2t import EP2T, EP2TConfig
 
-    return EP2T(EP2TConfig(centres=tuple(cfg.ep2t_centres), k=cfg.ep2t_k))
+    with seeded(seed, "ep2t"):
+        return EP2T(EP2TConfig(centres=tuple(cfg.ep2t_centres), k=cfg.ep2t_k))
+
+
+def shared_init_digest(models: Dict[str, Any]) -> str:
+    """SHA-256 of the initial parameters an A/B pair shares (``backbone_init_sha256``): every
+    model of the dict in key order; an injected network contributes its native
+    representation and backbone as the plain baseline has them (never EP2T)."""
+    named = []
+    for key in sorted(models):
+        m = models[key]
+        items = m.shared_parameters() if hasattr(m, "shared_parameters") else list(m.named_parameters())
+        named += [(f"{key}.{n}", p) for n, p in items]
+    return init_digest(named)
 
 
 def subsample(ev: np.ndarray, n: int, seed: int) -> np.ndarray:

@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from adapters.seeding import seeded
+
 from . import common
 
 MODELS = ("evflownet", "cgan")
@@ -144,19 +146,21 @@ def collate(items: List[Dict]) -> Dict:
     return out
 
 
-def build_model(name: str, cfg: FlowConfig, with_ep2t: bool) -> Dict[str, nn.Module]:
-    """``{"net": Injected(...)}`` (+ ``"disc"`` for cGAN)."""
+def build_model(name: str, cfg: FlowConfig, with_ep2t: bool, seed: int = 0) -> Dict[str, nn.Module]:
+    """``{"net": Injected(...)}`` (+ ``"disc"`` for cGAN). Each part draws from its own
+    ``(seed, part)`` stream, so both variants start from the same backbone (and discriminator)."""
     from adapters.cgan import PatchDiscriminator, UNetGenerator
     from adapters.evflownet import EVFlowNet
     from adapters.inject import Injected
     from adapters.representations import CountTimestamp, EventStack
 
-    ep2t = common.make_ep2t(cfg) if with_ep2t else None
-    if name == "evflownet":
-        return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, norm=cfg.norm), ep2t)}
-    native = EventStack(3, "time")
-    return {"net": Injected(native, UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear", norm=cfg.cgan_norm), ep2t),
-            "disc": PatchDiscriminator(2 + 3, cfg.base)}
+    ep2t = common.make_ep2t(cfg, seed) if with_ep2t else None
+    with seeded(seed, "backbone"):
+        if name == "evflownet":
+            return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, norm=cfg.norm), ep2t)}
+        net = Injected(EventStack(3, "time"), UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear", norm=cfg.cgan_norm), ep2t)
+    with seeded(seed, "disc"):
+        return {"net": net, "disc": PatchDiscriminator(2 + 3, cfg.base)}
 
 
 def predict(models: Dict[str, nn.Module], name: str, batch: Dict) -> torch.Tensor:
@@ -309,7 +313,7 @@ def run(args: argparse.Namespace) -> Dict:
         raise SystemExit(f"loss={cfg.loss!r} must be auto, supervised or photometric")
     train_ds, test_ds = datasets(args, cfg)
     return runner.run_experiment("flow", args, cfg, train_ds, test_ds, collate,
-                                 build=lambda v: build_model(args.model, cfg, v == "ep2t"),
+                                 build=lambda v: build_model(args.model, cfg, v == "ep2t", args.seed),
                                  optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
                                  step=make_step(args.model, cfg),
                                  evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, next(ms["net"].parameters()).device),

@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from adapters.seeding import seeded
+
 from . import common
 
 MODELS = ("est",)
@@ -99,14 +101,15 @@ def collate(items: List[Dict]) -> Dict:
             "label": torch.tensor([it["label"] for it in items])}
 
 
-def build_model(cfg: RecogConfig, classes: int, height: int, width: int, with_ep2t: bool) -> Dict[str, nn.Module]:
+def build_model(cfg: RecogConfig, classes: int, height: int, width: int, with_ep2t: bool, seed: int = 0) -> Dict[str, nn.Module]:
     from adapters.est import QuantizationLayer, est_classifier
     from adapters.inject import Injected
 
-    q = QuantizationLayer(cfg.bins)
-    ep2t = common.make_ep2t(cfg) if with_ep2t else None
-    net = est_classifier(q.out_channels, classes, cfg.input_size, cfg.weights or None, cfg.width)
-    return {"net": Injected(q, net, ep2t)}
+    ep2t = common.make_ep2t(cfg, seed) if with_ep2t else None
+    with seeded(seed, "backbone"):  # the same quantisation MLP and classifier in both variants
+        q = QuantizationLayer(cfg.bins)
+        net = est_classifier(q.out_channels, classes, cfg.input_size, cfg.weights or None, cfg.width)
+        return {"net": Injected(q, net, ep2t)}
 
 
 def step(ctx, b) -> Dict[str, float]:
@@ -218,7 +221,7 @@ def run(args: argparse.Namespace) -> Dict:
                  "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f}", **{v: r["test"]["accuracy"] for v, r in results.items()}}]
 
     return runner.run_experiment("recognition", args, cfg, splits["train"], splits["test"], collate,
-                                 build=lambda v: build_model(cfg, len(classes), h, w, v == "ep2t"),
+                                 build=lambda v: build_model(cfg, len(classes), h, w, v == "ep2t", args.seed),
                                  optimisers=lambda ms: _optimisers(ms, cfg), step=step, evaluate=evaluate, rows=rows,
                                  figures=figures, on_epoch_end=on_epoch_end, select=select)
 

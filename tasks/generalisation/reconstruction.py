@@ -31,6 +31,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from adapters.seeding import seeded
+
 from . import common
 from .runner import Stage
 
@@ -172,20 +174,25 @@ def collate(items: List[Dict]) -> Dict:
     return out
 
 
-def build_model(name: str, cfg: ReconConfig, with_ep2t: bool) -> Dict[str, nn.Module]:
+def build_model(name: str, cfg: ReconConfig, with_ep2t: bool, seed: int = 0) -> Dict[str, nn.Module]:
     from adapters.bteb import RecurrentReconstruction
     from adapters.cgan import PatchDiscriminator, UNetGenerator
     from adapters.evflownet import EVFlowNet
     from adapters.inject import Injected
     from adapters.representations import EventStack, VoxelGrid
 
-    ep2t = common.make_ep2t(cfg) if with_ep2t else None
+    ep2t = common.make_ep2t(cfg, seed) if with_ep2t else None
+    # each part from its own (seed, part) stream: both variants start from the same networks
     if name == "cgan":
-        return {"net": Injected(EventStack(3, "time"), UNetGenerator(3, 1, cfg.base, cfg.cgan_depth, output="image", norm=cfg.cgan_norm), ep2t),
-                "disc": PatchDiscriminator(1 + 3, cfg.base)}
+        with seeded(seed, "backbone"):
+            net = Injected(EventStack(3, "time"), UNetGenerator(3, 1, cfg.base, cfg.cgan_depth, output="image", norm=cfg.cgan_norm), ep2t)
+        with seeded(seed, "disc"):
+            return {"net": net, "disc": PatchDiscriminator(1 + 3, cfg.base)}
     # BTEB: the flow network keeps its native input; EP2T is added to the reconstruction network
-    return {"flow": Injected(VoxelGrid(5), EVFlowNet(5, cfg.base, max_flow=64.0)),
-            "net": Injected(VoxelGrid(5), RecurrentReconstruction(5, cfg.base), ep2t)}
+    with seeded(seed, "flow"):
+        flow = Injected(VoxelGrid(5), EVFlowNet(5, cfg.base, max_flow=64.0))
+    with seeded(seed, "backbone"):
+        return {"flow": flow, "net": Injected(VoxelGrid(5), RecurrentReconstruction(5, cfg.base), ep2t)}
 
 
 def cgan_step(ctx, b) -> Dict[str, float]:
@@ -362,7 +369,7 @@ def run(args: argparse.Namespace) -> Dict:
                 Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate, cfg.bteb_epochs)]
 
     return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
-                                 build=lambda v: build_model(args.model, cfg, v == "ep2t"),
+                                 build=lambda v: build_model(args.model, cfg, v == "ep2t", args.seed),
                                  optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
                                  step=cgan_step, stages=bteb_stages if args.model == "bteb" else None,
                                  evaluate=lambda ms: evaluate(ms, args.model, tests, mean_image, cfg.batch,

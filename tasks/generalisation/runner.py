@@ -63,6 +63,7 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
             vdir = out / v
             torch.manual_seed(args.seed)
             models = build(v)
+            init_sha = common.shared_init_digest(models)  # before any training step
             opts, scheds = optimisers(models)
             stage_list = stages(models) if stages is not None else [Stage("train", list(models), step, train_ds, collate)]
             t0 = time.perf_counter()
@@ -100,6 +101,7 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
                 select(models, vdir)
             res = evaluate(models)
             res["train_wall_s"] = round(train_s, 1)
+            res["backbone_init_sha256"] = init_sha
             res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
             figures(vdir, v, res, args)
             common.write_json(vdir / "metrics.json", _public(res))
