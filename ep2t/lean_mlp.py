@@ -16,8 +16,8 @@ Forward: BatchNorm needs each layer's statistics over all rows before the next l
 evaluated, so layer ``l``'s statistics take one pass over the rows (layers before it rebuilt
 from the gathered inputs). In training BatchNorm is a per-channel affine map
 ``y = s (z - mu) + beta`` with ``s = gamma / sigma``, so ``max_k ReLU(y_k) = ReLU(y(z*))`` where
-``z*`` is the max of ``z`` over ``k`` when ``s >= 0`` and the min otherwise: the last pass keeps
-both while it gathers the last layer's statistics.
+``z*`` is the max of ``z`` over ``k`` when ``gamma >= 0`` and the min otherwise (``sigma > 0``):
+the last pass keeps it, and which rows reach it, while it gathers the last layer's statistics.
 
 Backward: with ``xhat = (z - mu) / sigma`` over the ``n`` rows,
 ``dz = s (dy - mean(dy) - xhat mean(dy xhat))``, ``dgamma = sum(dy xhat)``, ``dbeta = sum(dy)``.
@@ -156,27 +156,22 @@ class _MLPMax(torch.autograd.Function):
         # last pass: the last layer's statistics, and its max and min over K
         c_out = weights[-1].shape[0]
         mom = _Moments()
-        zmax, zmin = feats.new_empty(net.pairs, c_out), feats.new_empty(net.pairs, c_out)
-        kb = (k + 7) // 8
-        # which rows reach the max and the min, one bit per row: the backward splits the
+        # the sign of BatchNorm's scale gamma / sigma is the sign of gamma, known already:
+        # per channel the winner is the max of z (gamma >= 0) or its min
+        up = gammas[-1] >= 0
+        z_win = feats.new_empty(net.pairs, c_out)
+        # which rows reach the winning value, one bit per row: the backward splits the
         # gradient between exactly these rows, whatever rounding a recomputation meets
-        at_max = torch.empty(net.pairs, kb, c_out, dtype=torch.uint8, device=feats.device)
-        at_min = torch.empty_like(at_max)
+        winners = torch.empty(net.pairs, (k + 7) // 8, c_out, dtype=torch.uint8, device=feats.device)
         for s, e in net.chunks():
             a = net.act(L - 2, z_store[s * k : e * k]) if L > 1 else net.inputs(s, e)
             z = a @ weights[-1].t()
             mom.add(z)
             zr = z.view(e - s, k, c_out)
-            torch.amax(zr, 1, out=zmax[s:e])
-            torch.amin(zr, 1, out=zmin[s:e])
-            at_max[s:e] = _pack_bits(zr == zmax[s:e].unsqueeze(1))
-            at_min[s:e] = _pack_bits(zr == zmin[s:e].unsqueeze(1))
+            z_win[s:e] = torch.where(up, zr.amax(1), zr.amin(1))
+            winners[s:e] = _pack_bits(zr == z_win[s:e].unsqueeze(1))
         net.set_stats(mom, gammas[-1], betas[-1])
         stats.append(mom.mean_var())
-        up = net.scale[-1] >= 0
-        z_win = torch.where(up, zmax, zmin)
-        winners = torch.where(up, at_max, at_min)
-        del at_max, at_min
         out = net.act(L - 1, z_win)
         ctx.save_for_backward(feats, centres, idx, z_store if z_store is not None else feats.new_empty(0), z_win, winners, *params,
                               *net.mu, *net.inv, *net.scale)
