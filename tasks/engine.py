@@ -1,6 +1,7 @@
-"""The training engine shared by the generalisation experiments (flow, reconstruction,
-recognition): single process or ``torchrun`` + DistributedDataParallel, exact resume,
-atomic checkpoints, optional autocast, rank-0 progress bar.
+"""The training engine every experiment trains on (flow, reconstruction and recognition
+through ``tasks.generalisation.runner``; registration's LCD and DeepI2P models directly):
+single process or ``torchrun`` + DistributedDataParallel, exact resume, atomic checkpoints,
+optional autocast, rank-0 progress bar.
 
 What "exact resume" rests on (the kill-and-resume test checks it bit for bit):
 
@@ -60,7 +61,6 @@ class EngineConfig:
     device: str = "auto"
     workers: int = 0
     max_steps_per_epoch: int = 0  # 0 = the whole epoch
-    dump_rank_weights: str = ""  # DDP tests only: every rank writes its final weights to this folder
 
     def __post_init__(self) -> None:
         if self.amp not in ("off", "bf16", "fp16"):
@@ -217,6 +217,8 @@ def load_checkpoint(path: Path) -> Dict[str, Any]:
 # one was due), "log" (after an epoch's log row, before its checkpoint), "ckpt" (after the
 # end-of-epoch checkpoint). Unset (always, outside the tests) it costs one dict lookup.
 _KILL_ENV = "EP2T_ENGINE_KILL_AT"
+# a DDP check: when set, every rank writes its final weights to <dir>/rank<r>.pt (tests compare them)
+_RANK_WEIGHTS_ENV = "TASKS_RANK_WEIGHTS_DIR"
 
 
 def _fault_point(point: str, epoch: int, step: int) -> None:
@@ -415,7 +417,8 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
             bar.close()
     for m in raw.values():
         m.eval()
-    if cfg.dump_rank_weights:
-        Path(cfg.dump_rank_weights).mkdir(parents=True, exist_ok=True)
-        save_atomic({k: m.state_dict() for k, m in raw.items()}, Path(cfg.dump_rank_weights) / f"rank{dist.rank}.pt")
+    dump = os.environ.get(_RANK_WEIGHTS_ENV)
+    if dump:
+        Path(dump).mkdir(parents=True, exist_ok=True)
+        save_atomic({k: m.state_dict() for k, m in raw.items()}, Path(dump) / f"rank{dist.rank}.pt")
     return {"history": history, "steps": steps_here, "resumed_from": resumed}

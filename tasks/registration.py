@@ -364,7 +364,7 @@ class DeepI2PModel(nn.Module):
 def _scene_labels(b: Dict, items: List[Dict], prof: Profile) -> None:
     """Add ``scene_n`` (points relative to the prior / radius), ``inside`` and ``cell`` labels to a batch."""
     if "scene_points" not in items[0]:
-        raise SystemExit("this E2P cache has no scene_points (DeepI2P needs map points inside and outside the frustum); "
+        raise ValueError("this E2P cache has no scene_points (DeepI2P needs map points inside and outside the frustum); "
                          "rebuild it with python -m tasks e2p-build, or use --frameworks lcd")
     pts = np.stack([it["scene_points"] for it in items]).astype(np.float64)
     prior = np.stack([it["scene_prior"] for it in items]).astype(np.float64)

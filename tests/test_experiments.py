@@ -239,10 +239,10 @@ def test_ddp_two_gloo_processes(work, tmp_path):
     cfg.write_text(json.dumps({"max_steps": 3, "norm": False}))
     args = ["flow", "train", "--model", "evflownet", "--no-ep2t", "--preset", "tiny", "--batch", "4", "--work", str(work), "--config", str(cfg)]
     subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "tasks", *args,
-                    "--out", str(tmp_path / "ddp"), "--dump-rank-weights", str(tmp_path / "ranks")], check=True, env=env, cwd=ROOT,
-                   capture_output=True, timeout=300)
-    subprocess.run([sys.executable, "-m", "tasks", *args, "--out", str(tmp_path / "single"), "--dump-rank-weights", str(tmp_path / "one")],
-                   check=True, env=env, cwd=ROOT, capture_output=True, timeout=300)
+                    "--out", str(tmp_path / "ddp")], check=True, env={**env, "TASKS_RANK_WEIGHTS_DIR": str(tmp_path / "ranks")},
+                   cwd=ROOT, capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "tasks", *args, "--out", str(tmp_path / "single")],
+                   check=True, env={**env, "TASKS_RANK_WEIGHTS_DIR": str(tmp_path / "one")}, cwd=ROOT, capture_output=True, timeout=300)
     r0 = torch.load(tmp_path / "ranks" / "rank0.pt", weights_only=True)["net"]
     r1 = torch.load(tmp_path / "ranks" / "rank1.pt", weights_only=True)["net"]
     single = torch.load(tmp_path / "one" / "rank0.pt", weights_only=True)["net"]

@@ -48,7 +48,6 @@ def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets:
     p.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm under torchrun (CUDA)")
     p.add_argument("--device", default="auto")
     p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps (default: each epoch)")
-    p.add_argument("--dump-rank-weights", default="", help=argparse.SUPPRESS)  # DDP tests: each rank's final weights
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
     p.add_argument("--work", type=Path, default=Path("runs/data"), help="where synthetic data is generated and reused")
 
@@ -80,7 +79,6 @@ def engine_config(cfg: Any, args: argparse.Namespace):
 
     return EngineConfig(epochs=cfg.epochs, batch=cfg.batch, seed=args.seed, ckpt_every=args.ckpt_every, amp=args.amp,
                         sync_bn=args.sync_bn, device=args.device,
-                        dump_rank_weights=getattr(args, "dump_rank_weights", ""),
                         max_steps_per_epoch=getattr(cfg, "max_steps", 0))
 
 
@@ -142,10 +140,6 @@ def write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text(json.dumps(obj, indent=2, default=str))
     os.replace(tmp, path)
-
-
-def is_main() -> bool:
-    return int(os.environ.get("RANK", "0")) == 0
 
 
 def table3(rows: List[Dict[str, Any]]) -> str:

@@ -109,12 +109,6 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     return out.reshape(*R.shape[:-2], 4)
 
 
-def rotation_angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Geodesic angle between two rotations, degrees."""
-    c = (np.trace(R1.T @ R2) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
-
-
 def _catmull_rom(points: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Uniform Catmull-Rom spline through ``points`` [P, D] at parameters ``u`` in [0, P-1]."""
     p = np.concatenate([points[:1], points, points[-1:]], 0)
