@@ -32,6 +32,8 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from .geometry import camera_centre
+
 __all__ = ["cell_targets", "label_residuals", "refine_poses", "robust_cost", "update_pose"]
 
 
@@ -69,7 +71,7 @@ def label_residuals(T_cw: np.ndarray, pts: np.ndarray, w_in: np.ndarray, target:
     r = np.stack([a * du, a * dv, a * behind, a * off_image / s, b * outside], 1).ravel()
     if prior is None:
         return r
-    C = -T_cw[:3, :3].T @ T_cw[:3, 3]
+    C = camera_centre(T_cw)
     return np.concatenate([r, (C - prior) / np.asarray(prior_sigma, np.float64)])
 
 
@@ -148,7 +150,7 @@ def _residuals_and_jacobian(T, p_in, a, target, scale, p_out, b, K, width, heigh
         jacs.append(np.concatenate([dX, np.cross(X, dX)], -1))
     if prior is not None:
         R = T[:, :3, :3]
-        C = -(R.transpose(0, 2, 1) @ T[:, :3, 3, None])[..., 0]
+        C = camera_centre(T)
         rows.append((C - prior) / sigma)
         Jp = np.zeros((M, 3, 6))
         Jp[:, :, :3] = -R.transpose(0, 2, 1) / sigma[:, None]  # dC/drho = -R^T; dC/dphi = 0 to first order

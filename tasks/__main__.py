@@ -28,7 +28,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from .generalisation.flow import add_parser as add_flow
     from .generalisation.recognition import add_parser as add_recognition
     from .generalisation.reconstruction import add_parser as add_reconstruction
-    from .generalisation.runner import add_parser as add_generalisation
+    from .generalisation.suite import add_parser as add_generalisation
     from .demo import add_parser as add_demo
     from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth

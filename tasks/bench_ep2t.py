@@ -149,7 +149,7 @@ def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
 
 
 def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
-    from ep2t import EP2T, EP2TConfig
+    from ep2t import EP2T
 
     if args.train_child:
         impl, b, reps = args.train_child

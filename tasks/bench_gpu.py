@@ -141,7 +141,7 @@ def bench_gpu(args: argparse.Namespace) -> List[Dict[str, object]]:
             t = _cuda_time(fn, args.repeats)
             rows.append({"what": what, "B": b, "seconds": f"{t:.4f}", "peak MB": f"{_peak(fn) / 2**20:.0f}", "result": "ok"})
         print(format_table(rows[-3:], list(rows[0].keys())), flush=True)
-    del model, plain
+    model = plain = None  # free the GPU memory before the experiment models
     torch.cuda.empty_cache()
 
     for name, fwd in _experiment_models(dev).items():

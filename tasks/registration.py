@@ -50,9 +50,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
 from adapters.seeding import init_digest, seeded
 
-from .data.e2p import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors, retrieval_oracle
+from .data.e2p import retrieval_oracle
 from .progress import progress
 from .worlds import WorldBounds
 

@@ -7,8 +7,8 @@ import pytest
 
 from adapters.deepi2p_pose import cell_targets, label_residuals, refine_poses, robust_cost, update_pose
 from adapters.deepi2p_solver import cell_error_scale, cell_labels, oriented_pose, solve_pose
-from tasks.registration import pose_errors
-from tasks.synthetic.geometry import invert, look_at
+from adapters.geometry import invert, pose_errors
+from tasks.synthetic.geometry import look_at
 
 
 def _scene(seed=0, n=1500):

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, same_place_mask, triplet_loss
-from tasks.registration import pose_errors, retrieval_metrics
+from adapters.geometry import pose_errors
+from tasks.registration import retrieval_metrics
 
 
 def _pose(deg_z: float, t):

@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from tasks.synthetic.esim import EventSimulator, SimulatorConfig, simulate
-from tasks.synthetic.geometry import Pinhole, Trajectory, invert, look_at
+from adapters.geometry import invert, rotation_to_quaternion
+from tasks.synthetic.geometry import Pinhole, Trajectory, look_at
 from tasks.synthetic.render import Renderer, flow_from_depth
 from tasks.synthetic.scene import Scene
 from tasks.synthetic.sensors import T_CAM_LIDAR, FrameCamera, FrameCameraConfig, Lidar, LidarConfig
-from tasks.synthetic.writers import (rotation_to_quaternion, write_ncaltech_bin, write_ncars_dat, write_pcd)
+from tasks.synthetic.writers import write_ncaltech_bin, write_ncars_dat, write_pcd
 
 CAM = Pinhole(80, 60, 55.0, 55.0, 40.0, 30.0)
 

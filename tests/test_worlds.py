@@ -14,7 +14,8 @@ TINY_BUILD = dict(fen=400, n_points=64, crop=32, scene_points=128, train_stride=
 
 
 def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_then_refused(tmp_path):
-    from tasks.data.e2p import E2PDataset, pose_errors
+    from adapters.geometry import pose_errors
+    from tasks.data.e2p import E2PDataset
 
     w = prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
     assert w.attempt == 0 and set(w.checks) == {"test", "test_challenging"}

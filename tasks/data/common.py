@@ -6,7 +6,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from tasks.synthetic.geometry import rotation_to_quaternion
+from adapters.geometry import check_poses, quat_to_rot, rotation_to_quaternion
 
 
 def require_file(path, what: str, fix: str = "") -> Path:
@@ -75,39 +75,6 @@ def h5_searchsorted(ds, value: float, col: Optional[int] = None, side: str = "le
         else:
             hi = mid
     return lo
-
-
-# ---------------------------------------------------------------- SE(3)
-def quat_to_rot(q: np.ndarray, where: str = "quaternions") -> np.ndarray:
-    """``[..., 4]`` (qx, qy, qz, qw) -> ``[..., 3, 3]``; ValueError for a non-finite or zero quaternion."""
-    q = np.asarray(q, dtype=np.float64)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
-    bad = ~(np.isfinite(norm[..., 0]) & (norm[..., 0] > 1e-9))
-    if bad.any():
-        i = int(np.flatnonzero(bad.reshape(-1))[0])
-        raise ValueError(f"{where}: quaternion {i} is {q.reshape(-1, 4)[i].tolist()} (zero or not finite); "
-                         "it encodes no rotation: fix or drop that pose")
-    q = q / norm
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
-def check_poses(T: np.ndarray, where: str, tol: float = 1e-3) -> None:
-    """ValueError unless every ``[P, 4, 4]`` pose is finite with a proper rotation (R^T R = I, det +1)."""
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"{where}: poses have shape {T.shape}, expected [P, 4, 4]")
-    finite = np.isfinite(T).all((1, 2))
-    R = np.where(finite[:, None, None], T[:, :3, :3], np.eye(3))
-    err = np.abs(np.einsum("pji,pjk->pik", R, R) - np.eye(3)).max((1, 2))
-    bad = ~finite | (err > tol) | (np.linalg.det(R) < 0)
-    if bad.any():
-        i = int(np.argmax(bad))
-        why = "is not finite" if not finite[i] else f"has a rotation block that is not a rotation (|R^T R - I| = {err[i]:.3g}, det {np.linalg.det(R[i]):.3g})"
-        raise ValueError(f"{where}: pose {i} {why}; the ground truth is damaged: fix or drop that pose")
 
 
 class PoseTrack:

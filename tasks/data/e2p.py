@@ -19,22 +19,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, invert, pose_errors
+
 from .common import require_file
-
-
-# ---------------------------------------------------------------- pose errors and the success thresholds
-SUCCESS_TE_M, SUCCESS_RE_DEG = 0.5, 5.0  # a registration succeeds when TE < 0.5 m and RE < 5 deg (the paper's)
-
-
-def pose_errors(T_gt: np.ndarray, T_pred: np.ndarray):
-    """RE (deg, geodesic) and TE (m, between camera centres) of world->camera poses ``[..., 4, 4]``."""
-    R = np.einsum("...ji,...jk->...ik", T_gt[..., :3, :3], T_pred[..., :3, :3])
-    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
-    re = np.degrees(np.arccos(c))
-    # camera centres: C = -R^T t
-    C_gt = -np.einsum("...ji,...j->...i", T_gt[..., :3, :3], T_gt[..., :3, 3])
-    C_pr = -np.einsum("...ji,...j->...i", T_pred[..., :3, :3], T_pred[..., :3, 3])
-    return re, np.linalg.norm(C_gt - C_pr, axis=-1)
 
 
 def retrieval_oracle(q_pose: np.ndarray, g_pose: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG,
@@ -152,7 +139,6 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
     """
     from ep2t import fen_windows
 
-    from tasks.synthetic.geometry import invert
 
     if mode not in ("train", "eval"):
         raise ValueError(f"mode={mode!r} must be 'train' (random crops) or 'eval' (centre crop)")
@@ -197,7 +183,7 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
         fi = int(np.argmin(np.abs(frame_ts - t_mid)))
         extra = {}
         if scene_points:
-            C = invert(T_cw)[:3, 3]
+            C = camera_centre(T_cw)
             prior = C + rng_scene.normal(0, prior_noise, 3) * np.array([1.0, 1.0, 0.2])
             near_idx = np.nonzero(np.linalg.norm(world_map - prior, axis=1) < scene_radius)[0]
             if len(near_idx) == 0:

@@ -7,7 +7,9 @@ from typing import Optional
 
 import numpy as np
 
-from .common import PoseTrack, quat_to_rot, require_file
+from adapters.geometry import quat_to_rot
+
+from .common import PoseTrack, require_file
 
 
 class ECDSequence:

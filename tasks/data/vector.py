@@ -8,7 +8,9 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from .common import PoseTrack, check_sorted_column, h5_dataset, open_h5, parse_simple_yaml, quat_to_rot, require_file
+from adapters.geometry import invert, quat_to_rot
+
+from .common import PoseTrack, check_sorted_column, h5_dataset, open_h5, parse_simple_yaml, require_file
 
 
 class VECtorSequence:
@@ -115,7 +117,6 @@ class VECtorSequence:
 
     def camera_pose(self, t: float) -> np.ndarray:
         """``T_map_cam = T_map_lidar @ inv(T_cam_lidar)`` at time ``t``."""
-        from tasks.synthetic.geometry import invert
 
         return self.poses.at(t) @ invert(self.calibration()["T_cam_lidar"])
 

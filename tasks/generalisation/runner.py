@@ -14,7 +14,6 @@ import argparse
 import dataclasses
 import json
 import time
-from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
 import torch
@@ -125,46 +124,3 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
         raise SystemExit(str(e)) from None
     finally:
         dist.close()
-
-
-# ---------------------------------------------------------------- python -m tasks generalisation
-PAIRS = [("flow", "evflownet", "synthetic"), ("flow", "cgan", "synthetic"), ("reconstruction", "cgan", "synthetic"),
-         ("reconstruction", "bteb", "synthetic"), ("recognition", "est", "ncaltech101"), ("recognition", "est", "ncars")]
-
-
-def run_all(args: argparse.Namespace) -> Dict:
-    from ..__main__ import main as tasks_main
-
-    rows: List[Dict] = []
-    walls: List[str] = []
-    t0 = time.perf_counter()
-    for exp, model, dataset in PAIRS:
-        t_pair = time.perf_counter()
-        out = Path(args.out) / exp / f"{dataset}-{model}" if args.out else None
-        argv = [exp, "train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work)]
-        if out is not None:
-            argv += ["--out", str(out)]
-        print(f"\n=== {exp} {model} on {dataset} ===")
-        tasks_main(argv)
-        res_dir = out or Path("runs") / exp / f"{dataset}-{model}-{args.preset}"
-        rows += json.loads((res_dir / "metrics.json").read_text())["rows"]
-        walls.append(f"| {exp} | {model} | {dataset} | {time.perf_counter() - t_pair:.0f} |")
-    table = common.table3(rows)
-    table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet)\n"
-              "| experiment | model | dataset | wall s |\n|---|---|---|---|\n" + "\n".join(walls))
-    dest = Path(args.out or "runs/generalisation")
-    dest.mkdir(parents=True, exist_ok=True)
-    (dest / "table.md").write_text(f"generalisation, {args.preset} preset, seed {args.seed}, {time.perf_counter() - t0:.0f} s\n\n" + table + "\n")
-    print(f"\nall generalisation experiments ({args.preset} preset, {time.perf_counter() - t0:.0f} s):")
-    print(table)
-    print(f"written: {dest}/table.md")
-    return {"rows": rows}
-
-
-def add_parser(sub) -> None:
-    p = sub.add_parser("generalisation", help="train/evaluate all six (baseline, + EP2T) pairs on synthetic data; one table")
-    p.add_argument("--preset", choices=common.PRESETS, default="cpu")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None)
-    p.add_argument("--work", type=Path, default=Path("runs/data"))
-    p.set_defaults(fn=run_all)

@@ -74,41 +74,6 @@ def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray = np.array(
     return T
 
 
-def invert(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms ``[..., 4, 4]``."""
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """``[..., 3, 3]`` rotations -> ``[..., 4]`` unit quaternions (qx, qy, qz, qw), qw >= 0."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 3, 3)
-    out = np.empty((len(m), 4))
-    for i, r in enumerate(m):
-        tr = np.trace(r)
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-            q = [0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-            q = [(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
-        else:
-            s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-            q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
-        q = np.array(q)
-        out[i] = q / np.linalg.norm(q) * (1 if q[3] >= 0 else -1)
-    return out.reshape(*R.shape[:-2], 4)
-
-
 def _catmull_rom(points: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Uniform Catmull-Rom spline through ``points`` [P, D] at parameters ``u`` in [0, P-1]."""
     p = np.concatenate([points[:1], points, points[-1:]], 0)

@@ -6,7 +6,9 @@ from typing import Dict
 import numpy as np
 import torch
 
-from .geometry import Pinhole, apply_linear, invert
+from adapters.geometry import invert
+
+from .geometry import Pinhole, apply_linear
 from .scene import Scene
 
 

@@ -1,0 +1,59 @@
+"""``python -m tasks generalisation``: all six (baseline, + EP2T) pairs of Table 3, one table.
+
+Each experiment runs in this process through its own command-line parser and entry point
+(the same options as ``python -m tasks flow|reconstruction|recognition train ...``); the rows
+come back as values, not read back from disk.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Dict, List
+
+from . import common, flow, recognition, reconstruction
+
+EXPERIMENTS = {"flow": flow, "reconstruction": reconstruction, "recognition": recognition}
+PAIRS = [("flow", "evflownet", "synthetic"), ("flow", "cgan", "synthetic"), ("reconstruction", "cgan", "synthetic"),
+         ("reconstruction", "bteb", "synthetic"), ("recognition", "est", "ncaltech101"), ("recognition", "est", "ncars")]
+
+
+def experiment_args(name: str, argv: List[str]) -> argparse.Namespace:
+    """``argv`` (after the experiment's name) parsed as ``python -m tasks <name>`` parses it."""
+    parser = argparse.ArgumentParser(prog=f"python -m tasks {name}")
+    EXPERIMENTS[name].add_parser(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args([name, *argv])
+
+
+def run_all(args: argparse.Namespace) -> Dict:
+    rows: List[Dict] = []
+    walls: List[str] = []
+    t0 = time.perf_counter()
+    for exp, model, dataset in PAIRS:
+        t_pair = time.perf_counter()
+        argv = ["train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work)]
+        if args.out:
+            argv += ["--out", str(Path(args.out) / exp / f"{dataset}-{model}")]
+        print(f"\n=== {exp} {model} on {dataset} ===")
+        a = experiment_args(exp, argv)
+        rows += a.fn(a)["rows"]
+        walls.append(f"| {exp} | {model} | {dataset} | {time.perf_counter() - t_pair:.0f} |")
+    table = common.table3(rows)
+    table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet)\n"
+              "| experiment | model | dataset | wall s |\n|---|---|---|---|\n" + "\n".join(walls))
+    dest = Path(args.out or "runs/generalisation")
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "table.md").write_text(f"generalisation, {args.preset} preset, seed {args.seed}, {time.perf_counter() - t0:.0f} s\n\n" + table + "\n")
+    print(f"\nall generalisation experiments ({args.preset} preset, {time.perf_counter() - t0:.0f} s):")
+    print(table)
+    print(f"written: {dest}/table.md")
+    return {"rows": rows}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("generalisation", help="train/evaluate all six (baseline, + EP2T) pairs on synthetic data; one table")
+    p.add_argument("--preset", choices=common.PRESETS, default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None)
+    p.add_argument("--work", type=Path, default=Path("runs/data"))
+    p.set_defaults(fn=run_all)
