@@ -1,0 +1,91 @@
+"""Registration metrics, per query: LCD retrieval (strict top-1 pose, Recall@k, the oracle,
+the authors' lenient top-10-min figure), cross-condition matching, frustum AUC and the trivial
+references (random retrieval, the position prior with a random heading)."""
+from __future__ import annotations
+
+from typing import Dict, List
+
+import numpy as np
+
+from adapters.deepi2p_solver import oriented_pose
+from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
+
+from ..data.e2p import retrieval_oracle
+
+
+def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray, g_pose: np.ndarray,
+                      te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG, official: bool = False) -> Dict[str, float]:
+    d = ((q_desc[:, None, :] - g_desc[None]) ** 2).sum(-1)
+    order = np.argsort(d, axis=1, kind="stable")
+    re, te = pose_errors(q_pose[:, None], g_pose[order[:, :10]])  # [Q, 10]
+    ok = (te < te_thr) & (re < re_thr)
+    out = {"RE_mean": float(re[:, 0].mean()), "RE_median": float(np.median(re[:, 0])),
+           "TE_mean": float(te[:, 0].mean()), "TE_median": float(np.median(te[:, 0])),
+           "success": float(ok[:, 0].mean()), "R@1": float(ok[:, :1].any(1).mean()),
+           "R@5": float(ok[:, :5].any(1).mean()), "R@10": float(ok[:, :10].any(1).mean()), "queries": int(len(q_desc))}
+    # retrieval collapse ("hubs"): how many different gallery samples the queries' top-1 hits
+    out["distinct_top1"] = int(len(np.unique(order[:, 0])))
+    # the best any retrieval could do: some gallery pose within the thresholds
+    out["oracle_success"] = retrieval_oracle(q_pose, g_pose, te_thr, re_thr)
+    if official:
+        out["official_top10_min_RE"] = float(re.min(1).mean())
+        out["official_top10_min_TE"] = float(te.min(1).mean())
+    return out
+
+
+# ---------------------------------------------------------------- models
+def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.ndarray, ref_pose: np.ndarray,
+                          te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> Dict[str, float]:
+    """Does a representation look the same under other conditions? For each query (e.g. a
+    challenging-flight window) take the nearest *reference query* (e.g. a normal-flight window)
+    in the 2D descriptor space; ``xcond_success`` = share whose poses agree within the
+    thresholds. No point cloud is involved: this separates "the 2D branch is
+    condition-invariant" from "the 2D-3D alignment works". ``xcond_oracle``: share with
+    any agreeing reference; ``xcond_random``: the expected share for a random pick."""
+    nn_idx = ((q_desc[:, None, :] - ref_desc[None]) ** 2).sum(-1).argmin(1)
+    re_all, te_all = pose_errors(q_pose[:, None], ref_pose[None])
+    ok_all = (te_all < te_thr) & (re_all < re_thr)  # [queries, references]
+    return {"xcond_success": float(ok_all[np.arange(len(q_desc)), nn_idx].mean()), "xcond_oracle": float(ok_all.any(1).mean()),
+            "xcond_random": float(ok_all.mean())}
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores [N]`` for bool ``labels [N]`` (Mann-Whitney U, ties
+    counted half): 0.5 = no ranking ability, 1 = every inside point scored above every outside
+    one. Unlike accuracy it is not fooled by the ~90 % of points outside the frustum. NaN
+    when one class is absent."""
+    from scipy.stats import rankdata  # scipy: the one function that needs it
+
+    labels = np.asarray(labels, bool)
+    n1, n0 = int(labels.sum()), int((~labels).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(scores)
+    return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) -> Dict[str, Dict[str, float]]:
+    """Trivial references: uniformly random retrieval (exact expectation over the gallery) and
+    the position prior with a random heading (DeepI2P's input without any learning)."""
+    q_pose = np.stack([it["T_cw"] for it in q_items]).astype(np.float64)
+    re, te = pose_errors(q_pose[:, None], g_pose[None])
+    ok = (te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)
+    rnd = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
+           "success": float(ok.mean()), "R@1": float(ok.mean()),
+           "R@5": float((1 - (1 - ok.mean(1)) ** 5).mean()), "R@10": float((1 - (1 - ok.mean(1)) ** 10).mean()),
+           "oracle_success": float(ok.any(1).mean()), "queries": len(q_items), "ms_per_query": 0.0}
+    out = {"random": rnd}
+    if "scene_prior" in q_items[0]:
+
+        rng = np.random.default_rng(seed)
+        T = np.stack([oriented_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
+        out["prior"] = {**_pose_metrics(q_items, T), "ms_per_query": 0.0}
+    return out
+
+
+def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
+    """RE/TE mean and median and the success rate of ``T_pred [N, 4, 4]`` against the items' GT."""
+    T_gt = np.stack([it["T_cw"] for it in items]).astype(np.float64)
+    re, te = pose_errors(T_gt, T_pred)
+    return {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
+            "success": float(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).mean()), "queries": len(items)}

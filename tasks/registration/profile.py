@@ -1,0 +1,85 @@
+"""The registration profiles (quick: the README's main job on a 2-core CPU; paper: the paper's
+sizes) and the representations the tables compare."""
+from __future__ import annotations
+
+import dataclasses
+
+from ..worlds import WorldBounds
+
+
+REPRESENTATIONS = ("gray", "estat", "ep2t", "ep2t_wo_tr")
+# Table 2: EP2T with parts switched off (LCD); "w/o all" is E-Statistic by construction
+ABLATIONS = ("ep2t", "ep2t_nosep", "ep2t_nosta", "ep2t_nolafp", "ep2t_none")
+ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nosta": {"use_sta": False},
+                  "ep2t_nolafp": {"use_la_fp": False}, "ep2t_none": {"use_sta": False, "use_la_fp": False}}
+DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
+LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
+          "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",
+          "ep2t_none": "EP2T w/o LA+STA+FP", "random": "(reference) random retrieval",
+          "prior": "(reference) position prior, random heading", "gt_labels": "(reference) GT frustum + cell labels, same pose stage"}
+
+
+@dataclasses.dataclass
+class Profile:
+    name: str
+    seconds: float  # per synthetic trajectory
+    fen: int
+    points: int  # map points per sample
+    ep2t_points: int  # events EP2T sees per window
+    centres: tuple
+    k: int
+    epochs: int
+    batch: int
+    lr: float
+    patch: int  # PatchNet input size
+    max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
+    deepi2p_epochs: int = 5
+    # DeepI2P scene points: the map within this radius of the position prior (also their scale
+    # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
+    scene_radius: float = 6.0
+    # DeepI2P pose (adapters.deepi2p_solver.solve_pose): an orientation search at the position prior
+    # (solver_yaw headings x solver_pitches pitches spread over the training cameras' pitches: pitch_grid),
+    # then robust LM in rotation and translation from its solver_starts best orientations, solver_iterations steps
+    solver_yaw: int = 72
+    solver_pitches: int = 4
+    solver_starts: int = 4
+    solver_iterations: int = 15
+    # calibration of the pose stage per labeller, on training-split windows the network did not train on
+    # (solver_calib of them; the training windows when there are none): the cell error scale, and the
+    # label weight among solver_weights with the lowest mean normalised pose error
+    solver_calib: int = 48
+    solver_weights: tuple = (1.0, 0.3, 0.1, 0.03, 0.01)
+    grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see _collate
+    # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
+    # trained with LCD in the same run, frozen (a fixed learned tensoriser: the CPU budget)
+    deepi2p_ep2t: str = "joint"
+    # LCD's triplet: other views of the same place in a batch (within the success thresholds)
+    # are not negatives (adapters.lcd.same_place_mask); False = every other sample is one
+    same_place: bool = True
+    mining: str = "all"  # LCD triplet negatives: "all" violating pairs, or the "hardest" per anchor (adapters.lcd.triplet_loss)
+    # per-pixel refractory filter (s) on every stream before the FEN windows (tasks.data.filters):
+    # bursts at HDR emitter edges would otherwise fill the challenging flight's windows
+    refractory: float = 1e-3
+    # a synthetic world is accepted only when every test split has this many queries and retrieval oracle (tasks.worlds)
+    world_bounds: WorldBounds = dataclasses.field(default_factory=WorldBounds)
+
+    def __post_init__(self) -> None:
+        if self.mining not in ("all", "hardest"):
+            raise ValueError(f"mining={self.mining!r} must be 'all' or 'hardest'")
+        if self.deepi2p_ep2t not in ("joint", "lcd"):
+            raise ValueError(f"deepi2p_ep2t={self.deepi2p_ep2t!r} must be 'joint' or 'lcd'")
+        if self.grid < 0 or (self.grid and self.grid % 16):
+            raise ValueError(f"grid={self.grid} must be 0 (the crop's size) or a positive multiple of 16 (PatchNet's strides)")
+
+    @staticmethod
+    def get(name: str) -> "Profile":
+        if name == "quick":
+            # grid 64: EP2T/E-Statistic tensorise at PatchNet's input size; 8x8x3 centres and 1024
+            # events per window: an EP2T step costs ~0.6 s on 2 cores, so 12 epochs (240 steps) fit the budget
+            # DeepI2P: 15 epochs (300 steps); at 100 the classifier had not learnt the heading yet
+            return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd",
+                           deepi2p_epochs=15)
+        if name == "paper":
+            return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
+                           solver_starts=8, solver_iterations=30)
+        raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")

@@ -1,0 +1,96 @@
+"""What a registration run shows: the tables in the paper's layout, the projection figures
+and the data fingerprint."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+
+from ..data.e2p import frustum_mask
+from .profile import LABELS
+
+
+def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np.ndarray, title: str) -> None:
+    import matplotlib  # only the figures need it (slow to import)
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+
+    h, w = query["frame"].shape
+    img = np.zeros((h, w))
+    e = query["events"]
+    np.add.at(img, (e[:, 1].astype(int), e[:, 0].astype(int)), e[:, 3])
+    fig, ax = plt.subplots(1, 2, figsize=(8, 4))
+    for a, T, name in ((ax[0], query["T_cw"], "GT pose"), (ax[1], T_pred, "predicted pose")):
+        pc = world_map.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        sel = frustum_mask(pc, query["K"].astype(np.float64), w, h)
+        pc = pc[sel][:: max(1, sel.sum() // 3000)]
+        uv = pc[:, :2] / pc[:, 2:3] * [query["K"][0, 0], query["K"][1, 1]] + query["K"][:2, 2]
+        v = max(1.0, np.abs(img).max() / 2)
+        a.imshow(img, cmap="gray_r", vmin=-v, vmax=v)
+        a.scatter(uv[:, 0], uv[:, 1], c=pc[:, 2], s=0.4, cmap="jet", alpha=0.6)
+        a.set_xlim(0, w)
+        a.set_ylim(h, 0)
+        a.set_title(name)
+        a.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+
+
+def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool) -> str:
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "R@1", "R@5", "R@10", "oracle %", "distinct top-1", "2D->2D %", "ms/query"]
+    if official:
+        cols += ["official top10-min RE", "TE"]
+    lines = []
+    for split, per_rep in results.items():
+        lines.append(f"\n{split} split (LCD retrieval, strict protocol: top-1 pose, all queries; success = TE < 0.5 m and RE < 5 deg)")
+        lines.append("| representation | " + " | ".join(cols) + " |")
+        lines.append("|" + "---|" * (len(cols) + 1))
+        for rep, m in per_rep.items():
+            row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}",
+                   f"{100 * m['success']:.1f}", f"{100 * m['R@1']:.1f}", f"{100 * m['R@5']:.1f}", f"{100 * m['R@10']:.1f}",
+                   f"{100 * m['oracle_success']:.1f}", f"{m['distinct_top1']} / {m['queries']}" if "distinct_top1" in m else "-",
+                   f"{100 * m['xcond_success']:.1f}" if "xcond_success" in m else "-", f"{m['ms_per_query']:.1f}"]
+            if official:
+                row += [f"{m['official_top10_min_RE']:.2f}", f"{m['official_top10_min_TE']:.3f}"] if "official_top10_min_RE" in m else ["-", "-"]
+            lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
+    cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "label w", "cell scale px", "ms/query"]
+    lines = []
+    for split, per_rep in results.items():
+        lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + inverse camera projection; all queries;"
+                     " frustum AUC: 0.5 = no better than chance at ranking points inside;"
+                     " pose = orientation search at the position prior, then robust LM in rotation and translation;"
+                     " label w, cell scale = the pose stage's calibration for that labeller, measured on training-split windows;"
+                     " GT frustum labels = the ceiling of this pose stage)")
+        lines.append("| representation | " + " | ".join(cols) + " |")
+        lines.append("|" + "---|" * (len(cols) + 1))
+        for rep, m in per_rep.items():
+            row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
+                   f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
+                   f"{m['frustum_auc']:.3f}" if "frustum_auc" in m else "-",
+                   f"{m['label_weight']:g}" if "label_weight" in m else "-",
+                   " / ".join(f"{x:.0f}" for x in m["cell_scale_px"]) if "cell_scale_px" in m else "-", f"{m['ms_per_query']:.1f}"]
+            lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def data_fingerprint(raw: Path) -> Optional[str]:
+    """One hex string for the generated sequences (their ``events_sha1`` in the manifest):
+    two runs with equal fingerprints trained and tested on bit-identical events."""
+
+    try:
+        seqs = json.loads((raw / "manifest.json").read_text())["sequences"]
+        parts = [f"{name}:{seqs[name]['events_sha1']}" for name in sorted(seqs)]
+    except (OSError, KeyError, ValueError):
+        return None  # data made by an older generator (no fingerprints)
+    return hashlib.sha1(",".join(parts).encode()).hexdigest()[:12]
