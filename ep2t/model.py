@@ -317,8 +317,6 @@ class LocalAggregation(nn.Module):
         return torch.where(far, idx[..., :1].expand_as(idx), idx)
 
     def forward(self, points: Tensor, polarity: Tensor, mask: Tensor, centres: Tensor, impl: str = "fast") -> Tensor:
-        b, n, _ = points.shape
-        m = centres.shape[0]
         idx = self.neighbours(points, mask, centres, impl)
         nonempty = mask.any(1)  # [B]
         if self.lean and self.training and torch.is_grad_enabled() and impl == "fast" and self._lean_ok(idx, nonempty):
