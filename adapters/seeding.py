@@ -32,23 +32,24 @@ def part_seed(seed: int, part: str) -> int:
 
 
 @contextlib.contextmanager
-def seeded(seed: int, part: str) -> Iterator[None]:
-    """Inside: the CPU and CUDA generators are seeded from ``(seed, part)``; outside, they are
-    restored to their state before the block."""
+def _reseeded(seed_of) -> Iterator[None]:
+    """The CPU and (initialised) CUDA generators seeded with ``seed_of()`` inside the block and
+    restored to their state before it afterwards."""
     devices = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
     with torch.random.fork_rng(devices=devices):
-        torch.manual_seed(part_seed(seed, part))
+        torch.manual_seed(seed_of())
         yield
 
 
-@contextlib.contextmanager
-def independent() -> Iterator[None]:
+def seeded(seed: int, part: str):
+    """Inside: the generators are seeded from ``(seed, part)``; outside, they are restored."""
+    return _reseeded(lambda: part_seed(seed, part))
+
+
+def independent():
     """Inside: a stream drawn from the current one (deterministic, uncorrelated with what the
     enclosing code draws next); outside, the enclosing stream continues as if nothing ran."""
-    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
-    with torch.random.fork_rng(devices=devices):
-        torch.manual_seed(int(torch.randint(0, 2**62, (1,))) ^ 0x5DEECE66D)
-        yield
+    return _reseeded(lambda: int(torch.randint(0, 2**62, (1,))) ^ 0x5DEECE66D)
 
 
 def init_digest(named: Iterable[Tuple[str, Tensor]]) -> str:

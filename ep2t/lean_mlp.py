@@ -173,7 +173,7 @@ class _MLPMax(torch.autograd.Function):
         net.set_stats(mom, gammas[-1], betas[-1])
         stats.append(mom.mean_var())
         out = net.act(L - 1, z_win)
-        ctx.save_for_backward(feats, centres, idx, z_store if z_store is not None else feats.new_empty(0), z_win, winners, *params,
+        ctx.save_for_backward(feats, centres, idx, z_store if z_store is not None else feats.new_empty(0), z_win, winners, out, *params,
                               *net.mu, *net.inv, *net.scale)
         ctx.eps, ctx.n_layers = eps, n_layers
         packed = torch.cat([torch.cat([m, v]) for m, v in stats])
@@ -184,11 +184,11 @@ class _MLPMax(torch.autograd.Function):
     def backward(ctx, g_out, _g_stats):
         L = ctx.n_layers
         saved = ctx.saved_tensors
-        feats, centres, idx, z_store, z_win, winners = saved[:6]
-        weights = saved[6 : 6 + L]
+        feats, centres, idx, z_store, z_win, winners, out = saved[:7]
+        weights = saved[7 : 7 + L]
         net = _Layers(feats, centres, idx, weights, ctx.eps)
         # the forward's own normalisation constants, so that rebuilt activations are bitwise its
-        betas, per_layer = saved[6 + 2 * L : 6 + 3 * L], saved[6 + 3 * L :]
+        betas, per_layer = saved[7 + 2 * L : 7 + 3 * L], saved[7 + 3 * L :]
         for l in range(L):
             net.set_constants(*(per_layer[i * L + l] for i in range(3)), betas[l])
         k, n = net.k, net.pairs * net.k
@@ -199,7 +199,7 @@ class _MLPMax(torch.autograd.Function):
         d_centres = torch.zeros_like(centres) if want_x else None
 
         # the last layer: dy is the max's gradient at the winning rows
-        g = g_out * (net.act(L - 1, z_win) > 0)
+        g = g_out * (out > 0)
         s_dy, s_dyx = net.sums(L - 1, g, z_win)
         d_gamma[-1], d_beta[-1] = s_dyx, s_dy
         dy_next = z_store.new_empty(n, weights[-2].shape[0]) if L > 1 else None

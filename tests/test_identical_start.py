@@ -13,13 +13,8 @@ from tasks.registration import DeepI2PModel, LCDModel, Profile
 
 
 def _shared(models):
-    """name -> tensor of the parameters a pair shares (see common.shared_init_digest)."""
-    out = {}
-    for key in sorted(models):
-        m = models[key]
-        items = m.shared_parameters() if hasattr(m, "shared_parameters") else list(m.named_parameters())
-        out.update({f"{key}.{n}": p.detach().clone() for n, p in items})
-    return out
+    """name -> tensor of the parameters a pair shares."""
+    return {n: p.detach().clone() for n, p in common.shared_parameters(models)}
 
 
 BUILDERS = {

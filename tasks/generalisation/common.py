@@ -20,7 +20,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -108,16 +108,21 @@ def make_ep2t(cfg: Any, seed: int):
         return EP2T(EP2TConfig(centres=tuple(cfg.ep2t_centres), k=cfg.ep2t_k))
 
 
-def shared_init_digest(models: Dict[str, Any]) -> str:
-    """SHA-256 of the initial parameters an A/B pair shares (``backbone_init_sha256``): every
-    model of the dict in key order; an injected network contributes its native
-    representation and backbone as the plain baseline has them (never EP2T)."""
+def shared_parameters(models: Dict[str, Any]) -> List[Tuple[str, Any]]:
+    """``(name, tensor)`` of the parameters an A/B pair shares: every model of the dict in key
+    order; an injected network contributes its native representation and backbone as the
+    plain baseline has them (never EP2T)."""
     named = []
     for key in sorted(models):
         m = models[key]
         items = m.shared_parameters() if hasattr(m, "shared_parameters") else list(m.named_parameters())
         named += [(f"{key}.{n}", p) for n, p in items]
-    return init_digest(named)
+    return named
+
+
+def shared_init_digest(models: Dict[str, Any]) -> str:
+    """SHA-256 of :func:`shared_parameters` (``backbone_init_sha256``)."""
+    return init_digest(shared_parameters(models))
 
 
 def subsample(ev: np.ndarray, n: int, seed: int) -> np.ndarray:
