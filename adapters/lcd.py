@@ -167,6 +167,7 @@ def lcd_loss(desc2d: Tensor, desc3d: Tensor, recon2d: Optional[Tensor], target2d
     """The LCD objective; returns the terms and their sum under ``"loss"``
     (``same_place``, ``mining``: see :func:`triplet_loss`)."""
     out = {"triplet": triplet_loss(desc2d, desc3d, margin, same_place, mining), "chamfer": chamfer(recon3d, points)}
-    out["recon2d"] = F.mse_loss(recon2d, target2d) if recon2d is not None else desc2d.new_zeros(())
+    # the target is the input grid, detached: a learned tensoriser (EP2T) must not lower this term by shrinking its own output
+    out["recon2d"] = F.mse_loss(recon2d, target2d.detach()) if recon2d is not None else desc2d.new_zeros(())
     out["loss"] = out["triplet"] + out["chamfer"] + out["recon2d"]
     return out

@@ -9,7 +9,7 @@ is redrawn deterministically: attempt ``k`` of seed ``s`` draws its flights' pat
 written to the cache's ``manifest.json`` by the builder (``queries``, ``oracle_success`` per
 split), so they cost nothing once a world exists.
 
-Folders: ``<work>/data_<profile>_seed<s>_v5[_redraw<k>]/{raw, cache_v10}``.
+Folders: ``<work>/data_<profile>_seed<s>_v6[_redraw<k>]/{raw, cache_v10}``.
 """
 from __future__ import annotations
 
@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
 # bump when the generator changes (v4: BLAS-free rendering; v5: repeated flights revisit
-# orientations (angle jitter, bounded look distance) at a normalised speed)
-WORLD_VERSION = "v5"
+# orientations (angle jitter, bounded look distance) at a normalised speed; v6: the contrast
+# threshold set per world by an event-rate pilot)
+WORLD_VERSION = "v6"
 # bump when the E2P samples change (v4: scene points for DeepI2P; v5: overlapping test windows;
 # v6: 1 ms refractory filter, overlapping challenging windows; v8: 6 m scene radius, scene points from their own random stream;
 # v9: the build id that readers check; v10: queries and retrieval oracle per split in the manifest)

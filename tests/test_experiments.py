@@ -31,7 +31,7 @@ def _run(argv, work, out):
 def test_flow_experiment(work, tmp_path, model):
     m = _run(["flow", "train", "--model", model], work, tmp_path / "f")
     metrics = {(r["experiment"], r["metric"]) for r in m["rows"]}
-    assert metrics == {("flow dt=1", "AEE (px)"), ("flow dt=1", "outliers %"), ("flow dt=4", "AEE (px)"), ("flow dt=4", "outliers %")}
+    assert metrics == {("flow dt=1", "AEE (px)"), ("flow dt=1", "outliers % (EE > 3 px)"), ("flow dt=4", "AEE (px)"), ("flow dt=4", "outliers % (EE > 3 px)")}
     for r in m["rows"]:
         assert all(isinstance(r[k], float) and r[k] == r[k] for k in ("reference", "baseline", "ep2t"))
     for v in ("baseline", "ep2t"):
@@ -273,3 +273,23 @@ def test_affine_align_fits_offset_and_scale():
     np.testing.assert_allclose(affine_align(-3.0 * t + 7.0, t), t, atol=1e-5)  # any a != 0, b is undone
     flat = affine_align(np.zeros_like(t), t)  # no structure: the best constant, the frame's mean
     np.testing.assert_allclose(flat, np.full_like(t, t.mean()), atol=1e-5)
+
+
+def test_a_stored_variant_with_other_options_is_never_merged(work, tmp_path, capsys):
+    """A variant stored by an earlier run in the same folder is shown beside this run's only when
+    its experiment, data, seed and config equal this run's; otherwise it is dropped, naming why."""
+    from tasks.generalisation.runner import merge_results
+
+    out = tmp_path / "f"
+    _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], work, out)
+    same = _run(["flow", "train", "--model", "evflownet", "--ep2t"], work, out)
+    assert set(same["results"]) == {"baseline", "ep2t"}  # same options: the pair is shown
+    capsys.readouterr()
+    other = _run(["flow", "train", "--model", "evflownet", "--ep2t", "--seed", "1", "--epochs", "2"], work, out)
+    assert set(other["results"]) == {"ep2t"}  # the seed-0 baseline is not put beside a seed-1 EP2T run
+    assert all("baseline" not in r for r in other["rows"])  # its column is empty
+    printed = capsys.readouterr().out
+    assert "stored 'baseline' results are not shown" in printed and "seed: stored 0 vs now 1" in printed and "epochs=" in printed
+    key = {"seed": 0, "cfg": {"epochs": 1}}
+    kept = merge_results({"a": {"run_key": key}, "b": {"run_key": dict(key, seed=2)}, "c": {}}, {}, key, log=lambda m: None)
+    assert set(kept) == {"a"}

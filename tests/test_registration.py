@@ -99,6 +99,12 @@ def test_lcd_modules_and_losses():
         assert triplet_loss(e, e.roll(1, 0), mining=mining).item() > 0
     loss = lcd_loss(d, d3, rec, tgt, rec3, pts)
     loss["loss"].backward()
+    # the 2D target (the input grid itself) is detached: a learned grid gets no gradient from
+    # the reconstruction term through the target, so it cannot lower it by shrinking
+    grid = torch.randn(2, 3, 8, 8, requires_grad=True)
+    rec2d = torch.zeros(2, 3, 8, 8, requires_grad=True)
+    lcd_loss(torch.randn(2, 4), torch.randn(2, 4), rec2d, grid, torch.zeros(2, 5, 3), torch.zeros(2, 5, 3))["recon2d"].backward()
+    assert grid.grad is None and rec2d.grad.abs().sum() > 0
     enc = PointFeatureEncoder(8, 16)
     feats = torch.randn(2, 5, 8)
     mask = torch.tensor([[True] * 5, [False] * 5])
@@ -154,7 +160,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     assert len({v["backbone"] for v in sha["lcd"].values()}) == 1 and set(sha["lcd"]) == set(metrics) - {"random"}
     assert len({v["backbone"] for v in sha["deepi2p"].values()}) == 1 and set(sha["deepi2p"]) == {"gray", "estat", "ep2t"}
     d = json.loads((tmp_path / "run" / "metrics.json").read_text())["results_deepi2p"]["test"]
-    assert set(d) == {"gray", "estat", "ep2t", "prior", "gt_labels"}  # DeepI2P takes the grid representations
+    assert set(d) == {"gray", "estat", "ep2t", "prior", "nearest_camera", "gt_labels"}  # DeepI2P takes the grid representations
+    assert "EP2T (E2PNet), frozen from LCD" in out  # the quick profile's DeepI2P reads LCD's EP2T: the label says so
     for m in d.values():
         assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
     for rep in ("gray", "estat", "ep2t"):
@@ -185,6 +192,31 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
 
     state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
     assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run
+
+
+def test_deepi2p_references_and_the_prior_mark():
+    """The no-learning references: the nearest training camera's orientation at the prior is
+    exact when a query repeats a training view; TE is marked "= prior" when a row does not
+    beat the prior's position."""
+    from adapters.deepi2p_solver import oriented_pose
+    from tasks.registration import reference_metrics
+    from tasks.registration.report import format_deepi2p_table
+
+    rng = np.random.default_rng(0)
+    gallery = np.stack([oriented_pose(rng.uniform(-2, 2, 3), rng.uniform(0, 6.3), rng.uniform(-0.3, 0.3)) for _ in range(30)])
+    centres = -np.einsum("nji,nj->ni", gallery[:, :3, :3], gallery[:, :3, 3])
+    queries = [{"T_cw": gallery[i], "scene_prior": centres[i]} for i in range(0, 30, 3)]  # revisits, exact priors
+    refs = reference_metrics(queries, gallery, seed=0)
+    assert refs["nearest_camera"]["success"] == 1.0 and refs["nearest_camera"]["RE_mean"] < 1e-6
+    assert refs["prior"]["RE_mean"] > 20  # a random heading
+    noisy = [dict(q, scene_prior=q["scene_prior"] + rng.normal(0, 0.5, 3)) for q in queries]
+    prior = reference_metrics(noisy, gallery, seed=0)["prior"]
+    solved = dict(prior, TE_mean=0.05, TE_median=0.04)
+    table = format_deepi2p_table({"test": {"gray": dict(prior, RE_mean=3.0), "estat": solved, "prior": prior}})
+    gray_row = next(line for line in table.splitlines() if line.startswith("| Grayscale"))
+    estat_row = next(line for line in table.splitlines() if line.startswith("| E-Statistic"))
+    prior_row = next(line for line in table.splitlines() if line.startswith("| (reference) position prior, random"))
+    assert gray_row.count("(= prior)") == 2 and "(= prior)" not in estat_row and "(= prior)" not in prior_row
 
 
 def test_paper_profile_builds_paper_sized_models():

@@ -33,8 +33,8 @@ def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_the
     with pytest.raises(SystemExit, match=r"(?s)attempt 0: test: \d+ queries < 1000000.*attempt 1:"):
         prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=10 ** 6), max_attempts=2, tiny=True, log=logs.append)
     assert any("redrawing its paths as attempt 1" in m for m in logs)
-    a0 = json.loads((tmp_path / "data_tiny_seed0_v5" / "raw" / "manifest.json").read_text())
-    a1 = json.loads((tmp_path / "data_tiny_seed0_v5_redraw1" / "raw" / "manifest.json").read_text())
+    a0 = json.loads((tmp_path / "data_tiny_seed0_v6" / "raw" / "manifest.json").read_text())
+    a1 = json.loads((tmp_path / "data_tiny_seed0_v6_redraw1" / "raw" / "manifest.json").read_text())
     assert a1["attempt"] == 1 and a0["attempt"] == 0
     assert a0["sequences"]["indoor_flying4"]["events_sha1"] != a1["sequences"]["indoor_flying4"]["events_sha1"]  # another path
     # no generation allowed: reading a world that does not exist is a clear error
@@ -119,3 +119,53 @@ def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys, monkeypatch):
     assert row["attempt"] == 0 and row["normal queries"] > 0 and 0 <= row["normal GT-label %"] <= 100 and 0 <= row["chall. random %"] <= 100
     out = capsys.readouterr().out
     assert "every world within the bounds: True" in out and (tmp_path / "worlds.json").exists()
+
+
+def test_event_rate_sets_one_contrast_per_world_from_the_pilot():
+    from tasks.synthetic.world import EventRate
+
+    r = EventRate(reference_variation=2.0, reference_contrast=0.2, exponent=1.5, contrast_range=(0.1, 0.4))
+    assert r.contrast(2.0) == pytest.approx(0.2) and r.contrast(2.0 * 1.5 ** 1.5) == pytest.approx(0.3)  # C ~ v ** (1 / exponent)
+    assert r.contrast(0.1) == 0.1 and r.contrast(100.0) == 0.4  # held in its range
+
+
+def test_log_variation_predicts_the_simulator_and_normalises_the_event_count():
+    """The pilot is the mean |d log I/dt| over the pixels; the simulator's event count grows with
+    the variation and falls at least as fast as 1 / threshold."""
+    from tasks.synthetic.cli import _tiny_camera
+    from tasks.synthetic.esim import EventSimulator, SimulatorConfig, simulate
+    from tasks.synthetic.render import Renderer
+    from tasks.synthetic.scene import Scene
+    from tasks.synthetic.world import Conditions, EventRate, flight_trajectory, log_variation
+
+    cam, dur = _tiny_camera(), 0.4
+    scene = Scene.room(0)
+    traj = flight_trajectory(scene, Conditions.preset("normal", dur), 0, base_seed=7, base_only=True)
+    rate = EventRate(samples=8)
+    v = log_variation(scene, cam, traj, dur, rate)
+    # brute force: the same render pairs, the variation summed pixel by pixel
+    ren = Renderer(scene, cam)
+    ts = (np.arange(8) + 0.5) / 8 * (dur - rate.dt)
+    brute = np.mean([np.abs(np.log(ren.render(traj.pose(t + rate.dt))["irradiance"].astype(np.float64) + 1e-3)
+                            - np.log(ren.render(traj.pose(t))["irradiance"].astype(np.float64) + 1e-3)).sum() / cam.width / cam.height / rate.dt
+                     for t in ts])
+    assert v == pytest.approx(brute, rel=1e-9) and v > 0
+
+    def events(contrast, speed):
+        cfg = SimulatorConfig(contrast=contrast, sigma=0.0, min_dt=2e-3)
+        fast = flight_trajectory(scene, Conditions.preset("normal", dur), 0, base_seed=7, base_only=True)
+        fast.duration /= speed  # the same path flown `speed` times faster: `speed` times the variation per second
+        ev, _ = simulate(lambda t: ren.render(fast.pose(t))["irradiance"], 0.0, dur / speed, EventSimulator(cam.height, cam.width, cfg, 0))
+        return len(ev) * speed / dur / (cam.width * cam.height)  # events per pixel per second of the slow flight
+    n1, n2 = events(0.1, 1.0), events(0.2, 1.0)
+    assert 1.8 < n1 / n2 < 4.0  # count ~ threshold ** -exponent, exponent >= 1
+    assert 0.15 < n2 * 0.2 / v < 1.5  # and ~ variation / threshold at the reference threshold
+
+
+def test_e2p_world_records_and_uses_its_normalised_contrast(tmp_path):
+    from tasks.synthetic.cli import run_preset
+
+    info = run_preset("e2p", tmp_path, seed=0, tiny=True, duration=0.3)
+    er = info["event_rate"]
+    assert er["contrast_range"][0] <= er["contrast"] <= er["contrast_range"][1] and er["pilot_log_variation_per_pixel_s"] > 0
+    assert all(abs(s["contrast"] - er["contrast"]) < 1e-6 for s in info["sequences"].values())  # one sensor for all flights

@@ -324,7 +324,7 @@ def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
     rows = []
     any_res = next(iter(results.values()))
     for dt in (k for k in any_res if k.startswith("dt")):
-        for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers %", "outlier_pct", "zero_flow_outlier_pct")):
+        for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers % (EE > 3 px)", "outlier_pct", "zero_flow_outlier_pct")):
             rows.append({"experiment": f"flow dt={dt[2:]}", "dataset": args.dataset, "model": args.model, "metric": metric,
                          "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()}})
     return rows

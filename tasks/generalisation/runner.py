@@ -40,6 +40,35 @@ def _public(res: Dict) -> Dict:
     return {k: v for k, v in res.items() if not k.startswith("_")}
 
 
+def run_key(name: str, args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
+    """What a variant's results depend on besides the variant: a stored result is shown beside
+    this run's only when its key is equal (see :func:`merge_results`)."""
+    return {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
+            "seed": args.seed, "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
+
+
+def merge_results(stored: Dict[str, Dict], current: Dict[str, Dict], key: Dict[str, Any],
+                  log: Callable[[str], None] = print) -> Dict[str, Dict]:
+    """This run's variants, plus the stored ones (from an earlier run in the same folder) whose
+    ``run_key`` equals ``key``. A stored variant with another key is dropped, naming the
+    difference: a 2-epoch seed-1 run is never printed beside a 12-epoch seed-0 baseline."""
+    merged = dict(current)
+    for v, res in stored.items():
+        if v in current:
+            continue
+        old = res.get("run_key")
+        if old == key:
+            merged[v] = res
+            continue
+        diff = "no run key (older run)" if old is None else ", ".join(
+            f"{k}: stored {old.get(k)!r} vs now {key[k]!r}" for k in key if old.get(k) != key[k] and k != "cfg")
+        if old is not None and old.get("cfg") != key["cfg"]:
+            cfg_diff = [f"{k}={old['cfg'].get(k)!r} vs {v2!r}" for k, v2 in key["cfg"].items() if old["cfg"].get(k) != v2]
+            diff = ", ".join(filter(None, [diff, "cfg " + "; ".join(cfg_diff)]))
+        log(f"note: the stored '{v}' results are not shown ({diff}); rerun that variant with these options to compare")
+    return merged
+
+
 def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test_ds, collate: Callable, build: Callable,
                    optimisers: Callable, step: Optional[Callable], evaluate: Callable, rows: Callable, figures: Callable,
                    stages: Optional[Callable] = None, on_epoch_end: Optional[Callable] = None, select: Optional[Callable] = None) -> Dict:
@@ -101,6 +130,7 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
             res = evaluate(models)
             res["train_wall_s"] = round(train_s, 1)
             res["backbone_init_sha256"] = init_sha
+            res["run_key"] = run_key(name, args, cfg)
             res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
             figures(vdir, v, res, args)
             common.write_json(vdir / "metrics.json", _public(res))
@@ -113,7 +143,7 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
         head = f"{name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - t_all:.0f} s"
         common.write_json(out / "config.json", {"experiment": name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
         prev = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
-        merged = {**prev.get("results", {}), **results}
+        merged = merge_results(prev.get("results", {}), results, run_key(name, args, cfg))
         common.write_json(out / "metrics.json", {"results": merged, "rows": rows(args, merged), "train": train_info, "label": label})
         (out / "table.md").write_text(head + "\n\n" + common.table3(rows(args, merged)) + "\n")
         print("\n" + head)

@@ -8,7 +8,7 @@ from typing import Dict, List
 import numpy as np
 
 from adapters.deepi2p_solver import oriented_pose
-from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
+from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, pose_errors
 
 from ..data.e2p import retrieval_oracle
 
@@ -65,8 +65,10 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) -> Dict[str, Dict[str, float]]:
-    """Trivial references: uniformly random retrieval (exact expectation over the gallery) and
-    the position prior with a random heading (DeepI2P's input without any learning)."""
+    """Trivial references: uniformly random retrieval (exact expectation over the gallery);
+    for DeepI2P's inputs without any learning, the position prior with a random heading
+    (``prior``) and the position prior with the orientation of the training camera nearest to
+    it (``nearest_camera``: flights that revisit a path also revisit its orientations)."""
     q_pose = np.stack([it["T_cw"] for it in q_items]).astype(np.float64)
     re, te = pose_errors(q_pose[:, None], g_pose[None])
     ok = (te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)
@@ -80,6 +82,13 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
         rng = np.random.default_rng(seed)
         T = np.stack([oriented_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
         out["prior"] = {**_pose_metrics(q_items, T), "ms_per_query": 0.0}
+        priors = np.stack([it["scene_prior"] for it in q_items]).astype(np.float64)  # [Q, 3]
+        nearest = np.linalg.norm(priors[:, None] - camera_centre(g_pose)[None], axis=-1).argmin(1)  # [Q]
+        R = g_pose[nearest, :3, :3]
+        T = np.tile(np.eye(4), (len(q_items), 1, 1))
+        T[:, :3, :3] = R
+        T[:, :3, 3] = -np.einsum("qij,qj->qi", R, priors)  # that orientation, at the prior
+        out["nearest_camera"] = {**_pose_metrics(q_items, T), "ms_per_query": 0.0}
     return out
 
 

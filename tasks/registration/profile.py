@@ -16,7 +16,8 @@ DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs 
 LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
           "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",
           "ep2t_none": "EP2T w/o LA+STA+FP", "random": "(reference) random retrieval",
-          "prior": "(reference) position prior, random heading", "gt_labels": "(reference) GT frustum + cell labels, same pose stage"}
+          "prior": "(reference) position prior, random heading",
+          "nearest_camera": "(reference) position prior, orientation of the nearest training camera", "gt_labels": "(reference) GT frustum + cell labels, same pose stage"}
 
 
 @dataclasses.dataclass

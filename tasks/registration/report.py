@@ -63,7 +63,19 @@ def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool
     return "\n".join(lines)
 
 
-def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str:
+def _te_cell(m: Dict[str, float], key: str, prior: Optional[Dict[str, float]]) -> str:
+    """TE, marked "= prior" when the pose stage did not solve the position: its median TE is
+    not 10 % below the position prior's (then TE measures the prior's noise, not the method)."""
+    text = f"{m[key]:.3f}"
+    if prior is not None and m is not prior and m["TE_median"] > 0.9 * prior["TE_median"]:
+        text += " (= prior)"
+    return text
+
+
+def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]], ep2t_frozen_from_lcd: bool = False) -> str:
+    """``ep2t_frozen_from_lcd``: the EP2T row's tensoriser was trained with LCD and kept fixed
+    (not trained jointly with DeepI2P, as in the paper); its label says so."""
+    labels = dict(LABELS, ep2t=LABELS["ep2t"] + ", frozen from LCD") if ep2t_frozen_from_lcd else LABELS
     cols = ["RE mean", "RE med", "TE mean", "TE med", "succ %", "frustum acc %", "frustum AUC", "label w", "cell scale px", "ms/query"]
     lines = []
     for split, per_rep in results.items():
@@ -71,16 +83,19 @@ def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]]) -> str
                      " frustum AUC: 0.5 = no better than chance at ranking points inside;"
                      " pose = orientation search at the position prior, then robust LM in rotation and translation;"
                      " label w, cell scale = the pose stage's calibration for that labeller, measured on training-split windows;"
-                     " GT frustum labels = the ceiling of this pose stage)")
+                     " GT frustum labels = the ceiling of this pose stage;"
+                     " TE (= prior): median TE not 10 % below the position prior's, so the position is not solved and TE is the prior's noise)")
         lines.append("| representation | " + " | ".join(cols) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
+        prior = per_rep.get("prior")
         for rep, m in per_rep.items():
-            row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", f"{m['TE_mean']:.3f}", f"{m['TE_median']:.3f}", f"{100 * m['success']:.1f}",
+            row = [f"{m['RE_mean']:.2f}", f"{m['RE_median']:.2f}", _te_cell(m, "TE_mean", prior), _te_cell(m, "TE_median", prior),
+                   f"{100 * m['success']:.1f}",
                    f"{100 * m['frustum_acc']:.1f}" if "frustum_acc" in m else "-",
                    f"{m['frustum_auc']:.3f}" if "frustum_auc" in m else "-",
                    f"{m['label_weight']:g}" if "label_weight" in m else "-",
                    " / ".join(f"{x:.0f}" for x in m["cell_scale_px"]) if "cell_scale_px" in m else "-", f"{m['ms_per_query']:.1f}"]
-            lines.append(f"| {LABELS[rep]} | " + " | ".join(row) + " |")
+            lines.append(f"| {labels[rep]} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 

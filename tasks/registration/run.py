@@ -145,20 +145,21 @@ def run(args: argparse.Namespace) -> Dict:
         if d_reps and "prior" in refs:
             results_d[split]["gt_labels"] = eval_pose_stage(gt_labeller, items[split], prof, gt_cal)[0]
             results_d[split]["prior"] = refs["prior"]
+            results_d[split]["nearest_camera"] = refs["nearest_camera"]
     if not dist.main:
         dist.close()
         return {}
     dist.close()
     table = format_table(results, args.protocol == "official-top10-min") if reps else ""
     if d_reps:
-        table += "\n" + format_deepi2p_table(results_d)
+        table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=prof.deepi2p_ep2t == "lcd")
     table += ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
               " distinct top-1 = different gallery samples retrieved first over all queries (few = collapse onto 'hub' descriptors);"
               " 2D->2D % (challenging split) = challenging queries whose nearest normal-split query in the 2D descriptor space is within"
               " the success thresholds: does the representation look the same under the challenging conditions (no point cloud involved;"
               " random row: a random normal-split query);"
               " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
-              " DeepI2P: grayscale 7.922 / 0.370, E-Statistic 6.748 / 0.250, EP2T 5.127 / 0.164")
+              " DeepI2P, mean RE only (its TE here is bound to the position prior): grayscale 7.922 deg, E-Statistic 6.748, EP2T 5.127")
     wall = time.perf_counter() - t_start
     (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
                                                       "wall_s": wall, "config": config}, indent=2))

@@ -5,7 +5,9 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
 * ``e2p``: one room; ``indoor_flying1..4`` (normal, 10 s each, as MVSEC's E2P split:
   train 1-3, test 4) and ``indoor_flying4_challenging`` (same layout with HDR emitters,
   fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
-  and ``vector/``: the first sequence in the VECtor layout.
+  and ``vector/``: the first sequence in the VECtor layout. The world's contrast threshold
+  is set by a pilot along the base path (``tasks.synthetic.world.EventRate``), so that every
+  world gives a comparable number of events per flight; the manifest's ``event_rate`` says how.
 * ``flow``: two MVSEC-layout sequences with GT flow (``flow_train``, ``flow_test``), 5 s.
 * ``recon``: five ECD-layout sequence folders, 5 s, in a room textured almost everywhere
   (as ECD's scenes are): ``recon_seq1``, ``recon_seq4``, ``recon_seq5`` (train, as ECD's
@@ -28,7 +30,7 @@ from ..progress import progress
 from .geometry import Pinhole
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
-from .world import Conditions, record_sequence, sequence_figure, write_manifest
+from .world import Conditions, EventRate, flight_trajectory, log_variation, record_sequence, sequence_figure, write_manifest
 from .writers import write_ecd, write_mvsec, write_pcd, write_vector
 
 PRESETS = ("e2p", "flow", "recon", "recognition")
@@ -112,9 +114,23 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
             names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
                      ("recon_seq3", "normal", seed * 10 + 3), ("recon_seq4", "normal", seed * 10 + 4),
                      ("recon_seq5", "normal", seed * 10 + 5)]
+        sensor = {}
+        if preset == "e2p":
+            # one sensor threshold per world, set by a pilot along the base path, so that every
+            # world gives a comparable number of events (E2P windows) per flight
+            rate = EventRate()
+            base = flight_trajectory(scene, Conditions.preset("normal", dur), 0, base_seed=paths * 10 + 7, base_only=True)
+            variation = log_variation(scene, camera, base, dur, rate)
+            c = rate.contrast(variation)
+            sensor = {"contrast": c, "sigma": rate.sigma_ratio * c}
+            info["event_rate"] = {"pilot_log_variation_per_pixel_s": round(variation, 4), "contrast": round(c, 6),
+                                  "law": f"{rate.reference_contrast} * (variation / {rate.reference_variation}) ** (1 / {rate.exponent})",
+                                  "contrast_range": list(rate.contrast_range), "clipped": c != rate.unclipped(variation)}
         first = None
         for name, cond_name, s in names:
             cond = Conditions.preset(cond_name, dur)
+            if sensor:
+                cond = dataclasses.replace(cond, sim=dataclasses.replace(cond.sim, **sensor))
             sc = dataclasses.replace(Scene.room(seed, hdr=True), **texture) if cond.hdr else scene
             # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
             rec = _record(sc, camera, cond, s, name, base_seed=paths * 10 + 7 if preset == "e2p" else None)

@@ -79,6 +79,67 @@ def repeated_flight(base: Trajectory, rng: Optional[np.random.Generator], lo: np
     return Trajectory(way, way + flights.look_distance * _directions(yaw, pitch), base.rolls.copy(), base.duration)
 
 
+def flight_trajectory(scene: Scene, conditions: Conditions, seed: int, base_seed: Optional[int] = None,
+                      flights: RepeatedFlights = RepeatedFlights(), base_only: bool = False) -> Trajectory:
+    """The camera path of :func:`record_sequence` (same arguments); ``base_only`` (with
+    ``base_seed``) returns the shared base path without this flight's jitter."""
+    lo, hi = scene.free_space()
+    c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
+    # the path is laid out over at least 10 s, so a short recording keeps the preset's speed
+    traj = Trajectory.random(np.random.default_rng(seed if base_seed is None else base_seed), c - half, c + half,
+                             max(conditions.duration, 10.0) / conditions.speed, conditions.n_waypoints,
+                             look_spread=conditions.look_spread)
+    if base_seed is not None:
+        traj.retime(flights.speed * conditions.duration, conditions.duration)
+        traj.duration /= conditions.speed
+        traj = repeated_flight(traj, None if base_only else np.random.default_rng(seed), lo, hi, flights)
+    return traj
+
+
+@dataclasses.dataclass(frozen=True)
+class EventRate:
+    """How one world's sensor is set so that every world gives a comparable number of events.
+
+    A flight's event count grows with its log-intensity variation over the pixels and falls
+    with the contrast threshold, and the variation differs several-fold between rooms and paths
+    (texture, distance to the walls). A pilot (:func:`log_variation`) measures the variation
+    ``v`` of the base path and the threshold is set to ``reference_contrast * (v /
+    reference_variation) ** (1 / exponent)``, held in ``contrast_range``: the count goes as
+    ``v * C ** -exponent`` (faster than ``1 / C``: a lower threshold also fires on fainter
+    texture; 1.6 measured on the quick profile's worlds), so every world gives about the count
+    of a world with ``v = reference_variation`` at ``reference_contrast`` (about 140 normal test
+    windows at the quick profile). The same threshold records all flights of the world."""
+
+    reference_variation: float = 2.6  # mean |d log I/dt| per pixel (1/s)
+    reference_contrast: float = 0.2
+    exponent: float = 1.6
+    contrast_range: tuple = (0.1, 0.4)
+    sigma_ratio: float = 0.15  # per-pixel threshold spread as a share of the threshold (0.03 at 0.2)
+    samples: int = 32
+    dt: float = 5e-3
+
+    def unclipped(self, variation: float) -> float:
+        return self.reference_contrast * (variation / self.reference_variation) ** (1.0 / self.exponent)
+
+    def contrast(self, variation: float) -> float:
+        """The threshold for a world whose pilot variation is ``variation`` (per pixel per second)."""
+        lo, hi = self.contrast_range
+        return float(np.clip(self.unclipped(variation), lo, hi))
+
+
+def log_variation(scene: Scene, camera: Pinhole, traj: Trajectory, duration: float, rate: EventRate = EventRate(),
+                  eps: float = 1e-3) -> float:
+    """Mean ``|d log I / dt|`` per pixel (1/s) along ``traj``: ``rate.samples`` pairs of renders
+    ``rate.dt`` apart, evenly spread over ``[0, duration]``. Divided by a contrast threshold it
+    estimates a flight's events per pixel per second (no refractory period)."""
+    renderer = Renderer(scene, camera)
+    total = 0.0
+    for t in (np.arange(rate.samples) + 0.5) / rate.samples * (duration - rate.dt):
+        a, b = (np.log(renderer.render(traj.pose(float(u)))["irradiance"].astype(np.float64) + eps) for u in (t, t + rate.dt))
+        total += float(np.abs(b - a).mean()) / rate.dt
+    return total / rate.samples
+
+
 def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
                     progress: Optional[Callable[[float], None]] = None, lidar: bool = True,
                     base_seed: Optional[int] = None, flights: RepeatedFlights = RepeatedFlights()) -> Dict[str, np.ndarray]:
@@ -90,16 +151,7 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
     ``flights.speed`` m/s (times ``conditions.speed``). Returns numpy arrays; times in
     seconds from the sequence start.
     """
-    lo, hi = scene.free_space()
-    c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
-    # the path is laid out over at least 10 s, so a short recording keeps the preset's speed
-    traj = Trajectory.random(np.random.default_rng(seed if base_seed is None else base_seed), c - half, c + half,
-                             max(conditions.duration, 10.0) / conditions.speed, conditions.n_waypoints,
-                             look_spread=conditions.look_spread)
-    if base_seed is not None:
-        traj.retime(flights.speed * conditions.duration, conditions.duration)
-        traj.duration /= conditions.speed
-        traj = repeated_flight(traj, np.random.default_rng(seed), lo, hi, flights)
+    traj = flight_trajectory(scene, conditions, seed, base_seed, flights)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}
