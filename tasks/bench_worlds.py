@@ -18,29 +18,8 @@ from typing import Dict, List
 
 import numpy as np
 
+from .stats import parse_seeds
 from .timing import format_table
-
-
-def parse_seeds(text: str) -> List[int]:
-    """``"0-9"``, ``"0,3,5"`` or ``"0-2,7"`` -> sorted unique seeds."""
-    out = set()
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                if b < a:
-                    raise ValueError
-                out.update(range(a, b + 1))
-            else:
-                out.add(int(part))
-        except ValueError:
-            raise SystemExit(f"--seeds {text!r}: expected seeds like 0-9, 0,3,5 or 0-2,7 (non-negative, ranges ascending)") from None
-    if not out or min(out) < 0:
-        raise SystemExit(f"--seeds {text!r}: expected at least one non-negative seed")
-    return sorted(out)
 
 
 def world_row(seed: int, prof, work: Path) -> Dict[str, object]:

@@ -24,11 +24,11 @@ larger independent one.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Optional
+from typing import Dict, List, Optional
 
 import numpy as np
 
-__all__ = ["mean_sd", "paired_bootstrap", "verdict", "Comparison", "compare"]
+__all__ = ["mean_sd", "paired_bootstrap", "verdict", "Comparison", "compare", "parse_seeds"]
 
 
 def _as_runs(x, name: str) -> np.ndarray:
@@ -134,3 +134,25 @@ def compare(a, b, higher_is_better: bool = True, draws: int = 10000, seed: int =
     auto = "one training seed: the interval covers test-sample variation only" if n_seeds == 1 else ""
     return Comparison(mean_sd(a), mean_sd(b), bs["diff"], bs["lo"], bs["hi"], level, verdict(bs["lo"], bs["hi"], higher_is_better),
                       note if note is not None else auto)
+
+
+def parse_seeds(text: str) -> List[int]:
+    """``"0-9"``, ``"0,3,5"`` or ``"0-2,7"`` -> sorted unique seeds."""
+    out = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError
+                out.update(range(a, b + 1))
+            else:
+                out.add(int(part))
+        except ValueError:
+            raise SystemExit(f"--seeds {text!r}: expected seeds like 0-9, 0,3,5 or 0-2,7 (non-negative, ranges ascending)") from None
+    if not out or min(out) < 0:
+        raise SystemExit(f"--seeds {text!r}: expected at least one non-negative seed")
+    return sorted(out)

@@ -79,3 +79,34 @@ def test_verdict_and_errors():
         paired_bootstrap(np.zeros(5), np.zeros(5), block=6)
     row = compare(np.ones((2, 3)), np.ones((2, 3)) * 2, draws=100).row()
     assert row["verdict"] == "better" and row["B - A"] == "1.000"
+
+
+def test_seed_rows_give_spread_paired_interval_and_verdict():
+    """The ``--seeds`` table of a generalisation experiment, from per-seed runs: mean +- sd of
+    each variant, the paired difference, its interval and the verdict, per row."""
+    from tasks.generalisation.seeds import seed_rows, table
+
+    rng = np.random.default_rng(0)
+    frames = rng.gamma(2.0, 1.0, 200)  # per-frame difficulty, shared by both variants
+    per_seed = {}
+    for s in range(3):
+        base = frames + rng.normal(0, 0.05, 200) + 0.1 * s
+        better = base - 0.3 + rng.normal(0, 0.1, 200)  # + EP2T lowers the AEE by 0.3 on average
+        same = base + rng.normal(0, 0.05, 200)  # no effect on the second metric
+        res = {v: {"per_sample": {"dt1/AEE": list(a), "dt1/other": list(b)}} for v, a, b in
+               (("baseline", base, base), ("ep2t", better, same))}
+        res["baseline"]["per_sample"]["dt1/AEE"][5] = float("nan")  # a frame without a value is dropped, not fatal
+        rows = [{"experiment": "flow dt=1", "dataset": "synthetic", "model": "m", "metric": name, "reference": 1.0,
+                 "baseline": float(np.nanmean(res["baseline"]["per_sample"][k])), "ep2t": float(np.mean(res["ep2t"]["per_sample"][k])),
+                 "key": k, "higher": False, "block": 8} for name, k in (("AEE", "dt1/AEE"), ("other", "dt1/other"))]
+        rows.append({"experiment": "flow dt=1", "dataset": "synthetic", "model": "m", "metric": "LPIPS", "reference": "unavailable",
+                     "baseline": "unavailable", "ep2t": "unavailable"})  # a row without per-sample values
+        per_seed[s] = {"rows": rows, "results": res}
+    aee, other, lpips = seed_rows(per_seed, draws=2000)
+    assert aee["verdict"] == "better" and float(aee["difference"]) == pytest.approx(-0.3, abs=0.01) and aee["_samples"] == 199
+    lo, hi = (float(x) for x in aee["95 % CI"].strip("[]").split(","))
+    assert lo < -0.28 and hi > -0.32 and hi < 0
+    assert " +- " in aee["baseline"] and aee["seeds"] == 3
+    assert other["verdict"] == "no detectable difference"
+    assert lpips["verdict"] == "-" and lpips["baseline"] == "unavailable"
+    assert "no detectable difference" in table([aee, other, lpips])

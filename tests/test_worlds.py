@@ -103,7 +103,8 @@ def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys, monkeypatch):
     the sweep reuses it): queries and oracle per split, the random floor, the GT-label ceiling."""
     import argparse
 
-    from tasks.bench_worlds import bench_worlds, parse_seeds
+    from tasks.bench_worlds import bench_worlds
+    from tasks.stats import parse_seeds
 
     assert parse_seeds("0-2,7") == [0, 1, 2, 7] and parse_seeds("4") == [4]
     with pytest.raises(SystemExit, match="--seeds"):

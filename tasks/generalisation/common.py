@@ -6,11 +6,13 @@ Command line (each experiment)::
 
     python -m tasks <flow|reconstruction|recognition> <train|eval> --model M [--ep2t | --no-ep2t]
         [--dataset synthetic|...] [--data PATH] [--preset cpu|tiny|paper] [--config FILE.json]
-        [--epochs E] [--batch B] [--seed S] [--amp off|bf16|fp16] [--sync-bn] [--out DIR]
+        [--epochs E] [--batch B] [--seed S | --seeds 0,1,2] [--world-seed W] [--amp off|bf16|fp16] [--sync-bn] [--out DIR]
 
 Without ``--ep2t`` / ``--no-ep2t`` both variants (baseline, baseline + EP2T) are run and shown
 side by side. ``train`` trains (resuming from the checkpoint in the output folder if there is
-one) and then evaluates; ``eval`` evaluates the saved weights only.
+one) and then evaluates; ``eval`` evaluates the saved weights only. ``--seeds`` repeats the
+run per training seed and adds the spread, a paired confidence interval and a verdict per
+metric (:mod:`tasks.generalisation.seeds`); the synthetic data stay those of ``--world-seed``.
 """
 from __future__ import annotations
 
@@ -43,7 +45,9 @@ def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets:
     p.add_argument("--config", type=Path, default=None, help="JSON file of preset overrides (keys as in config.json)")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--batch", type=int, default=None, help="global batch (split over torchrun processes)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="training seed (initialisation, data order, augmentation)")
+    p.add_argument("--seeds", default=None, help="several training seeds (0,1,2 or 0-2): mean +- sd, paired CI and verdict per metric")
+    p.add_argument("--world-seed", type=int, default=0, help="the synthetic data's seed (fixed across training seeds)")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm under torchrun (CUDA)")
     p.add_argument("--device", default="auto")

@@ -29,6 +29,7 @@ from torch import nn
 from adapters.seeding import seeded
 
 from . import common
+from .seeds import run_seeds
 
 MODELS = ("evflownet", "cgan")
 DATASETS = ("synthetic", "mvsec")
@@ -223,6 +224,7 @@ def evaluate(models: Dict[str, nn.Module], name: str, ds: FlowWindows, batch: in
     for dt in ds.cfg.dts:
         idx = [k for k, it in enumerate(ds.items) if it[2] == dt]
         aee, out_, z_aee, z_out, examples = [], [], [], [], []
+        frame_aee, frame_out = [], []  # per test frame, in order (NaN: no valid pixel), for paired comparisons
         t_model = 0.0
         for s in range(0, len(idx), batch):
             items = [ds[k] for k in idx[s : s + batch]]
@@ -239,12 +241,14 @@ def evaluate(models: Dict[str, nn.Module], name: str, ds: FlowWindows, batch: in
                 za, zo, _ = flow_metrics(np.zeros_like(pred[j]), it["flow"], mask)
                 if n:
                     aee.append(a), out_.append(o), z_aee.append(za), z_out.append(zo)
+                frame_aee.append(a), frame_out.append(100 * o)
                 if len(examples) < 3 and (s + j) % max(1, len(idx) // 3) == 0:
                     examples.append((it, pred[j]))
         res[f"dt{dt}"] = {"AEE": float(np.mean(aee)), "outlier_pct": 100 * float(np.mean(out_)), "frames": len(aee),
                           "zero_flow_AEE": float(np.mean(z_aee)), "zero_flow_outlier_pct": 100 * float(np.mean(z_out)),
                           "ms_per_window": 1e3 * t_model / max(len(idx), 1)}
         res[f"_examples_dt{dt}"] = examples
+        res.setdefault("per_sample", {}).update({f"dt{dt}/AEE": frame_aee, f"dt{dt}/outlier_pct": frame_out})
     return res
 
 
@@ -295,7 +299,7 @@ def flow_figure(path: Path, examples, title: str) -> None:
 
 def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, FlowWindows]:
     if args.dataset == "synthetic":
-        root = common.synthetic_root("flow", args.work, args.seed, tiny=args.preset == "tiny") if args.data is None else args.data
+        root = common.synthetic_root("flow", args.work, args.world_seed, tiny=args.preset == "tiny") if args.data is None else args.data
         train, test = [root / "flow_train_data.hdf5"], [root / "flow_test_data.hdf5"]
     else:
         if args.data is None:
@@ -325,8 +329,11 @@ def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
     any_res = next(iter(results.values()))
     for dt in (k for k in any_res if k.startswith("dt")):
         for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers % (EE > 3 px)", "outlier_pct", "zero_flow_outlier_pct")):
+            # key / higher / block: the per-frame values behind the row, lower is better, and
+            # consecutive frames are resampled in blocks of 8 (they are correlated)
             rows.append({"experiment": f"flow dt={dt[2:]}", "dataset": args.dataset, "model": args.model, "metric": metric,
-                         "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()}})
+                         "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()},
+                         "key": f"{dt}/{key}", "higher": False, "block": 8})
     return rows
 
 
@@ -340,4 +347,4 @@ def add_parser(sub) -> None:
     common.add_common_args(p, MODELS, DATASETS)
     p.add_argument("--train-seqs", default="outdoor_day2", help="MVSEC training sequences (names in --data)")
     p.add_argument("--test-seqs", default="indoor_flying1,indoor_flying2,indoor_flying3,outdoor_day1")
-    p.set_defaults(fn=run)
+    p.set_defaults(fn=lambda a: run_seeds(run, a, "flow"))

@@ -23,6 +23,7 @@ from torch import nn
 from adapters.seeding import seeded
 
 from . import common
+from .seeds import run_seeds
 
 MODELS = ("est",)
 DATASETS = ("ncaltech101", "ncars")
@@ -162,7 +163,7 @@ def run(args: argparse.Namespace) -> Dict:
 
     cfg = common.resolve_config(RecogConfig.preset(args.preset), args)
     if args.data is None:
-        root = common.synthetic_root("recognition", args.work, args.seed, tiny=args.preset == "tiny")
+        root = common.synthetic_root("recognition", args.work, args.world_seed, tiny=args.preset == "tiny")
         data = root / ("ncaltech101" if args.dataset == "ncaltech101" else "ncars")
     else:
         data = args.data
@@ -205,6 +206,7 @@ def run(args: argparse.Namespace) -> Dict:
         counts = np.bincount(y, minlength=len(classes))
         return {"test": {"accuracy": float((p == y).mean()), "chance": 1.0 / len(classes), "majority": float(counts.max() / counts.sum()),
                          "test_samples": int(len(y)), "ms_per_sample": ms},
+                "per_sample": {"test/accuracy": (p == y).astype(float).tolist()},  # per test sample: correct or not
                 "_cm": cm, "_classes": classes}
 
     def figures(vdir: Path, variant: str, res: Dict, a) -> None:
@@ -218,7 +220,8 @@ def run(args: argparse.Namespace) -> Dict:
     def rows(a, results: Dict[str, Dict]) -> List[Dict]:
         r0 = next(iter(results.values()))["test"]
         return [{"experiment": "recognition", "dataset": args.dataset, "model": "est", "metric": "top-1 accuracy",
-                 "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f}", **{v: r["test"]["accuracy"] for v, r in results.items()}}]
+                 "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f}", **{v: r["test"]["accuracy"] for v, r in results.items()},
+                 "key": "test/accuracy", "higher": True, "block": 1}]
 
     return runner.run_experiment("recognition", args, cfg, splits["train"], splits["test"], collate,
                                  build=lambda v: build_model(cfg, len(classes), h, w, v == "ep2t", args.seed),
@@ -234,4 +237,4 @@ def _optimisers(models, cfg: RecogConfig):
 def add_parser(sub) -> None:
     p = sub.add_parser("recognition", help="object recognition: EST with and without EP2T (Table 3)")
     common.add_common_args(p, MODELS, DATASETS)
-    p.set_defaults(fn=run)
+    p.set_defaults(fn=lambda a: run_seeds(run, a, "recognition"))

@@ -34,6 +34,7 @@ from torch import nn
 from adapters.seeding import seeded
 
 from . import common
+from .seeds import run_seeds
 from .runner import Stage
 
 MODELS = ("cgan", "bteb")
@@ -310,10 +311,15 @@ def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.n
              "frames": len(preds), "ms_per_window": ms}
         if lp is not None:
             P, T = torch.from_numpy(preds)[:, None], torch.from_numpy(targets)[:, None]
-            r["LPIPS"] = float(torch.cat([lp(P[i : i + 16], T[i : i + 16]) for i in range(0, len(P), 16)]).mean())
+            lpips_frames = torch.cat([lp(P[i : i + 16], T[i : i + 16]) for i in range(0, len(P), 16)]).flatten().tolist()
+            r["LPIPS"] = float(np.mean(lpips_frames))
             M = torch.from_numpy(np.ascontiguousarray(refs))[:, None]
             r["mean_image_LPIPS"] = float(torch.cat([lp(M[i : i + 16], T[i : i + 16]) for i in range(0, len(T), 16)]).mean())
         res[split] = r
+        per = res.setdefault("per_sample", {})  # per test frame, in order, for paired comparisons
+        per[f"{split}/MSE"], per[f"{split}/SSIM"] = [float(a) for a, _ in m], [float(b) for _, b in m]
+        if lp is not None:
+            per[f"{split}/LPIPS"] = lpips_frames
         pick = np.linspace(0, len(preds) - 1, 3).round().astype(int)
         res[f"_examples_{split}"] = [(ds[i]["events"][0], preds[i], targets[i]) for i in pick]
     return res
@@ -346,7 +352,7 @@ def run(args: argparse.Namespace) -> Dict:
 
     cfg = common.resolve_config(ReconConfig.preset(args.preset), args)
     if args.dataset == "synthetic":
-        root = args.data or common.synthetic_root("recon", args.work, args.seed, tiny=args.preset == "tiny")
+        root = args.data or common.synthetic_root("recon", args.work, args.world_seed, tiny=args.preset == "tiny")
         train_f, test_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"], {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
     else:
         if args.data is None:
@@ -388,7 +394,8 @@ def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
                 continue
             label = f"{metric} (affine-fitted)" if args.model == "bteb" else metric  # see ALIGNMENT
             rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": label,
-                         "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()}})
+                         "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()},
+                         "key": f"{split}/{key}", "higher": key == "SSIM", "block": 8})  # per-frame values; frames are correlated
     return rows
 
 
@@ -404,4 +411,4 @@ def add_parser(sub) -> None:
     p.add_argument("--lpips-weights", type=Path, default=None, help="torchvision AlexNet ImageNet state dict (alexnet-owt-*.pth) for LPIPS")
     p.add_argument("--train-seqs", default="dynamic_6dof,boxes_6dof,poster_6dof", help="ECD sequence folders for training (in --data)")
     p.add_argument("--test-seqs", default="shapes_6dof")
-    p.set_defaults(fn=run)
+    p.set_defaults(fn=lambda a: run_seeds(run, a, "reconstruction"))

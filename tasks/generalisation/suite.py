@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Dict, List
 
-from . import common, flow, recognition, reconstruction
+from . import common, flow, recognition, reconstruction, seeds
 
 EXPERIMENTS = {"flow": flow, "reconstruction": reconstruction, "recognition": recognition}
 PAIRS = [("flow", "evflownet", "synthetic"), ("flow", "cgan", "synthetic"), ("reconstruction", "cgan", "synthetic"),
@@ -31,19 +31,22 @@ def run_all(args: argparse.Namespace) -> Dict:
     t0 = time.perf_counter()
     for exp, model, dataset in PAIRS:
         t_pair = time.perf_counter()
-        argv = ["train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work)]
+        argv = ["train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work),
+                "--world-seed", str(args.world_seed)] + (["--seeds", args.seeds] if args.seeds else [])
         if args.out:
             argv += ["--out", str(Path(args.out) / exp / f"{dataset}-{model}")]
         print(f"\n=== {exp} {model} on {dataset} ===")
         a = experiment_args(exp, argv)
         rows += a.fn(a)["rows"]
         walls.append(f"| {exp} | {model} | {dataset} | {time.perf_counter() - t_pair:.0f} |")
-    table = common.table3(rows)
+    table = seeds.table(rows) if args.seeds else common.table3(rows)
     table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet)\n"
               "| experiment | model | dataset | wall s |\n|---|---|---|---|\n" + "\n".join(walls))
     dest = Path(args.out or "runs/generalisation")
     dest.mkdir(parents=True, exist_ok=True)
-    (dest / "table.md").write_text(f"generalisation, {args.preset} preset, seed {args.seed}, {time.perf_counter() - t0:.0f} s\n\n" + table + "\n")
+    which = f"training seeds {args.seeds}" if args.seeds else f"seed {args.seed}"
+    (dest / "table.md").write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"
+                                   + table + "\n")
     print(f"\nall generalisation experiments ({args.preset} preset, {time.perf_counter() - t0:.0f} s):")
     print(table)
     print(f"written: {dest}/table.md")
@@ -53,7 +56,9 @@ def run_all(args: argparse.Namespace) -> Dict:
 def add_parser(sub) -> None:
     p = sub.add_parser("generalisation", help="train/evaluate all six (baseline, + EP2T) pairs on synthetic data; one table")
     p.add_argument("--preset", choices=common.PRESETS, default="cpu")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--seeds", default=None, help="several training seeds (0,1,2): spread, paired CI and verdict per metric")
+    p.add_argument("--world-seed", type=int, default=0, help="the synthetic data's seed")
     p.add_argument("--out", default=None)
     p.add_argument("--work", type=Path, default=Path("runs/data"))
     p.set_defaults(fn=run_all)

@@ -1,0 +1,113 @@
+"""``--seeds 0,1,2``: one generalisation experiment over several training seeds, with the
+spread of every metric and a paired confidence interval for + EP2T against the baseline.
+
+Each seed is a complete run of the experiment (both variants, the same data: the synthetic
+world is ``--world-seed``'s) in ``<out>/seed<S>/``. Every row of the single-seed table names
+the per-sample array behind it (``key``: e.g. the AEE of each test frame) and which direction
+is good (``higher``); here those arrays, ``[seeds, samples]`` per variant and the same test
+samples for both, go to :func:`tasks.stats.compare`: mean +- sd over seeds per variant, the
+difference of the means, its bootstrap interval over seeds and test samples (consecutive
+frames resampled in blocks of the row's ``block``) and the verdict (``better``, ``worse`` or
+``no detectable difference``). ``<out>/metrics.json`` keeps the per-seed, per-sample values,
+so the table can be recomputed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Callable, Dict, List
+
+import numpy as np
+
+from ..stats import compare, mean_sd, parse_seeds
+from . import common
+
+
+def _per_sample(results: Dict[int, Dict], variant: str, key: str) -> np.ndarray:
+    """``[seeds, samples]`` of one variant's per-sample values of ``key``."""
+    return np.stack([np.asarray(results[s]["results"][variant]["per_sample"][key], np.float64) for s in sorted(results)])
+
+
+def seed_rows(per_seed: Dict[int, Dict], draws: int = 10000) -> List[Dict]:
+    """One row per single-seed row: both variants' mean +- sd over seeds, ``+ EP2T - baseline``
+    with its 95 % interval and the verdict (see the module docstring)."""
+    seeds = sorted(per_seed)
+    first = per_seed[seeds[0]]["rows"]
+    out = []
+    for i, row in enumerate(first):
+        per = [per_seed[s]["rows"][i] for s in seeds]
+        r = {k: row[k] for k in ("experiment", "dataset", "model", "metric")}
+        ref = [p.get("reference") for p in per]
+        r["reference"] = float(np.mean(ref)) if all(isinstance(x, float) for x in ref) else ref[0]
+        r["seeds"] = len(seeds)
+        values = {v: [p.get(v) for p in per] for v in ("baseline", "ep2t")}
+        for v, xs in values.items():
+            if all(isinstance(x, float) for x in xs):
+                m = mean_sd(np.asarray(xs)[:, None])
+                r[v] = f"{m['mean']:.4g}" + ("" if np.isnan(m["sd"]) else f" +- {m['sd']:.2g}")
+            else:
+                r[v] = xs[0]
+        key = row.get("key")
+        if key is None or any(v not in per_seed[s]["results"] for s in seeds for v in ("baseline", "ep2t")):
+            r["difference"], r["95 % CI"], r["verdict"] = "-", "-", "-"
+            out.append(r)
+            continue
+        a, b = _per_sample(per_seed, "baseline", key), _per_sample(per_seed, "ep2t", key)
+        keep = np.isfinite(a).all(0) & np.isfinite(b).all(0)  # samples without a value (no valid pixel) in some run
+        c = compare(a[:, keep], b[:, keep], higher_is_better=row["higher"], draws=draws, block=min(row.get("block", 1), int(keep.sum())))
+        r["difference"] = f"{c.diff:+.4g}"
+        r["95 % CI"] = f"[{c.lo:+.3g}, {c.hi:+.3g}]"
+        r["verdict"] = c.verdict
+        r["_samples"] = int(keep.sum())
+        out.append(r)
+    return out
+
+
+def table(rows: List[Dict]) -> str:
+    """Markdown: the Table 3 layout with the spread, the paired difference and the verdict."""
+    cols = ["experiment", "dataset", "model", "metric", "reference", "baseline", "ep2t", "difference", "95 % CI", "verdict", "seeds"]
+    head = ["experiment", "dataset", "model", "metric", "trivial reference", "baseline (mean +- sd)", "+ EP2T (mean +- sd)",
+            "+ EP2T - baseline", "95 % CI (paired)", "verdict", "seeds"]
+
+    def f(v):
+        return "-" if v is None else (v if isinstance(v, str) else f"{v:.4g}")
+
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(f(r.get(c)) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespace, name: str) -> Dict:
+    """``run(args)`` once per seed of ``args.seeds`` (or once, as it is, without ``--seeds``)."""
+    if not getattr(args, "seeds", None):
+        return run(args)
+    seeds = parse_seeds(args.seeds)
+    base = common.out_dir(args, name)
+    per_seed: Dict[int, Dict] = {}
+    for s in seeds:
+        a = argparse.Namespace(**vars(args))
+        a.seed, a.seeds, a.out = s, None, Path(base) / f"seed{s}"
+        print(f"\n--- {name}: training seed {s} ({seeds.index(s) + 1} of {len(seeds)}) ---")
+        res = run(a)
+        if not res:  # another torchrun rank: rank 0 writes the table
+            return {}
+        per_seed[s] = res
+    rows = seed_rows(per_seed)
+    text = table(rows)
+    head = (f"{name}: {args.model} on {args.dataset} ({args.preset}); training seeds {','.join(map(str, seeds))}, "
+            f"world seed {args.world_seed}; CI: paired bootstrap over seeds and test samples")
+    base.mkdir(parents=True, exist_ok=True)
+    common.write_json(base / "metrics.json", {"seeds": seeds, "rows": rows,
+                                              "per_seed": {str(s): {"rows": r["rows"], "results": r["results"]} for s, r in per_seed.items()}})
+    (base / "table.md").write_text(head + "\n\n" + text + "\n")
+    print("\n" + head)
+    print(text)
+    print(f"written: {base}/table.md, metrics.json (per seed, per sample); per seed: seed*/")
+    return {"rows": rows, "per_seed": per_seed, "out": str(base), "seeds": seeds}
+
+
+def load_rows(path: Path) -> List[Dict]:
+    """The rows of a ``--seeds`` run's ``metrics.json`` recomputed from its per-sample values."""
+    data = json.loads(Path(path).read_text())
+    return seed_rows({int(s): r for s, r in data["per_seed"].items()})
