@@ -278,3 +278,35 @@ def test_deepi2p_reuses_a_frozen_lcd_ep2t():
         dataclasses.replace(prof, deepi2p_ep2t="shared")
     with pytest.raises(ValueError, match="multiple of 16"):
         dataclasses.replace(prof, grid=50)
+
+
+def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tmp_path, capsys):
+    """``--seeds 0,1``: a run per training seed on one world, then mean +- sd per row and, per
+    pair of representations, the paired difference on the same queries with its CI and verdict."""
+    from tasks.data.cli import build
+    from tasks.registration import run
+    from tasks.registration.seeds import run_seeds, summary_rows
+    from tasks.synthetic.cli import run_preset
+
+    run_preset("e2p", tmp_path / "raw", seed=0, tiny=True, duration=0.6)
+    build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
+                                                 "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32, scene_points=128)
+    args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / "s"), work=str(tmp_path),
+                              reps="gray,estat,ep2t", epochs=1, protocol="strict", seed=0, ablation=False, amp="off", train_seed=None,
+                              frameworks="lcd", seeds="0,1")
+    res = run_seeds(run, args)
+    assert set(res["per_seed"]) == {0, 1}
+    for s in (0, 1):
+        assert json.loads((tmp_path / "s" / f"seed{s}" / "config.json").read_text())["train_seed"] == s
+    pairs = res["summary"]["pairs"]
+    assert {(p["B"], p["A"]) for p in pairs} == {("EP2T (E2PNet)", "E-Statistic"), ("EP2T (E2PNet)", "Grayscale image")}
+    assert all(p["verdict"] in ("better", "worse", "no detectable difference") for p in pairs)
+    assert all(" +- " in v["success %"] for v in res["summary"]["variants"])
+    out = capsys.readouterr().out
+    assert "paired differences" in out and "95 % CI" in out
+    stored = json.loads((tmp_path / "s" / "metrics.json").read_text())
+    q = len(stored["per_seed"]["0"]["results"]["test"]["ep2t"]["per_sample"]["success"])
+    assert q == stored["per_seed"]["0"]["results"]["test"]["ep2t"]["queries"] > 0
+    # the table is recomputed from the stored per-query values
+    again = summary_rows({int(s): r for s, r in stored["per_seed"].items()})
+    assert [p["B - A"] for p in again["pairs"]] == [p["B - A"] for p in pairs]

@@ -22,7 +22,8 @@ def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray
     out = {"RE_mean": float(re[:, 0].mean()), "RE_median": float(np.median(re[:, 0])),
            "TE_mean": float(te[:, 0].mean()), "TE_median": float(np.median(te[:, 0])),
            "success": float(ok[:, 0].mean()), "R@1": float(ok[:, :1].any(1).mean()),
-           "R@5": float(ok[:, :5].any(1).mean()), "R@10": float(ok[:, :10].any(1).mean()), "queries": int(len(q_desc))}
+           "R@5": float(ok[:, :5].any(1).mean()), "R@10": float(ok[:, :10].any(1).mean()), "queries": int(len(q_desc)),
+           "per_sample": _per_query(re[:, 0], te[:, 0], te_thr, re_thr)}
     # retrieval collapse ("hubs"): how many different gallery samples the queries' top-1 hits
     out["distinct_top1"] = int(len(np.unique(order[:, 0])))
     # the best any retrieval could do: some gallery pose within the thresholds
@@ -97,4 +98,11 @@ def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
     T_gt = np.stack([it["T_cw"] for it in items]).astype(np.float64)
     re, te = pose_errors(T_gt, T_pred)
     return {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
-            "success": float(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).mean()), "queries": len(items)}
+            "success": float(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).mean()), "queries": len(items),
+            "per_sample": _per_query(re, te)}
+
+
+def _per_query(re: np.ndarray, te: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> Dict[str, List[float]]:
+    """Per query, in order (for paired comparisons over training seeds): success (0/1), RE, TE."""
+    return {"success": ((te < te_thr) & (re < re_thr)).astype(float).tolist(), "RE": np.asarray(re, float).tolist(),
+            "TE": np.asarray(te, float).tolist()}

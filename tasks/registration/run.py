@@ -24,6 +24,7 @@ from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from .profile import ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile
 from .report import data_fingerprint, format_deepi2p_table, format_table, projection_figure
+from .seeds import run_seeds
 
 
 def run(args: argparse.Namespace) -> Dict:
@@ -184,11 +185,14 @@ def add_parser(sub) -> None:
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
     p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
-    p.add_argument("--seed", type=int, default=0, help="the synthetic world's seed (and the training seed unless --train-seed)")
+    p.add_argument("--seed", "--world-seed", dest="seed", type=int, default=0,
+                   help="the synthetic world's seed (and the training seed unless --train-seed / --seeds)")
     p.add_argument("--train-seed", type=int, default=None, help="initialisation / sampling seed on the same data (run-to-run spread)")
+    p.add_argument("--seeds", default=None,
+                   help="several training seeds (0,1,2 or 0-2) on the same world: mean +- sd per row, paired CIs and verdicts between rows")
     p.add_argument("--min-queries", type=int, default=None, help="refuse (and redraw) a synthetic world with fewer test queries per split (default 100)")
     p.add_argument("--min-oracle", type=float, default=None,
                    help="refuse (and redraw) a synthetic world whose retrieval oracle is below this share on a test split (default 0.5)")
     p.add_argument("--frameworks", default="lcd,deepi2p", help="lcd (retrieval), deepi2p (classification + pose solve), or both")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
-    p.set_defaults(fn=run)
+    p.set_defaults(fn=lambda a: run_seeds(run, a))

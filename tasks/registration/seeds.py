@@ -1,0 +1,100 @@
+"""``python -m tasks registration --seeds 0,1,2``: the benchmark over several training seeds on
+one world, with the spread of every row and paired confidence intervals between rows.
+
+Each training seed is a complete run (``--train-seed S``, the world of ``--seed``) in
+``<out>/seed<S>/``. Per framework (LCD, DeepI2P), split and representation: mean +- sd over
+seeds of success, mean RE and mean TE. Per pair of representations (EP2T against
+E-Statistic, grayscale and EP2T w/o TR; with ``--ablation`` every variant against full
+EP2T): the difference of the means on the same test queries, its 95 % interval by the paired
+bootstrap over seeds and queries (:func:`tasks.stats.compare`; consecutive, half-overlapping
+windows resampled in blocks of 8) and the verdict. ``<out>/metrics.json`` keeps every seed's
+per-query values.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Callable, Dict, List
+
+import numpy as np
+
+from ..stats import compare, mean_sd, parse_seeds
+from .profile import LABELS
+
+PAIRS = [("ep2t", "estat"), ("ep2t", "gray"), ("ep2t", "ep2t_wo_tr")]  # (B, A): is B different from A?
+METRICS = [("success", "success %", True, 100.0), ("RE", "RE (deg)", False, 1.0), ("TE", "TE (m)", False, 1.0)]
+BLOCK = 8
+
+
+def pairs(reps: List[str], ablation: bool) -> List[tuple]:
+    """The (B, A) pairs compared for these rows."""
+    if ablation:
+        return [(v, "ep2t") for v in reps if v != "ep2t" and "ep2t" in reps]
+    return [(b, a) for b, a in PAIRS if a in reps and b in reps]
+
+
+def _values(per_seed: Dict[int, Dict], key: str, split: str, rep: str, metric: str) -> np.ndarray:
+    """``[seeds, queries]`` per-query values of one row."""
+    return np.stack([np.asarray(per_seed[s][key][split][rep]["per_sample"][metric], np.float64) for s in sorted(per_seed)])
+
+
+def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False, draws: int = 10000) -> Dict[str, List[Dict]]:
+    """``{"variants": [...], "pairs": [...]}``: per-row spread and per-pair comparisons."""
+    first = per_seed[min(per_seed)]
+    variants, compared = [], []
+    for key, framework in (("results", "LCD"), ("results_deepi2p", "DeepI2P")):
+        for split, per_rep in first.get(key, {}).items():
+            reps = [r for r, m in per_rep.items() if "per_sample" in m]
+            for rep in reps:
+                row = {"framework": framework, "split": split, "representation": LABELS[rep]}
+                for metric, label, _, scale in METRICS:
+                    m = mean_sd(scale * _values(per_seed, key, split, rep, metric))
+                    row[label] = f"{m['mean']:.3g}" + ("" if np.isnan(m["sd"]) else f" +- {m['sd']:.2g}")
+                variants.append(row)
+            for b, a in pairs(reps, ablation):
+                for metric, label, higher, scale in METRICS:
+                    c = compare(scale * _values(per_seed, key, split, a, metric), scale * _values(per_seed, key, split, b, metric),
+                                higher_is_better=higher, draws=draws, block=BLOCK)
+                    compared.append({"framework": framework, "split": split, "B": LABELS[b], "A": LABELS[a], "metric": label,
+                                     "A mean": f"{c.a['mean']:.3g}", "B mean": f"{c.b['mean']:.3g}", "B - A": f"{c.diff:+.3g}",
+                                     "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]", "verdict": c.verdict})
+    return {"variants": variants, "pairs": compared}
+
+
+def _markdown(rows: List[Dict]) -> str:
+    if not rows:
+        return "(none)"
+    cols = list(rows[0])
+    return "\n".join(["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)] + ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows])
+
+
+def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespace) -> Dict:
+    """``run(args)`` per training seed of ``args.seeds`` (or once, as it is, without it)."""
+    if not getattr(args, "seeds", None):
+        return run(args)
+    seeds = parse_seeds(args.seeds)
+    base = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S-seeds")
+    per_seed: Dict[int, Dict] = {}
+    t0 = time.perf_counter()
+    for s in seeds:
+        a = argparse.Namespace(**vars(args))
+        a.train_seed, a.seeds, a.out = s, None, str(base / f"seed{s}")
+        print(f"\n--- registration: training seed {s} ({seeds.index(s) + 1} of {len(seeds)}), world seed {args.seed} ---")
+        res = run(a)
+        if not res:  # another torchrun rank
+            return {}
+        per_seed[s] = res
+    summary = summary_rows(per_seed, getattr(args, "ablation", False))
+    head = (f"E2P registration over training seeds {','.join(map(str, seeds))} on world seed {args.seed}"
+            f" ({time.perf_counter() - t0:.0f} s); CI: paired bootstrap over seeds and test queries (blocks of {BLOCK} windows)")
+    text = (head + "\n\nper row, mean +- sd over seeds\n" + _markdown(summary["variants"])
+            + "\n\npaired differences (B - A on the same queries)\n" + _markdown(summary["pairs"]))
+    base.mkdir(parents=True, exist_ok=True)
+    (base / "metrics.json").write_text(json.dumps({"seeds": seeds, "world_seed": args.seed, **summary,
+                                                   "per_seed": {str(s): {k: r[k] for k in ("results", "results_deepi2p")} for s, r in per_seed.items()}}))
+    (base / "table.md").write_text(text + "\n")
+    print("\n" + text)
+    print(f"written: {base}/table.md, metrics.json (per seed, per query); per seed: seed*/")
+    return {"per_seed": per_seed, "summary": summary, "out": str(base)}
