@@ -317,3 +317,34 @@ def test_pcd(tmp_path):
     lines = (tmp_path / "m.pcd").read_text().splitlines()
     assert lines[-11] == "DATA ascii" and len(lines[-10:]) == 10
     np.testing.assert_allclose(np.loadtxt(lines[-10:]), pts, atol=1e-5)
+
+
+def _best_overlap(sdf_a, sdf_b, n: int = 48) -> float:
+    """Highest IoU of shape B's mask against shape A's over rotations and the instance scale
+    range (0.25-0.4 of the frame: a ratio up to 1.6 either way), centres aligned."""
+    g = np.linspace(-1.6, 1.6, n)
+    u, v = np.meshgrid(g, g)
+    a = sdf_a(u, v) < 0
+    best = 0.0
+    for ang in np.radians(np.arange(0, 180, 5)):
+        ca, sa = np.cos(ang), np.sin(ang)
+        for s in 1.6 ** np.linspace(-1, 1, 9):  # includes 1
+            uu, vv = (ca * u + sa * v) / s, (-sa * u + ca * v) / s
+            b = sdf_b(uu, vv) < 0
+            best = max(best, (a & b).sum() / max((a | b).sum(), 1))
+    return float(best)
+
+
+def test_recognition_classes_are_distinguishable_under_the_augmentations():
+    """No class is another one rotated or rescaled within the instance augmentations (the
+    stripes' sign pattern and the masks are compared over rotations and scales)."""
+    from tasks.synthetic.recognition import SHAPES, _shape_sdf
+
+    def sdf(name):
+        return lambda u, v: _shape_sdf(name, u, v)
+
+    overlaps = {(a, b): _best_overlap(sdf(a), sdf(b)) for i, a in enumerate(SHAPES) for b in SHAPES[i + 1:]}
+    assert max(overlaps.values()) < 0.9, sorted(overlaps.items(), key=lambda kv: -kv[1])[:3]
+    # the check can fail: a square turned 45 deg and shrunk is a diamond, horizontal stripes turned are vertical ones
+    assert _best_overlap(sdf("square"), lambda u, v: np.abs(u) + np.abs(v) - 0.8) > 0.9
+    assert _best_overlap(sdf("stripes"), lambda u, v: np.maximum(np.sin(u * 8) * 0.2, np.maximum(np.abs(u), np.abs(v)) - 0.8)) > 0.9

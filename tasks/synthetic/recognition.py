@@ -16,7 +16,10 @@ import numpy as np
 from .esim import EventSimulator, SimulatorConfig, simulate
 from .writers import write_ncaltech_bin, write_ncars_dat
 
-SHAPES = ["circle", "square", "triangle", "cross", "ring", "hstripes", "vstripes", "checker", "diamond", "star"]
+# every class stays distinguishable under the instance augmentations (any rotation, scale
+# 0.25-0.4 of the frame): no two are one shape rotated (horizontal / vertical stripes were)
+# or rescaled (a diamond was a square turned 45 deg, within the scale range)
+SHAPES = ["circle", "square", "triangle", "cross", "ring", "stripes", "concentric", "checker", "ellipse", "star"]
 
 
 def _shape_sdf(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -31,14 +34,14 @@ def _shape_sdf(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         return np.minimum(np.maximum(np.abs(u) - 0.8, np.abs(v) - 0.25), np.maximum(np.abs(u) - 0.25, np.abs(v) - 0.8))
     if name == "ring":
         return np.abs(np.hypot(u, v) - 0.6) - 0.18
-    if name == "hstripes":
+    if name == "stripes":
         return np.maximum(np.sin(v * 8) * 0.2, np.maximum(np.abs(u), np.abs(v)) - 0.8)
-    if name == "vstripes":
-        return np.maximum(np.sin(u * 8) * 0.2, np.maximum(np.abs(u), np.abs(v)) - 0.8)
+    if name == "concentric":  # rings inside a disc: stripes bent round its centre
+        return np.maximum(np.sin(np.hypot(u, v) * 16) * 0.2, np.hypot(u, v) - 0.85)  # two rings and a disc
     if name == "checker":
         return np.maximum(np.sin(u * 6) * np.sin(v * 6) * 0.3, np.maximum(np.abs(u), np.abs(v)) - 0.8)
-    if name == "diamond":
-        return np.abs(u) + np.abs(v) - 0.8
+    if name == "ellipse":  # 2:1, unlike any scaled circle
+        return (np.hypot(u / 0.9, v / 0.45) - 1.0) * 0.45
     if name == "star":
         r, a = np.hypot(u, v), np.arctan2(v, u)
         return r - (0.45 + 0.3 * np.cos(5 * a))
