@@ -37,6 +37,7 @@ def test_flow_experiment(work, tmp_path, model):
     for v in ("baseline", "ep2t"):
         assert (tmp_path / "f" / v / "flow_dt1.png").stat().st_size > 5000
         assert (tmp_path / "f" / v / "last.ckpt").exists()
+        assert (tmp_path / "f" / v / "best.pt").exists() and m["results"][v]["selection_split"] == "val"  # selected on flow_val
     assert m["results"]["ep2t"]["parameters"]["net"] > m["results"]["baseline"]["parameters"]["net"]
     # eval reloads the weights and reproduces the numbers
     m2 = _run(["flow", "eval", "--model", model], work, tmp_path / "f")
@@ -66,6 +67,7 @@ def test_reconstruction_experiment(work, tmp_path, model):
             assert all(isinstance(r[k], float) for k in ("reference", "baseline", "ep2t"))
         assert "unavailable" in str(rows[(f"reconstruction {split}", "LPIPS")]["baseline"]) or isinstance(rows[(f"reconstruction {split}", "LPIPS")]["baseline"], float)
     assert (tmp_path / "r" / "ep2t" / "recon_test.png").stat().st_size > 5000
+    assert m["results"]["ep2t"]["selection_split"] == "val" and m["results"]["ep2t"]["selected"]["metric"] == "MSE"
     if model == "bteb":
         # the flow network (no EP2T in it) is trained once and shared by both variants
         assert (tmp_path / "r" / "flow.ckpt").exists() and (tmp_path / "r" / "ep2t" / "recon.ckpt").exists()
@@ -117,7 +119,8 @@ def test_recognition_experiment(work, tmp_path, dataset):
     assert row["metric"] == "top-1 accuracy" and 0 <= row["baseline"] <= 1 and 0 <= row["ep2t"] <= 1
     assert (tmp_path / "c" / "ep2t" / "confusion.png").exists()
     assert (tmp_path / "c" / "baseline" / "best.pt").exists()  # selected on validation
-    assert "selected_epoch" in json.loads((tmp_path / "c" / "baseline" / "metrics.json").read_text())
+    stored = json.loads((tmp_path / "c" / "baseline" / "metrics.json").read_text())
+    assert stored["selection_split"] == "val" and stored["selected"]["metric"] == "accuracy" and stored["selected"]["split"] == "val"
 
 
 def test_config_file_and_errors(work, tmp_path):

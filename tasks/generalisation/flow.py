@@ -1,8 +1,11 @@
 """``python -m tasks flow train|eval --model evflownet|cgan``: optical flow (paper Table 3).
 
 Data: MVSEC-layout sequences with GT flow (``davis/left/flow_dist``). Synthetic default: the
-``flow`` preset of ``tasks.synthetic`` (``flow_train`` / ``flow_test``); real data:
-``--dataset mvsec --data DIR`` with ``--train-seqs`` / ``--test-seqs`` names in DIR.
+``flow`` preset of ``tasks.synthetic`` (``flow_train`` / ``flow_val`` / ``flow_test``); real data:
+``--dataset mvsec --data DIR`` with ``--train-seqs`` / ``--test-seqs`` [/ ``--val-seqs``] names in DIR.
+Model selection: after every epoch the validation AEE (every 4th window, mean over the dts)
+is measured and the best epoch's network is evaluated on test (``runner.best_on_validation``;
+without a validation sequence, the last epoch).
 
 Samples are the events between grayscale frames ``i`` and ``i + dt`` (dt = 1 and dt = 4
 frame intervals, both used for training), cropped (random crop + horizontal flip for
@@ -297,16 +300,25 @@ def flow_figure(path: Path, examples, title: str) -> None:
     plt.close(fig)
 
 
-def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, FlowWindows]:
+VAL_EVERY = 4  # validation reads every 4th window of its sequence: an epoch-selection signal at a quarter of the cost
+
+
+def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, Optional[FlowWindows], FlowWindows]:
+    """Train, validation (``None`` when real data names no ``--val-seqs``) and test windows."""
     if args.dataset == "synthetic":
         root = common.synthetic_root("flow", args.work, args.world_seed, tiny=args.preset == "tiny") if args.data is None else args.data
-        train, test = [root / "flow_train_data.hdf5"], [root / "flow_test_data.hdf5"]
+        train, val, test = [root / "flow_train_data.hdf5"], [root / "flow_val_data.hdf5"], [root / "flow_test_data.hdf5"]
     else:
         if args.data is None:
             raise SystemExit("--dataset mvsec needs --data DIR (the folder of <seq>_data.hdf5 / <seq>_gt.hdf5)")
         train = [args.data / f"{s}_data.hdf5" for s in args.train_seqs.split(",")]
+        val = [args.data / f"{s}_data.hdf5" for s in args.val_seqs.split(",")] if args.val_seqs else None
         test = [args.data / f"{s}_data.hdf5" for s in args.test_seqs.split(",")]
-    return FlowWindows(train, cfg, True, args.seed), FlowWindows(test, cfg, False, args.seed)
+    val_ds = None
+    if val is not None:
+        val_ds = FlowWindows(val, cfg, False, args.seed)
+        val_ds.items = val_ds.items[::VAL_EVERY]
+    return FlowWindows(train, cfg, True, args.seed), val_ds, FlowWindows(test, cfg, False, args.seed)
 
 
 def run(args: argparse.Namespace) -> Dict:
@@ -315,13 +327,22 @@ def run(args: argparse.Namespace) -> Dict:
     cfg = common.resolve_config(FlowConfig.preset(args.preset), args)
     if cfg.loss not in ("auto", "supervised", "photometric"):
         raise SystemExit(f"loss={cfg.loss!r} must be auto, supervised or photometric")
-    train_ds, test_ds = datasets(args, cfg)
+    train_ds, val_ds, test_ds = datasets(args, cfg)
+    selection = {}
+    if val_ds is not None:  # the epoch with the lowest validation AEE (mean over the dts) is evaluated on test
+
+        def val_aee(models) -> float:
+            res = evaluate(models, args.model, val_ds, cfg.batch, next(models["net"].parameters()).device)
+            return float(np.mean([res[f"dt{dt}"]["AEE"] for dt in cfg.dts]))
+
+        on_epoch_end, select = runner.best_on_validation(val_aee, higher=False, metric="AEE")
+        selection = {"on_epoch_end": on_epoch_end, "select": select}
     return runner.run_experiment("flow", args, cfg, train_ds, test_ds, collate,
                                  build=lambda v: build_model(args.model, cfg, v == "ep2t", args.seed),
                                  optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
                                  step=make_step(args.model, cfg),
                                  evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, next(ms["net"].parameters()).device),
-                                 rows=_rows, figures=_figures)
+                                 rows=_rows, figures=_figures, **selection)
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
@@ -347,4 +368,6 @@ def add_parser(sub) -> None:
     common.add_common_args(p, MODELS, DATASETS)
     p.add_argument("--train-seqs", default="outdoor_day2", help="MVSEC training sequences (names in --data)")
     p.add_argument("--test-seqs", default="indoor_flying1,indoor_flying2,indoor_flying3,outdoor_day1")
+    p.add_argument("--val-seqs", default=None,
+                   help="MVSEC validation sequences for epoch selection (default: none, the last epoch is evaluated; synthetic data has its own)")
     p.set_defaults(fn=lambda a: run_seeds(run, a, "flow"))

@@ -159,7 +159,6 @@ def confusion_figure(path: Path, cm: np.ndarray, classes: List[str], title: str)
 def run(args: argparse.Namespace) -> Dict:
     from ..data.recognition import ncaltech101, ncars
     from . import runner
-    from .common import write_json
 
     cfg = common.resolve_config(RecogConfig.preset(args.preset), args)
     if args.data is None:
@@ -172,31 +171,12 @@ def run(args: argparse.Namespace) -> Dict:
     classes = splits["train"].base.classes
     h, w = splits["train"].height, splits["train"].width
 
-    def on_epoch_end(models, vdir: Path):
-        if not (vdir / "last.ckpt").exists():  # a fresh run: forget a selection left by an earlier one
-            for f in ("best.pt", "best.json"):
-                (vdir / f).unlink(missing_ok=True)
+    def val_accuracy(models) -> float:
+        net = models["net"]
+        p, y, _ = predict(net, splits["val"], cfg.batch, next(net.parameters()).device)
+        return float((p == y).mean())
 
-        def fn(epoch: int) -> Dict[str, float]:
-            net = models["net"]
-            p, y, _ = predict(net, splits["val"], cfg.batch, next(net.parameters()).device)
-            acc = float((p == y).mean())
-            best = vdir / "best.json"
-            import json
-
-            if not best.exists() or acc > json.loads(best.read_text())["val_acc"]:
-                from ..engine import save_atomic
-
-                save_atomic({k: v.detach().cpu() for k, v in net.state_dict().items()}, vdir / "best.pt")
-                write_json(best, {"val_acc": acc, "epoch": epoch})
-            net.train()
-            return {"val_acc": acc}
-
-        return fn
-
-    def select(models, vdir: Path) -> None:
-        if (vdir / "best.pt").exists():
-            models["net"].load_state_dict(torch.load(vdir / "best.pt", map_location="cpu", weights_only=True))
+    on_epoch_end, select = runner.best_on_validation(val_accuracy, higher=True, metric="accuracy")
 
     def evaluate(models) -> Dict:
         net = models["net"]
@@ -210,10 +190,6 @@ def run(args: argparse.Namespace) -> Dict:
                 "_cm": cm, "_classes": classes}
 
     def figures(vdir: Path, variant: str, res: Dict, a) -> None:
-        import json
-
-        if (vdir / "best.json").exists():
-            res["selected_epoch"] = json.loads((vdir / "best.json").read_text())
         confusion_figure(vdir / "confusion.png", res["_cm"], res["_classes"],
                          f"EST ({variant}) {args.dataset}: test accuracy {res['test']['accuracy']:.3f}")
 

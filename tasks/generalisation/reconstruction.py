@@ -1,8 +1,11 @@
 """``python -m tasks reconstruction train|eval --model cgan|bteb``: event-to-image reconstruction (Table 3).
 
 Data: ECD-layout sequence folders (events.txt, images.txt + images/). Synthetic default: the
-``recon`` preset (``recon_seq1,4,5`` train, ``recon_seq3`` test, ``recon_seq2`` a challenging test:
-fast motion, HDR, low light); real data: ``--dataset ecd --data DIR --train-seqs a,b --test-seqs c``.
+``recon`` preset (``recon_seq1,4,5`` train, ``recon_seq6`` validation, ``recon_seq3`` test,
+``recon_seq2`` a challenging test: fast motion, HDR, low light); real data: ``--dataset ecd
+--data DIR --train-seqs a,b --test-seqs c [--val-seqs d]``. Model selection: after every
+epoch the validation MSE is measured and the best epoch's network is evaluated on test
+(``runner.best_on_validation``; without a validation sequence, the last epoch).
 
 * cGAN (supervised, pix2pix): the window is centred on a frame's timestamp (one frame
   interval long) and the target is that frame.
@@ -354,15 +357,29 @@ def run(args: argparse.Namespace) -> Dict:
     if args.dataset == "synthetic":
         root = args.data or common.synthetic_root("recon", args.work, args.world_seed, tiny=args.preset == "tiny")
         train_f, test_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"], {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
+        val_f = [root / "recon_seq6"]
     else:
         if args.data is None:
             raise SystemExit("--dataset ecd needs --data DIR holding the ECD sequence folders")
         train_f = [args.data / s for s in args.train_seqs.split(",")]
         test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
+        val_f = [args.data / s for s in args.val_seqs.split(",")] if args.val_seqs else None
     align = "centre" if args.model == "cgan" else "end"
     train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
     flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None
     tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
+    selection = {}
+    if val_f is not None:  # the epoch with the lowest validation MSE is evaluated on test
+        val_ds = ReconWindows(val_f, cfg, False, args.seed, align)
+
+        def val_mse(models) -> float:
+            preds, targets, _ = reconstruct(models, args.model, val_ds, cfg.batch, next(models["net"].parameters()).device)
+            if args.model == "bteb":  # the same per-frame affine fit as the test metrics
+                preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
+            return float(np.mean([image_metrics(p, t)[0] for p, t in zip(preds, targets)]))
+
+        on_epoch_end, select = runner.best_on_validation(val_mse, higher=False, metric="MSE")
+        selection = {"on_epoch_end": on_epoch_end, "select": select}
     c = cfg.crop
     h, w = train_ds.frames[0].shape[1:]
     mean_image = np.concatenate([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255
@@ -380,7 +397,7 @@ def run(args: argparse.Namespace) -> Dict:
                                  step=cgan_step, stages=bteb_stages if args.model == "bteb" else None,
                                  evaluate=lambda ms: evaluate(ms, args.model, tests, mean_image, cfg.batch,
                                                               next(ms["net"].parameters()).device, args.lpips_weights),
-                                 rows=_rows, figures=_figures)
+                                 rows=_rows, figures=_figures, **selection)
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
@@ -411,4 +428,5 @@ def add_parser(sub) -> None:
     p.add_argument("--lpips-weights", type=Path, default=None, help="torchvision AlexNet ImageNet state dict (alexnet-owt-*.pth) for LPIPS")
     p.add_argument("--train-seqs", default="dynamic_6dof,boxes_6dof,poster_6dof", help="ECD sequence folders for training (in --data)")
     p.add_argument("--test-seqs", default="shapes_6dof")
+    p.add_argument("--val-seqs", default=None, help="ECD validation sequences for epoch selection (default: none, the last epoch is evaluated)")
     p.set_defaults(fn=lambda a: run_seeds(run, a, "reconstruction"))

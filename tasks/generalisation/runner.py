@@ -14,7 +14,7 @@ import argparse
 import dataclasses
 import json
 import time
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import torch
 
@@ -38,6 +38,44 @@ class Stage:
 
 def _public(res: Dict) -> Dict:
     return {k: v for k, v in res.items() if not k.startswith("_")}
+
+
+def best_on_validation(score: Callable[[Dict[str, torch.nn.Module]], float], higher: bool, metric: str,
+                       keep: Tuple[str, ...] = ("net",)) -> Tuple[Callable, Callable]:
+    """``(on_epoch_end, select)`` for :func:`run_experiment`: epoch selection on the validation split.
+
+    After every training epoch ``score(models)`` (on validation, never test) is compared with the
+    best so far; the best epoch's weights of the models in ``keep`` go to ``<variant>/best.pt``
+    (atomic) and ``best.json`` (``{metric, "value", "epoch"}``); ``select`` loads them before the
+    test evaluation, which therefore reads the test split once, at the end. A fresh training run
+    (no checkpoint in the variant folder) first forgets an earlier run's selection."""
+    from ..engine import save_atomic
+
+    def on_epoch_end(models, vdir):
+        if not list(vdir.glob("*.ckpt")):
+            for f in ("best.pt", "best.json"):
+                (vdir / f).unlink(missing_ok=True)
+
+        def fn(epoch: int) -> Dict[str, float]:
+            value = float(score(models))
+            best = vdir / "best.json"
+            old = json.loads(best.read_text())["value"] if best.exists() else None
+            if old is None or (value > old if higher else value < old):
+                save_atomic({k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in keep}, vdir / "best.pt")
+                common.write_json(best, {"metric": metric, "value": value, "epoch": epoch, "split": "val"})
+            for m in models.values():
+                m.train()
+            return {f"val_{metric}": value}
+
+        return fn
+
+    def select(models, vdir) -> None:
+        if (vdir / "best.pt").exists():
+            state = torch.load(vdir / "best.pt", map_location="cpu", weights_only=True)
+            for k, sd in state.items():
+                models[k].load_state_dict(sd)
+
+    return on_epoch_end, select
 
 
 def run_key(name: str, args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
@@ -104,7 +142,8 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
                                 {k: scheds[k] for k in st.models if k in scheds},
                                 config={"experiment": name, "model": args.model, "variant": "shared" if st.shared else v, "dataset": args.dataset,
                                         "stage": st.name, "seed": args.seed, "cfg": dataclasses.asdict(cfg)},
-                                on_epoch_end=on_epoch_end(models, vdir) if on_epoch_end is not None else None)
+                                # validation selects the variant's own models, not a stage both variants share
+                                on_epoch_end=on_epoch_end(models, vdir) if on_epoch_end is not None and not st.shared else None)
                 if args.action == "train":
                     if dist.main:
                         vdir.mkdir(parents=True, exist_ok=True)
@@ -131,6 +170,10 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
             res["train_wall_s"] = round(train_s, 1)
             res["backbone_init_sha256"] = init_sha
             res["run_key"] = run_key(name, args, cfg)
+            best = vdir / "best.json"
+            res["selection_split"] = "val" if best.exists() else "none (last epoch)"
+            if best.exists():
+                res["selected"] = json.loads(best.read_text())
             res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
             figures(vdir, v, res, args)
             common.write_json(vdir / "metrics.json", _public(res))

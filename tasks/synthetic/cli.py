@@ -8,10 +8,12 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
   and ``vector/``: the first sequence in the VECtor layout. The world's contrast threshold
   is set by a pilot along the base path (``tasks.synthetic.world.EventRate``), so that every
   world gives a comparable number of events per flight; the manifest's ``event_rate`` says how.
-* ``flow``: two MVSEC-layout sequences with GT flow (``flow_train``, ``flow_test``), 5 s.
-* ``recon``: five ECD-layout sequence folders, 5 s, in a room textured almost everywhere
+* ``flow``: three MVSEC-layout sequences with GT flow (``flow_train``, ``flow_val`` for
+  model selection, ``flow_test``), 5 s.
+* ``recon``: six ECD-layout sequence folders, 5 s, in a room textured almost everywhere
   (as ECD's scenes are): ``recon_seq1``, ``recon_seq4``, ``recon_seq5`` (train, as ECD's
-  several training sequences), ``recon_seq3`` (test), ``recon_seq2`` (challenging test).
+  several training sequences), ``recon_seq6`` (validation: model selection), ``recon_seq3``
+  (test), ``recon_seq2`` (challenging test).
 * ``recognition``: an N-Caltech101-like tree of ``.bin`` files and an N-Cars-like tree of
   ``.dat`` files.
 Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequence.
@@ -109,11 +111,11 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
             names = [(f"indoor_flying{i}", "normal", paths * 10 + i) for i in (1, 2, 3, 4)]
             names.append(("indoor_flying4_challenging", "challenging", paths * 10 + 4))
         elif preset == "flow":
-            names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2)]
+            names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3)]
         else:
             names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
                      ("recon_seq3", "normal", seed * 10 + 3), ("recon_seq4", "normal", seed * 10 + 4),
-                     ("recon_seq5", "normal", seed * 10 + 5)]
+                     ("recon_seq5", "normal", seed * 10 + 5), ("recon_seq6", "normal", seed * 10 + 6)]
         sensor = {}
         if preset == "e2p":
             # one sensor threshold per world, set by a pilot along the base path, so that every
