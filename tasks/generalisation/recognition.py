@@ -167,7 +167,8 @@ def run(args: argparse.Namespace) -> Dict:
     else:
         data = args.data
     make = ncaltech101 if args.dataset == "ncaltech101" else ncars
-    splits = {s: Recognition(make(data, s, seed=args.seed), cfg, s == "train", args.seed) for s in ("train", "val", "test")}
+    # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
+    splits = {s: Recognition(make(data, s, seed=args.world_seed), cfg, s == "train", args.seed) for s in ("train", "val", "test")}
     classes = splits["train"].base.classes
     h, w = splits["train"].height, splits["train"].width
 

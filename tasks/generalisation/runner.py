@@ -82,7 +82,7 @@ def run_key(name: str, args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     """What a variant's results depend on besides the variant: a stored result is shown beside
     this run's only when its key is equal (see :func:`merge_results`)."""
     return {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
-            "seed": args.seed, "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
+            "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
 
 
 def merge_results(stored: Dict[str, Dict], current: Dict[str, Dict], key: Dict[str, Any],

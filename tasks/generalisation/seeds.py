@@ -26,7 +26,11 @@ from . import common
 
 def _per_sample(results: Dict[int, Dict], variant: str, key: str) -> np.ndarray:
     """``[seeds, samples]`` of one variant's per-sample values of ``key``."""
-    return np.stack([np.asarray(results[s]["results"][variant]["per_sample"][key], np.float64) for s in sorted(results)])
+    runs = [np.asarray(results[s]["results"][variant]["per_sample"][key], np.float64) for s in sorted(results)]
+    if len({len(r) for r in runs}) != 1:
+        raise ValueError(f"{variant} {key}: the seeds were tested on different numbers of samples {[len(r) for r in runs]};"
+                         " a paired comparison needs the same test samples in every run")
+    return np.stack(runs)
 
 
 def seed_rows(per_seed: Dict[int, Dict], draws: int = 10000) -> List[Dict]:
