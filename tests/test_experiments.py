@@ -269,7 +269,7 @@ def test_ddp_two_gloo_processes(work, tmp_path):
 def test_affine_align_fits_offset_and_scale():
     import numpy as np
 
-    from tasks.generalisation.reconstruction import affine_align
+    from tasks.metrics import affine_align
 
     rng = np.random.default_rng(0)
     t = rng.uniform(0.2, 0.8, (16, 16)).astype(np.float32)

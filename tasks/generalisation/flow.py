@@ -31,6 +31,8 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..metrics import flow_metrics
+from ..viz import flow_figure
 from . import common
 from .seeds import run_seeds
 
@@ -209,15 +211,6 @@ def make_step(name: str, cfg: FlowConfig):
     return step
 
 
-def flow_metrics(pred: np.ndarray, gt: np.ndarray, event_mask: np.ndarray) -> Tuple[float, float, int]:
-    """AEE and outlier fraction (EE > 3 px) over valid pixels of one frame; ``pred``/``gt`` ``[2, h, w]``."""
-    valid = event_mask & np.isfinite(gt).all(0) & (np.linalg.norm(np.nan_to_num(gt), axis=0) > 0)
-    if not valid.any():
-        return float("nan"), float("nan"), 0
-    ee = np.linalg.norm(pred - np.nan_to_num(gt), axis=0)[valid]
-    return float(ee.mean()), float((ee > 3).mean()), int(valid.sum())
-
-
 @torch.no_grad()
 def evaluate(models: Dict[str, nn.Module], name: str, ds: FlowWindows, batch: int, device) -> Dict:
     """Per dt: AEE / outliers of the model and of zero flow, plus a few examples for figures."""
@@ -253,51 +246,6 @@ def evaluate(models: Dict[str, nn.Module], name: str, ds: FlowWindows, batch: in
         res[f"_examples_dt{dt}"] = examples
         res.setdefault("per_sample", {}).update({f"dt{dt}/AEE": frame_aee, f"dt{dt}/outlier_pct": frame_out})
     return res
-
-
-def flow_to_rgb(flow: np.ndarray, max_mag: Optional[float] = None) -> np.ndarray:
-    """Middlebury-style colour coding: hue = direction, saturation = magnitude; ``[2, h, w] -> [h, w, 3]``."""
-    import matplotlib.colors as mc
-
-    f = np.nan_to_num(flow)
-    mag = np.linalg.norm(f, axis=0)
-    m = max_mag or max(float(np.percentile(mag, 99)), 1e-6)
-    hsv = np.stack([(np.arctan2(f[1], f[0]) / (2 * np.pi)) % 1.0, np.clip(mag / m, 0, 1), np.ones_like(mag)], -1)
-    return mc.hsv_to_rgb(hsv)
-
-
-def flow_figure(path: Path, examples, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(len(examples), 3, figsize=(7.5, 2.6 * len(examples)), squeeze=False)
-    for r, (it, pred) in enumerate(examples):
-        c = it["crop"]
-        img = np.zeros((c, c))
-        e = it["events"]
-        np.add.at(img, (e[:, 1].astype(int), e[:, 0].astype(int)), e[:, 3])
-        m = max(float(np.percentile(np.linalg.norm(np.nan_to_num(it["flow"]), axis=0), 99)), 1e-6)
-        ax[r, 0].imshow(img, cmap="bwr", vmin=-2, vmax=2)
-        ax[r, 0].set_title(f"events (dt={it['dt']})", fontsize=8)
-        ax[r, 1].imshow(flow_to_rgb(it["flow"], m))
-        ax[r, 1].set_title("GT flow", fontsize=8)
-        ax[r, 2].imshow(flow_to_rgb(pred, m))
-        ax[r, 2].set_title("predicted flow (same colour scale)", fontsize=8)
-        for a in ax[r]:
-            a.axis("off")
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    # the colour wheel legend
-    yy, xx = np.mgrid[-1:1:64j, -1:1:64j]
-    wheel = flow_to_rgb(np.stack([xx, yy]), 1.0)
-    wheel[np.hypot(xx, yy) > 1] = 1
-    inset = fig.add_axes([0.01, 0.01, 0.08, 0.08])
-    inset.imshow(wheel)
-    inset.axis("off")
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
 
 
 VAL_EVERY = 4  # validation reads every 4th window of its sequence: an epoch-selection signal at a quarter of the cost

@@ -22,6 +22,8 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..metrics import top1_correct
+from ..viz import confusion_figure
 from . import common
 from .seeds import run_seeds
 
@@ -134,28 +136,6 @@ def predict(net: nn.Module, ds: Recognition, batch: int, device) -> Tuple[np.nda
     return np.concatenate(preds), np.concatenate(labels), 1e3 * t / max(len(ds), 1)
 
 
-def confusion_figure(path: Path, cm: np.ndarray, classes: List[str], title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(classes)
-    fig, ax = plt.subplots(figsize=(1.0 + 0.45 * n, 0.8 + 0.45 * n))
-    ax.imshow(cm, cmap="Blues")
-    for i in range(n):
-        for j in range(n):
-            ax.text(j, i, int(cm[i, j]), ha="center", va="center", fontsize=7, color="black" if cm[i, j] < cm.max() / 2 else "white")
-    ax.set_xticks(range(n), classes, rotation=90, fontsize=7)
-    ax.set_yticks(range(n), classes, fontsize=7)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("true")
-    ax.set_title(title, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
 def run(args: argparse.Namespace) -> Dict:
     from ..data.recognition import ncaltech101, ncars
     from . import runner
@@ -187,7 +167,7 @@ def run(args: argparse.Namespace) -> Dict:
         counts = np.bincount(y, minlength=len(classes))
         return {"test": {"accuracy": float((p == y).mean()), "chance": 1.0 / len(classes), "majority": float(counts.max() / counts.sum()),
                          "test_samples": int(len(y)), "ms_per_sample": ms},
-                "per_sample": {"test/accuracy": (p == y).astype(float).tolist()},  # per test sample: correct or not
+                "per_sample": {"test/accuracy": top1_correct(p, y).tolist()},  # per test sample: correct or not
                 "_cm": cm, "_classes": classes}
 
     def figures(vdir: Path, variant: str, res: Dict, a) -> None:

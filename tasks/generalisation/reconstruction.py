@@ -36,6 +36,8 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..metrics import affine_align, image_metrics
+from ..viz import recon_figure
 from . import common
 from .seeds import run_seeds
 from .runner import Stage
@@ -249,26 +251,6 @@ def make_bteb_recon_step(models: Dict[str, nn.Module], cfg: ReconConfig):
     return step
 
 
-def affine_align(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``pred [h, w]`` mapped by the least-squares ``a * pred + b`` onto ``target``, clipped to [0, 1].
-
-    For methods defined up to offset and scale (BTEB sees only brightness changes, and its
-    scale follows the assumed contrast threshold): two numbers per frame, fitted the same way
-    for the model and for its mean-image reference."""
-    A = np.stack([pred.ravel(), np.ones(pred.size)], 1).astype(np.float64)
-    coef, *_ = np.linalg.lstsq(A, target.ravel().astype(np.float64), rcond=None)
-    return np.clip((A @ coef).reshape(pred.shape), 0, 1).astype(np.float32)
-
-
-def image_metrics(pred: np.ndarray, target: np.ndarray) -> Tuple[float, float]:
-    """MSE and SSIM of two ``[h, w]`` images in [0, 1]."""
-    from skimage.metrics import structural_similarity
-
-    pred = np.clip(pred, 0, 1).astype(np.float64)
-    target = target.astype(np.float64)
-    return float(((pred - target) ** 2).mean()), float(structural_similarity(pred, target, data_range=1.0))
-
-
 @torch.no_grad()
 def reconstruct(models: Dict[str, nn.Module], name: str, ds: ReconWindows, batch: int, device) -> Tuple[np.ndarray, np.ndarray, float]:
     """All test reconstructions ``[F, h, w]`` (cGAN: in [0, 1]; BTEB: log intensity up to offset
@@ -326,28 +308,6 @@ def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.n
         pick = np.linspace(0, len(preds) - 1, 3).round().astype(int)
         res[f"_examples_{split}"] = [(ds[i]["events"][0], preds[i], targets[i]) for i in pick]
     return res
-
-
-def recon_figure(path: Path, examples, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(len(examples), 3, figsize=(7.5, 2.6 * len(examples)), squeeze=False)
-    for r, (ev, pred, target) in enumerate(examples):
-        img = np.zeros_like(target)
-        np.add.at(img, (ev[:, 1].astype(int), ev[:, 0].astype(int)), ev[:, 3])
-        for a, im, t, kw in ((ax[r, 0], img, "events", {"cmap": "bwr", "vmin": -2, "vmax": 2}),
-                             (ax[r, 1], pred, "reconstruction", {"cmap": "gray", "vmin": 0, "vmax": 1}),
-                             (ax[r, 2], target, "frame", {"cmap": "gray", "vmin": 0, "vmax": 1})):
-            a.imshow(im, **kw)
-            a.set_title(t, fontsize=8)
-            a.axis("off")
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> Dict:

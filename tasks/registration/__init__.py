@@ -39,7 +39,8 @@ from __future__ import annotations
 
 from .deepi2p import CELL_GRID, DeepI2PModel, train_deepi2p
 from .lcd import LCDModel, describe, train_model
-from .metrics import cross_condition_match, reference_metrics, retrieval_metrics, roc_auc
+from ..metrics import roc_auc
+from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import (PoseCalibration, calibrate_pose_stage, calibration_items, eval_pose_stage, gt_labeller, network_labeller,
                    pitch_grid, pose_stage_context, training_subset)
 from .profile import ABLATION_FLAGS, ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile

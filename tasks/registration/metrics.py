@@ -1,5 +1,5 @@
 """Registration metrics, per query: LCD retrieval (strict top-1 pose, Recall@k, the oracle,
-the authors' lenient top-10-min figure), cross-condition matching, frustum AUC and the trivial
+the authors' lenient top-10-min figure), cross-condition matching and the trivial
 references (random retrieval, the position prior with a random heading)."""
 from __future__ import annotations
 
@@ -50,21 +50,6 @@ def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.n
             "xcond_random": float(ok_all.mean())}
 
 
-def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """Area under the ROC curve of ``scores [N]`` for bool ``labels [N]`` (Mann-Whitney U, ties
-    counted half): 0.5 = no ranking ability, 1 = every inside point scored above every outside
-    one. Unlike accuracy it is not fooled by the ~90 % of points outside the frustum. NaN
-    when one class is absent."""
-    from scipy.stats import rankdata  # scipy: the one function that needs it
-
-    labels = np.asarray(labels, bool)
-    n1, n0 = int(labels.sum()), int((~labels).sum())
-    if n1 == 0 or n0 == 0:
-        return float("nan")
-    r = rankdata(scores)
-    return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
-
-
 def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) -> Dict[str, Dict[str, float]]:
     """Trivial references: uniformly random retrieval (exact expectation over the gallery);
     for DeepI2P's inputs without any learning, the position prior with a random heading
@@ -105,4 +90,4 @@ def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
 def _per_query(re: np.ndarray, te: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> Dict[str, List[float]]:
     """Per query, in order (for paired comparisons over training seeds): success (0/1), RE, TE."""
     return {"success": ((te < te_thr) & (re < re_thr)).astype(float).tolist(), "RE": np.asarray(re, float).tolist(),
-            "TE": np.asarray(te, float).tolist()}
+            "TE": np.asarray(te, float).tolist()}  # the success rule of tasks.metrics.pose_errors_and_success

@@ -14,7 +14,8 @@ from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
 
 from .deepi2p import CELL_GRID, DeepI2PModel, _collate_deepi2p, _scene_labels_of
 from .lcd import _Split
-from .metrics import _pose_metrics, roc_auc
+from ..metrics import roc_auc
+from .metrics import _pose_metrics
 from .profile import Profile
 
 
