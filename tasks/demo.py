@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from .timing import format_table
+from .viz import pyplot, save
 
 # three 20000-event windows of the synthetic flight; about 40 s on 2 CPU cores in all
 DEFAULT_SECONDS = 1.0
@@ -24,10 +25,8 @@ DEFAULT_SECONDS = 1.0
 
 def run_demo(out: Path, seconds: float = DEFAULT_SECONDS, seed: int = 0) -> None:
     import h5py
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ep2t import EP2T, EStatistic, EventBatch, fen_windows, sample_events
 
@@ -85,9 +84,7 @@ def run_demo(out: Path, seconds: float = DEFAULT_SECONDS, seed: int = 0) -> None
         a.set_title(title)
         a.axis("off")
     fig.suptitle("window 0 of the synthetic sequence, 256x256 crop (EP2T untrained)")
-    fig.tight_layout()
-    fig.savefig(out / "demo_grids.png", dpi=80)
-    plt.close(fig)
+    save(fig, out / "demo_grids.png", dpi=80)
     rows = [
         {"step": "simulate + write MVSEC files", "result": f"{len(rec['events']):,} events, {len(rec['frames'])} frames", "seconds": f"{t_sim:.1f}"},
         {"step": "FEN windows (20000) read back", "result": f"{len(wins)} windows, batch of {batch.batch_size} x {batch.max_events}", "seconds": ""},

@@ -21,6 +21,7 @@ import torch
 
 from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, invert, pose_errors
 
+from ..viz import pyplot, save
 from .common import require_file
 
 
@@ -307,10 +308,7 @@ def collate_e2p(items: List[Dict]) -> Dict:
 
 def sample_figure(path, samples: Sequence[Dict], title: str = "") -> None:
     """Per sample: event image, frame, frustum points projected with the GT pose over the frame."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n = len(samples)
     fig, ax = plt.subplots(n, 3, figsize=(10, 3.3 * n), squeeze=False)
@@ -334,6 +332,4 @@ def sample_figure(path, samples: Sequence[Dict], title: str = "") -> None:
         for a in ax[r]:
             a.axis("off")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=70)
-    plt.close(fig)
+    save(fig, path, dpi=70)

@@ -10,14 +10,12 @@ from typing import Dict, Optional
 import numpy as np
 
 from ..data.e2p import frustum_mask
+from ..viz import pyplot, save
 from .profile import LABELS
 
 
 def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np.ndarray, title: str) -> None:
-    import matplotlib  # only the figures need it (slow to import)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
 
     h, w = query["frame"].shape
@@ -38,9 +36,7 @@ def projection_figure(path: Path, query: Dict, T_pred: np.ndarray, world_map: np
         a.set_title(name)
         a.axis("off")
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=70)
-    plt.close(fig)
+    save(fig, path, dpi=70)
 
 
 def format_table(results: Dict[str, Dict[str, Dict[str, float]]], official: bool) -> str:

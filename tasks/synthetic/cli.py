@@ -29,6 +29,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ..progress import progress
+from ..viz import pyplot, save
 from .geometry import Pinhole
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
@@ -174,10 +175,7 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
 
 def _recognition_figure(out: Path) -> None:
     """One event image per class of both sets (ON red, OFF blue)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ..data.recognition import read_ncaltech_bin, read_ncars_dat
 
@@ -192,9 +190,7 @@ def _recognition_figure(out: Path) -> None:
         a.imshow(img, cmap="bwr", vmin=-v, vmax=v)
         a.set_title(f"{name}\n{len(ev)} ev", fontsize=8)
         a.axis("off")
-    fig.tight_layout()
-    fig.savefig(out / "recognition.png", dpi=80)
-    plt.close(fig)
+    save(fig, out / "recognition.png", dpi=80)
 
 
 def add_parser(sub) -> None:

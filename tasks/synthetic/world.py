@@ -9,6 +9,7 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
+from ..viz import pyplot, save
 from .esim import EventSimulator, SimulatorConfig, simulate
 from .geometry import Pinhole, Trajectory
 from .render import Renderer, flow_from_depth
@@ -196,10 +197,7 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
 
 def sequence_figure(path: Path, rec: Dict, camera: Pinhole, scene_map: Optional[np.ndarray] = None, title: str = "") -> None:
     """Events as an image beside the frame, the depth and the LiDAR points projected."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     i = len(rec["frame_ts"]) // 2
     t = rec["frame_ts"][i]
@@ -227,9 +225,7 @@ def sequence_figure(path: Path, rec: Dict, camera: Pinhole, scene_map: Optional[
     for a in ax:
         a.axis("off")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save(fig, path, dpi=80)
 
 
 def write_manifest(out: Path, info: Dict) -> None:
