@@ -310,3 +310,19 @@ def test_refractory_filter_matches_the_reference_and_wraps_a_sequence(mvsec_dir)
     assert 0 < len(f) < len(seq) and f.kept_fraction == len(f) / len(seq)
     assert f.name == seq.name and f.calib is seq.calib and len(f.times()) == len(f)
     np.testing.assert_array_equal(f.events_between(0.2, 0.4), f.events()[(f.times() >= 0.2) & (f.times() < 0.4)])
+
+
+def test_crop_window_matches_a_per_event_loop():
+    """The one event-window helper (flow, reconstruction and E2P windows): events inside the
+    crop, in crop pixels, time from the window start; order kept; empty crops give [0, 4]."""
+    from tasks.data.windows import crop_window
+
+    rng = np.random.default_rng(0)
+    ev = np.stack([rng.integers(0, 346, 500), rng.integers(0, 260, 500), np.sort(rng.uniform(10.0, 10.05, 500)),
+                   rng.choice([-1.0, 1.0], 500)], 1)
+    x0, y0, w, h, t0 = 40, 30, 64, 48, 10.01
+    rows = [[x - x0, y - y0, np.float32(t - t0), p] for x, y, t, p in ev if x0 <= x < x0 + w and y0 <= y < y0 + h]
+    got = crop_window(ev, t0, x0, y0, w, h)
+    assert got.dtype == np.float32 and got.shape == (len(rows), 4) and 0 < len(rows) < 500
+    np.testing.assert_array_equal(got, np.array(rows, np.float32))
+    assert crop_window(ev, t0, 400, 0, 10, 10).shape == (0, 4)

@@ -23,6 +23,7 @@ from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, inver
 
 from ..viz import pyplot, save
 from .common import require_file
+from .windows import crop_window
 
 
 def retrieval_oracle(q_pose: np.ndarray, g_pose: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG,
@@ -166,9 +167,7 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
             x0, y0 = (W - crop) // 2, (H - crop) // 2  # 45, 2 on MVSEC: the EV-FlowNet crop
         else:
             x0, y0 = int(rng.integers(0, W - crop + 1)), int(rng.integers(0, H - crop + 1))
-        keep = (ev[:, 0] >= x0) & (ev[:, 0] < x0 + crop) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + crop)
-        e = ev[keep]
-        events = np.stack([e[:, 0] - x0, e[:, 1] - y0, e[:, 2] - wins.t_start[w], e[:, 3]], 1).astype(np.float32)
+        events = crop_window(ev, float(wins.t_start[w]), x0, y0, crop, crop)
         Kc = K.copy()
         Kc[0, 2] -= x0
         Kc[1, 2] -= y0

@@ -31,6 +31,7 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..data.windows import crop_window
 from ..metrics import flow_metrics
 from ..viz import flow_figure
 from . import common
@@ -125,10 +126,7 @@ class FlowWindows(torch.utils.data.Dataset):
         else:
             y0, x0 = (h - c) // 2, (w - c) // 2
         t0, t1 = float(ts[i]), float(ts[i + dt])
-        ev = np.asarray(seq.events_between(t0, t1), dtype=np.float64)
-        keep = (ev[:, 0] >= x0) & (ev[:, 0] < x0 + c) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + c)
-        ev = ev[keep]
-        ev = np.stack([ev[:, 0] - x0, ev[:, 1] - y0, ev[:, 2] - t0, ev[:, 3]], 1).astype(np.float32) if len(ev) else np.zeros((0, 4), np.float32)
+        ev = crop_window(seq.events_between(t0, t1), t0, x0, y0, c, c)
         prev = frames[i, y0 : y0 + c, x0 : x0 + c].astype(np.float32) / 255
         nxt = frames[i + dt, y0 : y0 + c, x0 : x0 + c].astype(np.float32) / 255
         flow = seq.gt_flow(t0, t1)[:, y0 : y0 + c, x0 : x0 + c].copy()

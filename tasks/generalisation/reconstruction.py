@@ -36,6 +36,7 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..data.windows import crop_window
 from ..metrics import affine_align, image_metrics
 from ..viz import recon_figure
 from . import common
@@ -163,11 +164,7 @@ class ReconWindows(torch.utils.data.Dataset):
     def _crop_events(self, s: int, t0: float, t1: float, y0: int, x0: int) -> np.ndarray:
         """Events of ``[t0, t1)`` inside the crop, as float32 ``[n, 4]`` (crop pixels, s from ``t0``)."""
         c = self.cfg.crop
-        ev = self.seqs[s].events_between(t0, t1)
-        ev = ev[(ev[:, 0] >= x0) & (ev[:, 0] < x0 + c) & (ev[:, 1] >= y0) & (ev[:, 1] < y0 + c)]
-        if not len(ev):
-            return np.zeros((0, 4), np.float32)
-        return np.stack([ev[:, 0] - x0, ev[:, 1] - y0, ev[:, 2] - t0, ev[:, 3]], 1).astype(np.float32)
+        return crop_window(self.seqs[s].events_between(t0, t1), t0, x0, y0, c, c)
 
 
 def collate(items: List[Dict]) -> Dict:
