@@ -28,20 +28,16 @@ import hashlib
 import json
 import os
 import signal
-import zipfile
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
 import torch
 from torch import nn
 
+from .checkpoint import CheckpointError, load_checkpoint, save_atomic  # re-exported: the engine's checkpoints
 from .progress import progress
 
 __all__ = ["EngineConfig", "TaskSpec", "StepContext", "Dist", "CheckpointError", "save_atomic", "load_checkpoint", "fit", "derive_seed"]
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used (truncated, corrupt, or from another configuration)."""
 
 
 def derive_seed(*parts: Any) -> int:
@@ -168,48 +164,6 @@ class StepContext:
         else:
             loss.backward()
             opt.step()
-
-
-# ---------------------------------------------------------------- checkpoints
-def save_atomic(obj: Any, path: Path) -> None:
-    """``torch.save`` to ``path.partial``, fsync, rename: a crash never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def verify_zip(path: Path) -> None:
-    """Check every member's CRC-32 of a ``torch.save`` file (a zip archive): ``torch.load``
-    does not, so a flipped byte inside a weight would load silently."""
-    try:
-        with zipfile.ZipFile(path) as z:
-            bad = z.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise CheckpointError(f"{path}: checkpoint is truncated or corrupt (not a whole zip archive: {e}); "
-                              "delete it to start over, or restore a copy") from None
-    if bad is not None:
-        raise CheckpointError(f"{path}: checkpoint is corrupt (CRC mismatch in '{bad}'); delete it to start over, "
-                              "or restore a copy")
-
-
-def load_checkpoint(path: Path) -> Dict[str, Any]:
-    """Load a checkpoint written by :func:`save_atomic`; a damaged file raises :class:`CheckpointError`."""
-    path = Path(path)
-    if path.is_file():
-        verify_zip(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises RuntimeError/EOFError/pickle errors on truncation
-        raise CheckpointError(f"{path}: checkpoint is truncated or corrupt ({type(e).__name__}: {str(e)[:120]}); "
-                              "delete it to start over, or restore a copy") from None
-    if not isinstance(state, dict) or state.get("format") != "ep2t-train-v1":
-        raise CheckpointError(f"{path}: not an ep2t training checkpoint (format {state.get('format') if isinstance(state, dict) else type(state)})")
-    return state
 
 
 # Fault injection for the kill-and-resume tests: EP2T_ENGINE_KILL_AT="<point>:<epoch>:<step>"

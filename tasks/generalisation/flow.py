@@ -32,6 +32,7 @@ from torch import nn
 from adapters.seeding import seeded
 
 from ..data.windows import crop_window
+from ..engine import derive_seed
 from ..metrics import flow_metrics
 from ..viz import flow_figure
 from . import common
@@ -112,8 +113,6 @@ class FlowWindows(torch.utils.data.Dataset):
         return len(self.items)
 
     def __getitem__(self, k: int) -> Dict:
-        from ..engine import derive_seed
-
         s, i, dt = self.items[k]
         seq, (frames, ts) = self.seqs[s], self.frames[s]
         h, w = frames.shape[1:]

@@ -22,6 +22,7 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..engine import derive_seed
 from ..metrics import top1_correct
 from ..viz import confusion_figure
 from . import common
@@ -75,8 +76,6 @@ class Recognition(torch.utils.data.Dataset):
         return len(self.base)
 
     def __getitem__(self, i: int) -> Dict:
-        from ..engine import derive_seed
-
         ev, label = self.base[i]
         arr = np.zeros((len(ev), 4), np.float32)
         if len(ev):

@@ -37,6 +37,7 @@ from torch import nn
 from adapters.seeding import seeded
 
 from ..data.windows import crop_window
+from ..engine import derive_seed
 from ..metrics import affine_align, image_metrics
 from ..viz import recon_figure
 from . import common
@@ -133,8 +134,6 @@ class ReconWindows(torch.utils.data.Dataset):
         return float(ts[k] - self.half[s]), float(ts[k] + self.half[s])
 
     def crop_origin(self, s: int, idx: int) -> Tuple[int, int]:
-        from ..engine import derive_seed
-
         h, w = self.frames[s].shape[1:]
         c = self.cfg.crop
         if not self.train:
@@ -143,8 +142,6 @@ class ReconWindows(torch.utils.data.Dataset):
         return int(rng.integers(0, h - c + 1)), int(rng.integers(0, w - c + 1))
 
     def __getitem__(self, idx: int) -> Dict:
-        from ..engine import derive_seed
-
         s, k0 = self.items[idx]
         y0, x0 = self.crop_origin(s, idx)
         c = self.cfg.crop

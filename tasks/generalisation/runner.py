@@ -18,6 +18,8 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import torch
 
+from ..checkpoint import CheckpointError, load_checkpoint, save_atomic
+from ..engine import Dist, TaskSpec, fit
 from . import common
 
 
@@ -49,8 +51,6 @@ def best_on_validation(score: Callable[[Dict[str, torch.nn.Module]], float], hig
     (atomic) and ``best.json`` (``{metric, "value", "epoch"}``); ``select`` loads them before the
     test evaluation, which therefore reads the test split once, at the end. A fresh training run
     (no checkpoint in the variant folder) first forgets an earlier run's selection."""
-    from ..engine import save_atomic
-
     def on_epoch_end(models, vdir):
         if not list(vdir.glob("*.ckpt")):
             for f in ("best.pt", "best.json"):
@@ -117,8 +117,6 @@ def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test
     (validation; runs on rank 0); ``select(models, vdir)`` loads the selected weights before
     evaluation (e.g. best validation); ``evaluate(models) -> dict``.
     """
-    from ..engine import CheckpointError, Dist, TaskSpec, fit, load_checkpoint
-
     out = common.out_dir(args, name)
     dist = Dist(args.device)
     t_all = time.perf_counter()

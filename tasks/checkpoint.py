@@ -1,0 +1,56 @@
+"""Training checkpoints: written atomically (a crash leaves the old file or the new one, never
+half of one), checked on load (a truncated file or a flipped byte is a clear error, never a
+half-loaded model). Used by :mod:`tasks.engine` and by the experiments' best-epoch files."""
+from __future__ import annotations
+
+import os
+import zipfile
+from pathlib import Path
+from typing import Any, Dict
+
+import torch
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used (truncated, corrupt, or from another configuration)."""
+
+
+def save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` to ``path.partial``, fsync, rename: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def verify_zip(path: Path) -> None:
+    """Check every member's CRC-32 of a ``torch.save`` file (a zip archive): ``torch.load``
+    does not, so a flipped byte inside a weight would load silently."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise CheckpointError(f"{path}: checkpoint is truncated or corrupt (not a whole zip archive: {e}); "
+                              "delete it to start over, or restore a copy") from None
+    if bad is not None:
+        raise CheckpointError(f"{path}: checkpoint is corrupt (CRC mismatch in '{bad}'); delete it to start over, "
+                              "or restore a copy")
+
+
+def load_checkpoint(path: Path) -> Dict[str, Any]:
+    """Load a checkpoint written by :func:`save_atomic`; a damaged file raises :class:`CheckpointError`."""
+    path = Path(path)
+    if path.is_file():
+        verify_zip(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises RuntimeError/EOFError/pickle errors on truncation
+        raise CheckpointError(f"{path}: checkpoint is truncated or corrupt ({type(e).__name__}: {str(e)[:120]}); "
+                              "delete it to start over, or restore a copy") from None
+    if not isinstance(state, dict) or state.get("format") != "ep2t-train-v1":
+        raise CheckpointError(f"{path}: not an ep2t training checkpoint (format {state.get('format') if isinstance(state, dict) else type(state)})")
+    return state
