@@ -288,6 +288,7 @@ def test_a_stored_variant_with_other_options_is_never_merged(work, tmp_path, cap
     same = _run(["flow", "train", "--model", "evflownet", "--ep2t"], work, out)
     assert set(same["results"]) == {"baseline", "ep2t"}  # same options: the pair is shown
     capsys.readouterr()
+    shutil.rmtree(out / "ep2t")  # its checkpoint is for other options (the engine refuses to resume it): retrain it
     other = _run(["flow", "train", "--model", "evflownet", "--ep2t", "--seed", "1", "--epochs", "2"], work, out)
     assert set(other["results"]) == {"ep2t"}  # the seed-0 baseline is not put beside a seed-1 EP2T run
     assert all("baseline" not in r for r in other["rows"])  # its column is empty
