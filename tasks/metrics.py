@@ -68,12 +68,17 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
+def pose_success(re: np.ndarray, te: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> np.ndarray:
+    """Bool, same shape as ``re`` / ``te``: the registration success rule, TE < ``te_thr`` and RE < ``re_thr``."""
+    return (te < te_thr) & (re < re_thr)
+
+
 def pose_errors_and_success(T_gt: np.ndarray, T_pred: np.ndarray, te_thr: float = SUCCESS_TE_M,
                             re_thr: float = SUCCESS_RE_DEG) -> Dict[str, np.ndarray]:
     """Per pose of ``T_gt, T_pred [N, 4, 4]`` (world->camera): ``RE`` (deg), ``TE`` (m) and
-    ``success`` (1.0 where TE < ``te_thr`` and RE < ``re_thr``), each ``[N]``."""
+    ``success`` (1.0 where :func:`pose_success`), each ``[N]``."""
     re, te = pose_errors(T_gt, T_pred)
-    return {"RE": re, "TE": te, "success": ((te < te_thr) & (re < re_thr)).astype(np.float64)}
+    return {"RE": re, "TE": te, "success": pose_success(re, te, te_thr, re_thr).astype(np.float64)}
 
 
 def top1_correct(pred: np.ndarray, labels: np.ndarray) -> np.ndarray:

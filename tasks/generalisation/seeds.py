@@ -14,7 +14,6 @@ so the table can be recomputed.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Callable, Dict, List
 
@@ -110,8 +109,3 @@ def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespac
     print(f"written: {base}/table.md, metrics.json (per seed, per sample); per seed: seed*/")
     return {"rows": rows, "per_seed": per_seed, "out": str(base), "seeds": seeds}
 
-
-def load_rows(path: Path) -> List[Dict]:
-    """The rows of a ``--seeds`` run's ``metrics.json`` recomputed from its per-sample values."""
-    data = json.loads(Path(path).read_text())
-    return seed_rows({int(s): r for s, r in data["per_seed"].items()})

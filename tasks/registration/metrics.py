@@ -11,6 +11,7 @@ from adapters.deepi2p_solver import oriented_pose
 from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, pose_errors
 
 from ..data.e2p import retrieval_oracle
+from ..metrics import pose_errors_and_success, pose_success
 
 
 def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray, g_pose: np.ndarray,
@@ -18,12 +19,12 @@ def retrieval_metrics(q_desc: np.ndarray, g_desc: np.ndarray, q_pose: np.ndarray
     d = ((q_desc[:, None, :] - g_desc[None]) ** 2).sum(-1)
     order = np.argsort(d, axis=1, kind="stable")
     re, te = pose_errors(q_pose[:, None], g_pose[order[:, :10]])  # [Q, 10]
-    ok = (te < te_thr) & (re < re_thr)
+    ok = pose_success(re, te, te_thr, re_thr)
     out = {"RE_mean": float(re[:, 0].mean()), "RE_median": float(np.median(re[:, 0])),
            "TE_mean": float(te[:, 0].mean()), "TE_median": float(np.median(te[:, 0])),
            "success": float(ok[:, 0].mean()), "R@1": float(ok[:, :1].any(1).mean()),
            "R@5": float(ok[:, :5].any(1).mean()), "R@10": float(ok[:, :10].any(1).mean()), "queries": int(len(q_desc)),
-           "per_sample": _per_query(re[:, 0], te[:, 0], te_thr, re_thr)}
+           "per_sample": _per_query(re[:, 0], te[:, 0], ok[:, 0])}
     # retrieval collapse ("hubs"): how many different gallery samples the queries' top-1 hits
     out["distinct_top1"] = int(len(np.unique(order[:, 0])))
     # the best any retrieval could do: some gallery pose within the thresholds
@@ -45,7 +46,7 @@ def cross_condition_match(q_desc: np.ndarray, q_pose: np.ndarray, ref_desc: np.n
     any agreeing reference; ``xcond_random``: the expected share for a random pick."""
     nn_idx = ((q_desc[:, None, :] - ref_desc[None]) ** 2).sum(-1).argmin(1)
     re_all, te_all = pose_errors(q_pose[:, None], ref_pose[None])
-    ok_all = (te_all < te_thr) & (re_all < re_thr)  # [queries, references]
+    ok_all = pose_success(re_all, te_all, te_thr, re_thr)  # [queries, references]
     return {"xcond_success": float(ok_all[np.arange(len(q_desc)), nn_idx].mean()), "xcond_oracle": float(ok_all.any(1).mean()),
             "xcond_random": float(ok_all.mean())}
 
@@ -57,7 +58,7 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
     it (``nearest_camera``: flights that revisit a path also revisit its orientations)."""
     q_pose = np.stack([it["T_cw"] for it in q_items]).astype(np.float64)
     re, te = pose_errors(q_pose[:, None], g_pose[None])
-    ok = (te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)
+    ok = pose_success(re, te)
     rnd = {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
            "success": float(ok.mean()), "R@1": float(ok.mean()),
            "R@5": float((1 - (1 - ok.mean(1)) ** 5).mean()), "R@10": float((1 - (1 - ok.mean(1)) ** 10).mean()),
@@ -81,13 +82,12 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
 def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
     """RE/TE mean and median and the success rate of ``T_pred [N, 4, 4]`` against the items' GT."""
     T_gt = np.stack([it["T_cw"] for it in items]).astype(np.float64)
-    re, te = pose_errors(T_gt, T_pred)
+    e = pose_errors_and_success(T_gt, T_pred)
+    re, te = e["RE"], e["TE"]
     return {"RE_mean": float(re.mean()), "RE_median": float(np.median(re)), "TE_mean": float(te.mean()), "TE_median": float(np.median(te)),
-            "success": float(((te < SUCCESS_TE_M) & (re < SUCCESS_RE_DEG)).mean()), "queries": len(items),
-            "per_sample": _per_query(re, te)}
+            "success": float(e["success"].mean()), "queries": len(items), "per_sample": _per_query(re, te, e["success"])}
 
 
-def _per_query(re: np.ndarray, te: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> Dict[str, List[float]]:
+def _per_query(re: np.ndarray, te: np.ndarray, ok: np.ndarray) -> Dict[str, List[float]]:
     """Per query, in order (for paired comparisons over training seeds): success (0/1), RE, TE."""
-    return {"success": ((te < te_thr) & (re < re_thr)).astype(float).tolist(), "RE": np.asarray(re, float).tolist(),
-            "TE": np.asarray(te, float).tolist()}  # the success rule of tasks.metrics.pose_errors_and_success
+    return {"success": np.asarray(ok, float).tolist(), "RE": np.asarray(re, float).tolist(), "TE": np.asarray(te, float).tolist()}
