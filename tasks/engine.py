@@ -1,5 +1,5 @@
 """The training engine every experiment trains on (flow, reconstruction and recognition
-through ``tasks.generalisation.runner``; registration's LCD and DeepI2P models directly):
+through ``tasks.experiment.run``):
 single process or ``torchrun`` + DistributedDataParallel, exact resume, atomic checkpoints,
 optional autocast, rank-0 progress bar.
 

@@ -3,6 +3,7 @@
 resume after a real SIGKILL, checkpoint damage, and DDP with two gloo processes."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -297,3 +298,18 @@ def test_a_stored_variant_with_other_options_is_never_merged(work, tmp_path, cap
     key = {"seed": 0, "cfg": {"epochs": 1}}
     kept = merge_results({"a": {"run_key": key}, "b": {"run_key": dict(key, seed=2)}, "c": {}}, {}, key, log=lambda m: None)
     assert set(kept) == {"a"}
+
+
+@pytest.mark.parametrize("name", ["flow", "reconstruction", "recognition"])
+def test_in_process_options_equal_the_command_line_defaults(name):
+    """``python -m tasks generalisation`` builds each experiment's options without a command
+    line (``common.options``); they must be what ``python -m tasks <name> train`` parses."""
+    from tasks.generalisation.suite import EXPERIMENTS, experiment_args
+
+    parser = argparse.ArgumentParser()
+    EXPERIMENTS[name].add_parser(parser.add_subparsers(dest="command"))
+    parsed = vars(parser.parse_args([name, "train"]))
+    parsed.pop("command"), parsed.pop("fn")
+    assert vars(experiment_args(name)) == parsed
+    with pytest.raises(TypeError, match="unknown options"):
+        experiment_args(name, seedz=1)

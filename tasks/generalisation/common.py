@@ -32,28 +32,49 @@ from adapters.seeding import init_digest, seeded
 PRESETS = ("cpu", "tiny", "paper")
 
 
+# every option of the three experiments' command lines, with its default: the parsers below
+# take their defaults from here, and ``options`` builds an experiment's options in process
+# (``python -m tasks generalisation``) without a command line
+DEFAULTS: Dict[str, Any] = {"action": "train", "variant": "both", "data": None, "preset": "cpu", "config": None, "epochs": None,
+                            "batch": None, "seed": 0, "seeds": None, "world_seed": 0, "amp": "off", "sync_bn": False, "device": "auto",
+                            "ckpt_every": 0, "out": None, "work": Path("runs/data")}
+
+
+def options(models: Sequence[str], datasets: Sequence[str], extra: Dict[str, Any], **over: Any) -> argparse.Namespace:
+    """An experiment's options as its parser would give them: :data:`DEFAULTS`, the
+    experiment's ``extra`` defaults, ``model`` / ``dataset`` defaulting to the first choice,
+    then ``over``. Unknown names are refused (a typo must not fall back to a default)."""
+    known = {**DEFAULTS, "model": models[0], "dataset": datasets[0], **extra}
+    bad = sorted(set(over) - set(known))
+    if bad:
+        raise TypeError(f"unknown options {bad}; known: {sorted(known)}")
+    return argparse.Namespace(**{**known, **over})
+
+
 def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets: Sequence[str]) -> None:
+    D = DEFAULTS
     p.add_argument("action", choices=["train", "eval"])
     p.add_argument("--model", choices=list(models), default=models[0])
     g = p.add_mutually_exclusive_group()
     g.add_argument("--ep2t", dest="variant", action="store_const", const="ep2t", help="only baseline + EP2T")
     g.add_argument("--no-ep2t", dest="variant", action="store_const", const="baseline", help="only the baseline")
-    p.set_defaults(variant="both")
+    p.set_defaults(variant=D["variant"])
     p.add_argument("--dataset", choices=list(datasets), default=datasets[0])
-    p.add_argument("--data", type=Path, default=None, help="dataset root (real data); synthetic data is generated when omitted")
-    p.add_argument("--preset", choices=PRESETS, default="cpu", help="cpu: minutes on 2 cores (labelled in outputs); tiny: tests; paper: the paper's sizes (GPU)")
-    p.add_argument("--config", type=Path, default=None, help="JSON file of preset overrides (keys as in config.json)")
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None, help="global batch (split over torchrun processes)")
-    p.add_argument("--seed", type=int, default=0, help="training seed (initialisation, data order, augmentation)")
-    p.add_argument("--seeds", default=None, help="several training seeds (0,1,2 or 0-2): mean +- sd, paired CI and verdict per metric")
-    p.add_argument("--world-seed", type=int, default=0, help="the synthetic data's seed (fixed across training seeds)")
-    p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
-    p.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm under torchrun (CUDA)")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps (default: each epoch)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
-    p.add_argument("--work", type=Path, default=Path("runs/data"), help="where synthetic data is generated and reused")
+    p.add_argument("--data", type=Path, default=D["data"], help="dataset root (real data); synthetic data is generated when omitted")
+    p.add_argument("--preset", choices=PRESETS, default=D["preset"],
+                   help="cpu: minutes on 2 cores (labelled in outputs); tiny: tests; paper: the paper's sizes (GPU)")
+    p.add_argument("--config", type=Path, default=D["config"], help="JSON file of preset overrides (keys as in config.json)")
+    p.add_argument("--epochs", type=int, default=D["epochs"])
+    p.add_argument("--batch", type=int, default=D["batch"], help="global batch (split over torchrun processes)")
+    p.add_argument("--seed", type=int, default=D["seed"], help="training seed (initialisation, data order, augmentation)")
+    p.add_argument("--seeds", default=D["seeds"], help="several training seeds (0,1,2 or 0-2): mean +- sd, paired CI and verdict per metric")
+    p.add_argument("--world-seed", type=int, default=D["world_seed"], help="the synthetic data's seed (fixed across training seeds)")
+    p.add_argument("--amp", choices=["off", "bf16", "fp16"], default=D["amp"], help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
+    p.add_argument("--sync-bn", action="store_true", default=D["sync_bn"], help="SyncBatchNorm under torchrun (CUDA)")
+    p.add_argument("--device", default=D["device"])
+    p.add_argument("--ckpt-every", type=int, default=D["ckpt_every"], help="also checkpoint every N steps (default: each epoch)")
+    p.add_argument("--out", type=Path, default=D["out"], help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
+    p.add_argument("--work", type=Path, default=D["work"], help="where synthetic data is generated and reused")
 
 
 def resolve_config(preset_cfg: Any, args: argparse.Namespace) -> Any:

@@ -4,7 +4,7 @@ Data: MVSEC-layout sequences with GT flow (``davis/left/flow_dist``). Synthetic 
 ``flow`` preset of ``tasks.synthetic`` (``flow_train`` / ``flow_val`` / ``flow_test``); real data:
 ``--dataset mvsec --data DIR`` with ``--train-seqs`` / ``--test-seqs`` [/ ``--val-seqs``] names in DIR.
 Model selection: after every epoch the validation AEE (every 4th window, mean over the dts)
-is measured and the best epoch's network is evaluated on test (``runner.best_on_validation``;
+is measured and the best epoch's network is evaluated on test (``FlowExperiment.validate``;
 without a validation sequence, the last epoch).
 
 Samples are the events between grayscale frames ``i`` and ``i + dt`` (dt = 1 and dt = 4
@@ -36,10 +36,13 @@ from ..engine import derive_seed
 from ..metrics import flow_metrics
 from ..viz import flow_figure
 from . import common
+from .runner import PairExperiment, Training, run_experiment
 from .seeds import run_seeds
 
 MODELS = ("evflownet", "cgan")
 DATASETS = ("synthetic", "mvsec")
+# the options of ``python -m tasks flow`` besides ``common.DEFAULTS``
+EXTRA_DEFAULTS = {"train_seqs": "outdoor_day2", "test_seqs": "indoor_flying1,indoor_flying2,indoor_flying3,outdoor_day1", "val_seqs": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,28 +269,47 @@ def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, Op
     return FlowWindows(train, cfg, True, args.seed), val_ds, FlowWindows(test, cfg, False, args.seed)
 
 
+class FlowExperiment(PairExperiment):
+    """EV-FlowNet or E-cGAN, with and without EP2T: AEE and outliers per dt (the protocol of
+    :class:`tasks.experiment.Experiment`; epoch chosen on the validation sequence's AEE)."""
+
+    name = "flow"
+    val_metric, val_higher = "AEE", False
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        cfg = common.resolve_config(FlowConfig.preset(args.preset), args)
+        if cfg.loss not in ("auto", "supervised", "photometric"):
+            raise SystemExit(f"loss={cfg.loss!r} must be auto, supervised or photometric")
+        super().__init__(args, cfg)
+        self.train_ds, self.val_ds, self.test_ds = datasets(args, cfg)
+
+    def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
+        return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)
+
+    def training(self, models: Dict[str, nn.Module]) -> List[Training]:
+        return [Training("train", list(models), make_step(self.args.model, self.cfg), self.train_ds, collate)]
+
+    def has_validation(self) -> bool:
+        return self.val_ds is not None
+
+    def validate(self, models: Dict[str, nn.Module]) -> float:
+        """Mean over the dts of the validation AEE."""
+        res = evaluate(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models))
+        return float(np.mean([res[f"dt{dt}"]["AEE"] for dt in self.cfg.dts]))
+
+    def test(self, models: Dict[str, nn.Module]) -> Dict:
+        return evaluate(models, self.args.model, self.test_ds, self.cfg.batch, self.device(models))
+
+    def rows(self, results: Dict[str, Dict]) -> List[Dict]:
+        return _rows(self.args, results)
+
+    def draw(self, vdir: Path, variant: str, res: Dict) -> None:
+        _figures(vdir, variant, res, self.args)
+
+
 def run(args: argparse.Namespace) -> Dict:
-    from . import runner
-
-    cfg = common.resolve_config(FlowConfig.preset(args.preset), args)
-    if cfg.loss not in ("auto", "supervised", "photometric"):
-        raise SystemExit(f"loss={cfg.loss!r} must be auto, supervised or photometric")
-    train_ds, val_ds, test_ds = datasets(args, cfg)
-    selection = {}
-    if val_ds is not None:  # the epoch with the lowest validation AEE (mean over the dts) is evaluated on test
-
-        def val_aee(models) -> float:
-            res = evaluate(models, args.model, val_ds, cfg.batch, next(models["net"].parameters()).device)
-            return float(np.mean([res[f"dt{dt}"]["AEE"] for dt in cfg.dts]))
-
-        on_epoch_end, select = runner.best_on_validation(val_aee, higher=False, metric="AEE")
-        selection = {"on_epoch_end": on_epoch_end, "select": select}
-    return runner.run_experiment("flow", args, cfg, train_ds, test_ds, collate,
-                                 build=lambda v: build_model(args.model, cfg, v == "ep2t", args.seed),
-                                 optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
-                                 step=make_step(args.model, cfg),
-                                 evaluate=lambda ms: evaluate(ms, args.model, test_ds, cfg.batch, next(ms["net"].parameters()).device),
-                                 rows=_rows, figures=_figures, **selection)
+    """``python -m tasks flow ...`` with one training seed."""
+    return run_experiment(FlowExperiment(args))
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
@@ -311,8 +333,8 @@ def _figures(out: Path, variant: str, res: Dict, args) -> None:
 def add_parser(sub) -> None:
     p = sub.add_parser("flow", help="optical flow: EV-FlowNet / cGAN, with and without EP2T (Table 3)")
     common.add_common_args(p, MODELS, DATASETS)
-    p.add_argument("--train-seqs", default="outdoor_day2", help="MVSEC training sequences (names in --data)")
-    p.add_argument("--test-seqs", default="indoor_flying1,indoor_flying2,indoor_flying3,outdoor_day1")
-    p.add_argument("--val-seqs", default=None,
+    p.add_argument("--train-seqs", default=EXTRA_DEFAULTS["train_seqs"], help="MVSEC training sequences (names in --data)")
+    p.add_argument("--test-seqs", default=EXTRA_DEFAULTS["test_seqs"])
+    p.add_argument("--val-seqs", default=EXTRA_DEFAULTS["val_seqs"],
                    help="MVSEC validation sequences for epoch selection (default: none, the last epoch is evaluated; synthetic data has its own)")
     p.set_defaults(fn=lambda a: run_seeds(run, a, "flow"))

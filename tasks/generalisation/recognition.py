@@ -22,14 +22,17 @@ from torch import nn
 
 from adapters.seeding import seeded
 
+from ..data.recognition import ncaltech101, ncars
 from ..engine import derive_seed
 from ..metrics import top1_correct
 from ..viz import confusion_figure
 from . import common
+from .runner import PairExperiment, Training, run_experiment
 from .seeds import run_seeds
 
 MODELS = ("est",)
 DATASETS = ("ncaltech101", "ncars")
+EXTRA_DEFAULTS: dict = {}  # no options besides ``common.DEFAULTS``
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,54 +138,67 @@ def predict(net: nn.Module, ds: Recognition, batch: int, device) -> Tuple[np.nda
     return np.concatenate(preds), np.concatenate(labels), 1e3 * t / max(len(ds), 1)
 
 
-def run(args: argparse.Namespace) -> Dict:
-    from ..data.recognition import ncaltech101, ncars
-    from . import runner
+class RecognitionExperiment(PairExperiment):
+    """EST with and without EP2T: top-1 accuracy on the test split, the epoch chosen on the
+    validation split's accuracy (the protocol of :class:`tasks.experiment.Experiment`)."""
 
-    cfg = common.resolve_config(RecogConfig.preset(args.preset), args)
-    if args.data is None:
-        root = common.synthetic_root("recognition", args.work, args.world_seed, tiny=args.preset == "tiny")
-        data = root / ("ncaltech101" if args.dataset == "ncaltech101" else "ncars")
-    else:
-        data = args.data
-    make = ncaltech101 if args.dataset == "ncaltech101" else ncars
-    # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
-    splits = {s: Recognition(make(data, s, seed=args.world_seed), cfg, s == "train", args.seed) for s in ("train", "val", "test")}
-    classes = splits["train"].base.classes
-    h, w = splits["train"].height, splits["train"].width
+    name = "recognition"
+    val_metric, val_higher = "accuracy", True
 
-    def val_accuracy(models) -> float:
-        net = models["net"]
-        p, y, _ = predict(net, splits["val"], cfg.batch, next(net.parameters()).device)
+    def __init__(self, args: argparse.Namespace) -> None:
+        super().__init__(args, common.resolve_config(RecogConfig.preset(args.preset), args))
+        if args.data is None:
+            root = common.synthetic_root("recognition", args.work, args.world_seed, tiny=args.preset == "tiny")
+            data = root / ("ncaltech101" if args.dataset == "ncaltech101" else "ncars")
+        else:
+            data = args.data
+        make = ncaltech101 if args.dataset == "ncaltech101" else ncars
+        # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
+        self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}
+        self.classes = self.splits["train"].base.classes
+
+    def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
+        tr = self.splits["train"]
+        return build_model(self.cfg, len(self.classes), tr.height, tr.width, with_ep2t, self.args.seed)
+
+    def training(self, models: Dict[str, nn.Module]) -> List[Training]:
+        return [Training("train", list(models), step, self.splits["train"], collate)]
+
+    def optimisers(self, models: Dict[str, nn.Module]):
+        return _optimisers(models, self.cfg)
+
+    def has_validation(self) -> bool:
+        return True
+
+    def validate(self, models: Dict[str, nn.Module]) -> float:
+        p, y, _ = predict(models["net"], self.splits["val"], self.cfg.batch, self.device(models))
         return float((p == y).mean())
 
-    on_epoch_end, select = runner.best_on_validation(val_accuracy, higher=True, metric="accuracy")
-
-    def evaluate(models) -> Dict:
-        net = models["net"]
-        p, y, ms = predict(net, splits["test"], cfg.batch, next(net.parameters()).device)
-        cm = np.zeros((len(classes), len(classes)), int)
+    def test(self, models: Dict[str, nn.Module]) -> Dict:
+        p, y, ms = predict(models["net"], self.splits["test"], self.cfg.batch, self.device(models))
+        k = len(self.classes)
+        cm = np.zeros((k, k), int)
         np.add.at(cm, (y, p), 1)
-        counts = np.bincount(y, minlength=len(classes))
-        return {"test": {"accuracy": float((p == y).mean()), "chance": 1.0 / len(classes), "majority": float(counts.max() / counts.sum()),
+        counts = np.bincount(y, minlength=k)
+        return {"test": {"accuracy": float((p == y).mean()), "chance": 1.0 / k, "majority": float(counts.max() / counts.sum()),
                          "test_samples": int(len(y)), "ms_per_sample": ms},
                 "per_sample": {"test/accuracy": top1_correct(p, y).tolist()},  # per test sample: correct or not
-                "_cm": cm, "_classes": classes}
+                "_cm": cm, "_classes": self.classes}
 
-    def figures(vdir: Path, variant: str, res: Dict, a) -> None:
+    def draw(self, vdir: Path, variant: str, res: Dict) -> None:
         confusion_figure(vdir / "confusion.png", res["_cm"], res["_classes"],
-                         f"EST ({variant}) {args.dataset}: test accuracy {res['test']['accuracy']:.3f}")
+                         f"EST ({variant}) {self.args.dataset}: test accuracy {res['test']['accuracy']:.3f}")
 
-    def rows(a, results: Dict[str, Dict]) -> List[Dict]:
+    def rows(self, results: Dict[str, Dict]) -> List[Dict]:
         r0 = next(iter(results.values()))["test"]
-        return [{"experiment": "recognition", "dataset": args.dataset, "model": "est", "metric": "top-1 accuracy",
+        return [{"experiment": "recognition", "dataset": self.args.dataset, "model": "est", "metric": "top-1 accuracy",
                  "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f}", **{v: r["test"]["accuracy"] for v, r in results.items()},
                  "key": "test/accuracy", "higher": True, "block": 1}]
 
-    return runner.run_experiment("recognition", args, cfg, splits["train"], splits["test"], collate,
-                                 build=lambda v: build_model(cfg, len(classes), h, w, v == "ep2t", args.seed),
-                                 optimisers=lambda ms: _optimisers(ms, cfg), step=step, evaluate=evaluate, rows=rows,
-                                 figures=figures, on_epoch_end=on_epoch_end, select=select)
+
+def run(args: argparse.Namespace) -> Dict:
+    """``python -m tasks recognition ...`` with one training seed."""
+    return run_experiment(RecognitionExperiment(args))
 
 
 def _optimisers(models, cfg: RecogConfig):

@@ -5,7 +5,7 @@ Data: ECD-layout sequence folders (events.txt, images.txt + images/). Synthetic 
 ``recon_seq2`` a challenging test: fast motion, HDR, low light); real data: ``--dataset ecd
 --data DIR --train-seqs a,b --test-seqs c [--val-seqs d]``. Model selection: after every
 epoch the validation MSE is measured and the best epoch's network is evaluated on test
-(``runner.best_on_validation``; without a validation sequence, the last epoch).
+(``ReconstructionExperiment.validate``; without a validation sequence, the last epoch).
 
 * cGAN (supervised, pix2pix): the window is centred on a frame's timestamp (one frame
   interval long) and the target is that frame.
@@ -41,13 +41,15 @@ from ..engine import derive_seed
 from ..metrics import affine_align, image_metrics
 from ..viz import recon_figure
 from . import common
+from .runner import PairExperiment, Training, run_experiment
 from .seeds import run_seeds
-from .runner import Stage
 
 MODELS = ("cgan", "bteb")
 ALIGNMENT = {"cgan": "none (absolute intensities)",
              "bteb": "per-frame least-squares affine fit to the frame (model and mean-image reference alike)"}
 DATASETS = ("synthetic", "ecd")
+# the options of ``python -m tasks reconstruction`` besides ``common.DEFAULTS``
+EXTRA_DEFAULTS = {"lpips_weights": None, "train_seqs": "dynamic_6dof,boxes_6dof,poster_6dof", "test_seqs": "shapes_6dof", "val_seqs": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -304,54 +306,71 @@ def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.n
     return res
 
 
+class ReconstructionExperiment(PairExperiment):
+    """E-cGAN or BTEB, with and without EP2T: MSE, SSIM, LPIPS per test split, the epoch
+    chosen on the validation sequence's MSE (the protocol of :class:`tasks.experiment.Experiment`)."""
+
+    name = "reconstruction"
+    val_metric, val_higher = "MSE", False
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        super().__init__(args, common.resolve_config(ReconConfig.preset(args.preset), args))
+        cfg = self.cfg
+        if args.dataset == "synthetic":
+            root = args.data or common.synthetic_root("recon", args.work, args.world_seed, tiny=args.preset == "tiny")
+            train_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"]
+            test_f = {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
+            val_f = [root / "recon_seq6"]
+        else:
+            if args.data is None:
+                raise SystemExit("--dataset ecd needs --data DIR holding the ECD sequence folders")
+            train_f = [args.data / s for s in args.train_seqs.split(",")]
+            test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
+            val_f = [args.data / s for s in args.val_seqs.split(",")] if args.val_seqs else None
+        align = "centre" if args.model == "cgan" else "end"
+        self.train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
+        self.flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None
+        self.tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
+        self.val_ds = ReconWindows(val_f, cfg, False, args.seed, align) if val_f is not None else None
+        c = cfg.crop
+        h, w = self.train_ds.frames[0].shape[1:]
+        self.mean_image = np.concatenate([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255
+                                          for f in self.train_ds.frames]).mean(0)  # over all training frames
+        self.seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll, stride=cfg.unroll_stride,
+                                   flow_span=cfg.flow_span) if args.model == "bteb" else None
+
+    def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
+        return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)
+
+    def training(self, models: Dict[str, nn.Module]) -> List[Training]:
+        if self.args.model != "bteb":
+            return [Training("train", list(models), cgan_step, self.train_ds, collate)]
+        return [Training("flow", ["flow"], bteb_flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True),
+                Training("recon", ["net"], make_bteb_recon_step(models, self.cfg), self.seq_ds, collate, self.cfg.bteb_epochs)]
+
+    def has_validation(self) -> bool:
+        return self.val_ds is not None
+
+    def validate(self, models: Dict[str, nn.Module]) -> float:
+        """Mean per-frame validation MSE (BTEB: after the same affine fit as the test metrics)."""
+        preds, targets, _ = reconstruct(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models))
+        if self.args.model == "bteb":
+            preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
+        return float(np.mean([image_metrics(p, t)[0] for p, t in zip(preds, targets)]))
+
+    def test(self, models: Dict[str, nn.Module]) -> Dict:
+        return evaluate(models, self.args.model, self.tests, self.mean_image, self.cfg.batch, self.device(models), self.args.lpips_weights)
+
+    def rows(self, results: Dict[str, Dict]) -> List[Dict]:
+        return _rows(self.args, results)
+
+    def draw(self, vdir: Path, variant: str, res: Dict) -> None:
+        _figures(vdir, variant, res, self.args)
+
+
 def run(args: argparse.Namespace) -> Dict:
-    from . import runner
-
-    cfg = common.resolve_config(ReconConfig.preset(args.preset), args)
-    if args.dataset == "synthetic":
-        root = args.data or common.synthetic_root("recon", args.work, args.world_seed, tiny=args.preset == "tiny")
-        train_f, test_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"], {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
-        val_f = [root / "recon_seq6"]
-    else:
-        if args.data is None:
-            raise SystemExit("--dataset ecd needs --data DIR holding the ECD sequence folders")
-        train_f = [args.data / s for s in args.train_seqs.split(",")]
-        test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
-        val_f = [args.data / s for s in args.val_seqs.split(",")] if args.val_seqs else None
-    align = "centre" if args.model == "cgan" else "end"
-    train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
-    flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None
-    tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
-    selection = {}
-    if val_f is not None:  # the epoch with the lowest validation MSE is evaluated on test
-        val_ds = ReconWindows(val_f, cfg, False, args.seed, align)
-
-        def val_mse(models) -> float:
-            preds, targets, _ = reconstruct(models, args.model, val_ds, cfg.batch, next(models["net"].parameters()).device)
-            if args.model == "bteb":  # the same per-frame affine fit as the test metrics
-                preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
-            return float(np.mean([image_metrics(p, t)[0] for p, t in zip(preds, targets)]))
-
-        on_epoch_end, select = runner.best_on_validation(val_mse, higher=False, metric="MSE")
-        selection = {"on_epoch_end": on_epoch_end, "select": select}
-    c = cfg.crop
-    h, w = train_ds.frames[0].shape[1:]
-    mean_image = np.concatenate([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255
-                                 for f in train_ds.frames]).mean(0)  # over all training frames
-    seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll, stride=cfg.unroll_stride,
-                          flow_span=cfg.flow_span) if args.model == "bteb" else None
-
-    def bteb_stages(models):
-        return [Stage("flow", ["flow"], bteb_flow_step, flow_ds, collate, cfg.flow_epochs, shared=True),
-                Stage("recon", ["net"], make_bteb_recon_step(models, cfg), seq_ds, collate, cfg.bteb_epochs)]
-
-    return runner.run_experiment("reconstruction", args, cfg, train_ds, None, collate,
-                                 build=lambda v: build_model(args.model, cfg, v == "ep2t", args.seed),
-                                 optimisers=lambda ms: common.adam_optimisers(ms, cfg.lr, cfg.epochs),
-                                 step=cgan_step, stages=bteb_stages if args.model == "bteb" else None,
-                                 evaluate=lambda ms: evaluate(ms, args.model, tests, mean_image, cfg.batch,
-                                                              next(ms["net"].parameters()).device, args.lpips_weights),
-                                 rows=_rows, figures=_figures, **selection)
+    """``python -m tasks reconstruction ...`` with one training seed."""
+    return run_experiment(ReconstructionExperiment(args))
 
 
 def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
@@ -379,8 +398,8 @@ def _figures(out: Path, variant: str, res: Dict, args) -> None:
 def add_parser(sub) -> None:
     p = sub.add_parser("reconstruction", help="event-to-image reconstruction: cGAN / BTEB, with and without EP2T (Table 3)")
     common.add_common_args(p, MODELS, DATASETS)
-    p.add_argument("--lpips-weights", type=Path, default=None, help="torchvision AlexNet ImageNet state dict (alexnet-owt-*.pth) for LPIPS")
-    p.add_argument("--train-seqs", default="dynamic_6dof,boxes_6dof,poster_6dof", help="ECD sequence folders for training (in --data)")
-    p.add_argument("--test-seqs", default="shapes_6dof")
-    p.add_argument("--val-seqs", default=None, help="ECD validation sequences for epoch selection (default: none, the last epoch is evaluated)")
+    p.add_argument("--lpips-weights", type=Path, default=EXTRA_DEFAULTS["lpips_weights"], help="torchvision AlexNet ImageNet state dict (alexnet-owt-*.pth) for LPIPS")
+    p.add_argument("--train-seqs", default=EXTRA_DEFAULTS["train_seqs"], help="ECD sequence folders for training (in --data)")
+    p.add_argument("--test-seqs", default=EXTRA_DEFAULTS["test_seqs"])
+    p.add_argument("--val-seqs", default=EXTRA_DEFAULTS["val_seqs"], help="ECD validation sequences for epoch selection (default: none, the last epoch is evaluated)")
     p.set_defaults(fn=lambda a: run_seeds(run, a, "reconstruction"))

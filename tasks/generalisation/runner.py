@@ -1,5 +1,5 @@
-"""Train/evaluate loop of one generalisation experiment for the baseline and + EP2T variants,
-and ``python -m tasks generalisation`` (all six pairs on the synthetic defaults, one table).
+"""The A/B pair experiment of Table 3: a baseline and the same baseline + EP2T, as an
+:class:`tasks.experiment.Experiment` that flow, reconstruction and recognition subclass.
 
 Output folder (``runs/<experiment>/<dataset>-<model>-<preset>/``)::
 
@@ -7,6 +7,7 @@ Output folder (``runs/<experiment>/<dataset>-<model>-<preset>/``)::
     <stage>.ckpt                                 # a stage shared by both variants (BTEB flow)
     baseline/ | ep2t/                            # per variant
         last.ckpt (atomic, exact resume), log.jsonl, metrics.json, figures (*.png)
+        best.pt, best.json                       # the epoch chosen on the validation split
 """
 from __future__ import annotations
 
@@ -14,18 +15,24 @@ import argparse
 import dataclasses
 import json
 import time
+from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import torch
+from torch import nn
 
-from ..checkpoint import CheckpointError, load_checkpoint, save_atomic
-from ..engine import Dist, TaskSpec, fit
+from ..checkpoint import save_atomic
+from ..engine import Dist, TaskSpec
+from ..experiment import Experiment, Stage, VariantRun
+from ..experiment import run as run_experiment
 from . import common
+
+__all__ = ["PairExperiment", "Training", "merge_results", "run_key", "run_experiment"]
 
 
 @dataclasses.dataclass
-class Stage:
-    """One training stage: which models it trains (their optimisers/schedulers), the step, data, epochs."""
+class Training:
+    """One training stage of a pair experiment: which models it trains, the step, data, epochs."""
 
     name: str
     models: List[str]
@@ -36,46 +43,6 @@ class Stage:
     # the stage's models are the same in both variants (e.g. BTEB's flow network, which does
     # not take EP2T): trained once, checkpointed in the experiment folder, reused by the other
     shared: bool = False
-
-
-def _public(res: Dict) -> Dict:
-    return {k: v for k, v in res.items() if not k.startswith("_")}
-
-
-def best_on_validation(score: Callable[[Dict[str, torch.nn.Module]], float], higher: bool, metric: str,
-                       keep: Tuple[str, ...] = ("net",)) -> Tuple[Callable, Callable]:
-    """``(on_epoch_end, select)`` for :func:`run_experiment`: epoch selection on the validation split.
-
-    After every training epoch ``score(models)`` (on validation, never test) is compared with the
-    best so far; the best epoch's weights of the models in ``keep`` go to ``<variant>/best.pt``
-    (atomic) and ``best.json`` (``{metric, "value", "epoch"}``); ``select`` loads them before the
-    test evaluation, which therefore reads the test split once, at the end. A fresh training run
-    (no checkpoint in the variant folder) first forgets an earlier run's selection."""
-    def on_epoch_end(models, vdir):
-        if not list(vdir.glob("*.ckpt")):
-            for f in ("best.pt", "best.json"):
-                (vdir / f).unlink(missing_ok=True)
-
-        def fn(epoch: int) -> Dict[str, float]:
-            value = float(score(models))
-            best = vdir / "best.json"
-            old = json.loads(best.read_text())["value"] if best.exists() else None
-            if old is None or (value > old if higher else value < old):
-                save_atomic({k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in keep}, vdir / "best.pt")
-                common.write_json(best, {"metric": metric, "value": value, "epoch": epoch, "split": "val"})
-            for m in models.values():
-                m.train()
-            return {f"val_{metric}": value}
-
-        return fn
-
-    def select(models, vdir) -> None:
-        if (vdir / "best.pt").exists():
-            state = torch.load(vdir / "best.pt", map_location="cpu", weights_only=True)
-            for k, sd in state.items():
-                models[k].load_state_dict(sd)
-
-    return on_epoch_end, select
 
 
 def run_key(name: str, args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
@@ -107,91 +74,144 @@ def merge_results(stored: Dict[str, Dict], current: Dict[str, Dict], key: Dict[s
     return merged
 
 
-def run_experiment(name: str, args: argparse.Namespace, cfg: Any, train_ds, test_ds, collate: Callable, build: Callable,
-                   optimisers: Callable, step: Optional[Callable], evaluate: Callable, rows: Callable, figures: Callable,
-                   stages: Optional[Callable] = None, on_epoch_end: Optional[Callable] = None, select: Optional[Callable] = None) -> Dict:
-    """Run ``args.action`` (train then evaluate, or evaluate) for each variant and print Table 3 rows.
+class PairExperiment(Experiment):
+    """Baseline vs baseline + EP2T on one model and dataset.
 
-    ``build(variant) -> models``; ``optimisers(models) -> (opts, scheds)``; ``stages(models) -> [Stage]``
-    (default: one stage with ``step`` on ``train_ds``); ``on_epoch_end(models, vdir) -> fn(epoch)``
-    (validation; runs on rank 0); ``select(models, vdir)`` loads the selected weights before
-    evaluation (e.g. best validation); ``evaluate(models) -> dict``.
+    A subclass sets ``name`` and implements :meth:`make_models`, :meth:`training`,
+    :meth:`test` and :meth:`rows` (optionally :meth:`optimisers`, :meth:`draw` and
+    :meth:`validate`). Model selection: when :meth:`validate` gives a score (on the
+    validation split, never test), the best epoch's weights of ``selected_models`` go to
+    ``<variant>/best.pt`` and are evaluated; otherwise the last epoch is.
     """
-    out = common.out_dir(args, name)
-    dist = Dist(args.device)
-    t_all = time.perf_counter()
-    results: Dict[str, Dict] = {}
-    train_info: Dict[str, Dict] = {}
-    try:
-        for v in common.variants(args):
-            vdir = out / v
-            torch.manual_seed(args.seed)
-            models = build(v)
-            init_sha = common.shared_init_digest(models)  # before any training step
-            opts, scheds = optimisers(models)
-            stage_list = stages(models) if stages is not None else [Stage("train", list(models), step, train_ds, collate)]
-            t0 = time.perf_counter()
-            for st in stage_list:
-                ckpt = (out if st.shared else vdir) / (f"{st.name}.ckpt" if len(stage_list) > 1 else "last.ckpt")
-                ecfg = common.engine_config(cfg, args)
-                if st.epochs is not None:
-                    ecfg = dataclasses.replace(ecfg, epochs=st.epochs)
-                spec = TaskSpec({k: models[k] for k in st.models}, {k: opts[k] for k in st.models}, st.step, st.dataset, st.collate,
-                                {k: scheds[k] for k in st.models if k in scheds},
-                                config={"experiment": name, "model": args.model, "variant": "shared" if st.shared else v, "dataset": args.dataset,
-                                        "stage": st.name, "seed": args.seed, "cfg": dataclasses.asdict(cfg)},
-                                # validation selects the variant's own models, not a stage both variants share
-                                on_epoch_end=on_epoch_end(models, vdir) if on_epoch_end is not None and not st.shared else None)
-                if args.action == "train":
-                    if dist.main:
-                        vdir.mkdir(parents=True, exist_ok=True)
-                    dist.barrier()
-                    info = fit(spec, ecfg, ckpt, dist, desc=f"{name} {args.model} {v} {st.name}", log=vdir / "log.jsonl" if dist.main else None)
-                    train_info[f"{v}/{st.name}"] = {"steps_this_run": info["steps"], "resumed_from": info["resumed_from"],
-                                                   "final": info["history"][-1] if info["history"] else {}}
-                else:
-                    if not ckpt.exists():
-                        raise SystemExit(f"{ckpt}: no checkpoint; run '{name} train' with the same options first")
-                    state = load_checkpoint(ckpt)
-                    if state["epoch"] < ecfg.epochs:
-                        print(f"note: {ckpt} is from epoch {state['epoch']} of {ecfg.epochs} (training was interrupted)")
-                    for k in st.models:
-                        models[k].load_state_dict(state["models"][k])
-            train_s = time.perf_counter() - t0
-            if not dist.main:
-                continue
-            for m in models.values():
-                m.to(dist.device).eval()
-            if select is not None:
-                select(models, vdir)
-            res = evaluate(models)
-            res["train_wall_s"] = round(train_s, 1)
-            res["backbone_init_sha256"] = init_sha
-            res["run_key"] = run_key(name, args, cfg)
+
+    val_metric: str = ""  # the validation score's name (``val_<metric>`` in log.jsonl)
+    val_higher: bool = False
+    selected_models: Tuple[str, ...] = ("net",)
+
+    def __init__(self, args: argparse.Namespace, cfg: Any) -> None:
+        self.args, self.cfg, self.action = args, cfg, args.action
+        self.dist = Dist(args.device)
+        self.out = Path(common.out_dir(args, self.name))
+        self.t_start = time.perf_counter()
+
+    # --- what a subclass provides -----------------------------------------------------
+    def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
+        raise NotImplementedError
+
+    def training(self, models: Dict[str, nn.Module]) -> List[Training]:
+        raise NotImplementedError
+
+    def optimisers(self, models: Dict[str, nn.Module]):
+        """``(optimisers, schedulers)`` per model name (default: Adam, StepLR)."""
+        return common.adam_optimisers(models, self.cfg.lr, self.cfg.epochs)
+
+    def validate(self, models: Dict[str, nn.Module]) -> Optional[float]:
+        """The validation score of the current weights, or ``None`` (no validation split)."""
+        return None
+
+    def has_validation(self) -> bool:
+        return False
+
+    def test(self, models: Dict[str, nn.Module]) -> Dict[str, Any]:
+        raise NotImplementedError
+
+    def rows(self, results: Dict[str, Dict]) -> List[Dict]:
+        raise NotImplementedError
+
+    def draw(self, vdir: Path, variant: str, result: Dict[str, Any]) -> None:
+        """Figures into the variant's folder (default: none)."""
+
+    # --- the protocol -------------------------------------------------------------------
+    def variants(self) -> List[str]:
+        return common.variants(self.args)
+
+    def build(self, variant: str) -> Dict[str, nn.Module]:
+        torch.manual_seed(self.args.seed)
+        return self.make_models(variant == "ep2t")
+
+    def init_digest(self, variant: str, models: Dict[str, nn.Module]) -> str:
+        return common.shared_init_digest(models)
+
+    def stages(self, variant: str, models: Dict[str, nn.Module]) -> List[Stage]:
+        vdir = self.out / variant
+        opts, scheds = self.optimisers(models)
+        plan = self.training(models)
+        out = []
+        for tr in plan:
+            ckpt = (self.out if tr.shared else vdir) / (f"{tr.name}.ckpt" if len(plan) > 1 else "last.ckpt")
+            ecfg = common.engine_config(self.cfg, self.args)
+            if tr.epochs is not None:
+                ecfg = dataclasses.replace(ecfg, epochs=tr.epochs)
+            a = self.args
+            spec = TaskSpec({k: models[k] for k in tr.models}, {k: opts[k] for k in tr.models}, tr.step, tr.dataset, tr.collate,
+                            {k: scheds[k] for k in tr.models if k in scheds},
+                            config={"experiment": self.name, "model": a.model, "variant": "shared" if tr.shared else variant, "dataset": a.dataset,
+                                    "stage": tr.name, "seed": a.seed, "cfg": dataclasses.asdict(self.cfg)},
+                            # validation selects the variant's own models, not a stage both variants share
+                            on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
+            out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl", shared=tr.shared))
+        return out
+
+    def _on_epoch_end(self, models: Dict[str, nn.Module], vdir: Path) -> Callable[[int], Dict[str, float]]:
+        """After every epoch: the validation score; the best epoch's weights to ``best.pt``
+        (atomic) and ``best.json`` (``{metric, value, epoch, split}``). A fresh training run (no
+        checkpoint in the variant folder) first forgets an earlier run's selection."""
+        if not list(vdir.glob("*.ckpt")):
+            for f in ("best.pt", "best.json"):
+                (vdir / f).unlink(missing_ok=True)
+
+        def fn(epoch: int) -> Dict[str, float]:
+            value = float(self.validate(models))
             best = vdir / "best.json"
-            res["selection_split"] = "val" if best.exists() else "none (last epoch)"
-            if best.exists():
-                res["selected"] = json.loads(best.read_text())
-            res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
-            figures(vdir, v, res, args)
-            common.write_json(vdir / "metrics.json", _public(res))
-            results[v] = _public(res)
-        if not dist.main:
-            return {}
-        table_rows = rows(args, results)
+            old = json.loads(best.read_text())["value"] if best.exists() else None
+            if old is None or (value > old if self.val_higher else value < old):
+                save_atomic({k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in self.selected_models}, vdir / "best.pt")
+                common.write_json(best, {"metric": self.val_metric, "value": value, "epoch": epoch, "split": "val"})
+            for m in models.values():
+                m.train()
+            return {f"val_{self.val_metric}": value}
+
+        return fn
+
+    def select(self, variant: str, models: Dict[str, nn.Module]) -> None:
+        best = self.out / variant / "best.pt"
+        if best.exists():
+            state = torch.load(best, map_location="cpu", weights_only=True)
+            for k, sd in state.items():
+                models[k].load_state_dict(sd)
+
+    def device(self, models: Dict[str, nn.Module]) -> torch.device:
+        return next(models["net"].parameters()).device
+
+    def evaluate(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, Any]:
+        res = self.test(models)
+        best = self.out / variant / "best.json"
+        res["selection_split"] = "val" if best.exists() else "none (last epoch)"
+        if best.exists():
+            res["selected"] = json.loads(best.read_text())
+        res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
+        res["run_key"] = run_key(self.name, self.args, self.cfg)
+        return res
+
+    def figures(self, variant: str, result: Dict[str, Any]) -> None:
+        self.draw(self.out / variant, variant, result)
+
+    def report(self, runs: Dict[str, VariantRun]) -> Dict[str, Any]:
+        results: Dict[str, Dict] = {}
+        for v, r in runs.items():
+            results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest)
+            common.write_json(self.out / v / "metrics.json", results[v])
+        train_info = {f"{v}/{st}": info for v, r in runs.items() for st, info in r.train.items()}
+        args, cfg, out = self.args, self.cfg, self.out
+        table_rows = self.rows(results)
         label = getattr(cfg, "label", args.preset)
-        table = common.table3(table_rows)
-        head = f"{name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - t_all:.0f} s"
-        common.write_json(out / "config.json", {"experiment": name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
+        head = f"{self.name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - self.t_start:.0f} s"
+        common.write_json(out / "config.json", {"experiment": self.name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
         prev = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
-        merged = merge_results(prev.get("results", {}), results, run_key(name, args, cfg))
-        common.write_json(out / "metrics.json", {"results": merged, "rows": rows(args, merged), "train": train_info, "label": label})
-        (out / "table.md").write_text(head + "\n\n" + common.table3(rows(args, merged)) + "\n")
+        merged = merge_results(prev.get("results", {}), results, run_key(self.name, args, cfg))
+        common.write_json(out / "metrics.json", {"results": merged, "rows": self.rows(merged), "train": train_info, "label": label})
+        (out / "table.md").write_text(head + "\n\n" + common.table3(self.rows(merged)) + "\n")
         print("\n" + head)
-        print(table)
+        print(common.table3(table_rows))
         print(f"written: {out}/table.md, metrics.json; per variant: */metrics.json, */*.png, */last.ckpt")
         return {"rows": table_rows, "results": results, "out": str(out)}
-    except CheckpointError as e:
-        raise SystemExit(str(e)) from None
-    finally:
-        dist.close()

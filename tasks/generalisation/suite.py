@@ -1,8 +1,9 @@
 """``python -m tasks generalisation``: all six (baseline, + EP2T) pairs of Table 3, one table.
 
-Each experiment runs in this process through its own command-line parser and entry point
-(the same options as ``python -m tasks flow|reconstruction|recognition train ...``); the rows
-come back as values, not read back from disk.
+Each experiment runs in this process (:func:`tasks.experiment.run` on its ``Experiment``)
+with the options ``python -m tasks flow|reconstruction|recognition train ...`` would have
+(built by ``common.options``, no command line); the rows come back as values, not read back
+from disk.
 """
 from __future__ import annotations
 
@@ -12,17 +13,17 @@ from pathlib import Path
 from typing import Dict, List
 
 from . import common, flow, recognition, reconstruction, seeds
+from .seeds import run_seeds
 
 EXPERIMENTS = {"flow": flow, "reconstruction": reconstruction, "recognition": recognition}
 PAIRS = [("flow", "evflownet", "synthetic"), ("flow", "cgan", "synthetic"), ("reconstruction", "cgan", "synthetic"),
          ("reconstruction", "bteb", "synthetic"), ("recognition", "est", "ncaltech101"), ("recognition", "est", "ncars")]
 
 
-def experiment_args(name: str, argv: List[str]) -> argparse.Namespace:
-    """``argv`` (after the experiment's name) parsed as ``python -m tasks <name>`` parses it."""
-    parser = argparse.ArgumentParser(prog=f"python -m tasks {name}")
-    EXPERIMENTS[name].add_parser(parser.add_subparsers(dest="command", required=True))
-    return parser.parse_args([name, *argv])
+def experiment_args(name: str, **over) -> argparse.Namespace:
+    """The options of ``python -m tasks <name> train`` with ``over`` set, built in process."""
+    mod = EXPERIMENTS[name]
+    return common.options(mod.MODELS, mod.DATASETS, mod.EXTRA_DEFAULTS, **over)
 
 
 def run_all(args: argparse.Namespace) -> Dict:
@@ -31,13 +32,10 @@ def run_all(args: argparse.Namespace) -> Dict:
     t0 = time.perf_counter()
     for exp, model, dataset in PAIRS:
         t_pair = time.perf_counter()
-        argv = ["train", "--model", model, "--dataset", dataset, "--preset", args.preset, "--seed", str(args.seed), "--work", str(args.work),
-                "--world-seed", str(args.world_seed)] + (["--seeds", args.seeds] if args.seeds else [])
-        if args.out:
-            argv += ["--out", str(Path(args.out) / exp / f"{dataset}-{model}")]
+        a = experiment_args(exp, model=model, dataset=dataset, preset=args.preset, seed=args.seed, seeds=args.seeds, work=Path(args.work),
+                            world_seed=args.world_seed, out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
         print(f"\n=== {exp} {model} on {dataset} ===")
-        a = experiment_args(exp, argv)
-        rows += a.fn(a)["rows"]
+        rows += run_seeds(EXPERIMENTS[exp].run, a, exp)["rows"]
         walls.append(f"| {exp} | {model} | {dataset} | {time.perf_counter() - t_pair:.0f} |")
     table = seeds.table(rows) if args.seeds else common.table3(rows)
     table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet)\n"
