@@ -37,8 +37,10 @@ the EP2T trained with LCD, frozen, instead of training a second one jointly.
 """
 from __future__ import annotations
 
-from .deepi2p import CELL_GRID, DeepI2PModel, train_deepi2p
-from .lcd import LCDModel, describe, train_model
+from .deepi2p import CELL_GRID, DeepI2PModel
+from .experiment import RegistrationExperiment
+from .inputs import PointFeatureInput, RowInput, row_input
+from .lcd import LCDModel, describe
 from ..metrics import roc_auc
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import (PoseCalibration, calibrate_pose_stage, calibration_items, eval_pose_stage, gt_labeller, network_labeller,
@@ -48,7 +50,7 @@ from .report import data_fingerprint, format_deepi2p_table, format_table, projec
 from .run import add_parser, run
 
 __all__ = ["ABLATIONS", "ABLATION_FLAGS", "CELL_GRID", "DEEPI2P_REPS", "DeepI2PModel", "LABELS", "LCDModel", "PoseCalibration",
-           "Profile", "REPRESENTATIONS", "add_parser", "calibrate_pose_stage", "calibration_items", "cross_condition_match",
+           "PointFeatureInput", "Profile", "REPRESENTATIONS", "RegistrationExperiment", "RowInput", "add_parser", "calibrate_pose_stage", "calibration_items", "cross_condition_match",
            "data_fingerprint", "describe", "eval_pose_stage", "format_deepi2p_table", "format_table", "gt_labeller",
            "network_labeller", "pitch_grid", "pose_stage_context", "projection_figure", "reference_metrics", "retrieval_metrics",
-           "roc_auc", "run", "train_deepi2p", "train_model", "training_subset"]
+           "roc_auc", "row_input", "run", "training_subset"]

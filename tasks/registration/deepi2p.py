@@ -2,9 +2,6 @@
 cell labels) and its training on the shared engine."""
 from __future__ import annotations
 
-import copy
-import dataclasses
-from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
@@ -13,19 +10,33 @@ from torch import nn
 
 from adapters.deepi2p import DeepI2PNet, deepi2p_loss
 from adapters.deepi2p_solver import cell_labels
+from adapters.inject import Injected
 from adapters.seeding import init_digest, seeded
-from ep2t import EP2T, EP2TConfig, EStatistic
+from ep2t import EP2T
 
-from ..engine import EngineConfig, TaskSpec, fit
-from .lcd import _collate, _Split
+from .inputs import row_input
+from .lcd import _collate
 from .profile import DEEPI2P_REPS, Profile
 
 
 CELL_GRID = (8, 8)
 
 
+class _Resized(nn.Module):
+    """A row input whose grid is resized (bilinear) to ``size x size``: DeepI2P reads the
+    same grid size whatever the representation."""
+
+    def __init__(self, inp: nn.Module, size: int) -> None:
+        super().__init__()
+        self.inp, self.size = inp, size
+
+    def forward(self, batch: Dict) -> torch.Tensor:
+        return nn.functional.interpolate(self.inp(batch), size=(self.size, self.size), mode="bilinear", align_corners=False)
+
+
 class DeepI2PModel(nn.Module):
-    """Representation (as in :class:`LCDModel`) -> grid resized to ``prof.patch`` -> DeepI2P network."""
+    """The row's input representation (``inputs.row_input``) -> grid resized to ``prof.patch``
+    -> DeepI2P network, as ``adapters.inject.Injected(row input, DeepI2PNet)``."""
 
     def __init__(self, rep: str, prof: Profile, frozen_ep2t: Optional[nn.Module] = None, seed: int = 0) -> None:
         """``frozen_ep2t``: an already trained EP2T (the LCD one) used as a fixed tensoriser
@@ -36,32 +47,27 @@ class DeepI2PModel(nn.Module):
 
         if rep not in DEEPI2P_REPS:
             raise ValueError(f"DeepI2P takes a grid representation, one of {DEEPI2P_REPS}")
-        self.rep, self.patch, self.ep2t_frozen = rep, prof.patch, False
-        if rep == "estat":
-            self.estat = EStatistic()
-        if rep == "ep2t":
-            if frozen_ep2t is not None:
-                self.ep2t = copy.deepcopy(frozen_ep2t).requires_grad_(False).eval()
-                self.ep2t_frozen = True
-            else:
-                with seeded(seed, "ep2t"):
-                    self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k))
-        c = self.ep2t.out_channels if rep == "ep2t" else {"gray": 1, "estat": 13}[rep]
+        self.rep = rep
+        inp = row_input(rep, prof, seed, frozen_ep2t if rep == "ep2t" else None)
+        self.ep2t_frozen = bool(getattr(inp, "frozen", False))
         with seeded(seed, "backbone"):  # its input convolution draws from a stream of its own
-            self.net = DeepI2PNet(c, CELL_GRID, width=16)
-        self.init_sha256 = {"backbone": init_digest((n, p) for n, p in self.net.named_parameters()
-                                                    if n != f"image.{self.net.image.input_conv}.weight")}
+            net = DeepI2PNet(inp.out_channels, CELL_GRID, width=16)
+        self.model = Injected(_Resized(inp, prof.patch), net)
+        self.init_sha256 = {"backbone": init_digest((n, p) for n, p in net.named_parameters()
+                                                    if n != f"image.{net.image.input_conv}.weight")}
 
-    def train(self, mode: bool = True) -> "DeepI2PModel":
-        super().train(mode)
-        if self.ep2t_frozen:  # a fixed tensoriser keeps its batch-norm statistics
-            self.ep2t.eval()
-        return self
+    @property
+    def net(self) -> DeepI2PNet:
+        return self.model.backbone
+
+    @property
+    def ep2t(self) -> Optional[nn.Module]:
+        """The row's EP2T (``None`` for grayscale and E-Statistic)."""
+        t = self.model.native.inp.tensoriser
+        return t if isinstance(t, EP2T) else None
 
     def forward(self, b: Dict):
-        x = b["frame"] if self.rep == "gray" else (self.estat(b["events_full"]) if self.rep == "estat" else self.ep2t(b["events"]))
-        x = nn.functional.interpolate(x, size=(self.patch, self.patch), mode="bilinear", align_corners=False)
-        return self.net(x, b["scene_n"])
+        return self.model(b, b["scene_n"])
 
 
 def _scene_labels(b: Dict, items: List[Dict], prof: Profile) -> None:
@@ -101,17 +107,3 @@ def _deepi2p_step(ctx, b) -> Dict[str, float]:
     ctx.backward_step(loss, "deepi2p")
     acc = (fr.argmax(-1).bool() == b["inside"]).float().mean().item()
     return {"loss": loss.item(), "frustum_acc": acc}
-
-
-def train_deepi2p(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None, dist=None, amp: str = "off",
-                  frozen_ep2t: Optional[nn.Module] = None):
-
-    torch.manual_seed(seed)
-    model = DeepI2PModel(rep, prof, frozen_ep2t, seed)
-    opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
-    # a constant rate (no scheduler): with cosine decay the quick profile's 300 steps ended
-    # before the classifier had learnt the heading (grayscale test RE mean 39 deg vs 24 deg)
-    spec = TaskSpec({"deepi2p": model}, {"deepi2p": opt}, _deepi2p_step, _Split(train_items, prof, seed, True), _collate_deepi2p(prof),
-                    config={"experiment": "registration-deepi2p", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
-    fit(spec, EngineConfig(epochs=prof.deepi2p_epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"deepi2p {rep}", bar=bar)
-    return model

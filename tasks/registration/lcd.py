@@ -1,28 +1,31 @@
-"""LCD with a chosen input representation: the model, its training on the shared engine
-(``tasks.engine``) and descriptor extraction."""
+"""LCD with a chosen input representation: the model, its batches and training step (trained on
+the shared engine by ``tasks.registration.experiment``) and descriptor extraction."""
 from __future__ import annotations
 
-import dataclasses
-import functools
 import time
-from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
 from torch import nn
 
 from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, lcd_loss, normalise_points, same_place_mask
+from adapters.inject import Injected
 from adapters.seeding import init_digest, seeded
-from ep2t import EP2T, EP2TConfig, EStatistic, sample_events
+from ep2t import EP2T, sample_events
 
 from ..data.e2p import collate_e2p, e2p_events
-from ..engine import EngineConfig, TaskSpec, derive_seed, fit
-from .profile import ABLATION_FLAGS, ABLATIONS, Profile
+from ..engine import derive_seed
+from .inputs import PointFeatureInput, row_input
+from .profile import Profile
 
 
 class LCDModel(nn.Module):
-    """2D branch (representation -> PatchNet or point-feature encoder) + PointNet AE."""
+    """2D branch (the row's input representation -> PatchNet, or EP2T's point features ->
+    point-feature encoder for "EP2T w/o TR") + PointNet AE (3D branch).
+
+    The 2D branch is ``adapters.inject.Injected(row_input(rep), PatchNet)``: the row's
+    representation is the native input, as a baseline's is in Table 3."""
 
     def __init__(self, rep: str, prof: Profile, seed: int = 0) -> None:
         """Each part draws from its own ``(seed, part)`` stream (``adapters.seeding``), so the
@@ -32,30 +35,27 @@ class LCDModel(nn.Module):
         self.rep = rep
         with seeded(seed, "pointnet"):
             self.pointnet = PointNetAE(256, n_out=prof.points)
-        if rep.startswith("ep2t"):
-            flags = ABLATION_FLAGS.get(rep, {})
-            with seeded(seed, "ep2t"):
-                self.ep2t = EP2T(EP2TConfig(centres=prof.centres, k=prof.k, **flags))
-        if rep == "estat":
-            self.estat = EStatistic()
+        inp = row_input(rep, prof, seed)
         with seeded(seed, "image"):
-            if rep == "gray":
-                self.patch = PatchNet(1, 256, prof.patch)
-            elif rep == "estat":
-                self.patch = PatchNet(13, 256, prof.patch)
-            elif rep in ABLATIONS:
-                self.patch = PatchNet(self.ep2t.out_channels, 256, prof.patch)
+            if isinstance(inp, PointFeatureInput):
+                self.point_input, self.point_enc = inp, PointFeatureEncoder(inp.tensoriser.config.feature_dim, 256)
             else:
-                self.point_enc = PointFeatureEncoder(self.ep2t.config.feature_dim, 256)
+                self.image = Injected(inp, PatchNet(inp.out_channels, 256, prof.patch))
         self.init_sha256 = self.init_digests()
+
+    @property
+    def ep2t(self) -> Optional[nn.Module]:
+        """The row's EP2T (``None`` for grayscale and E-Statistic)."""
+        t = self.point_input.tensoriser if hasattr(self, "point_input") else self.image.native.tensoriser
+        return t if isinstance(t, EP2T) else None
 
     def init_digests(self) -> Dict[str, str]:
         """SHA-256 of the parameters shared across representations: ``backbone`` (the 3D
         branch, in every row) and ``image_branch`` (PatchNet's layers that do not depend on
         the input channels; rows with a PatchNet)."""
         out = {"backbone": init_digest(self.pointnet.named_parameters())}
-        if hasattr(self, "patch"):
-            out["image_branch"] = init_digest(self.patch.shared_parameters())
+        if hasattr(self, "image"):
+            out["image_branch"] = init_digest(self.image.backbone.shared_parameters())
         return out
 
     def forward(self, batch: Dict):
@@ -66,14 +66,10 @@ class LCDModel(nn.Module):
         return d2, rec2, tgt2, d3, rec3
 
     def encode_2d(self, batch: Dict):
-        if self.rep == "gray":
-            return self.patch(batch["frame"])
-        if self.rep == "estat":
-            return self.patch(self.estat(batch["events_full"]))
-        if self.rep in ABLATIONS:
-            return self.patch(self.ep2t(batch["events"]))
-        ev = batch["events"]
-        return self.point_enc(self.ep2t.point_features(ev), ev.mask), None, None
+        """``(descriptor [B, 256], reconstruction or None, its target or None)``."""
+        if hasattr(self, "image"):
+            return self.image(batch)
+        return self.point_enc(*self.point_input(batch)), None, None
 
 
 class _Split(torch.utils.data.Dataset):
@@ -126,22 +122,6 @@ def _lcd_step(ctx, b, same_place: bool = True, mining: str = "all") -> Dict[str,
                     same_place=same, mining=mining)["loss"]
     ctx.backward_step(loss, "lcd")
     return {"loss": loss.item()}
-
-
-def train_model(rep: str, train_items: List[Dict], prof: Profile, seed: int, ckpt: Path, bar=None, dist=None, amp: str = "off") -> LCDModel:
-    """Train (or resume from ``ckpt``) one LCD model on the shared engine (``tasks.engine``:
-    atomic checkpoints every epoch, exact resume, DDP under torchrun)."""
-
-    torch.manual_seed(seed)
-    model = LCDModel(rep, prof, seed)
-    opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
-    # cosine decay over the epochs: the last epochs move the model little, so the evaluated
-    # model does not depend on where in a noisy trajectory training happened to stop
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))
-    spec = TaskSpec({"lcd": model}, {"lcd": opt}, functools.partial(_lcd_step, same_place=prof.same_place, mining=prof.mining), _Split(train_items, prof, seed, True), functools.partial(_collate, grid=prof.grid),
-                    schedulers={"lcd": sched}, config={"experiment": "registration", "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
-    fit(spec, EngineConfig(epochs=prof.epochs, batch=prof.batch, seed=seed, amp=amp), ckpt, dist, desc=f"registration {rep}", bar=bar)
-    return model
 
 
 @torch.no_grad()

@@ -1,0 +1,261 @@
+"""E2P registration as an :class:`tasks.experiment.Experiment`: the variants are the rows of
+the two tables, ``lcd:<rep>`` (retrieval) and ``deepi2p:<rep>`` (classification + pose solve).
+
+Data: a synthetic world checked to be a fair benchmark (``tasks.worlds``; redrawn if not) or
+an E2P cache folder (``--data``). Every LCD row trains on the same training windows, then
+describes the gallery (training windows' point clouds) and the test queries; every DeepI2P
+row trains, is calibrated on training windows it did not train on, and solves the pose of
+each test query. The report adds the no-learning references (random retrieval, the
+position prior, the nearest training camera, the pose stage on GT labels) and writes
+``metrics.json`` (per-query values), ``table.md``, ``config.json`` and figures.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+import torch
+from torch import nn
+
+from adapters.geometry import pose_errors
+
+from ..data.e2p import E2PDataset, map_from_scans
+from ..data.mvsec import MVSECSequence
+from ..engine import Dist, EngineConfig, TaskSpec
+from ..experiment import Experiment, Stage, VariantRun
+from ..progress import progress
+from ..worlds import build_kwargs, describe_checks, prepare_world, split_checks
+from .deepi2p import DeepI2PModel, _collate_deepi2p, _deepi2p_step
+from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
+from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
+from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
+from .profile import ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile
+from .report import data_fingerprint, format_deepi2p_table, format_table, projection_figure
+
+NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
+         " distinct top-1 = different gallery samples retrieved first over all queries (few = collapse onto 'hub' descriptors);"
+         " 2D->2D % (challenging split) = challenging queries whose nearest normal-split query in the 2D descriptor space is within"
+         " the success thresholds: does the representation look the same under the challenging conditions (no point cloud involved;"
+         " random row: a random normal-split query);"
+         " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
+         " DeepI2P, mean RE only (its TE here is bound to the position prior): grayscale 7.922 deg, E-Statistic 6.748, EP2T 5.127")
+
+
+class RegistrationExperiment(Experiment):
+    """LCD and DeepI2P rows on one world (see the module docstring). ``args``: the options of
+    ``python -m tasks registration`` (``profile``, ``data`` or ``work``, ``out``, ``reps``,
+    ``epochs``, ``protocol``, ``ablation``, ``seed``, ``train_seed``, ``frameworks``, ``amp``)."""
+
+    name = "registration"
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        prof = Profile.get(args.profile)
+        if args.epochs is not None:
+            prof.epochs = args.epochs
+        bounds = {k: v for k in ("min_queries", "min_oracle") if (v := getattr(args, k, None)) is not None}
+        if bounds:
+            prof.world_bounds = dataclasses.replace(prof.world_bounds, **bounds)
+        self.prof = prof
+        ablation = getattr(args, "ablation", False)
+        reps = args.reps.split(",") if args.reps else list(ABLATIONS if ablation else REPRESENTATIONS)
+        bad = [r for r in reps if r not in LABELS]
+        if bad:
+            raise SystemExit(f"unknown representations {bad}; choose from {sorted(LABELS)}")
+        self.dist = dist = Dist()
+        if dist.distributed and not args.out:
+            raise SystemExit("under torchrun pass --out DIR (every process must use the same folder)")
+        self.out = out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
+        out.mkdir(parents=True, exist_ok=True)
+        self.t_start = time.perf_counter()
+        self.world = world = None
+        if args.data:
+            cache = Path(args.data)
+        else:  # a synthetic world, checked to be a well-posed benchmark (redrawn if not); rank 0 generates it
+            if not dist.main:
+                dist.barrier()
+            world = prepare_world(prof.name, args.seed, Path(args.work), prof.seconds, build_kwargs(prof), prof.world_bounds, generate=dist.main)
+            if dist.main:
+                dist.barrier()  # the data is ready for the other ranks
+            cache = world.cache
+        self.world = world
+        splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
+        if "train" not in splits or "test" not in splits:
+            raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
+        self.items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
+        self.test_splits = [s for s in self.items if s != "train"]
+        # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
+        self.tseed = args.seed if getattr(args, "train_seed", None) is None else args.train_seed
+        self.fingerprint = data_fingerprint(world.raw) if world else None
+        self.config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "train_seed": self.tseed, "data": str(cache),
+                       "data_fingerprint": self.fingerprint, "world_attempt": world.attempt if world else None,
+                       "world_checks": world.checks if world else split_checks(cache) if (cache / "manifest.json").exists() else None,
+                       "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name}
+        (out / "config.json").write_text(json.dumps(self.config, indent=2))
+        self.train_items = training_subset(self.items["train"], prof)
+        frameworks = args.frameworks.split(",") if getattr(args, "frameworks", None) else ["lcd", "deepi2p"]
+        self.d_reps = [r for r in reps if r in DEEPI2P_REPS] if "deepi2p" in frameworks and not ablation else []
+        self.reps = reps if "lcd" in frameworks else []
+        self.g_pose = np.stack([it["T_cw"] for it in self.items["train"]]).astype(np.float64)
+        self.lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
+        self.pose_context = None  # computed before the first DeepI2P row
+        self.world_maps: Dict[str, Any] = {}
+        self.bar = None
+
+    # --- the protocol -------------------------------------------------------------------
+    def variants(self) -> List[str]:
+        return [f"lcd:{r}" for r in self.reps] + [f"deepi2p:{r}" for r in self.d_reps]
+
+    def session(self):
+        prof = self.prof
+        total = (len(self.reps) * prof.epochs + len(self.d_reps) * prof.deepi2p_epochs) * (len(self.train_items) // prof.batch)
+
+        @contextlib.contextmanager
+        def bar():
+            with progress(total, "registration", unit="step", disable=not self.dist.main) as b:
+                self.bar = b
+                yield b
+
+        return bar()
+
+    def build(self, variant: str) -> Dict[str, nn.Module]:
+        framework, rep = variant.split(":")
+        if framework == "lcd":
+            torch.manual_seed(self.tseed)
+            model = LCDModel(rep, self.prof, self.tseed)
+            if rep == "ep2t":
+                self.lcd_ep2t = model.ep2t  # trained in place by its stage, before any DeepI2P row is built
+            return {"lcd": model}
+        if self.pose_context is None:  # the pose stage's calibration windows and pitch grid (no random draw)
+            self.pose_context = pose_stage_context(self.items["train"], self.train_items, self.prof)
+        torch.manual_seed(self.tseed)
+        frozen = self.lcd_ep2t if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd" else None
+        if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd" and frozen is None:
+            print("DeepI2P + EP2T: no LCD-trained EP2T in this run (ep2t not among the LCD representations): training it jointly")
+        return {"deepi2p": DeepI2PModel(rep, self.prof, frozen, self.tseed)}
+
+    def init_digest(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, str]:
+        return next(iter(models.values())).init_sha256
+
+    def stages(self, variant: str, models: Dict[str, nn.Module]) -> List[Stage]:
+        framework, rep = variant.split(":")
+        prof, seed, (key, model) = self.prof, self.tseed, next(iter(models.items()))
+        if framework == "lcd":
+            opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
+            # cosine decay over the epochs: the last epochs move the model little, so the evaluated
+            # model does not depend on where in a noisy trajectory training happened to stop
+            scheds = {"lcd": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))}
+            step, collate = functools.partial(_lcd_step, same_place=prof.same_place, mining=prof.mining), functools.partial(_collate, grid=prof.grid)
+            epochs, ckpt, tag, desc = prof.epochs, self.out / f"{rep}.ckpt", "registration", f"registration {rep}"
+        else:
+            opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
+            # a constant rate (no scheduler): with cosine decay the quick profile's 300 steps ended
+            # before the classifier had learnt the heading (grayscale test RE mean 39 deg vs 24 deg)
+            scheds, step, collate = {}, _deepi2p_step, _collate_deepi2p(prof)
+            epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
+        spec = TaskSpec({key: model}, {key: opt}, step, _Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
+                        config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
+        return [Stage("train", spec, EngineConfig(epochs=epochs, batch=prof.batch, seed=seed, amp=self.args.amp), ckpt, desc=desc, bar=self.bar)]
+
+    def evaluate(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, Any]:
+        """Per test split: the row's metrics (with per-query values); ``_figures``: the queries
+        to draw with their predicted poses."""
+        framework, rep = variant.split(":")
+        return self._evaluate_lcd(models["lcd"]) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
+
+    def _evaluate_lcd(self, model: LCDModel) -> Dict[str, Any]:
+        prof, res, figs, queries = self.prof, {}, {}, {}
+        g_desc, _ = describe(model, self.items["train"], prof, "3d")
+        for split in self.test_splits:
+            q_desc, t_q = describe(model, self.items[split], prof, "2d")
+            q_pose = np.stack([it["T_cw"] for it in self.items[split]]).astype(np.float64)
+            queries[split] = (q_desc, q_pose)
+            m = retrieval_metrics(q_desc, g_desc, q_pose, self.g_pose, official=self.args.protocol == "official-top10-min")
+            t0 = time.perf_counter()
+            nearest = ((q_desc[:, None] - g_desc[None]) ** 2).sum(-1).argmin(1)
+            m["ms_per_query"] = 1e3 * (t_q + (time.perf_counter() - t0) / max(len(q_desc), 1))
+            res[split] = m
+            # figures: the map with the GT and the predicted (top-1 gallery) pose, first and middle query
+            figs[split] = [(qi, self.g_pose[nearest[qi]]) for qi in sorted({0, len(q_desc) // 2})]
+        if "test_challenging" in queries and "test" in queries:
+            res["test_challenging"].update(cross_condition_match(*queries["test_challenging"], *queries["test"]))
+        res["_figures"] = figs
+        return res
+
+    def _evaluate_deepi2p(self, model: DeepI2PModel) -> Dict[str, Any]:
+        inside_fraction, pitches, calib = self.pose_context
+        labeller = network_labeller(model, self.prof, self.args.seed)
+        cal = calibrate_pose_stage(labeller, calib, self.items["train"], self.prof, inside_fraction, pitches)
+        res, figs = {}, {}
+        for split in self.test_splits:
+            m, T_pred = eval_pose_stage(labeller, self.items[split], self.prof, cal)
+            res[split] = m
+            qi = len(self.items[split]) // 2
+            figs[split] = [(qi, T_pred[qi])]
+        res["_figures"] = figs
+        return res
+
+    def figures(self, variant: str, result: Dict[str, Any]) -> None:
+        """The map points projected with the GT and the predicted pose over the event image."""
+        if not self.world:
+            return
+        framework, rep = variant.split(":")
+        for split, picks in result["_figures"].items():
+            seq = self.items[split][0]["seq"]
+            if seq not in self.world_maps:
+                self.world_maps[seq] = map_from_scans(MVSECSequence(self.world.raw / f"{seq}_data.hdf5"))
+            for qi, T in picks:
+                item = self.items[split][qi]
+                re, te = pose_errors(item["T_cw"].astype(np.float64), T)
+                name = f"fig_{split}_{rep}_{qi}.png" if framework == "lcd" else f"fig_{split}_deepi2p_{rep}_{qi}.png"
+                title = LABELS[rep] if framework == "lcd" else f"DeepI2P + {LABELS[rep]}"
+                projection_figure(self.out / name, item, T, self.world_maps[seq], f"{title} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
+
+    def report(self, runs: Dict[str, VariantRun]) -> Dict[str, Any]:
+        args, prof = self.args, self.prof
+        results: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
+        results_d: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
+        init_sha: Dict[str, Dict[str, Dict[str, str]]] = {"lcd": {}, "deepi2p": {}}  # initial shared parameters per row
+        for v, r in runs.items():
+            framework, rep = v.split(":")
+            init_sha[framework][rep] = r.init_digest
+            for split in self.test_splits:
+                (results if framework == "lcd" else results_d)[split][rep] = r.result[split]
+        if self.d_reps:
+            inside_fraction, pitches, calib = self.pose_context
+            gt_cal = calibrate_pose_stage(gt_labeller, calib, self.items["train"], prof, inside_fraction, pitches)
+        for split in self.test_splits:
+            refs = reference_metrics(self.items[split], self.g_pose, args.seed)
+            if self.reps:
+                results[split]["random"] = refs["random"]
+                x = next((m for m in results[split].values() if "xcond_random" in m), None)
+                if x is not None:  # a random pick among the normal-split queries
+                    results[split]["random"]["xcond_success"] = x["xcond_random"]
+            if self.d_reps and "prior" in refs:
+                results_d[split]["gt_labels"] = eval_pose_stage(gt_labeller, self.items[split], prof, gt_cal)[0]
+                results_d[split]["prior"] = refs["prior"]
+                results_d[split]["nearest_camera"] = refs["nearest_camera"]
+        table = format_table(results, args.protocol == "official-top10-min") if self.reps else ""
+        if self.d_reps:
+            table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=prof.deepi2p_ep2t == "lcd")
+        table += NOTES
+        wall = time.perf_counter() - self.t_start
+        out, config, world = self.out, self.config, self.world
+        (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
+                                                      "wall_s": wall, "config": config}, indent=2))
+        (out / "table.md").write_text(table + "\n")
+        print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
+              + ", ".join(f"{len(self.items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"
+              + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "")
+              + (f"\nworld seed {args.seed}" + (f" (redraw {world.attempt})" if world and world.attempt else "") + ": "
+                 + describe_checks(config["world_checks"]) if config["world_checks"] else ""))
+        print(table)
+        print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
+        return {"results": results, "results_deepi2p": results_d, "out": str(out)}
