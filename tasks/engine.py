@@ -1,5 +1,5 @@
-"""The training engine every experiment trains on (flow, reconstruction and recognition
-through ``tasks.experiment.run``, the one runner):
+"""The training engine every experiment trains on (flow, reconstruction, recognition and
+registration, each through the stages it hands ``tasks.experiment.run``, the one runner):
 single process or ``torchrun`` + DistributedDataParallel, exact resume, atomic checkpoints,
 optional autocast, rank-0 progress bar.
 

@@ -301,33 +301,27 @@ class FlowExperiment(PairExperiment):
         return evaluate(models, self.args.model, self.test_ds, self.cfg.batch, self.device(models))
 
     def rows(self, results: Dict[str, Dict]) -> List[Dict]:
-        return _rows(self.args, results)
+        args = self.args
+        rows = []
+        any_res = next(iter(results.values()))
+        for dt in (k for k in any_res if k.startswith("dt")):
+            for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers % (EE > 3 px)", "outlier_pct", "zero_flow_outlier_pct")):
+                # key / higher / block: the per-frame values behind the row, lower is better, and
+                # consecutive frames are resampled in blocks of 8 (they are correlated)
+                rows.append({"experiment": f"flow dt={dt[2:]}", "dataset": args.dataset, "model": args.model, "metric": metric,
+                             "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()},
+                             "key": f"{dt}/{key}", "higher": False, "block": 8})
+        return rows
 
-    def draw(self, vdir: Path, variant: str, res: Dict) -> None:
-        _figures(vdir, variant, res, self.args)
+    def draw(self, out: Path, variant: str, res: Dict) -> None:
+        args = self.args
+        for k in [k for k in res if k.startswith("_examples")]:
+            flow_figure(out / f"flow_{k[len('_examples_'):]}.png", res[k], f"{args.model} ({variant}), {args.dataset}, {k[len('_examples_'):]}")
 
 
 def run(args: argparse.Namespace) -> Dict:
     """``python -m tasks flow ...`` with one training seed."""
     return run_experiment(FlowExperiment(args))
-
-
-def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
-    rows = []
-    any_res = next(iter(results.values()))
-    for dt in (k for k in any_res if k.startswith("dt")):
-        for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers % (EE > 3 px)", "outlier_pct", "zero_flow_outlier_pct")):
-            # key / higher / block: the per-frame values behind the row, lower is better, and
-            # consecutive frames are resampled in blocks of 8 (they are correlated)
-            rows.append({"experiment": f"flow dt={dt[2:]}", "dataset": args.dataset, "model": args.model, "metric": metric,
-                         "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()},
-                         "key": f"{dt}/{key}", "higher": False, "block": 8})
-    return rows
-
-
-def _figures(out: Path, variant: str, res: Dict, args) -> None:
-    for k in [k for k in res if k.startswith("_examples")]:
-        flow_figure(out / f"flow_{k[len('_examples_'):]}.png", res[k], f"{args.model} ({variant}), {args.dataset}, {k[len('_examples_'):]}")
 
 
 def add_parser(sub) -> None:

@@ -362,37 +362,31 @@ class ReconstructionExperiment(PairExperiment):
         return evaluate(models, self.args.model, self.tests, self.mean_image, self.cfg.batch, self.device(models), self.args.lpips_weights)
 
     def rows(self, results: Dict[str, Dict]) -> List[Dict]:
-        return _rows(self.args, results)
+        args = self.args
+        rows = []
+        any_res = next(iter(results.values()))
+        for split in (k for k in any_res if k.startswith("test")):
+            for metric, key, ref in (("MSE", "MSE", "mean_image_MSE"), ("SSIM", "SSIM", "mean_image_SSIM"), ("LPIPS", "LPIPS", "mean_image_LPIPS")):
+                if key == "LPIPS" and "LPIPS" not in any_res[split]:
+                    rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": "LPIPS",
+                                 "reference": "unavailable", **{v: "unavailable (no local AlexNet weights)" for v in results}})
+                    continue
+                label = f"{metric} (affine-fitted)" if args.model == "bteb" else metric  # see ALIGNMENT
+                rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": label,
+                             "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()},
+                             "key": f"{split}/{key}", "higher": key == "SSIM", "block": 8})  # per-frame values; frames are correlated
+        return rows
 
-    def draw(self, vdir: Path, variant: str, res: Dict) -> None:
-        _figures(vdir, variant, res, self.args)
+    def draw(self, out: Path, variant: str, res: Dict) -> None:
+        args = self.args
+        for k in [k for k in res if k.startswith("_examples_")]:
+            split = k[len("_examples_"):]
+            recon_figure(out / f"recon_{split}.png", res[k], f"{args.model} ({variant}), {args.dataset} {split}")
 
 
 def run(args: argparse.Namespace) -> Dict:
     """``python -m tasks reconstruction ...`` with one training seed."""
     return run_experiment(ReconstructionExperiment(args))
-
-
-def _rows(args, results: Dict[str, Dict]) -> List[Dict]:
-    rows = []
-    any_res = next(iter(results.values()))
-    for split in (k for k in any_res if k.startswith("test")):
-        for metric, key, ref in (("MSE", "MSE", "mean_image_MSE"), ("SSIM", "SSIM", "mean_image_SSIM"), ("LPIPS", "LPIPS", "mean_image_LPIPS")):
-            if key == "LPIPS" and "LPIPS" not in any_res[split]:
-                rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": "LPIPS",
-                             "reference": "unavailable", **{v: "unavailable (no local AlexNet weights)" for v in results}})
-                continue
-            label = f"{metric} (affine-fitted)" if args.model == "bteb" else metric  # see ALIGNMENT
-            rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": label,
-                         "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()},
-                         "key": f"{split}/{key}", "higher": key == "SSIM", "block": 8})  # per-frame values; frames are correlated
-    return rows
-
-
-def _figures(out: Path, variant: str, res: Dict, args) -> None:
-    for k in [k for k in res if k.startswith("_examples_")]:
-        split = k[len("_examples_"):]
-        recon_figure(out / f"recon_{split}.png", res[k], f"{args.model} ({variant}), {args.dataset} {split}")
 
 
 def add_parser(sub) -> None:
