@@ -338,13 +338,37 @@ def _best_overlap(sdf_a, sdf_b, n: int = 48) -> float:
 def test_recognition_classes_are_distinguishable_under_the_augmentations():
     """No class is another one rotated or rescaled within the instance augmentations (the
     stripes' sign pattern and the masks are compared over rotations and scales)."""
-    from tasks.synthetic.recognition import SHAPES, _shape_sdf
+    from tasks.synthetic.recognition import SHAPES, shape_sdf
 
     def sdf(name):
-        return lambda u, v: _shape_sdf(name, u, v)
+        return lambda u, v: shape_sdf(name, u, v)
 
     overlaps = {(a, b): _best_overlap(sdf(a), sdf(b)) for i, a in enumerate(SHAPES) for b in SHAPES[i + 1:]}
     assert max(overlaps.values()) < 0.9, sorted(overlaps.items(), key=lambda kv: -kv[1])[:3]
     # the check can fail: a square turned 45 deg and shrunk is a diamond, horizontal stripes turned are vertical ones
     assert _best_overlap(sdf("square"), lambda u, v: np.abs(u) + np.abs(v) - 0.8) > 0.9
     assert _best_overlap(sdf("stripes"), lambda u, v: np.maximum(np.sin(u * 8) * 0.2, np.maximum(np.abs(u), np.abs(v)) - 0.8)) > 0.9
+
+
+def test_the_shape_oracle_recognises_clean_samples_and_caches(tmp_path):
+    """The N-Caltech101-like ceiling oracle on freshly simulated samples (random position,
+    rotation and scale, three saccades): it finds the class of nearly all of them, refuses
+    classes it does not know, and reuses its cache only for the same samples."""
+    from tasks.data.recognition import ncaltech101
+    from tasks.generalisation.recognition_ceiling import oracle_accuracy
+    from tasks.synthetic.recognition import write_ncaltech_like
+
+    write_ncaltech_like(tmp_path, n_classes=10, per_class=2, seed=3, size=(120, 90))
+    ds = ncaltech101(tmp_path, "train", seed=0)
+    ds.items += ncaltech101(tmp_path, "val", seed=0).items + ncaltech101(tmp_path, "test", seed=0).items  # all 20 samples
+    res = oracle_accuracy(ds, (120, 90), tmp_path / "ceiling.json")  # frames drawn up to 120x90
+    assert res["samples"] == 20 and res["accuracy"] >= 0.9, res["correct"]
+    # the cache answers for the same samples only
+    stored = json.loads((tmp_path / "ceiling.json").read_text())
+    stored["accuracy"] = -1.0
+    (tmp_path / "ceiling.json").write_text(json.dumps(stored))
+    assert oracle_accuracy(ds, (120, 90), tmp_path / "ceiling.json")["accuracy"] == -1.0
+    ds.classes = ["plane" if c == "circle" else c for c in ds.classes]
+    ds.items = ds.items[:3]
+    with pytest.raises(ValueError, match="plane"):
+        oracle_accuracy(ds, (120, 90), tmp_path / "ceiling.json")

@@ -112,8 +112,9 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     from ..synthetic.cli import run_preset
 
     # bump a preset's version when its generator changes, so stale caches are not reused
-    # recognition v2: classes distinguishable under the augmentations; flow v2, recon v4: a validation sequence
-    version = {"flow": 2, "recon": 4, "recognition": 2}.get(preset, 1)
+    # recognition v2: classes distinguishable under the augmentations; v3: the manifest records the
+    # N-Caltech101-like frame size (for the ceiling oracle); flow v2, recon v4: a validation sequence
+    version = {"flow": 2, "recon": 4, "recognition": 3}.get(preset, 1)
     root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v{version}"
     if not (root / "manifest.json").exists():
         if int(os.environ.get("RANK", "0")) == 0:

@@ -5,13 +5,16 @@ Data: N-Caltech101 (``.bin`` files, one folder per class) or N-Cars (``.dat``,
 ``n-cars_train`` / ``n-cars_test``), read by :mod:`tasks.data.recognition`; the synthetic
 default writes both layouts (``tasks.synthetic`` ``recognition`` preset). Model selection:
 the epoch with the best validation accuracy (never the test split) is kept in
-``best.pt`` and evaluated on test. Reference: chance (1 / classes) and the majority class.
+``best.pt`` and evaluated on test. References: chance (1 / classes), the majority class and,
+on the synthetic N-Caltech101-like set, the accuracy ceiling estimated by an oracle that knows
+its shapes (:mod:`tasks.generalisation.recognition_ceiling`; "not measured" elsewhere).
 Figure: the test confusion matrix.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Dict, List, Tuple
@@ -27,6 +30,7 @@ from ..engine import derive_seed
 from ..metrics import top1_correct
 from ..viz import confusion_figure
 from . import common
+from .recognition_ceiling import oracle_accuracy
 from .runner import PairExperiment, Training, run_experiment
 from .seeds import run_seeds
 
@@ -156,6 +160,13 @@ class RecognitionExperiment(PairExperiment):
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
         self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}
         self.classes = self.splits["train"].base.classes
+        # the synthetic N-Caltech101-like set's accuracy ceiling, estimated by an oracle that knows
+        # its shapes (a reference like chance: it reads the test samples but chooses nothing)
+        self.ceiling = None
+        if args.data is None and args.dataset == "ncaltech101":
+            frame = json.loads((root / "manifest.json").read_text())["ncaltech101_frame"]
+            self.ceiling = oracle_accuracy(self.splits["test"].base, tuple(frame),
+                                           data / f"ceiling_test_split{args.world_seed}.json")["accuracy"]
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         tr = self.splits["train"]
@@ -181,7 +192,7 @@ class RecognitionExperiment(PairExperiment):
         np.add.at(cm, (y, p), 1)
         counts = np.bincount(y, minlength=k)
         return {"test": {"accuracy": float((p == y).mean()), "chance": 1.0 / k, "majority": float(counts.max() / counts.sum()),
-                         "test_samples": int(len(y)), "ms_per_sample": ms},
+                         "ceiling_oracle": self.ceiling, "test_samples": int(len(y)), "ms_per_sample": ms},
                 "per_sample": {"test/accuracy": top1_correct(p, y).tolist()},  # per test sample: correct or not
                 "_cm": cm, "_classes": self.classes}
 
@@ -192,7 +203,9 @@ class RecognitionExperiment(PairExperiment):
     def rows(self, results: Dict[str, Dict]) -> List[Dict]:
         r0 = next(iter(results.values()))["test"]
         return [{"experiment": "recognition", "dataset": self.args.dataset, "model": "est", "metric": "top-1 accuracy",
-                 "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f}", **{v: r["test"]["accuracy"] for v, r in results.items()},
+                 "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f} / ceiling "
+                              + (f"{r0['ceiling_oracle']:.3f} (shape oracle)" if r0.get("ceiling_oracle") is not None else "not measured"),
+                 **{v: r["test"]["accuracy"] for v, r in results.items()},
                  "key": "test/accuracy", "higher": True, "block": 1}]
 
 

@@ -22,7 +22,7 @@ from .writers import write_ncaltech_bin, write_ncars_dat
 SHAPES = ["circle", "square", "triangle", "cross", "ring", "stripes", "concentric", "checker", "ellipse", "star"]
 
 
-def _shape_sdf(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def shape_sdf(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Signed distance (negative inside) of a unit-size shape in local coordinates."""
     if name == "circle":
         return np.hypot(u, v) - 0.8
@@ -59,7 +59,7 @@ def pattern(name: str, rng: np.random.Generator, width: int, height: int) -> Cal
     def f(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         u, v = (x - cx) / scale, (y - cy) / scale
         u, v = ca * u + sa * v, -sa * u + ca * v
-        inside = 1 / (1 + np.exp(np.clip(_shape_sdf(name, u, v) * scale / 0.8, -50, 50)))
+        inside = 1 / (1 + np.exp(np.clip(shape_sdf(name, u, v) * scale / 0.8, -50, 50)))
         background = 0.25 + 0.05 * np.sin(x * fx + ph) * np.sin(y * fy)
         return background + 0.55 * inside
 
