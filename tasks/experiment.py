@@ -26,7 +26,7 @@ import contextlib
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any, Callable, ContextManager, Dict, List, Optional
+from typing import Any, ContextManager, Dict, List, Optional
 
 from torch import nn
 
@@ -138,10 +138,9 @@ def public(result: Dict[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in result.items() if not k.startswith("_")}
 
 
-def run(exp: Experiment, on_variant: Optional[Callable[[str, VariantRun], None]] = None) -> Dict[str, Any]:
+def run(exp: Experiment) -> Dict[str, Any]:
     """Drive ``exp`` through every variant (see the module docstring); returns ``exp.report``'s
-    value on rank 0 and ``{}`` on the other ranks. ``on_variant(variant, run)``: called on rank 0
-    as each variant finishes (e.g. to store it before the next one trains)."""
+    value on rank 0 and ``{}`` on the other ranks."""
     dist = exp.dist
     runs: Dict[str, VariantRun] = {}
     try:
@@ -165,8 +164,6 @@ def run(exp: Experiment, on_variant: Optional[Callable[[str, VariantRun], None]]
                 result = exp.evaluate(v, models)
                 exp.figures(v, result)
                 runs[v] = VariantRun(public(result), digest, train, round(wall, 1))
-                if on_variant is not None:
-                    on_variant(v, runs[v])
             return exp.report(runs) if dist.main else {}
     except CheckpointError as e:
         raise SystemExit(str(e)) from None

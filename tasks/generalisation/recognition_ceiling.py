@@ -17,6 +17,7 @@ and cached in ``<data>/ceiling_<split>.json``.
 """
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -38,9 +39,10 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     return gaussian_filter(img, sigma, mode="constant")
 
 
+@functools.lru_cache(maxsize=4096)  # every sample of a split uses the same templates (one frame size)
 def edge_template(name: str, scale_px: float, angle: float) -> np.ndarray:
     """``|grad inside|`` of shape ``name`` at ``scale_px`` and ``angle``, centred in a square
-    canvas (blurred like the event image); ``[S, S]`` float64."""
+    canvas (blurred like the event image); ``[S, S]`` float64, read-only (cached)."""
     half = int(np.ceil(1.2 * scale_px + 3 * BLUR)) + 1
     ys, xs = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
     u, v = xs / scale_px, ys / scale_px
@@ -49,7 +51,9 @@ def edge_template(name: str, scale_px: float, angle: float) -> np.ndarray:
     # the generator's soft edge is 0.8 full-resolution pixels wide: 0.4 at half resolution
     inside = 1 / (1 + np.exp(np.clip(shape_sdf(name, u, v) * scale_px / (0.8 / DOWN), -50, 50)))
     gy, gx = np.gradient(inside)
-    return _blur(np.hypot(gx, gy), BLUR)
+    t = _blur(np.hypot(gx, gy), BLUR)
+    t.flags.writeable = False
+    return t
 
 
 def event_image(x: np.ndarray, y: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -113,17 +113,13 @@ class RegistrationExperiment(Experiment):
     def variants(self) -> List[str]:
         return [f"lcd:{r}" for r in self.reps] + [f"deepi2p:{r}" for r in self.d_reps]
 
+    @contextlib.contextmanager
     def session(self):
+        """One progress bar over every row's training steps (the stages advance it)."""
         prof = self.prof
         total = (len(self.reps) * prof.epochs + len(self.d_reps) * prof.deepi2p_epochs) * (len(self.train_items) // prof.batch)
-
-        @contextlib.contextmanager
-        def bar():
-            with progress(total, "registration", unit="step", disable=not self.dist.main) as b:
-                self.bar = b
-                yield b
-
-        return bar()
+        with progress(total, "registration", unit="step", disable=not self.dist.main) as self.bar:
+            yield self.bar
 
     def build(self, variant: str) -> Dict[str, nn.Module]:
         framework, rep = variant.split(":")
