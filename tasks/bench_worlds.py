@@ -5,7 +5,8 @@ For each world seed, the registration profile's world is generated and built exa
 redrawn, see :mod:`tasks.worlds`), and per test split it prints: the queries, the retrieval
 oracle (some training window within TE < 0.5 m and RE < 5 deg), the success of random
 retrieval (the floor) and the DeepI2P pose stage on ground-truth labels (the ceiling of the
-classification framework; calibrated on training windows as in the benchmark).
+classification framework; calibrated on the validation flight as in the benchmark), and the
+validation split's windows and retrieval oracle (not part of a world's acceptance).
 Worlds are kept under ``--work`` and reused by later runs and by ``registration --work``.
 """
 from __future__ import annotations
@@ -33,11 +34,15 @@ def world_row(seed: int, prof, work: Path) -> Dict[str, object]:
     world = prepare_world(prof.name, seed, work, prof.seconds, build_kwargs(prof), prof.world_bounds)
     items = {s: [ds[i] for i in range(len(ds))] for s, ds in ((s, E2PDataset(world.cache / f"{s}.h5")) for s in ["train", *world.checks])}
     trained_on = training_subset(items["train"], prof)
-    inside_fraction, pitches, calib = pose_stage_context(items["train"], trained_on, prof)
+    inside_fraction, pitches, calib = pose_stage_context(items["train"], trained_on, prof, items.get("val"))
     cal = calibrate_pose_stage(gt_labeller, calib, items["train"], prof, inside_fraction, pitches)
     g_pose = np.stack([it["T_cw"] for it in items["train"]]).astype(np.float64)
     row: Dict[str, object] = {"seed": seed, "attempt": world.attempt, "gallery": len(items["train"])}
+    if "val" in world.checks:
+        row.update({"val queries": world.checks["val"]["queries"], "val oracle %": round(100 * world.checks["val"]["oracle_success"], 1)})
     for split, c in world.checks.items():
+        if split == "val":
+            continue
         short = "normal" if split == "test" else "chall."
         rnd = reference_metrics(items[split], g_pose, seed)["random"]
         gt, _ = eval_pose_stage(gt_labeller, items[split], prof, cal)

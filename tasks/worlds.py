@@ -20,14 +20,17 @@ from typing import Callable, Dict, List, Optional
 
 # bump when the generator changes (v4: BLAS-free rendering; v5: repeated flights revisit
 # orientations (angle jitter, bounded look distance) at a normalised speed; v6: the contrast
-# threshold set per world by an event-rate pilot)
-WORLD_VERSION = "v6"
+# threshold set per world by an event-rate pilot; v7: a fifth, validation flight; flights 1-4 unchanged)
+WORLD_VERSION = "v7"
 # bump when the E2P samples change (v4: scene points for DeepI2P; v5: overlapping test windows;
 # v6: 1 ms refractory filter, overlapping challenging windows; v8: 6 m scene radius, scene points from their own random stream;
-# v9: the build id that readers check; v10: queries and retrieval oracle per split in the manifest)
-CACHE_NAME = "cache_v10"
-SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
+# v9: the build id that readers check; v10: queries and retrieval oracle per split in the manifest; v11: the val split)
+CACHE_NAME = "cache_v11"
+# "val" (a fifth flight along the same base path, disjoint windows) chooses epochs and calibrates
+# the pose stage; the test splits are read once, at the end
+SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "val": ["indoor_flying5"], "test": ["indoor_flying4"],
           "test_challenging": ["indoor_flying4_challenging"]}
+TEST_SPLITS = ("test", "test_challenging")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,9 +51,12 @@ class World:
 
 
 def world_problems(checks: Dict[str, Dict[str, float]], bounds: WorldBounds) -> List[str]:
-    """Why a world's test splits miss ``bounds`` (empty: accepted)."""
+    """Why a world's test splits miss ``bounds`` (empty: accepted). The validation split is
+    not checked: a world is accepted or refused on the splits its table reports."""
     out = []
     for split, c in checks.items():
+        if not split.startswith("test"):
+            continue
         if c["queries"] < bounds.min_queries:
             out.append(f"{split}: {c['queries']} queries < {bounds.min_queries}")
         if c["oracle_success"] < bounds.min_oracle:
@@ -59,7 +65,7 @@ def world_problems(checks: Dict[str, Dict[str, float]], bounds: WorldBounds) -> 
 
 
 def split_checks(cache: Path) -> Dict[str, Dict[str, float]]:
-    """``{split: {"queries", "oracle_success"}}`` of the non-train splits, from the cache manifest."""
+    """``{split: {"queries", "oracle_success"}}`` of the non-train splits (validation included), from the cache manifest."""
     splits = json.loads((Path(cache) / "manifest.json").read_text())["splits"]
     return {s: {"queries": r["queries"], "oracle_success": r["oracle_success"]} for s, r in splits.items() if "oracle_success" in r}
 
@@ -107,5 +113,8 @@ def prepare_world(name: str, seed: int, work: Path, seconds: float, build_kw: Di
 
 
 def describe_checks(checks: Dict[str, Dict[str, float]]) -> str:
-    """``"test: 119 queries, oracle 52.1 %; ..."`` for a summary line."""
-    return "; ".join(f"{s}: {c['queries']} queries, oracle {100 * c['oracle_success']:.1f} %" for s, c in checks.items())
+    """``"test: 119 queries, oracle 52.1 %; ..."`` for a summary line: the test splits, then the
+    validation split (not part of a world's acceptance)."""
+    order = sorted(checks, key=lambda s: not s.startswith("test"))
+    return "; ".join(f"{s}{'' if s.startswith('test') else ' (validation)'}: {checks[s]['queries']} "
+                     f"{'queries' if s.startswith('test') else 'windows'}, oracle {100 * checks[s]['oracle_success']:.1f} %" for s in order)

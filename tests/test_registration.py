@@ -151,6 +151,10 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     run(args)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["train_seed"] == 3  # the data seed stays 0
     out = capsys.readouterr().out
+    # this cache has no validation split: the last epochs are evaluated, and the output says so
+    stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert "has no val.h5" in out and "model selection: none" in out
+    assert stored["selection_split"] == "none (last epoch)" and not any(stored["selected"].values())
     assert "Grayscale image" in out and "EP2T w/o TR" in out and "official top10-min" in out
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["results"]["test"]
     assert set(metrics) == {"gray", "estat", "ep2t", "ep2t_wo_tr", "ep2t_nosta", "random"}
@@ -310,3 +314,62 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
     # the table is recomputed from the stored per-query values
     again = summary_rows({int(s): r for s, r in stored["per_seed"].items()})
     assert [p["B - A"] for p in again["pairs"]] == [p["B - A"] for p in pairs]
+
+
+def test_epoch_selection_keeps_the_best_validation_epoch_and_forgets_a_finished_run(tmp_path):
+    """Scored only when due (every 3rd epoch and the last); the best score's weights are kept,
+    a tie goes to the later epoch, lower-is-better works, a fresh run forgets the old choice."""
+    from tasks.registration.selection import EpochSelection
+
+    model = torch.nn.Linear(2, 1)
+    scores = iter([0.2, 0.5, 0.5, 0.1])
+    sel = EpochSelection(tmp_path / "row", model, lambda: next(scores), "success", True, 3, 10, tmp_path / "row.ckpt")
+    assert [e for e in range(10) if sel.due(e)] == [2, 5, 8, 9]
+    kept = {}
+    for epoch in range(10):
+        with torch.no_grad():
+            model.weight.fill_(float(epoch))  # the weights "after" this epoch
+        logged = sel(epoch)
+        assert ("val_success" in logged) == sel.due(epoch)
+        kept[epoch] = model.weight.clone()
+    assert sel.chosen() == {"metric": "success", "value": 0.5, "epoch": 8, "split": "val"}  # epochs 5 and 8 tie: the later
+    sel.load()
+    assert torch.equal(model.weight, kept[8])
+    # lower is better (DeepI2P's loss)
+    losses = iter([3.0, 2.0, 2.5])
+    low = EpochSelection(tmp_path / "d", model, lambda: next(losses), "loss", False, 1, 3, tmp_path / "d.ckpt")
+    for e in range(3):
+        low(e)
+    assert low.chosen()["epoch"] == 1
+    # a resumed run (its checkpoint exists) keeps the choice; a fresh one (no checkpoint) forgets it
+    (tmp_path / "row.ckpt").write_bytes(b"x")
+    assert EpochSelection(tmp_path / "row", model, lambda: 0.0, "success", True, 3, 10, tmp_path / "row.ckpt").chosen()["epoch"] == 8
+    (tmp_path / "row.ckpt").unlink()
+    assert EpochSelection(tmp_path / "row", model, lambda: 0.0, "success", True, 3, 10, tmp_path / "row.ckpt").chosen() is None
+
+
+def test_validation_scoring_changes_no_training_draw(tmp_path):
+    """The engine reseeds every step, so an ``on_epoch_end`` that draws random numbers (as
+    scoring a model may) leaves the trained weights bit-identical."""
+    from tasks.engine import EngineConfig, TaskSpec, fit
+
+    def train(with_scoring: bool):
+        torch.manual_seed(0)
+        model = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Dropout(0.5), torch.nn.Linear(8, 1))
+        opt = torch.optim.SGD(model.parameters(), lr=0.1)
+        data = [torch.randn(4) for _ in range(16)]
+
+        def step(ctx, b):
+            loss = ctx.models["m"](b).pow(2).mean()
+            ctx.backward_step(loss, "m")
+            return {"loss": loss.item()}
+
+        def score(epoch):
+            torch.rand(1000)  # a draw from the global stream
+            return {"val_x": 0.0}
+
+        spec = TaskSpec({"m": model}, {"m": opt}, step, data, torch.stack, on_epoch_end=score if with_scoring else None)
+        fit(spec, EngineConfig(epochs=3, batch=4, device="cpu"), None)
+        return [p.detach().clone() for p in model.parameters()]
+
+    assert all(torch.equal(a, b) for a, b in zip(train(True), train(False)))

@@ -18,23 +18,24 @@ def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_the
     from tasks.data.e2p import E2PDataset
 
     w = prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
-    assert w.attempt == 0 and set(w.checks) == {"test", "test_challenging"}
+    assert w.attempt == 0 and set(w.checks) == {"val", "test", "test_challenging"}
     # the manifest's oracle is the brute-force one over the cached poses
     train = E2PDataset(w.cache / "train.h5")
     g = np.stack([train[i]["T_cw"] for i in range(len(train))]).astype(np.float64)
     for split, c in w.checks.items():
         ds = E2PDataset(w.cache / f"{split}.h5")
         assert c["queries"] == len(ds) > 0
-        hits = [any((lambda e: e[0] < 5.0 and e[1] < 0.5)(pose_errors(ds[i]["T_cw"].astype(np.float64), T)) for T in g) for i in range(len(ds))]
-        assert c["oracle_success"] == pytest.approx(np.mean(hits), abs=1e-4)
+        q = np.stack([ds[i]["T_cw"] for i in range(len(ds))]).astype(np.float64)
+        re, te = pose_errors(q[:, None], g[None])  # [Q, G]: every query against every training pose
+        assert c["oracle_success"] == pytest.approx(((re < 5.0) & (te < 0.5)).any(1).mean(), abs=1e-4)
     assert world_problems(w.checks, WorldBounds(min_queries=10 ** 6, min_oracle=0.0))  # the check can fail
     # bounds no attempt can meet: attempt 0 (already built) is refused, attempt 1 is drawn and refused too
     logs = []
     with pytest.raises(SystemExit, match=r"(?s)attempt 0: test: \d+ queries < 1000000.*attempt 1:"):
         prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=10 ** 6), max_attempts=2, tiny=True, log=logs.append)
     assert any("redrawing its paths as attempt 1" in m for m in logs)
-    a0 = json.loads((tmp_path / "data_tiny_seed0_v6" / "raw" / "manifest.json").read_text())
-    a1 = json.loads((tmp_path / "data_tiny_seed0_v6_redraw1" / "raw" / "manifest.json").read_text())
+    a0 = json.loads((tmp_path / "data_tiny_seed0_v7" / "raw" / "manifest.json").read_text())
+    a1 = json.loads((tmp_path / "data_tiny_seed0_v7_redraw1" / "raw" / "manifest.json").read_text())
     assert a1["attempt"] == 1 and a0["attempt"] == 0
     assert a0["sequences"]["indoor_flying4"]["events_sha1"] != a1["sequences"]["indoor_flying4"]["events_sha1"]  # another path
     # no generation allowed: reading a world that does not exist is a clear error
@@ -94,7 +95,12 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "world seed 0: test:" in out and "oracle" in out and "test_challenging:" in out
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["world_attempt"] == 0 and set(config["world_checks"]) == {"test", "test_challenging"}
+    assert config["world_attempt"] == 0 and set(config["world_checks"]) == {"val", "test", "test_challenging"}
+    # the epoch is chosen on the validation flight, which the world names
+    assert config["selection_split"] == "val" and config["splits"]["val"] == ["indoor_flying5"]
+    stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert stored["selected"]["lcd:gray"]["split"] == "val" and stored["selected"]["lcd:gray"]["epoch"] == 0
+    assert "model selection on the validation split" in out and "test (validation)" not in out and "val (validation)" in out
     assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map
 
 

@@ -2,10 +2,14 @@
 the two tables, ``lcd:<rep>`` (retrieval) and ``deepi2p:<rep>`` (classification + pose solve).
 
 Data: a synthetic world checked to be a fair benchmark (``tasks.worlds``; redrawn if not) or
-an E2P cache folder (``--data``). Every LCD row trains on the same training windows, then
-describes the gallery (training windows' point clouds) and the test queries; every DeepI2P
-row trains, is calibrated on training windows it did not train on, and solves the pose of
-each test query. The report adds the no-learning references (random retrieval, the
+an E2P cache folder (``--data``). Every LCD row trains on the same training windows, keeps
+the epoch whose retrieval success is best on the validation split (``val.h5``: the synthetic
+world's fifth flight; ``tasks.registration.selection``), then describes the gallery
+(training windows' point clouds) and the test queries; every DeepI2P row trains, keeps the
+epoch of lowest validation loss, is calibrated on validation windows, and solves the pose of
+each test query. The test splits are read once, at the end. Without a validation split
+(an E2P cache built without one), each row keeps its last epoch and the pose stage is
+calibrated on training windows it did not train on; the output says so. The report adds the no-learning references (random retrieval, the
 position prior, the nearest training camera, the pose stage on GT labels) and writes
 ``metrics.json`` (per-query values), ``table.md``, ``config.json`` and figures.
 """
@@ -33,6 +37,7 @@ from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
 from ..worlds import build_kwargs, describe_checks, prepare_world, split_checks
 from .deepi2p import DeepI2PModel, _collate_deepi2p, _deepi2p_step
+from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
 from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
@@ -86,18 +91,23 @@ class RegistrationExperiment(Experiment):
                 dist.barrier()  # the data is ready for the other ranks
             cache = world.cache
         self.world = world
-        splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
+        splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "val", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
         if "train" not in splits or "test" not in splits:
             raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
         self.items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
-        self.test_splits = [s for s in self.items if s != "train"]
+        self.test_splits = [s for s in self.items if s not in ("train", "val")]
+        self.val = self.items.get("val")
+        if not self.val and dist.main:
+            print(f"note: {cache} has no val.h5: every row keeps its last epoch and DeepI2P's pose stage is calibrated on training "
+                  "windows it did not train on (build a validation split with python -m tasks e2p-build --split val=SEQ)")
         # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
         self.tseed = args.seed if getattr(args, "train_seed", None) is None else args.train_seed
         self.fingerprint = data_fingerprint(world.raw) if world else None
         self.config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "train_seed": self.tseed, "data": str(cache),
                        "data_fingerprint": self.fingerprint, "world_attempt": world.attempt if world else None,
                        "world_checks": world.checks if world else split_checks(cache) if (cache / "manifest.json").exists() else None,
-                       "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name}
+                       "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name,
+                       "selection_split": "val" if self.val else "none (last epoch)", "splits": split_sequences(cache, list(self.items))}
         (out / "config.json").write_text(json.dumps(self.config, indent=2))
         self.train_items = training_subset(self.items["train"], prof)
         frameworks = args.frameworks.split(",") if getattr(args, "frameworks", None) else ["lcd", "deepi2p"]
@@ -107,6 +117,7 @@ class RegistrationExperiment(Experiment):
         self.lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
         self.pose_context = None  # computed before the first DeepI2P row
         self.world_maps: Dict[str, Any] = {}
+        self.selections: Dict[str, EpochSelection] = {}  # per variant, when there is a validation split
         self.bar = None
 
     # --- the protocol -------------------------------------------------------------------
@@ -130,7 +141,7 @@ class RegistrationExperiment(Experiment):
                 self.lcd_ep2t = model.ep2t  # trained in place by its stage, before any DeepI2P row is built
             return {"lcd": model}
         if self.pose_context is None:  # the pose stage's calibration windows and pitch grid (no random draw)
-            self.pose_context = pose_stage_context(self.items["train"], self.train_items, self.prof)
+            self.pose_context = pose_stage_context(self.items["train"], self.train_items, self.prof, self.val)
         torch.manual_seed(self.tseed)
         frozen = self.lcd_ep2t if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd" else None
         if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd" and frozen is None:
@@ -156,15 +167,33 @@ class RegistrationExperiment(Experiment):
             # before the classifier had learnt the heading (grayscale test RE mean 39 deg vs 24 deg)
             scheds, step, collate = {}, _deepi2p_step, _collate_deepi2p(prof)
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
+        on_epoch_end = None
+        if self.val:  # the epoch to evaluate, chosen on the validation split
+            if framework == "lcd":
+                score, metric, higher, every = functools.partial(lcd_val_success, model, self.val, self.items["train"], prof), "success", True, prof.val_every
+            else:
+                score, metric, higher, every = functools.partial(deepi2p_val_loss, model, self.val, prof, collate), "loss", False, prof.deepi2p_val_every
+            sel = self.selections[variant] = EpochSelection(ckpt.with_suffix(""), model, score, metric, higher, every, epochs, ckpt)
+            on_epoch_end = sel if self.dist.main else None
         spec = TaskSpec({key: model}, {key: opt}, step, _Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
-                        config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)})
+                        config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)}, on_epoch_end=on_epoch_end)
         return [Stage("train", spec, EngineConfig(epochs=epochs, batch=prof.batch, seed=seed, amp=self.args.amp), ckpt, desc=desc, bar=self.bar)]
+
+    def select(self, variant: str, models: Dict[str, nn.Module]) -> None:
+        """The epoch chosen on the validation split (the last one without a validation split).
+        An LCD EP2T that DeepI2P reads frozen is this module, so it reads the chosen weights too."""
+        sel = self.selections.get(variant)
+        if sel is not None:
+            sel.load()
 
     def evaluate(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, Any]:
         """Per test split: the row's metrics (with per-query values); ``_figures``: the queries
         to draw with their predicted poses."""
         framework, rep = variant.split(":")
-        return self._evaluate_lcd(models["lcd"]) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
+        res = self._evaluate_lcd(models["lcd"]) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
+        sel = self.selections.get(variant)
+        res["selected"] = sel.chosen() if sel is not None else None
+        return res
 
     def _evaluate_lcd(self, model: LCDModel) -> Dict[str, Any]:
         prof, res, figs, queries = self.prof, {}, {}, {}
@@ -219,9 +248,11 @@ class RegistrationExperiment(Experiment):
         results: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         results_d: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         init_sha: Dict[str, Dict[str, Dict[str, str]]] = {"lcd": {}, "deepi2p": {}}  # initial shared parameters per row
+        selected: Dict[str, Any] = {}  # per row: the epoch chosen on the validation split
         for v, r in runs.items():
             framework, rep = v.split(":")
             init_sha[framework][rep] = r.init_digest
+            selected[v] = r.result.get("selected")
             for split in self.test_splits:
                 (results if framework == "lcd" else results_d)[split][rep] = r.result[split]
         if self.d_reps:
@@ -245,13 +276,31 @@ class RegistrationExperiment(Experiment):
         wall = time.perf_counter() - self.t_start
         out, config, world = self.out, self.config, self.world
         (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
+                                                      "selection_split": config["selection_split"], "selected": selected,
                                                       "wall_s": wall, "config": config}, indent=2))
         (out / "table.md").write_text(table + "\n")
         print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
               + ", ".join(f"{len(self.items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"
               + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "")
               + (f"\nworld seed {args.seed}" + (f" (redraw {world.attempt})" if world and world.attempt else "") + ": "
-                 + describe_checks(config["world_checks"]) if config["world_checks"] else ""))
+                 + describe_checks(config["world_checks"]) if config["world_checks"] else "")
+              + "\n" + describe_selection(selected, config["splits"].get("val"), len(self.val or ())))
         print(table)
         print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
         return {"results": results, "results_deepi2p": results_d, "out": str(out)}
+
+
+def split_sequences(cache: Path, splits: List[str]) -> Dict[str, Any]:
+    """``{split: [sequence names]}`` from the cache's manifest (``None`` per split without one)."""
+    f = Path(cache) / "manifest.json"
+    recorded = json.loads(f.read_text()).get("splits", {}) if f.exists() else {}
+    return {s: recorded.get(s, {}).get("sequences") for s in splits}
+
+
+def describe_selection(selected: Dict[str, Any], val_sequences, n_val: int) -> str:
+    """One line: which epoch each row kept, chosen on which validation windows."""
+    if not any(selected.values()):
+        return "model selection: none (no validation split): every row is its last epoch"
+    rows = ", ".join(f"{v} epoch {r['epoch'] + 1} ({r['metric']} {r['value']:.3g})" for v, r in selected.items() if r)
+    src = f"{n_val} windows of {', '.join(val_sequences)}" if val_sequences else f"{n_val} windows"
+    return f"model selection on the validation split ({src}; LCD: retrieval success, DeepI2P: loss; epochs from 1): {rows}"

@@ -15,7 +15,7 @@ from adapters.seeding import init_digest, seeded
 from ep2t import EP2T, sample_events
 
 from ..data.e2p import collate_e2p, e2p_events
-from ..engine import derive_seed
+from ..engine import _to_device, derive_seed
 from .inputs import PointFeatureInput, row_input
 from .profile import Profile
 
@@ -126,13 +126,15 @@ def _lcd_step(ctx, b, same_place: bool = True, mining: str = "all") -> Dict[str,
 
 @torch.no_grad()
 def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed: int = 0):
+    """``(descriptors [N, 256] (numpy), seconds per item)`` of ``items``' 2D side (the row's
+    input) or 3D side (their point clouds), on the model's device, in eval mode."""
     model.eval()
-    ds = _Split(items, prof, seed, False)
+    ds, dev = _Split(items, prof, seed, False), next(model.parameters()).device
     out, t_total = [], 0.0
     for s in range(0, len(items), prof.batch):
-        b = _collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid)
+        b = _to_device(_collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid), dev)
         t0 = time.perf_counter()
         d = model.encode_2d(b)[0] if side == "2d" else model.pointnet(b["points_n"])[0]
         t_total += time.perf_counter() - t0
-        out.append(d.numpy())
+        out.append(d.float().cpu().numpy())
     return np.concatenate(out), t_total / max(len(items), 1)

@@ -1,10 +1,11 @@
 """DeepI2P's pose stage as the benchmark runs it: labellers (ground truth or a network),
-the per-labeller calibration on training-split windows and the evaluation."""
+the per-labeller calibration on validation windows (training windows not trained on when
+there is no validation split) and the evaluation."""
 from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -14,6 +15,7 @@ from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
 
 from .deepi2p import CELL_GRID, DeepI2PModel, _collate_deepi2p, _scene_labels_of
 from .lcd import _Split
+from ..engine import _to_device
 from ..metrics import roc_auc
 from .metrics import _pose_metrics
 from .profile import Profile
@@ -31,8 +33,9 @@ def pitch_grid(T_cw: np.ndarray, n: int) -> Tuple[float, ...]:
 @dataclasses.dataclass
 class PoseCalibration:
     """What the pose stage knows about one labeller (a trained network, or the ground truth),
-    measured on training-split data only (:func:`calibrate_pose_stage`): the pixel scale of
-    its cell errors, the weight of its labels against the prior, and the prior's noise."""
+    measured without the test splits (:func:`calibrate_pose_stage`): the pixel scale of its
+    cell errors and the weight of its labels against the prior (on validation windows), and
+    the prior's noise (on the training windows)."""
 
     cell_scale: np.ndarray  # [2] px (u, v)
     label_weight: float
@@ -66,25 +69,34 @@ def network_labeller(model: "DeepI2PModel", prof: Profile, seed: int = 0):
     @torch.no_grad()
     def fn(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
         model.eval()
-        ds = _Split(items, prof, seed, False)
+        ds, dev = _Split(items, prof, seed, False), next(model.parameters()).device
         probs, cells = [], []
         for s in range(0, len(items), prof.batch):
-            b = _collate_deepi2p(prof)([ds[i] for i in range(s, min(s + prof.batch, len(items)))])
+            b = _to_device(_collate_deepi2p(prof)([ds[i] for i in range(s, min(s + prof.batch, len(items)))]), dev)
             fr, cl = model(b)
-            probs.append(fr.float().softmax(-1)[..., 1].numpy().astype(np.float64))
-            cells.append(cl.argmax(-1).numpy())
+            probs.append(fr.float().softmax(-1)[..., 1].cpu().numpy().astype(np.float64))
+            cells.append(cl.argmax(-1).cpu().numpy())
         return np.concatenate(probs), np.concatenate(cells)
 
     return fn
 
 
-def pose_stage_context(train: List[Dict], trained_on: List[Dict], prof: Profile) -> Tuple[float, Tuple[float, ...], List[Dict]]:
-    """What the pose stage takes from the training split: the share of scene points in view
+def pose_stage_context(train: List[Dict], trained_on: List[Dict], prof: Profile,
+                       val: Optional[List[Dict]] = None) -> Tuple[float, Tuple[float, ...], List[Dict]]:
+    """What the pose stage takes from the data it may see: the share of scene points in view
     over the windows trained on (the search's ``inside_fraction``), the search's pitch grid
-    (:func:`pitch_grid` of their cameras) and the calibration windows (:func:`calibration_items`)."""
+    (:func:`pitch_grid` of their cameras) and the calibration windows: ``prof.solver_calib``
+    of the validation windows ``val`` (evenly spread), or without a validation split,
+    training windows not trained on (:func:`calibration_items`)."""
     inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in trained_on]))
     pitches = pitch_grid(np.stack([it["T_cw"] for it in trained_on]).astype(np.float64), prof.solver_pitches)
-    return inside_fraction, pitches, calibration_items(train, trained_on, prof.solver_calib)
+    calib = evenly(val, prof.solver_calib) if val else calibration_items(train, trained_on, prof.solver_calib)
+    return inside_fraction, pitches, calib
+
+
+def evenly(items: List[Dict], n: int) -> List[Dict]:
+    """Up to ``n`` of ``items``, evenly spread (all of them when there are at most ``n``)."""
+    return [items[i] for i in np.unique(np.linspace(0, len(items) - 1, min(n, len(items))).round().astype(int))]
 
 
 def training_subset(train: List[Dict], prof: Profile) -> List[Dict]:
@@ -98,13 +110,12 @@ def calibration_items(train: List[Dict], trained_on: List[Dict], n: int) -> List
     """Up to ``n`` training-split windows the networks did not train on (evenly spread), for
     calibrating the pose stage; the training windows themselves when every one was used."""
     used = {id(it) for it in trained_on}
-    rest = [it for it in train if id(it) not in used] or list(trained_on)
-    return [rest[i] for i in np.unique(np.linspace(0, len(rest) - 1, min(n, len(rest))).round().astype(int))]
+    return evenly([it for it in train if id(it) not in used] or list(trained_on), n)
 
 
 def calibrate_pose_stage(labeller, calib: List[Dict], train: List[Dict], prof: Profile, inside_fraction: float,
                          pitches: Tuple[float, ...]) -> PoseCalibration:
-    """Measure the pose stage's settings for one labeller on training-split data (never a test split):
+    """Measure the pose stage's settings for one labeller (never on a test split):
 
     * ``prior_sigma``: the RMS offset of the position prior from the true camera centre, per
       axis, over the training windows (what a user knows of their GPS / odometry);

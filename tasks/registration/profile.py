@@ -45,11 +45,15 @@ class Profile:
     solver_pitches: int = 4
     solver_starts: int = 4
     solver_iterations: int = 15
-    # calibration of the pose stage per labeller, on training-split windows the network did not train on
-    # (solver_calib of them; the training windows when there are none): the cell error scale, and the
+    # calibration of the pose stage per labeller, on solver_calib validation windows (without a validation
+    # split: training windows the network did not train on, or the training windows): the cell error scale, and the
     # label weight among solver_weights with the lowest mean normalised pose error
     solver_calib: int = 48
     solver_weights: tuple = (1.0, 0.3, 0.1, 0.03, 0.01)
+    # model selection on the validation split (tasks.registration.selection): LCD's retrieval
+    # success is measured every val_every epochs and after the last, DeepI2P's loss every deepi2p_val_every
+    val_every: int = 3
+    deepi2p_val_every: int = 5
     grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see _collate
     # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
     # trained with LCD in the same run, frozen (a fixed learned tensoriser: the CPU budget)
@@ -82,5 +86,5 @@ class Profile:
                            deepi2p_epochs=15)
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
-                           solver_starts=8, solver_iterations=30)
+                           solver_starts=8, solver_iterations=30, val_every=5)
         raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")

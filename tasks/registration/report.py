@@ -78,7 +78,8 @@ def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]], ep2t_f
         lines.append(f"\n{split} split (DeepI2P: per-point frustum/cell classification + inverse camera projection; all queries;"
                      " frustum AUC: 0.5 = no better than chance at ranking points inside;"
                      " pose = orientation search at the position prior, then robust LM in rotation and translation;"
-                     " label w, cell scale = the pose stage's calibration for that labeller, measured on training-split windows;"
+                     " label w, cell scale = the pose stage's calibration for that labeller, measured on validation windows"
+                     " (training windows not trained on when there is no validation split);"
                      " GT frustum labels = the ceiling of this pose stage;"
                      " TE (= prior): median TE not 10 % below the position prior's, so the position is not solved and TE is the prior's noise)")
         lines.append("| representation | " + " | ".join(cols) + " |")

@@ -3,8 +3,9 @@
 Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for tests):
 
 * ``e2p``: one room; ``indoor_flying1..4`` (normal, 10 s each, as MVSEC's E2P split:
-  train 1-3, test 4) and ``indoor_flying4_challenging`` (same layout with HDR emitters,
-  fast motion, low light); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
+  train 1-3, test 4), ``indoor_flying4_challenging`` (same layout with HDR emitters,
+  fast motion, low light) and ``indoor_flying5`` (normal: the validation flight, which
+  MVSEC lacks, for model selection and calibration); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
   and ``vector/``: the first sequence in the VECtor layout. The world's contrast threshold
   is set by a pilot along the base path (``tasks.synthetic.world.EventRate``), so that every
   world gives a comparable number of events per flight; the manifest's ``event_rate`` says how.
@@ -111,6 +112,8 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
         if preset == "e2p":
             names = [(f"indoor_flying{i}", "normal", paths * 10 + i) for i in (1, 2, 3, 4)]
             names.append(("indoor_flying4_challenging", "challenging", paths * 10 + 4))
+            # the validation flight last, from a seed of its own: flights 1-4 stay those of earlier versions
+            names.append(("indoor_flying5", "normal", paths * 10 + 5))
         elif preset == "flow":
             names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3)]
         else:

@@ -1,0 +1,104 @@
+"""Model selection on the validation split (a flight of its own, never a test split).
+
+During training, after every ``every``-th epoch and after the last, a row's score on the
+validation windows is measured; the best epoch's weights are kept (atomically) and loaded
+before the test splits are read, once:
+
+* LCD: the success rate of top-1 retrieval (validation queries against the training gallery,
+  the table's own metric; :func:`lcd_val_success`);
+* DeepI2P: its training loss (frustum + cell classification) on the validation windows
+  (:func:`deepi2p_val_loss`; the pose stage is too slow to run every few epochs).
+
+Scoring changes no training draw: every training step reseeds from ``(seed, epoch, step)``
+and the windows' event subsets are functions of ``(seed, epoch, index)``, so a run with
+validation trains exactly the weights of a run without it.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from adapters.deepi2p import deepi2p_loss
+
+from ..checkpoint import save_atomic
+from ..engine import _to_device
+from .lcd import LCDModel, _Split, describe
+from .metrics import retrieval_metrics
+from .profile import Profile
+
+
+class EpochSelection:
+    """Best-epoch bookkeeping of one row: ``<stem>.best.pt`` (the model's weights) and
+    ``<stem>.best.json`` (``{metric, value, epoch, split: "val"}``).
+
+    Used as the engine's ``on_epoch_end``: scores the model with ``score()`` when ``epoch`` is
+    due (every ``every`` epochs, and the last of ``epochs``). ``higher``: a higher score is
+    better. A tie goes to the later epoch (the learning rate has decayed further; the last
+    epoch is kept unless an earlier one is strictly better). A fresh training run (no
+    checkpoint ``ckpt`` yet) first forgets an earlier run's selection; a resumed one keeps it."""
+
+    def __init__(self, stem: Path, model: nn.Module, score: Callable[[], float], metric: str, higher: bool,
+                 every: int, epochs: int, ckpt: Path) -> None:
+        self.weights, self.record = Path(f"{stem}.best.pt"), Path(f"{stem}.best.json")
+        self.model, self.score, self.metric, self.higher = model, score, metric, higher
+        self.every, self.epochs = max(int(every), 1), epochs
+        if not Path(ckpt).exists():
+            self.weights.unlink(missing_ok=True)
+            self.record.unlink(missing_ok=True)
+
+    def due(self, epoch: int) -> bool:
+        return (epoch + 1) % self.every == 0 or epoch + 1 == self.epochs
+
+    def __call__(self, epoch: int) -> Dict[str, float]:
+        if not self.due(epoch):
+            return {}
+        value = float(self.score())
+        old = self.chosen()
+        if old is None or (value >= old["value"] if self.higher else value <= old["value"]):
+            save_atomic({k: v.detach().cpu() for k, v in self.model.state_dict().items()}, self.weights)
+            # the record after the weights: a record always names weights that exist
+            tmp = self.record.with_name(self.record.name + ".partial")
+            tmp.write_text(json.dumps({"metric": self.metric, "value": value, "epoch": epoch, "split": "val"}))
+            tmp.replace(self.record)
+        self.model.train()
+        return {f"val_{self.metric}": value}
+
+    def chosen(self) -> Optional[Dict]:
+        """The selection so far (``None`` before the first validation)."""
+        return json.loads(self.record.read_text()) if self.record.exists() and self.weights.exists() else None
+
+    def load(self) -> Optional[Dict]:
+        """Load the chosen weights into the model; returns the record (``None``: nothing chosen)."""
+        rec = self.chosen()
+        if rec is not None:
+            self.model.load_state_dict(torch.load(self.weights, map_location="cpu", weights_only=True))
+        return rec
+
+
+def lcd_val_success(model: LCDModel, val: List[Dict], gallery: List[Dict], prof: Profile) -> float:
+    """Share of validation windows whose top-1 training window (2D query descriptor against
+    the gallery's 3D descriptors) is within both success thresholds."""
+    g_desc, _ = describe(model, gallery, prof, "3d")
+    q_desc, _ = describe(model, val, prof, "2d")
+    g_pose = np.stack([it["T_cw"] for it in gallery]).astype(np.float64)
+    q_pose = np.stack([it["T_cw"] for it in val]).astype(np.float64)
+    return retrieval_metrics(q_desc, g_desc, q_pose, g_pose)["success"]
+
+
+@torch.no_grad()
+def deepi2p_val_loss(model: nn.Module, val: List[Dict], prof: Profile, collate) -> float:
+    """DeepI2P's training loss (frustum + cell classification), averaged over the validation
+    windows (in eval mode, their evaluation event subsets)."""
+    model.eval()
+    ds, dev = _Split(val, prof, 0, False), next(model.parameters()).device
+    total = 0.0
+    for s in range(0, len(val), prof.batch):
+        b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
+        fr, cells = model(b)
+        total += float(deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"])) * len(b["inside"])
+    return total / max(len(val), 1)
