@@ -74,9 +74,15 @@ class PointNetAE(nn.Module):
         self.decoder = nn.Sequential(nn.Linear(dim, 1024), nn.ReLU(True), nn.Linear(1024, 1024), nn.ReLU(True), nn.Linear(1024, n_out * 3))
 
     def forward(self, points: Tensor) -> Tuple[Tensor, Tensor]:
-        x = self.mlp2(self.mlp1(points.transpose(1, 2))).amax(dim=2)
-        z = self.fc(x)
+        z = self._code(points)
         return F.normalize(z, dim=1), self.decoder(z).view(-1, self.n_out, 3)
+
+    def encode(self, points: Tensor) -> Tensor:
+        """The descriptor ``[B, D]`` alone (``forward``'s first output, without the decoder)."""
+        return F.normalize(self._code(points), dim=1)
+
+    def _code(self, points: Tensor) -> Tensor:
+        return self.fc(self.mlp2(self.mlp1(points.transpose(1, 2))).amax(dim=2))
 
 
 class PointFeatureEncoder(nn.Module):

@@ -5,6 +5,7 @@
     python -m tasks reconstruction train --model cgan      # event-to-image reconstruction
     python -m tasks recognition train --dataset ncaltech101  # EST object recognition
     python -m tasks generalisation                         # all six (baseline, + EP2T) pairs, one table
+    python -m tasks tune flow --set dt_weight=true,false   # choose a preset setting on the validation split
     python -m tasks demo                                   # one synthetic second end to end (figures)
     python -m tasks synth --preset e2p --out data/e2p      # synthetic data
     python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches
@@ -29,6 +30,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from .generalisation.recognition import add_parser as add_recognition
     from .generalisation.reconstruction import add_parser as add_reconstruction
     from .generalisation.suite import add_parser as add_generalisation
+    from .generalisation.tune import add_parser as add_tune
     from .demo import add_parser as add_demo
     from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth
@@ -41,6 +43,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_reconstruction(sub)
     add_recognition(sub)
     add_generalisation(sub)
+    add_tune(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main

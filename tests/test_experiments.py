@@ -313,3 +313,29 @@ def test_in_process_options_equal_the_command_line_defaults(name):
     assert vars(experiment_args(name)) == parsed
     with pytest.raises(TypeError, match="unknown options"):
         experiment_args(name, seedz=1)
+
+
+def test_tune_chooses_on_validation_and_never_reads_the_test_split(work, tmp_path, capsys, monkeypatch):
+    """``python -m tasks tune``: one run per value and seed, scored by the validation split's
+    epoch-selection score; the test split's evaluation is never called."""
+    from tasks.generalisation import flow
+
+    def no_test(self, models):
+        raise AssertionError("tune evaluated the test split")
+
+    monkeypatch.setattr(flow.FlowExperiment, "test", no_test)
+    out = tmp_path / "t"
+    tasks_main(["tune", "flow", "--set", "dt_weight=true,false", "--seeds", "0,1", "--preset", "tiny", "--work", str(work), "--out", str(out)])
+    res = json.loads((out / "tune.json").read_text())
+    assert res["split"] == "val" and res["metric"] == "AEE" and set(res["scores"]) == {"true", "false"}
+    for label, per in res["scores"].items():
+        assert set(per) == {"0", "1"}
+        for seed, best in per.items():  # each score is the run's own selection record
+            assert best == json.loads((out / f"dt_weight={label}" / f"seed{seed}" / "baseline" / "best.json").read_text())
+    assert res["best"] == min(res["means"], key=res["means"].get)
+    text = capsys.readouterr().out
+    assert "no test split was read" in text and "(best)" in text
+    with pytest.raises(SystemExit, match="unknown keys"):
+        tasks_main(["tune", "flow", "--set", "dt_wieght=true,false", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])
+    with pytest.raises(SystemExit, match="at least two values"):
+        tasks_main(["tune", "flow", "--set", "dt_weight=true", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])

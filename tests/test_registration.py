@@ -89,8 +89,11 @@ def test_lcd_modules_and_losses():
     torch.testing.assert_close(d.norm(dim=1), torch.ones(3))
     pts = normalise_points(torch.randn(3, 100, 3) * 5 + 2)
     assert pts.norm(dim=2).amax(1).allclose(torch.ones(3))
-    d3, rec3 = PointNetAE(32, n_out=64)(pts)
+    ae = PointNetAE(32, n_out=64)
+    d3, rec3 = ae(pts)
     assert d3.shape == (3, 32) and rec3.shape == (3, 64, 3)
+    ae.eval()  # the descriptor alone (describing a gallery) is forward's first output, bit for bit
+    assert torch.equal(ae.encode(pts), ae(pts)[0])
     assert chamfer(pts, pts).item() < 1e-6
     # perfectly matched, well separated descriptors: zero triplet loss
     e = torch.eye(4)
@@ -151,6 +154,17 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     run(args)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["train_seed"] == 3  # the data seed stays 0
     out = capsys.readouterr().out
+    # a gallery's 3D descriptors (points only, no event batch) are those of the training batch's path
+    from tasks.data.e2p import E2PDataset
+    from tasks.registration import LCDModel, Profile
+    from tasks.registration.lcd import _Split, _collate, describe
+
+    prof = Profile.get("quick")
+    items = [E2PDataset(tmp_path / "cache" / "train.h5")[i] for i in range(10)]
+    model = LCDModel("ep2t", prof).eval()
+    with torch.no_grad():
+        ref = model.pointnet(_collate([_Split(items, prof, 0, False)[i] for i in range(10)], prof.grid)["points_n"])[0]
+    assert np.array_equal(describe(model, items, prof, "3d")[0], ref.numpy())
     # this cache has no validation split: the last epochs are evaluated, and the output says so
     stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert "has no val.h5" in out and "model selection: none" in out

@@ -24,9 +24,11 @@ DeepI2P (``--frameworks``, default ``lcd,deepi2p``) is trained with the grid rep
 on the samples' scene points (map points near a position prior, inside and outside the
 frustum) and evaluated by the pose stage of ``adapters.deepi2p_solver.solve_pose``: an
 orientation search at the prior, then robust Levenberg-Marquardt in rotation and translation
-(the inverse camera projection). The stage is calibrated per labeller on training-split
-windows the network did not train on (:func:`calibrate_pose_stage`: cell error scale, label
-weight, prior noise). Both tables carry trivial references: random retrieval and the position
+(the inverse camera projection). The stage is calibrated per labeller on validation windows
+(:func:`calibrate_pose_stage`: cell error scale, label weight; the prior's noise from the
+training windows). Every row evaluates the epoch chosen on the validation split
+(:mod:`tasks.registration.selection`: LCD by retrieval success, DeepI2P by its loss); a cache
+without ``val.h5`` keeps the last epochs and calibrates on training windows not trained on. Both tables carry trivial references: random retrieval and the position
 prior with a random heading; the DeepI2P table also the same pose stage fed the ground-truth
 frustum and cell labels (its ceiling).
 

@@ -132,9 +132,12 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
     ds, dev = _Split(items, prof, seed, False), next(model.parameters()).device
     out, t_total = [], 0.0
     for s in range(0, len(items), prof.batch):
-        b = _to_device(_collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid), dev)
+        if side == "3d":  # only the point clouds: no event batch to build (most of the time a batch costs)
+            b = {"points_n": normalise_points(torch.from_numpy(np.stack([it["points"] for it in items[s:s + prof.batch]]))).to(dev)}
+        else:
+            b = _to_device(_collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid), dev)
         t0 = time.perf_counter()
-        d = model.encode_2d(b)[0] if side == "2d" else model.pointnet(b["points_n"])[0]
+        d = model.encode_2d(b)[0] if side == "2d" else model.pointnet.encode(b["points_n"])
         t_total += time.perf_counter() - t0
         out.append(d.float().cpu().numpy())
     return np.concatenate(out), t_total / max(len(items), 1)
