@@ -330,8 +330,8 @@ def test_tune_chooses_on_validation_and_never_reads_the_test_split(work, tmp_pat
     assert res["split"] == "val" and res["metric"] == "AEE" and set(res["scores"]) == {"true", "false"}
     for label, per in res["scores"].items():
         assert set(per) == {"0", "1"}
-        for seed, best in per.items():  # each score is the run's own selection record
-            assert best == json.loads((out / f"dt_weight={label}" / f"seed{seed}" / "baseline" / "best.json").read_text())
+        for seed, rows in per.items():  # each score is the run's own selection record
+            assert rows == {"baseline": json.loads((out / f"dt_weight={label}" / f"seed{seed}" / "baseline" / "best.json").read_text())}
     assert res["best"] == min(res["means"], key=res["means"].get)
     text = capsys.readouterr().out
     assert "no test split was read" in text and "(best)" in text

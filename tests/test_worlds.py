@@ -176,3 +176,30 @@ def test_e2p_world_records_and_uses_its_normalised_contrast(tmp_path):
     er = info["event_rate"]
     assert er["contrast_range"][0] <= er["contrast"] <= er["contrast_range"][1] and er["pilot_log_variation_per_pixel_s"] > 0
     assert all(abs(s["contrast"] - er["contrast"]) < 1e-6 for s in info["sequences"].values())  # one sensor for all flights
+
+
+def test_tune_registration_scores_rows_on_the_validation_flight(tmp_path, capsys, monkeypatch):
+    """``python -m tasks tune registration``: per value and seed, the rows train with the
+    override and are scored by their validation selection; no test split is evaluated."""
+    from tasks.__main__ import main as tasks_main
+    import tasks.registration as reg
+
+    prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
+    get = reg.Profile.get
+    monkeypatch.setattr(reg.Profile, "get", staticmethod(lambda name: dataclasses.replace(get(name), world_bounds=WorldBounds(min_queries=1, min_oracle=0.0))))
+
+    def no_test(self, variant, models):
+        raise AssertionError("tune evaluated a test split")
+
+    monkeypatch.setattr(reg.RegistrationExperiment, "evaluate", no_test)
+    out = tmp_path / "t"
+    tasks_main(["tune", "registration", "--frameworks", "lcd", "--reps", "gray", "--set", "epochs=1,2", "--work", str(tmp_path), "--out", str(out)])
+    res = json.loads((out / "tune.json").read_text())
+    assert res["metric"] == "success" and res["higher"] and set(res["scores"]) == {"1", "2"}
+    assert res["scores"]["2"]["0"]["lcd:gray"]["split"] == "val" and res["scores"]["2"]["0"]["lcd:gray"]["epoch"] in (0, 1)
+    assert res["scores"]["1"]["0"]["lcd:gray"]["epoch"] == 0
+    assert "no test split was read" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="name one"):
+        tasks_main(["tune", "registration", "--frameworks", "lcd,deepi2p", "--set", "epochs=1,2", "--work", str(tmp_path), "--out", str(out)])
+    with pytest.raises(SystemExit, match="unknown keys"):
+        tasks_main(["tune", "registration", "--set", "epoch=1,2", "--work", str(tmp_path), "--out", str(tmp_path / "u")])

@@ -1,13 +1,17 @@
-"""``python -m tasks tune flow|reconstruction|recognition --set KEY=V1,V2 [--seeds 0,1] ...``:
-choose one preset setting on the validation split, without reading a test split.
+"""``python -m tasks tune flow|reconstruction|recognition|registration --set KEY=V1,V2 [--seeds 0,1] ...``:
+choose one preset (or registration profile) setting on the validation split, without reading
+a test split.
 
-For every value and training seed, one variant (the baseline unless ``--ep2t``) is trained
-with ``{KEY: value}`` as its ``--config`` override, into ``<out>/<KEY>=<value>/seed<S>/``; the
-score is the one that selects its epoch (the validation split's, e.g. flow's AEE averaged over
-the dts), at the chosen epoch. Only the training stages and the per-epoch validation of the
-experiment protocol run: its ``evaluate`` (the test split) never does. Prints one row per
-value, mean +- sd over seeds, and names the best mean; ``tune.json`` keeps every score.
-Rerunning the same command resumes or reuses finished runs (the engine's checkpoints).
+For every value and training seed, the run is trained with ``{KEY: value}`` as its ``--config``
+override, into ``<out>/<KEY>=<value>/seed<S>/``: one variant of a generalisation pair (the
+baseline unless ``--ep2t``), or the registration rows of ``--reps`` in one ``--frameworks``.
+The score is the one that selects each row's epoch (the validation split's: flow's AEE averaged
+over the dts, reconstruction's MSE, recognition's accuracy; registration: LCD's retrieval
+success, DeepI2P's loss), at the chosen epoch, averaged over the rows. Only the training stages
+and the per-epoch validation of the experiment protocol run: its ``evaluate`` (the test
+splits) never does. Prints one row per value, mean +- sd over seeds, and names the best mean;
+``tune.json`` keeps every score. Rerunning the same command resumes or reuses finished runs
+(the engine's checkpoints).
 """
 from __future__ import annotations
 
@@ -43,17 +47,91 @@ def parse_setting(text: str) -> tuple:
     return key, values
 
 
+def registration_options(**over: Any) -> argparse.Namespace:
+    """The options of ``python -m tasks registration`` (its parser's defaults) with ``over`` set."""
+    from ..registration.run import add_parser
+
+    p = argparse.ArgumentParser()
+    add_parser(p.add_subparsers(dest="command"))
+    a = p.parse_args(["registration"])
+    bad = sorted(k for k in over if not hasattr(a, k))
+    if bad:
+        raise TypeError(f"unknown registration options {bad}")
+    for k, v in over.items():
+        setattr(a, k, v)
+    return a
+
+
+def _train_registration(args: argparse.Namespace, out: Path, override: Path, seed: int) -> Dict[str, Dict]:
+    """Train the rows of ``--reps`` in ``--frameworks`` (one framework) with the override; each
+    row's validation selection record."""
+    from ..registration import RegistrationExperiment
+
+    frameworks = args.frameworks.split(",")
+    if len(frameworks) != 1 or frameworks[0] not in ("lcd", "deepi2p"):
+        raise SystemExit(f"tune registration: --frameworks {args.frameworks!r}: name one, lcd or deepi2p (their scores differ)")
+    a = registration_options(out=str(out), config=str(override), seed=args.world_seed, train_seed=seed, reps=args.reps,
+                             frameworks=frameworks[0], work=str(args.work))
+    exp = RegistrationExperiment(a)
+    if not exp.val:
+        raise SystemExit("tune registration: this data has no validation split; nothing to choose on")
+    records = {}
+    try:
+        with exp.session():
+            for v in exp.variants():
+                models = exp.build(v)
+                for st in exp.stages(v, models):
+                    _train_stage(st, exp.dist)
+                exp.select(v, models)  # a frozen LCD EP2T read by a later DeepI2P row is the chosen one
+                records[v] = exp.selections[v].chosen()
+    finally:
+        exp.dist.close()
+    return records
+
+
+def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, seed: int, variant: str) -> Dict[str, Dict]:
+    """Train one variant of a generalisation pair with the override; its selection record."""
+    over = dict(preset=args.preset, seed=seed, world_seed=args.world_seed, work=Path(args.work), out=out, config=override,
+                variant=variant, **({"model": args.model} if args.model else {}), **({"dataset": args.dataset} if args.dataset else {}))
+    exp = cls(common.options(mod.MODELS, mod.DATASETS, mod.EXTRA_DEFAULTS, **over))  # refuses an unknown KEY
+    if not exp.has_validation():
+        raise SystemExit(f"{args.experiment}: no validation split for these options; nothing to choose on")
+    try:
+        models = exp.build(variant)
+        for st in exp.stages(variant, models):
+            _train_stage(st, exp.dist)
+    finally:
+        exp.dist.close()
+    return {variant: json.loads((out / variant / "best.json").read_text())}
+
+
 def tune(args: argparse.Namespace) -> Dict[str, Any]:
+    if args.work is None:
+        args.work = Path("runs/registration" if args.experiment == "registration" else "runs/data")
+    if args.experiment == "registration":
+        return _tune(args, None, None)
     mod, cls = EXPERIMENTS[args.experiment]
-    for name, choices in (("model", mod.MODELS), ("dataset", mod.DATASETS)):
-        if getattr(args, name) is not None and getattr(args, name) not in choices:
-            raise SystemExit(f"--{name} {getattr(args, name)!r}: {args.experiment} takes one of {list(choices)}")
+    return _tune(args, mod, cls)
+
+
+def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
+    reg = mod is None
+    if not reg:
+        for name, choices in (("model", mod.MODELS), ("dataset", mod.DATASETS)):
+            if getattr(args, name) is not None and getattr(args, name) not in choices:
+                raise SystemExit(f"--{name} {getattr(args, name)!r}: {args.experiment} takes one of {list(choices)}")
     key, values = parse_setting(args.set)
     seeds = parse_seeds(args.seeds)
     variant = "ep2t" if args.ep2t else "baseline"
-    root = Path(args.out or f"runs/tune/{args.experiment}-{args.dataset or mod.DATASETS[0]}-{args.model or mod.MODELS[0]}-{key}")
-    scores: Dict[str, Dict[str, Dict]] = {}
-    metric, higher = cls.val_metric, cls.val_higher
+    what = (f"{args.frameworks} rows {args.reps or 'all'}" if reg else
+            f"{args.model or mod.MODELS[0]}, {args.dataset or mod.DATASETS[0]}, {variant}, {args.preset} preset")
+    root = Path(args.out or f"runs/tune/{args.experiment}-" + (args.frameworks if reg else f"{args.dataset or mod.DATASETS[0]}-{args.model or mod.MODELS[0]}")
+                + f"-{key}")
+    scores: Dict[str, Dict[str, Dict[str, Dict]]] = {}  # value -> seed -> row -> selection record
+    if reg:
+        metric, higher = ("success", True) if args.frameworks == "lcd" else ("loss", False)
+    else:
+        metric, higher = cls.val_metric, cls.val_higher
     for value in values:
         label = json.dumps(value)
         for seed in seeds:
@@ -61,31 +139,22 @@ def tune(args: argparse.Namespace) -> Dict[str, Any]:
             out.mkdir(parents=True, exist_ok=True)
             override = out / "override.json"
             override.write_text(json.dumps({key: value}))
-            over = dict(preset=args.preset, seed=seed, world_seed=args.world_seed, work=Path(args.work), out=out, config=override,
-                        variant=variant, **({"model": args.model} if args.model else {}), **({"dataset": args.dataset} if args.dataset else {}))
-            a = common.options(mod.MODELS, mod.DATASETS, mod.EXTRA_DEFAULTS, **over)
-            exp = cls(a)  # refuses an unknown KEY (the preset's --config check)
-            if not exp.has_validation():
-                raise SystemExit(f"{args.experiment}: no validation split for these options; nothing to choose on")
-            try:
-                print(f"\n=== {args.experiment}: {key} = {label}, training seed {seed} ({variant}) ===")
-                models = exp.build(variant)
-                for st in exp.stages(variant, models):
-                    _train_stage(st, exp.dist)
-            finally:
-                exp.dist.close()
-            best = json.loads((out / variant / "best.json").read_text())
-            scores.setdefault(label, {})[str(seed)] = best
-    means = {v: float(np.mean([b["value"] for b in per.values()])) for v, per in scores.items()}
+            print(f"\n=== {args.experiment}: {key} = {label}, training seed {seed} ({what}) ===")
+            scores.setdefault(label, {})[str(seed)] = (_train_registration(args, out, override, seed) if reg
+                                                        else _train_pair(args, mod, cls, out, override, seed, variant))
+    # a run's score: the mean over its rows of their validation scores at the chosen epochs
+    run_score = {v: {s: float(np.mean([r["value"] for r in rows.values()])) for s, rows in per.items()} for v, per in scores.items()}
+    means = {v: float(np.mean(list(per.values()))) for v, per in run_score.items()}
     pick = (max if higher else min)(means, key=means.get)
-    lines = [f"tune {args.experiment} ({args.model or mod.MODELS[0]}, {args.dataset or mod.DATASETS[0]}, {variant}, {args.preset} preset, "
-             f"world seed {args.world_seed}): {key} chosen on the validation split by {metric} ({'higher' if higher else 'lower'} is better), "
+    lines = [f"tune {args.experiment} ({what}, world seed {args.world_seed}): {key} chosen on the validation split by {metric} "
+             f"({'higher' if higher else 'lower'} is better; a run's score is the mean over its rows), "
              f"training seeds {','.join(map(str, seeds))}; no test split was read",
-             "", f"| {key} | val {metric} (mean +- sd) | per seed (chosen epoch) |", "|---|---|---|"]
+             "", f"| {key} | val {metric} (mean +- sd over seeds) | per seed and row (chosen epoch) |", "|---|---|---|"]
     for v, per in scores.items():
-        vals = [b["value"] for b in per.values()]
+        vals = list(run_score[v].values())
         sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else float("nan")
-        each = ", ".join(f"{s}: {b['value']:.4g} (epoch {b['epoch'] + 1})" for s, b in per.items())
+        each = "; ".join(f"seed {s}: " + ", ".join(f"{row} {r['value']:.4g} (epoch {r['epoch'] + 1})" for row, r in rows.items())
+                         for s, rows in per.items())
         lines.append(f"| {v}{' (best)' if v == pick else ''} | {means[v]:.4g} +- {sd:.2g} | {each} |")
     text = "\n".join(lines)
     print("\n" + text)
@@ -99,14 +168,16 @@ def tune(args: argparse.Namespace) -> Dict[str, Any]:
 
 def add_parser(sub) -> None:
     p = sub.add_parser("tune", help="choose one preset setting on the validation split (no test split is read)")
-    p.add_argument("experiment", choices=sorted(EXPERIMENTS))
+    p.add_argument("experiment", choices=sorted(EXPERIMENTS) + ["registration"])
     p.add_argument("--set", required=True, help="KEY=V1,V2,...: a preset field (as in --config) and the values to compare")
     p.add_argument("--model", default=None)
     p.add_argument("--dataset", default=None)
     p.add_argument("--ep2t", action="store_true", help="tune the + EP2T variant (default: the baseline)")
+    p.add_argument("--reps", default=None, help="registration: the rows (representations) to train, e.g. gray,estat")
+    p.add_argument("--frameworks", default="lcd", help="registration: lcd or deepi2p (one: their scores differ)")
     p.add_argument("--preset", choices=common.PRESETS, default="cpu")
     p.add_argument("--seeds", default="0", help="training seeds (0,1 or 0-2)")
     p.add_argument("--world-seed", type=int, default=0)
-    p.add_argument("--work", type=Path, default=Path("runs/data"))
+    p.add_argument("--work", type=Path, default=None, help="where synthetic data is generated and reused (default runs/data; registration: runs/registration)")
     p.add_argument("--out", default=None)
     p.set_defaults(fn=tune)

@@ -41,7 +41,7 @@ from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
 from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
-from .profile import ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile
+from .profile import ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile, with_overrides
 from .report import data_fingerprint, format_deepi2p_table, format_table, projection_figure
 
 NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
@@ -63,6 +63,8 @@ class RegistrationExperiment(Experiment):
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         prof = Profile.get(args.profile)
+        if getattr(args, "config", None) is not None:  # a JSON file of profile fields
+            prof = with_overrides(prof, read_json_config(Path(args.config)), f"--config {args.config}")
         if args.epochs is not None:
             prof.epochs = args.epochs
         bounds = {k: v for k in ("min_queries", "min_oracle") if (v := getattr(args, k, None)) is not None}
@@ -163,9 +165,10 @@ class RegistrationExperiment(Experiment):
             epochs, ckpt, tag, desc = prof.epochs, self.out / f"{rep}.ckpt", "registration", f"registration {rep}"
         else:
             opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
-            # a constant rate (no scheduler): with cosine decay the quick profile's 300 steps ended
-            # before the classifier had learnt the heading (grayscale test RE mean 39 deg vs 24 deg)
-            scheds, step, collate = {}, _deepi2p_step, _collate_deepi2p(prof)
+            # prof.deepi2p_schedule: "constant" (the quick profile's default dates from before the
+            # validation flight, when it was compared on a test split) or "cosine"
+            scheds = {"deepi2p": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.deepi2p_epochs, 1))} if prof.deepi2p_schedule == "cosine" else {}
+            step, collate = _deepi2p_step, _collate_deepi2p(prof)
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
         on_epoch_end = None
         if self.val:  # the epoch to evaluate, chosen on the validation split
@@ -304,3 +307,16 @@ def describe_selection(selected: Dict[str, Any], val_sequences, n_val: int) -> s
     rows = ", ".join(f"{v} epoch {r['epoch'] + 1} ({r['metric']} {r['value']:.3g})" for v, r in selected.items() if r)
     src = f"{n_val} windows of {', '.join(val_sequences)}" if val_sequences else f"{n_val} windows"
     return f"model selection on the validation split ({src}; LCD: retrieval success, DeepI2P: loss; epochs from 1): {rows}"
+
+
+def read_json_config(path: Path) -> Dict[str, Any]:
+    """A ``--config`` file's object, or a clear error (missing file, not JSON, not an object)."""
+    if not path.is_file():
+        raise SystemExit(f"--config {path}: file not found")
+    try:
+        over = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--config {path}: not valid JSON ({e})") from None
+    if not isinstance(over, dict):
+        raise SystemExit(f"--config {path}: expected a JSON object of profile fields")
+    return over

@@ -35,6 +35,8 @@ class Profile:
     patch: int  # PatchNet input size
     max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
     deepi2p_epochs: int = 5
+    # DeepI2P's learning rate over its epochs: "constant" or "cosine" (decayed to 0, as LCD's)
+    deepi2p_schedule: str = "constant"
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
     # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
     scene_radius: float = 6.0
@@ -71,6 +73,8 @@ class Profile:
     def __post_init__(self) -> None:
         if self.mining not in ("all", "hardest"):
             raise ValueError(f"mining={self.mining!r} must be 'all' or 'hardest'")
+        if self.deepi2p_schedule not in ("constant", "cosine"):
+            raise ValueError(f"deepi2p_schedule={self.deepi2p_schedule!r} must be 'constant' or 'cosine'")
         if self.deepi2p_ep2t not in ("joint", "lcd"):
             raise ValueError(f"deepi2p_ep2t={self.deepi2p_ep2t!r} must be 'joint' or 'lcd'")
         if self.grid < 0 or (self.grid and self.grid % 16):
@@ -88,3 +92,16 @@ class Profile:
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
                            solver_starts=8, solver_iterations=30, val_every=5)
         raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")
+
+
+def with_overrides(prof: Profile, over: dict, source: str = "--config") -> Profile:
+    """``prof`` with the fields of ``over`` replaced (JSON lists become tuples); an unknown or
+    nested field is refused, naming the known ones."""
+    known = {f.name for f in dataclasses.fields(prof)} - {"name", "world_bounds"}
+    bad = sorted(set(over) - known)
+    if bad:
+        raise SystemExit(f"{source}: unknown keys {bad}; known: {sorted(known)} (world bounds: --min-queries, --min-oracle)")
+    try:
+        return dataclasses.replace(prof, **{k: tuple(v) if isinstance(v, list) else v for k, v in over.items()})
+    except ValueError as e:
+        raise SystemExit(f"{source}: {e}") from None

@@ -24,6 +24,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default=None)
     p.add_argument("--work", default="runs/registration", help="where synthetic data is generated and reused")
     p.add_argument("--reps", default=None, help=f"comma-separated subset of {','.join(REPRESENTATIONS)}")
+    p.add_argument("--config", default=None, help="JSON file of profile overrides (fields of tasks.registration.Profile, as in config.json)")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
     p.add_argument("--ablation", action="store_true", help="the Table 2 layout: EP2T with parts switched off (LCD)")
