@@ -60,12 +60,12 @@ class FlowConfig:
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
     loss: str = "auto"  # auto | supervised | photometric
-    # Scale each window's supervised error by 1/dt (None: the model's default). A dt=4 window's
-    # errors are ~4x larger, and without it the cGAN (L1 on a max-normalised event stack that
-    # hides the window length) fitted the long windows only: seed 0, CPU preset, dt=1 AEE 1.52
-    # unweighted vs 0.56 weighted (zero flow 1.11). EV-FlowNet does not need it (its dt=1 AEE
-    # 0.998 -> 0.975, but dt=4 2.15 -> 3.53), so its default is off.
-    dt_weight: Optional[bool] = None
+    # Scale each window's supervised error by 1/dt (a dt=4 window's errors are ~4x larger). Off
+    # for both models, chosen on the validation sequence (the epoch-selection score, AEE averaged
+    # over the dts; `python -m tasks tune flow --model M --set dt_weight=true,false --seeds 0,1`,
+    # world seed 0, baseline): EV-FlowNet 1.57 +- 0.08 off vs 2.86 +- 0.44 on, E-cGAN 1.34 +- 0.03
+    # off vs 1.84 +- 0.05 on. (The cGAN's earlier default, on, had been chosen on a test split.)
+    dt_weight: bool = False
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
 
@@ -179,7 +179,7 @@ def make_step(name: str, cfg: FlowConfig):
     from adapters.evflownet import epe_loss, photometric_loss
 
     supervised = cfg.loss in ("auto", "supervised")
-    weighted = cfg.dt_weight if cfg.dt_weight is not None else name == "cgan"
+    weighted = cfg.dt_weight
 
     def step(ctx, b) -> Dict[str, float]:
         net = ctx.models["net"]

@@ -35,7 +35,8 @@ class Profile:
     patch: int  # PatchNet input size
     max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
     deepi2p_epochs: int = 5
-    # DeepI2P's learning rate over its epochs: "constant" or "cosine" (decayed to 0, as LCD's)
+    # DeepI2P's learning rate over its epochs: "constant" or "cosine" (decayed to 0, as LCD's);
+    # constant was chosen on the validation flight (see RegistrationExperiment.stages)
     deepi2p_schedule: str = "constant"
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
     # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
