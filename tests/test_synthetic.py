@@ -280,7 +280,8 @@ def test_tiny_presets_run_deterministically(tmp_path):
 
     info = run_preset("e2p", tmp_path / "a", seed=1, tiny=True)
     run_preset("e2p", tmp_path / "b", seed=1, tiny=True)
-    assert set(info["sequences"]) == {"indoor_flying1", "indoor_flying2", "indoor_flying3", "indoor_flying4", "indoor_flying4_challenging"}
+    assert set(info["sequences"]) == {"indoor_flying1", "indoor_flying2", "indoor_flying3", "indoor_flying4", "indoor_flying4_challenging",
+                                      "indoor_flying5"}  # the fifth: validation
     with h5py.File(tmp_path / "a" / "indoor_flying1_data.hdf5") as fa, h5py.File(tmp_path / "b" / "indoor_flying1_data.hdf5") as fb:
         ea, eb = fa["davis/left/events"][:], fb["davis/left/events"][:]
         np.testing.assert_array_equal(ea, eb)
