@@ -4,18 +4,23 @@ own compact implementation of the design (the pose stage is :mod:`adapters.deepi
 * :class:`GridEncoder`: a ResNet-style CNN on the C-channel grid (1 grayscale, 13
   E-Statistic, 77 EP2T) giving feature maps at strides 16 and 32 and a global vector.
 * :class:`PointEncoder`: per-point shared MLP on :func:`point_features` of (xyz - prior) /
-  radius (coordinates plus range and azimuth), a max-pooled global feature concatenated
+  radius (coordinates plus range and azimuth; ``features="xyz"``: the coordinates alone), a
+  max-pooled global feature concatenated
   back to every point, a second shared MLP (a PointNet with global context; the paper uses
   an SO-Net-style hierarchy).
-* Fusion: the image's global vector modulates every point feature (FiLM: a per-channel scale
-  and shift computed from it), then each point attends over the stride-16 image cells
-  (dot-product attention, point feature as the query), and the attended image feature, the
-  image's global vector and the point feature are concatenated. The paper's network
-  concatenates the image's global feature into the point branch; the multiplicative form
-  lets "which directions are in view" depend on the image directly (measured on the
-  synthetic E2P data, grayscale, 200 steps: test frustum AUC 0.90 with it, 0.85 without).
-* Heads, per point: in-frustum logits (2; :func:`focal_loss`, alpha 0.5, gamma 2) and coarse
-  image-cell logits (``grid[0] * grid[1]``; cross-entropy on inside points only).
+* Fusion (``fusion="film"``): the image's global vector modulates every point feature (FiLM:
+  a per-channel scale and shift computed from it), then each point attends over the
+  stride-16 image cells (dot-product attention, point feature as the query), and the
+  attended image feature, the image's global vector and the point feature are concatenated.
+  ``fusion="concat"`` leaves out the modulation: the image's global feature is only
+  concatenated into the point branch, as in the paper's network. The multiplicative form
+  lets "which directions are in view" depend on the image directly.
+* Heads, per point: in-frustum logits (2; :func:`focal_loss`, gamma 2, the inside class
+  weighted ``alpha``) and coarse image-cell logits (``grid[0] * grid[1]``; cross-entropy on
+  inside points only).
+
+Which fusion, point features and ``alpha`` the registration benchmark uses are fields of its
+profile (``tasks.registration.profile``), chosen there on the validation flight.
 
 Labels come from projecting the points with the GT pose and intrinsics
 (:func:`adapters.deepi2p_solver.cell_labels`); the predicted labels go to
@@ -32,7 +37,7 @@ from torch import Tensor, nn
 
 from .seeding import independent
 
-__all__ = ["GridEncoder", "point_features", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss", "select_inside"]
+__all__ = ["GridEncoder", "point_features", "POINT_FEATURES", "FUSIONS", "PointEncoder", "DeepI2PNet", "focal_loss", "deepi2p_loss", "select_inside"]
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -68,22 +73,29 @@ def point_features(pts: Tensor, eps: float = 1e-3) -> Tensor:
 
     Whether a point is in the frustum is, at a known position, a function of its direction
     (azimuth against the heading, elevation against the pitch), so the direction is given
-    explicitly. From raw xyz alone the small MLP learnt it slowly: on the synthetic E2P data,
-    300 steps reached a test frustum AUC of 0.77 without these features and 0.91 with them."""
+    explicitly: from raw xyz alone a small MLP has to learn the angle itself."""
     r_h = pts[..., :2].norm(dim=-1, keepdim=True).clamp_min(eps)
     return torch.cat([pts, r_h, pts[..., :2] / r_h, pts.norm(dim=-1, keepdim=True)], -1)
 
 
-class PointEncoder(nn.Module):
-    """``points [B, P, 3] -> (per-point [B, P, c], global [B, c])``."""
+POINT_FEATURES = ("direction", "xyz")
+FUSIONS = ("film", "concat")
 
-    def __init__(self, c: int = 128) -> None:
+
+class PointEncoder(nn.Module):
+    """``points [B, P, 3] -> (per-point [B, P, c], global [B, c])``. ``features``: "direction"
+    (:func:`point_features`, 7 per point) or "xyz" (the 3 coordinates)."""
+
+    def __init__(self, c: int = 128, features: str = "direction") -> None:
         super().__init__()
-        self.mlp1 = nn.Sequential(nn.Linear(7, 64), nn.ReLU(), nn.Linear(64, c), nn.ReLU())
+        if features not in POINT_FEATURES:
+            raise ValueError(f"features={features!r} must be one of {POINT_FEATURES}")
+        self.features = features
+        self.mlp1 = nn.Sequential(nn.Linear(7 if features == "direction" else 3, 64), nn.ReLU(), nn.Linear(64, c), nn.ReLU())
         self.mlp2 = nn.Sequential(nn.Linear(2 * c, c), nn.ReLU(), nn.Linear(c, c), nn.ReLU())
 
     def forward(self, pts: Tensor) -> Tuple[Tensor, Tensor]:
-        f = self.mlp1(point_features(pts))
+        f = self.mlp1(point_features(pts) if self.features == "direction" else pts)
         g = f.amax(1)
         f = self.mlp2(torch.cat([f, g[:, None].expand_as(f)], -1))
         return f, f.amax(1)
@@ -92,12 +104,16 @@ class PointEncoder(nn.Module):
 class DeepI2PNet(nn.Module):
     """``forward(grid [B, C, H, W], points [B, P, 3] normalised) -> (frustum [B, P, 2], cells [B, P, gx*gy])``."""
 
-    def __init__(self, in_channels: int, grid: Tuple[int, int] = (8, 8), width: int = 32, point_c: int = 128) -> None:
+    def __init__(self, in_channels: int, grid: Tuple[int, int] = (8, 8), width: int = 32, point_c: int = 128,
+                 fusion: str = "film", point_features: str = "direction") -> None:
         super().__init__()
+        if fusion not in FUSIONS:
+            raise ValueError(f"fusion={fusion!r} must be one of {FUSIONS}")
         self.image = GridEncoder(in_channels, width)
-        self.points = PointEncoder(point_c)
+        self.points = PointEncoder(point_c, point_features)
         c16, c32 = self.image.channels
-        self.film = nn.Linear(c32, 2 * point_c)  # image global vector -> (scale, shift) of the point features
+        # image global vector -> (scale, shift) of the point features; absent under "concat"
+        self.film = nn.Linear(c32, 2 * point_c) if fusion == "film" else None
         self.q = nn.Linear(point_c, c16)
         self.head = nn.Sequential(nn.Linear(point_c + c16 + c32 + point_c, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU())
         self.frustum = nn.Linear(128, 2)
@@ -107,8 +123,9 @@ class DeepI2PNet(nn.Module):
     def forward(self, x: Tensor, pts: Tensor) -> Tuple[Tensor, Tensor]:
         f16, _, g_img = self.image(x)
         fp, g_pts = self.points(pts)
-        scale, shift = self.film(g_img)[:, None].chunk(2, -1)  # [B, 1, point_c] each
-        fp = fp * (1 + scale) + shift
+        if self.film is not None:
+            scale, shift = self.film(g_img)[:, None].chunk(2, -1)  # [B, 1, point_c] each
+            fp = fp * (1 + scale) + shift
         keys = f16.flatten(2).transpose(1, 2)  # [B, cells16, c16]
         attn = torch.softmax(self.q(fp) @ keys.transpose(1, 2) / keys.shape[-1] ** 0.5, -1)  # [B, P, cells16]
         fused = torch.cat([fp, attn @ keys, g_img[:, None].expand(-1, fp.shape[1], -1), g_pts[:, None].expand_as(fp)], -1)
@@ -129,9 +146,8 @@ def deepi2p_loss(frustum: Tensor, cells: Tensor, inside: Tensor, cell_idx: Tenso
 
     ``alpha`` is the weight of the "inside" class; ``None`` uses the batch's outside fraction,
     clamped to [0.5, 0.95] (only ~10 % of a scene's points lie in the frustum, and with
-    alpha = 0.5 a short training run settles on "everything outside"). The registration
-    benchmark keeps 0.5: with the balanced weight its quick profile classified more points
-    inside but the poses solved from them were worse than the prior.
+    alpha = 0.5 a short training run can settle on "everything outside"). The registration
+    benchmark's choice is its profile's ``deepi2p_alpha``.
     """
     if alpha is None:
         alpha = float((1 - inside.float().mean()).clamp(0.5, 0.95))

@@ -75,3 +75,33 @@ def test_select_inside_threshold_then_ranking():
     sel = select_inside(p)
     assert sel[0].tolist() == [True, True] + [False] * 18
     assert sel[1].tolist() == [False, False, True] + [False] * 17
+
+
+def test_fusion_and_point_feature_options():
+    """``fusion="concat"`` has no FiLM layer (the image reaches the points only by
+    concatenation); ``point_features="xyz"`` reads 3 inputs per point. The outputs keep their
+    shapes, and unknown values are refused."""
+    torch.manual_seed(0)
+    img, pts = torch.randn(2, 1, 64, 64), torch.randn(2, 30, 3)
+    film = DeepI2PNet(1, (2, 2), width=8, point_c=16)
+    concat = DeepI2PNet(1, (2, 2), width=8, point_c=16, fusion="concat", point_features="xyz")
+    assert film.film is not None and concat.film is None
+    assert concat.points.mlp1[0].in_features == 3 and film.points.mlp1[0].in_features == 7
+    for net in (film, concat):
+        fr, cells = net(img, pts)
+        assert fr.shape == (2, 30, 2) and cells.shape == (2, 30, 4)
+    # under "concat" the image changes the point logits only through the concatenated features:
+    # zeroing the FiLM layer of the film network gives that same function
+    torch.nn.init.zeros_(film.film.weight)
+    torch.nn.init.zeros_(film.film.bias)
+    film.eval()
+    fp, _ = film.points(pts)
+    f16, _, g = film.image(img)
+    keys = f16.flatten(2).transpose(1, 2)
+    attn = torch.softmax(film.q(fp) @ keys.transpose(1, 2) / keys.shape[-1] ** 0.5, -1)
+    h = film.head(torch.cat([fp, attn @ keys, g[:, None].expand(-1, 30, -1), fp.amax(1)[:, None].expand_as(fp)], -1))
+    torch.testing.assert_close(film(img, pts)[0], film.frustum(h))
+    with pytest.raises(ValueError, match="fusion"):
+        DeepI2PNet(1, fusion="add")
+    with pytest.raises(ValueError, match="features"):
+        DeepI2PNet(1, point_features="polar")

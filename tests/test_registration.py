@@ -253,6 +253,21 @@ def test_paper_profile_builds_paper_sized_models():
         Profile.get("huge")
 
 
+def test_deepi2p_profile_fields_reach_the_network_and_are_checked():
+    """``deepi2p_fusion``, ``deepi2p_point_features`` and ``deepi2p_alpha`` (``--config``)
+    build the network and loss they name; a bad value is refused with the field's name."""
+    from tasks.registration import DeepI2PModel, Profile
+    from tasks.registration.profile import with_overrides
+
+    prof = with_overrides(Profile.get("quick"), {"deepi2p_fusion": "concat", "deepi2p_point_features": "xyz", "deepi2p_alpha": "balanced"})
+    net = DeepI2PModel("gray", prof).net
+    assert net.film is None and net.points.features == "xyz" and prof.focal_alpha is None
+    assert Profile.get("quick").focal_alpha == 0.5 and DeepI2PModel("gray", Profile.get("quick")).net.film is not None
+    for bad in ({"deepi2p_fusion": "sum"}, {"deepi2p_point_features": "polar"}, {"deepi2p_alpha": 1.5}, {"deepi2p_alpha": "auto"}):
+        with pytest.raises(SystemExit, match=next(iter(bad))):
+            with_overrides(Profile.get("quick"), bad)
+
+
 def test_pitch_grid_spans_the_training_pitches():
     from adapters.deepi2p_solver import camera_pitch, oriented_pose
     from tasks.registration import pitch_grid

@@ -186,7 +186,8 @@ def test_tune_registration_scores_rows_on_the_validation_flight(tmp_path, capsys
 
     prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
     get = reg.Profile.get
-    monkeypatch.setattr(reg.Profile, "get", staticmethod(lambda name: dataclasses.replace(get(name), world_bounds=WorldBounds(min_queries=1, min_oracle=0.0))))
+    monkeypatch.setattr(reg.Profile, "get", staticmethod(lambda name: dataclasses.replace(
+        get(name), world_bounds=WorldBounds(min_queries=1, min_oracle=0.0), deepi2p_epochs=1, solver_calib=4)))
 
     def no_test(self, variant, models):
         raise AssertionError("tune evaluated a test split")
@@ -201,5 +202,16 @@ def test_tune_registration_scores_rows_on_the_validation_flight(tmp_path, capsys
     assert "no test split was read" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="name one"):
         tasks_main(["tune", "registration", "--frameworks", "lcd,deepi2p", "--set", "epochs=1,2", "--work", str(tmp_path), "--out", str(out)])
+    with pytest.raises(SystemExit, match="--frameworks deepi2p"):
+        tasks_main(["tune", "registration", "--frameworks", "lcd", "--score", "auc", "--set", "epochs=1,2", "--work", str(tmp_path), "--out", str(out)])
+    # DeepI2P's focal weight changes its loss, so the runs are compared by the validation frustum AUC
+    out = tmp_path / "a"
+    tasks_main(["tune", "registration", "--frameworks", "deepi2p", "--reps", "gray", "--score", "auc", "--set", 'deepi2p_alpha=0.5,"balanced"',
+                "--work", str(tmp_path), "--out", str(out)])
+    res = json.loads((out / "tune.json").read_text())
+    assert res["metric"] == "frustum_auc" and res["higher"] and set(res["scores"]) == {"0.5", '"balanced"'}
+    for per in res["scores"].values():
+        r = per["0"]["deepi2p:gray"]
+        assert r["metric"] == "frustum_auc" and r["selected_by"] == "loss" and 0.0 <= r["value"] <= 1.0
     with pytest.raises(SystemExit, match="unknown keys"):
         tasks_main(["tune", "registration", "--set", "epoch=1,2", "--work", str(tmp_path), "--out", str(tmp_path / "u")])

@@ -51,7 +51,7 @@ class DeepI2PModel(nn.Module):
         inp = row_input(rep, prof, seed, frozen_ep2t if rep == "ep2t" else None)
         self.ep2t_frozen = bool(getattr(inp, "frozen", False))
         with seeded(seed, "backbone"):  # its input convolution draws from a stream of its own
-            net = DeepI2PNet(inp.out_channels, CELL_GRID, width=16)
+            net = DeepI2PNet(inp.out_channels, CELL_GRID, width=16, fusion=prof.deepi2p_fusion, point_features=prof.deepi2p_point_features)
         self.model = Injected(_Resized(inp, prof.patch), net)
         self.init_sha256 = {"backbone": init_digest((n, p) for n, p in net.named_parameters()
                                                     if n != f"image.{net.image.input_conv}.weight")}
@@ -99,11 +99,11 @@ def _collate_deepi2p(prof: Profile):
     return fn
 
 
-def _deepi2p_step(ctx, b) -> Dict[str, float]:
-
+def _deepi2p_step(ctx, b, alpha: Optional[float] = 0.5) -> Dict[str, float]:
+    """One training step; ``alpha``: the focal weight of the inside class (``None``: balanced)."""
     with ctx.autocast():
         fr, cells = ctx.models["deepi2p"](b)
-    loss = deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"])
+    loss = deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"], alpha)
     ctx.backward_step(loss, "deepi2p")
     acc = (fr.argmax(-1).bool() == b["inside"]).float().mean().item()
     return {"loss": loss.item(), "frustum_acc": acc}

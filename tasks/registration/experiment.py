@@ -170,7 +170,9 @@ class RegistrationExperiment(Experiment):
             # deepi2p_schedule=constant,cosine --seeds 0,1`, world seed 0: validation loss 3.19 +- 0.05
             # constant vs 3.24 +- 0.06 cosine, within the spread over seeds)
             scheds = {"deepi2p": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.deepi2p_epochs, 1))} if prof.deepi2p_schedule == "cosine" else {}
-            step, collate = _deepi2p_step, _collate_deepi2p(prof)
+            # prof.deepi2p_fusion, deepi2p_point_features, deepi2p_alpha: see the README's "Settings
+            # chosen on validation" (tune registration --frameworks deepi2p --score auc)
+            step, collate = functools.partial(_deepi2p_step, alpha=prof.focal_alpha), _collate_deepi2p(prof)
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
         on_epoch_end = None
         if self.val:  # the epoch to evaluate, chosen on the validation split

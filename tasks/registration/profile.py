@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from adapters.deepi2p import FUSIONS, POINT_FEATURES
+
 from ..worlds import WorldBounds
 
 
@@ -38,6 +40,14 @@ class Profile:
     # DeepI2P's learning rate over its epochs: "constant" or "cosine" (decayed to 0, as LCD's);
     # constant was chosen on the validation flight (see RegistrationExperiment.stages)
     deepi2p_schedule: str = "constant"
+    # DeepI2P's network and loss (adapters.deepi2p): how the image reaches the point branch
+    # ("film" or "concat", the paper's), the point features ("direction": xyz with range and
+    # azimuth, or "xyz"), and the focal weight of the "inside" class (a float, or "balanced":
+    # the batch's outside share, clamped to [0.5, 0.95]); chosen on the validation flight by
+    # frustum AUC (see RegistrationExperiment.stages)
+    deepi2p_fusion: str = "film"
+    deepi2p_point_features: str = "direction"
+    deepi2p_alpha: object = 0.5
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
     # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
     scene_radius: float = 6.0
@@ -76,10 +86,22 @@ class Profile:
             raise ValueError(f"mining={self.mining!r} must be 'all' or 'hardest'")
         if self.deepi2p_schedule not in ("constant", "cosine"):
             raise ValueError(f"deepi2p_schedule={self.deepi2p_schedule!r} must be 'constant' or 'cosine'")
+        if self.deepi2p_fusion not in FUSIONS:
+            raise ValueError(f"deepi2p_fusion={self.deepi2p_fusion!r} must be one of {FUSIONS}")
+        if self.deepi2p_point_features not in POINT_FEATURES:
+            raise ValueError(f"deepi2p_point_features={self.deepi2p_point_features!r} must be one of {POINT_FEATURES}")
+        a = self.deepi2p_alpha
+        if a != "balanced" and not (isinstance(a, (int, float)) and not isinstance(a, bool) and 0 < a < 1):
+            raise ValueError(f"deepi2p_alpha={a!r} must be a number in (0, 1) or 'balanced'")
         if self.deepi2p_ep2t not in ("joint", "lcd"):
             raise ValueError(f"deepi2p_ep2t={self.deepi2p_ep2t!r} must be 'joint' or 'lcd'")
         if self.grid < 0 or (self.grid and self.grid % 16):
             raise ValueError(f"grid={self.grid} must be 0 (the crop's size) or a positive multiple of 16 (PatchNet's strides)")
+
+    @property
+    def focal_alpha(self):
+        """``deepi2p_alpha`` as :func:`adapters.deepi2p.deepi2p_loss` takes it (``None``: balanced)."""
+        return None if self.deepi2p_alpha == "balanced" else float(self.deepi2p_alpha)
 
     @staticmethod
     def get(name: str) -> "Profile":

@@ -8,6 +8,8 @@ before the test splits are read, once:
   the table's own metric; :func:`lcd_val_success`);
 * DeepI2P: its training loss (frustum + cell classification) on the validation windows
   (:func:`deepi2p_val_loss`; the pose stage is too slow to run every few epochs).
+  :func:`deepi2p_val_auc` (frustum AUC) scores a chosen epoch independently of the loss's
+  weights, to compare runs trained with different losses.
 
 Scoring changes no training draw: every training step reseeds from ``(seed, epoch, step)``
 and the windows' event subsets are functions of ``(seed, epoch, index)``, so a run with
@@ -27,6 +29,7 @@ from adapters.deepi2p import deepi2p_loss
 
 from ..checkpoint import save_atomic
 from ..engine import _to_device
+from ..metrics import roc_auc
 from .lcd import LCDModel, _Split, describe
 from .metrics import retrieval_metrics
 from .profile import Profile
@@ -100,5 +103,21 @@ def deepi2p_val_loss(model: nn.Module, val: List[Dict], prof: Profile, collate) 
     for s in range(0, len(val), prof.batch):
         b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
         fr, cells = model(b)
-        total += float(deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"])) * len(b["inside"])
+        total += float(deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"], prof.focal_alpha)) * len(b["inside"])
     return total / max(len(val), 1)
+
+
+@torch.no_grad()
+def deepi2p_val_auc(model: nn.Module, val: List[Dict], prof: Profile, collate) -> float:
+    """ROC AUC of DeepI2P's in-frustum probability over every scene point of the validation
+    windows (pooled; in eval mode). Unlike the loss it does not depend on the loss's
+    weights, so runs trained with different focal weights can be compared by it."""
+    model.eval()
+    ds, dev = _Split(val, prof, 0, False), next(model.parameters()).device
+    probs, labels = [], []
+    for s in range(0, len(val), prof.batch):
+        b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
+        fr, _ = model(b)
+        probs.append(torch.softmax(fr.float(), -1)[..., 1].cpu().numpy().ravel())
+        labels.append(b["inside"].cpu().numpy().ravel())
+    return roc_auc(np.concatenate(probs), np.concatenate(labels))
