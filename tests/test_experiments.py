@@ -57,6 +57,38 @@ def test_generalisation_runner_writes_one_table(work, tmp_path, capsys):
     assert "wall time per experiment" in table and "all generalisation experiments" in capsys.readouterr().out
 
 
+def test_generalisation_suite_records_interrupted_parts_and_sums_them(tmp_path, monkeypatch):
+    """An interrupted suite records the interrupted experiment's seconds; the rerun that
+    finishes it reports the sum of both parts (and 2 parts), a clean one 1 part."""
+    from tasks.generalisation import suite
+
+    calls = []
+
+    def fake(run, a, exp):
+        calls.append((exp, a.model, a.dataset))
+        if len(calls) == 2:  # the second experiment of the first invocation
+            raise KeyboardInterrupt
+        return {"rows": []}
+
+    monkeypatch.setattr(suite, "run_seeds", fake)
+    args = argparse.Namespace(preset="tiny", seed=0, seeds="0,1", world_seed=0, work=tmp_path / "w", out=str(tmp_path / "g"))
+    with pytest.raises(KeyboardInterrupt):
+        suite.run_all(args)
+    parts = json.loads((tmp_path / "g" / "wall.json").read_text())
+    assert [len(v) for v in parts.values()] == [1, 1] and [p[0]["finished"] for p in parts.values()] == [True, False]
+    suite.run_all(args)
+    log = suite.WallLog(tmp_path / "g")
+    key = next(k for k in log.parts if k.startswith("flow/cgan/"))
+    assert [p["finished"] for p in log.parts[key]] == [False, True]
+    assert log.cost(key) == (pytest.approx(sum(p["s"] for p in log.parts[key])), 2)
+    table = (tmp_path / "g" / "table.md").read_text()
+    assert "| flow | cgan | synthetic |" in table and " | 2 | " in table.split("| flow | cgan | synthetic |")[1].splitlines()[0]
+    # a third invocation of a finished experiment does not add to what the result cost
+    first = log.cost(key)
+    suite.run_all(args)
+    assert suite.WallLog(tmp_path / "g").cost(key) == first
+
+
 @pytest.mark.parametrize("model", ["cgan", "bteb"])
 def test_reconstruction_experiment(work, tmp_path, model):
     m = _run(["reconstruction", "train", "--model", model], work, tmp_path / "r")

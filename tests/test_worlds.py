@@ -215,3 +215,27 @@ def test_tune_registration_scores_rows_on_the_validation_flight(tmp_path, capsys
         assert r["metric"] == "frustum_auc" and r["selected_by"] == "loss" and 0.0 <= r["value"] <= 1.0
     with pytest.raises(SystemExit, match="unknown keys"):
         tasks_main(["tune", "registration", "--set", "epoch=1,2", "--work", str(tmp_path), "--out", str(tmp_path / "u")])
+
+
+def test_scene_radius_coverage_matches_the_cache_and_is_chosen_on_validation(tmp_path):
+    """The coverage measured for a radius reproduces, at the cache's radius, the scene points
+    the validation cache holds (same windows, priors, labels); a radius too small to reach the
+    faced walls leaves windows without points in view and is not chosen."""
+    from tasks.data.e2p import E2PDataset, map_from_scans
+    from tasks.data.filters import RefractoryFiltered
+    from tasks.data.mvsec import MVSECSequence
+    from tasks.registration.deepi2p import _scene_labels_of
+    from tasks.registration.scene_radius import choose_radius, scene_coverage
+
+    kw = dict(TINY_BUILD, refractory=1e-3, scene_radius=6.0)
+    w = prepare_world("quick", 0, tmp_path, 1.0, kw, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
+    seq = RefractoryFiltered(MVSECSequence(w.raw / "indoor_flying5_data.hdf5"), 1e-3)
+    cov = scene_coverage(seq, map_from_scans(seq), [0.3, 6.0], kw["fen"], seed=0, crop=kw["crop"], scene_points=kw["scene_points"])
+    ds = E2PDataset(w.cache / "val.h5")
+    inside = np.array([_scene_labels_of(ds[i])[0].sum() for i in range(len(ds))])
+    assert cov[6.0]["windows"] == len(ds)
+    assert cov[6.0]["inside_share"] == pytest.approx(float((inside / kw["scene_points"]).mean()))
+    assert cov[0.3]["empty"] > cov[6.0]["empty"]
+    assert choose_radius(cov) == 6.0 or cov[6.0]["empty"] > 0
+    assert choose_radius({4.0: {"empty": 2, "inside_share": 0.3}, 6.0: {"empty": 0, "inside_share": 0.1},
+                          8.0: {"empty": 0, "inside_share": 0.1}}) == 6.0

@@ -4,13 +4,23 @@ Each experiment runs in this process (:func:`tasks.experiment.run` on its ``Expe
 with the options ``python -m tasks flow|reconstruction|recognition train ...`` would have
 (built by ``common.options``, no command line); the rows come back as values, not read back
 from disk.
+
+The suite takes hours with three seeds on 2 cores, so it may be interrupted (Ctrl-C or
+SIGTERM) and rerun: every experiment resumes from its checkpoints. ``<out>/wall.json``
+records each invocation's seconds per experiment, interrupted ones included, and the table's
+wall time is their sum up to the invocation that finished the experiment (with the number
+of parts), so a resumed suite still reports what its results cost.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import signal
+import threading
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, Iterator, List
 
 from . import common, flow, recognition, reconstruction, seeds
 from .seeds import run_seeds
@@ -26,21 +36,73 @@ def experiment_args(name: str, **over) -> argparse.Namespace:
     return common.options(mod.MODELS, mod.DATASETS, mod.EXTRA_DEFAULTS, **over)
 
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt meanwhile, so an interrupted part is still recorded."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+class WallLog:
+    """``<dest>/wall.json``: per experiment key, the seconds of every invocation that worked on
+    it, ``[{"s": seconds, "finished": bool}, ...]`` (see the module docstring)."""
+
+    def __init__(self, dest: Path) -> None:
+        self.path = Path(dest) / "wall.json"
+        self.parts: Dict[str, List[Dict]] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def add(self, key: str, seconds: float, finished: bool) -> None:
+        self.parts.setdefault(key, []).append({"s": round(seconds, 1), "finished": finished})
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".partial")
+        tmp.write_text(json.dumps(self.parts, indent=1))
+        tmp.replace(self.path)
+
+    def cost(self, key: str) -> tuple:
+        """``(seconds, parts)`` up to and including the first invocation that finished ``key``."""
+        parts = self.parts.get(key, [])
+        done = next((i for i, p in enumerate(parts) if p["finished"]), len(parts) - 1)
+        return sum(p["s"] for p in parts[:done + 1]), done + 1
+
+
 def run_all(args: argparse.Namespace) -> Dict:
     rows: List[Dict] = []
     walls: List[str] = []
     t0 = time.perf_counter()
+    dest = Path(args.out or "runs/generalisation")
+    log = WallLog(dest)
     for exp, model, dataset in PAIRS:
         t_pair = time.perf_counter()
         a = experiment_args(exp, model=model, dataset=dataset, preset=args.preset, seed=args.seed, seeds=args.seeds, work=Path(args.work),
                             world_seed=args.world_seed, out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
+        key = f"{exp}/{model}/{dataset}/{args.preset}/" + (f"seeds {args.seeds}" if args.seeds else f"seed {args.seed}") + f"/world {args.world_seed}"
         print(f"\n=== {exp} {model} on {dataset} ===")
-        rows += run_seeds(EXPERIMENTS[exp].run, a, exp)["rows"]
-        walls.append(f"| {exp} | {model} | {dataset} | {time.perf_counter() - t_pair:.0f} |")
+        try:
+            with _sigterm_as_interrupt():
+                rows += run_seeds(EXPERIMENTS[exp].run, a, exp)["rows"]
+        except KeyboardInterrupt:
+            log.add(key, time.perf_counter() - t_pair, False)
+            print(f"\ninterrupted: {exp} {model} on {dataset} after {time.perf_counter() - t_pair:.0f} s (recorded in {log.path}); "
+                  "rerun the same command to resume from the checkpoints")
+            raise
+        now = time.perf_counter() - t_pair
+        log.add(key, now, True)
+        cost, parts = log.cost(key)
+        walls.append(f"| {exp} | {model} | {dataset} | {cost:.0f} | {parts} | {now:.0f} |")
     table = seeds.table(rows) if args.seeds else common.table3(rows)
-    table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet)\n"
-              "| experiment | model | dataset | wall s |\n|---|---|---|---|\n" + "\n".join(walls))
-    dest = Path(args.out or "runs/generalisation")
+    table += ("\n\nwall time per experiment (both variants; synthetic data generation included where it was not cached yet; "
+              "an experiment resumed after an interruption sums its parts, the interrupted ones included)\n"
+              "| experiment | model | dataset | wall s | parts | this invocation s |\n|---|---|---|---|---|---|\n" + "\n".join(walls))
     dest.mkdir(parents=True, exist_ok=True)
     which = f"training seeds {args.seeds}" if args.seeds else f"seed {args.seed}"
     (dest / "table.md").write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"

@@ -12,7 +12,8 @@ loss cannot move by itself), at the chosen epoch, averaged over the rows. Only t
 and the per-epoch validation of the experiment protocol run: its ``evaluate`` (the test
 splits) never does. Prints one row per value, mean +- sd over seeds, and names the best mean;
 ``tune.json`` keeps every score. Rerunning the same command resumes or reuses finished runs
-(the engine's checkpoints).
+(the engine's checkpoints). ``tune scene-radius --set scene_radius=4,6,8`` measures a data
+setting instead, without training (:mod:`tasks.registration.scene_radius`).
 """
 from __future__ import annotations
 
@@ -117,7 +118,14 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
 
 def tune(args: argparse.Namespace) -> Dict[str, Any]:
     if args.work is None:
-        args.work = Path("runs/registration" if args.experiment == "registration" else "runs/data")
+        args.work = Path("runs/registration" if args.experiment in ("registration", "scene-radius") else "runs/data")
+    if args.experiment == "scene-radius":  # a data setting: measured on the validation windows, no training
+        from ..registration.scene_radius import tune_scene_radius
+
+        key, values = parse_setting(args.set)
+        if key != "scene_radius" or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in values):
+            raise SystemExit(f"tune scene-radius: --set {args.set!r}: expected scene_radius=R1,R2,... in metres (e.g. scene_radius=4,6,8)")
+        return tune_scene_radius([float(v) for v in values], args.world_seed, Path(args.work), Path(args.out or "runs/tune/scene-radius"))
     if args.experiment == "registration":
         return _tune(args, None, None)
     mod, cls = EXPERIMENTS[args.experiment]
@@ -178,7 +186,8 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
 
 def add_parser(sub) -> None:
     p = sub.add_parser("tune", help="choose one preset setting on the validation split (no test split is read)")
-    p.add_argument("experiment", choices=sorted(EXPERIMENTS) + ["registration"])
+    p.add_argument("experiment", choices=sorted(EXPERIMENTS) + ["registration", "scene-radius"],
+                   help="scene-radius: DeepI2P's scene radius, from the validation windows' scene-point coverage (no training)")
     p.add_argument("--set", required=True, help="KEY=V1,V2,...: a preset field (as in --config) and the values to compare")
     p.add_argument("--model", default=None)
     p.add_argument("--dataset", default=None)
