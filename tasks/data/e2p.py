@@ -136,8 +136,8 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
     ``scene_radius`` m of ``scene_prior``, a position prior = the camera centre plus Gaussian
     noise (``prior_noise`` m horizontally, a fifth of it vertically), as a coarse GPS/odometry
     fix would give. ``scene_points=0`` leaves them out. The radius must reach what the camera
-    sees from the true position: with 4 m, in a synthetic 8 x 6 m room, 7 of 119 test
-    windows had no scene point in view at all (the faced wall lay beyond the radius).
+    sees from the true position, or the faced wall lies beyond it and the window has no
+    scene point in view (``tasks.registration.scene_radius`` measures this per radius).
     """
     from ep2t import fen_windows
 

@@ -44,12 +44,17 @@ class Profile:
     # ("film" or "concat", the paper's), the point features ("direction": xyz with range and
     # azimuth, or "xyz"), and the focal weight of the "inside" class (a float, or "balanced":
     # the batch's outside share, clamped to [0.5, 0.95]); chosen on the validation flight by
-    # frustum AUC (see RegistrationExperiment.stages)
+    # frustum AUC at the chosen epoch (`python -m tasks tune registration --frameworks deepi2p --reps
+    # gray,estat --score auc --set KEY=A,B --seeds 0,1,2`, world seed 0; mean +- sd over seeds):
+    # fusion film 0.983 +- 0.001, concat 0.965 +- 0.011; point features direction 0.983 +- 0.001,
+    # xyz 0.963 +- 0.012; alpha 0.5 0.983 +- 0.001, balanced 0.980 +- 0.003 (within the spread: 0.5 kept)
     deepi2p_fusion: str = "film"
     deepi2p_point_features: str = "direction"
     deepi2p_alpha: object = 0.5
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
-    # for the network); 6 m reaches the walls of the synthetic room from anywhere in it
+    # for the network). 6 m, kept on the validation flight (`python -m tasks tune scene-radius --set
+    # scene_radius=3,4,5,6,8,10`, world seed 0, 70 windows): windows with < 10 scene points in view
+    # 31 / 2 / 0 / 0 / 0 / 0, mean in-view share 11.2 / 15.4 / 14.7 / 15.0 / 14.9 / 14.9 %
     scene_radius: float = 6.0
     # DeepI2P pose (adapters.deepi2p_solver.solve_pose): an orientation search at the position prior
     # (solver_yaw headings x solver_pitches pitches spread over the training cameras' pitches: pitch_grid),
