@@ -402,3 +402,29 @@ def test_validation_scoring_changes_no_training_draw(tmp_path):
         return [p.detach().clone() for p in model.parameters()]
 
     assert all(torch.equal(a, b) for a, b in zip(train(True), train(False)))
+
+
+def test_seed_table_keeps_the_deepi2p_marks_and_recomputes_from_metrics(tmp_path):
+    """Over seeds, a DeepI2P TE whose position was not solved is marked "= prior" (with the
+    number of seeds), an EP2T row read frozen from LCD says so, and ``table_from_metrics``
+    gives back the table from ``metrics.json``."""
+    from tasks.registration.seeds import summary_rows, summary_text, table_from_metrics
+
+    rng = np.random.default_rng(0)
+
+    def row(te, frozen=None):
+        per = {"success": (rng.random(40) < 0.3).astype(float).tolist(), "RE": rng.uniform(1, 20, 40).tolist(),
+               "TE": rng.normal(te, 0.05, 40).tolist()}
+        return {"per_sample": per, "TE_median": float(np.median(per["TE"])), **({} if frozen is None else {"ep2t_frozen": frozen})}
+
+    per_seed = {s: {"results": {}, "results_deepi2p": {"test": {"gray": row(0.2, False), "ep2t": row(0.7 if s else 0.2, True),
+                                                               "prior": {"TE_median": 0.65}}}} for s in (0, 1)}
+    summary = summary_rows(per_seed, draws=500)
+    v = {r["representation"]: r for r in summary["variants"]}
+    assert "EP2T (E2PNet), frozen from LCD" in v and v["EP2T (E2PNet), frozen from LCD"]["TE (m)"].endswith("(= prior in 1 of 2 seeds)")
+    assert "prior" not in v["Grayscale image"]["TE (m)"]
+    te = next(p for p in summary["pairs"] if p["metric"].startswith("TE"))
+    assert te["B"] == "EP2T (E2PNet), frozen from LCD" and "= prior in 1 / 0 of 2 seeds" in te["metric"]
+    (tmp_path / "metrics.json").write_text(json.dumps({"seeds": [0, 1], "world_seed": 3, "wall_s": 5.0, **summary,
+                                                       "per_seed": {str(s): r for s, r in per_seed.items()}}))
+    assert table_from_metrics(tmp_path / "metrics.json", draws=500) == summary_text(summary, [0, 1], 3, 5.0)

@@ -228,7 +228,7 @@ class RegistrationExperiment(Experiment):
         res, figs = {}, {}
         for split in self.test_splits:
             m, T_pred = eval_pose_stage(labeller, self.items[split], self.prof, cal)
-            res[split] = m
+            res[split] = {**m, "ep2t_frozen": model.ep2t_frozen}  # the EP2T row's label says "frozen from LCD"
             qi = len(self.items[split]) // 2
             figs[split] = [(qi, T_pred[qi])]
         res["_figures"] = figs
@@ -278,7 +278,8 @@ class RegistrationExperiment(Experiment):
                 results_d[split]["nearest_camera"] = refs["nearest_camera"]
         table = format_table(results, args.protocol == "official-top10-min") if self.reps else ""
         if self.d_reps:
-            table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=prof.deepi2p_ep2t == "lcd")
+            frozen = any(r.get("ep2t", {}).get("ep2t_frozen", False) for r in results_d.values())
+            table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=frozen)
         table += NOTES
         wall = time.perf_counter() - self.t_start
         out, config, world = self.out, self.config, self.world

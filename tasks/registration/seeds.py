@@ -8,7 +8,11 @@ E-Statistic, grayscale and EP2T w/o TR; with ``--ablation`` every variant agains
 EP2T): the difference of the means on the same test queries, its 95 % interval by the paired
 bootstrap over seeds and queries (:func:`tasks.stats.compare`; consecutive, half-overlapping
 windows resampled in blocks of 8) and the verdict. ``<out>/metrics.json`` keeps every seed's
-per-query values.
+per-query values; :func:`table_from_metrics` recomputes the table from it.
+
+DeepI2P rows keep the single-seed table's marks: a TE whose position the pose stage did not
+solve in a seed (median TE not 10 % below the position prior's) is marked "= prior" with the
+number of seeds, and an EP2T row whose tensoriser was LCD's, frozen, says so.
 """
 from __future__ import annotations
 
@@ -40,24 +44,49 @@ def _values(per_seed: Dict[int, Dict], key: str, split: str, rep: str, metric: s
     return np.stack([np.asarray(per_seed[s][key][split][rep]["per_sample"][metric], np.float64) for s in sorted(per_seed)])
 
 
+def _label(per_seed: Dict[int, Dict], key: str, split: str, rep: str) -> str:
+    """The row's label; an EP2T that DeepI2P read frozen from LCD says so."""
+    frozen = any(per_seed[s][key][split][rep].get("ep2t_frozen") for s in per_seed)
+    return LABELS[rep] + (", frozen from LCD" if frozen else "")
+
+
+def _unsolved_seeds(per_seed: Dict[int, Dict], key: str, split: str, rep: str) -> int:
+    """In how many seeds a DeepI2P row did not solve the position (its median TE not 10 % below
+    the position prior's; the rule of the single-seed table)."""
+    n = 0
+    for s in per_seed:
+        rows = per_seed[s][key][split]
+        prior = rows.get("prior")
+        if key == "results_deepi2p" and rep != "prior" and prior is not None and rows[rep]["TE_median"] > 0.9 * prior["TE_median"]:
+            n += 1
+    return n
+
+
 def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False, draws: int = 10000) -> Dict[str, List[Dict]]:
     """``{"variants": [...], "pairs": [...]}``: per-row spread and per-pair comparisons."""
     first = per_seed[min(per_seed)]
     variants, compared = [], []
+    n = len(per_seed)
     for key, framework in (("results", "LCD"), ("results_deepi2p", "DeepI2P")):
         for split, per_rep in first.get(key, {}).items():
             reps = [r for r, m in per_rep.items() if "per_sample" in m]
+            unsolved = {r: _unsolved_seeds(per_seed, key, split, r) for r in reps}
             for rep in reps:
-                row = {"framework": framework, "split": split, "representation": LABELS[rep]}
+                row = {"framework": framework, "split": split, "representation": _label(per_seed, key, split, rep)}
                 for metric, label, _, scale in METRICS:
                     m = mean_sd(scale * _values(per_seed, key, split, rep, metric))
                     row[label] = f"{m['mean']:.3g}" + ("" if np.isnan(m["sd"]) else f" +- {m['sd']:.2g}")
+                    if metric == "TE" and unsolved[rep]:
+                        row[label] += f" (= prior in {unsolved[rep]} of {n} seeds)"
                 variants.append(row)
             for b, a in pairs(reps, ablation):
                 for metric, label, higher, scale in METRICS:
                     c = compare(scale * _values(per_seed, key, split, a, metric), scale * _values(per_seed, key, split, b, metric),
                                 higher_is_better=higher, draws=draws, block=BLOCK)
-                    compared.append({"framework": framework, "split": split, "B": LABELS[b], "A": LABELS[a], "metric": label,
+                    if metric == "TE" and (unsolved[a] or unsolved[b]):
+                        label = f"{label}, = prior in {unsolved[b]} / {unsolved[a]} of {n} seeds (B / A)"
+                    compared.append({"framework": framework, "split": split, "B": _label(per_seed, key, split, b),
+                                     "A": _label(per_seed, key, split, a), "metric": label,
                                      "A mean": f"{c.a['mean']:.3g}", "B mean": f"{c.b['mean']:.3g}", "B - A": f"{c.diff:+.3g}",
                                      "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]", "verdict": c.verdict})
     return {"variants": variants, "pairs": compared}
@@ -68,6 +97,20 @@ def _markdown(rows: List[Dict]) -> str:
         return "(none)"
     cols = list(rows[0])
     return "\n".join(["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)] + ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows])
+
+
+def summary_text(summary: Dict[str, List[Dict]], seeds: List[int], world_seed: int, wall: float) -> str:
+    head = (f"E2P registration over training seeds {','.join(map(str, seeds))} on world seed {world_seed}"
+            f" ({wall:.0f} s); CI: paired bootstrap over seeds and test queries (blocks of {BLOCK} windows)")
+    return (head + "\n\nper row, mean +- sd over seeds\n" + _markdown(summary["variants"])
+            + "\n\npaired differences (B - A on the same queries)\n" + _markdown(summary["pairs"]))
+
+
+def table_from_metrics(path: Path, draws: int = 10000) -> str:
+    """The table of a ``--seeds`` run, recomputed from its ``metrics.json`` (per seed, per query)."""
+    m = json.loads(Path(path).read_text())
+    per_seed = {int(s): r for s, r in m["per_seed"].items()}
+    return summary_text(summary_rows(per_seed, m.get("ablation", False), draws), m["seeds"], m["world_seed"], m.get("wall_s", float("nan")))
 
 
 def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespace) -> Dict:
@@ -86,13 +129,12 @@ def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespac
         if not res:  # another torchrun rank
             return {}
         per_seed[s] = res
-    summary = summary_rows(per_seed, getattr(args, "ablation", False))
-    head = (f"E2P registration over training seeds {','.join(map(str, seeds))} on world seed {args.seed}"
-            f" ({time.perf_counter() - t0:.0f} s); CI: paired bootstrap over seeds and test queries (blocks of {BLOCK} windows)")
-    text = (head + "\n\nper row, mean +- sd over seeds\n" + _markdown(summary["variants"])
-            + "\n\npaired differences (B - A on the same queries)\n" + _markdown(summary["pairs"]))
+    ablation = getattr(args, "ablation", False)
+    summary = summary_rows(per_seed, ablation)
+    wall = time.perf_counter() - t0
+    text = summary_text(summary, seeds, args.seed, wall)
     base.mkdir(parents=True, exist_ok=True)
-    (base / "metrics.json").write_text(json.dumps({"seeds": seeds, "world_seed": args.seed, **summary,
+    (base / "metrics.json").write_text(json.dumps({"seeds": seeds, "world_seed": args.seed, "ablation": ablation, "wall_s": wall, **summary,
                                                    "per_seed": {str(s): {k: r[k] for k in ("results", "results_deepi2p")} for s, r in per_seed.items()}}))
     (base / "table.md").write_text(text + "\n")
     print("\n" + text)
