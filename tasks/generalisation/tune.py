@@ -74,7 +74,7 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
     frameworks = args.frameworks.split(",")
     if len(frameworks) != 1 or frameworks[0] not in ("lcd", "deepi2p"):
         raise SystemExit(f"tune registration: --frameworks {args.frameworks!r}: name one, lcd or deepi2p (their scores differ)")
-    if getattr(args, "score", "select") == "auc" and frameworks[0] != "deepi2p":
+    if args.score == "auc" and frameworks[0] != "deepi2p":
         raise SystemExit("tune registration: --score auc scores DeepI2P's frustum classifier; use it with --frameworks deepi2p")
     a = registration_options(out=str(out), config=str(override), seed=args.world_seed, train_seed=seed, reps=args.reps,
                              frameworks=frameworks[0], work=str(args.work))
@@ -90,7 +90,7 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
                     _train_stage(st, exp.dist)
                 exp.select(v, models)  # a frozen LCD EP2T read by a later DeepI2P row is the chosen one
                 rec = exp.selections[v].chosen()
-                if getattr(args, "score", "select") == "auc":  # the chosen epoch, rescored by a measure the loss's weights do not enter
+                if args.score == "auc":  # the chosen epoch, rescored by a measure the loss's weights do not enter
                     model = models["deepi2p"]
                     rec = {**rec, "metric": "frustum_auc", "value": deepi2p_val_auc(model, exp.val, exp.prof, _collate_deepi2p(exp.prof)),
                            "selected_by": rec["metric"]}
@@ -117,6 +117,7 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
 
 
 def tune(args: argparse.Namespace) -> Dict[str, Any]:
+    args.score = getattr(args, "score", "select")  # built without the parser: the default
     if args.work is None:
         args.work = Path("runs/registration" if args.experiment in ("registration", "scene-radius") else "runs/data")
     if args.experiment == "scene-radius":  # a data setting: measured on the validation windows, no training
@@ -147,7 +148,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
                 + f"-{key}")
     scores: Dict[str, Dict[str, Dict[str, Dict]]] = {}  # value -> seed -> row -> selection record
     if reg:
-        metric, higher = ("success", True) if args.frameworks == "lcd" else ("frustum_auc", True) if getattr(args, "score", "select") == "auc" else ("loss", False)
+        metric, higher = ("success", True) if args.frameworks == "lcd" else ("frustum_auc", True) if args.score == "auc" else ("loss", False)
     else:
         metric, higher = cls.val_metric, cls.val_higher
     for value in values:

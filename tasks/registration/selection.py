@@ -93,17 +93,24 @@ def lcd_val_success(model: LCDModel, val: List[Dict], gallery: List[Dict], prof:
     return retrieval_metrics(q_desc, g_desc, q_pose, g_pose)["success"]
 
 
+def _val_batches(model: nn.Module, val: List[Dict], prof: Profile, collate):
+    """The validation windows in batches (eval mode, their evaluation event subsets), each
+    with the model's ``(frustum, cells)`` outputs: ``(batch, frustum, cells)``."""
+    model.eval()
+    ds, dev = _Split(val, prof, 0, False), next(model.parameters()).device
+    for s in range(0, len(val), prof.batch):
+        b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
+        fr, cells = model(b)
+        yield b, fr.float(), cells.float()
+
+
 @torch.no_grad()
 def deepi2p_val_loss(model: nn.Module, val: List[Dict], prof: Profile, collate) -> float:
     """DeepI2P's training loss (frustum + cell classification), averaged over the validation
     windows (in eval mode, their evaluation event subsets)."""
-    model.eval()
-    ds, dev = _Split(val, prof, 0, False), next(model.parameters()).device
     total = 0.0
-    for s in range(0, len(val), prof.batch):
-        b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
-        fr, cells = model(b)
-        total += float(deepi2p_loss(fr.float(), cells.float(), b["inside"], b["cell"], prof.focal_alpha)) * len(b["inside"])
+    for b, fr, cells in _val_batches(model, val, prof, collate):
+        total += float(deepi2p_loss(fr, cells, b["inside"], b["cell"], prof.focal_alpha)) * len(b["inside"])
     return total / max(len(val), 1)
 
 
@@ -112,12 +119,8 @@ def deepi2p_val_auc(model: nn.Module, val: List[Dict], prof: Profile, collate) -
     """ROC AUC of DeepI2P's in-frustum probability over every scene point of the validation
     windows (pooled; in eval mode). Unlike the loss it does not depend on the loss's
     weights, so runs trained with different focal weights can be compared by it."""
-    model.eval()
-    ds, dev = _Split(val, prof, 0, False), next(model.parameters()).device
     probs, labels = [], []
-    for s in range(0, len(val), prof.batch):
-        b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
-        fr, _ = model(b)
-        probs.append(torch.softmax(fr.float(), -1)[..., 1].cpu().numpy().ravel())
+    for b, fr, _ in _val_batches(model, val, prof, collate):
+        probs.append(torch.softmax(fr, -1)[..., 1].cpu().numpy().ravel())
         labels.append(b["inside"].cpu().numpy().ravel())
     return roc_auc(np.concatenate(probs), np.concatenate(labels))
