@@ -89,6 +89,26 @@ def test_generalisation_suite_records_interrupted_parts_and_sums_them(tmp_path, 
     assert suite.WallLog(tmp_path / "g").cost(key) == first
 
 
+def test_generalisation_suite_runs_the_named_pairs_in_its_order(tmp_path, monkeypatch):
+    """``--pairs`` runs only the named pairs, in the suite's order whatever the order given;
+    an unknown name stops before anything runs, listing the known ones."""
+    from tasks.generalisation import suite
+
+    calls = []
+    monkeypatch.setattr(suite, "run_seeds", lambda run, a, exp: calls.append((exp, a.model, a.dataset)) or {"rows": []})
+    args = argparse.Namespace(preset="tiny", seed=0, seeds=None, world_seed=0, work=tmp_path / "w", out=str(tmp_path / "g"),
+                              pairs="recognition/ncars,flow/cgan")
+    suite.run_all(args)
+    assert calls == [("flow", "cgan", "synthetic"), ("recognition", "est", "ncars")]
+    assert "pairs flow/cgan,recognition/ncars" in (tmp_path / "g" / "table.md").read_text()
+    assert [suite.pair_name(q) for q in suite.select_pairs(None)] == [suite.pair_name(q) for q in suite.PAIRS]
+    calls.clear()
+    args.pairs = "flow/cgan,flow/unet"
+    with pytest.raises(SystemExit, match=r"unknown \['flow/unet'\].*flow/evflownet"):
+        suite.run_all(args)
+    assert calls == []
+
+
 @pytest.mark.parametrize("model", ["cgan", "bteb"])
 def test_reconstruction_experiment(work, tmp_path, model):
     m = _run(["reconstruction", "train", "--model", model], work, tmp_path / "r")

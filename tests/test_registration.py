@@ -29,6 +29,17 @@ def test_pose_errors():
     assert re < 1e-5 and abs(te - 1) < 1e-9
 
 
+def test_pose_error_score_is_in_threshold_units_and_clipped():
+    """``TE / 0.5 m + RE / 5 deg`` per query, each clipped at 10, averaged: ranks poses that
+    all miss the success thresholds; a lost query adds at most 20."""
+    from tasks.registration.pose import pose_error_score
+
+    assert abs(pose_error_score([2.5], [0.25]) - 1.0) < 1e-12  # half of each threshold
+    assert abs(pose_error_score([5.0, 10.0], [0.5, 1.0]) - 3.0) < 1e-12  # (2 + 4) / 2
+    assert pose_error_score([180.0], [1e3]) == 20.0  # clipped: a lost query cannot dominate the mean
+    assert pose_error_score([6.0], [0.6]) < pose_error_score([9.0], [0.9])  # both fail, and are still ranked
+
+
 def test_retrieval_metrics_perfect_and_shuffled():
     rng = np.random.default_rng(0)
     g_pose = np.stack([_pose(10 * i, [i, 0, 0]) for i in range(20)])

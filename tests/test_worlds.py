@@ -213,6 +213,18 @@ def test_tune_registration_scores_rows_on_the_validation_flight(tmp_path, capsys
     for per in res["scores"].values():
         r = per["0"]["deepi2p:gray"]
         assert r["metric"] == "frustum_auc" and r["selected_by"] == "loss" and 0.0 <= r["value"] <= 1.0
+    # or by the poses its pose stage solves on the validation windows (lower is better)
+    out = tmp_path / "p"
+    tasks_main(["tune", "registration", "--frameworks", "deepi2p", "--reps", "gray", "--score", "pose", "--set", 'deepi2p_fusion="film","concat"',
+                "--work", str(tmp_path), "--out", str(out)])
+    res = json.loads((out / "tune.json").read_text())
+    assert res["metric"] == "pose_error" and not res["higher"] and set(res["scores"]) == {'"film"', '"concat"'}
+    for per in res["scores"].values():
+        r = per["0"]["deepi2p:gray"]
+        assert r["metric"] == "pose_error" and r["selected_by"] == "loss" and 0.0 <= r["value"] <= 20.0 and 0.0 <= r["success"] <= 1.0
+    assert res["best"] == min(res["means"], key=res["means"].get)
+    with pytest.raises(SystemExit, match="--frameworks deepi2p"):
+        tasks_main(["tune", "registration", "--frameworks", "lcd", "--score", "pose", "--set", "epochs=1,2", "--work", str(tmp_path), "--out", str(out)])
     with pytest.raises(SystemExit, match="unknown keys"):
         tasks_main(["tune", "registration", "--set", "epoch=1,2", "--work", str(tmp_path), "--out", str(tmp_path / "u")])
 

@@ -9,7 +9,8 @@ The suite takes hours with three seeds on 2 cores, so it may be interrupted (Ctr
 SIGTERM) and rerun: every experiment resumes from its checkpoints. ``<out>/wall.json``
 records each invocation's seconds per experiment, interrupted ones included, and the table's
 wall time is their sum up to the invocation that finished the experiment (with the number
-of parts), so a resumed suite still reports what its results cost.
+of parts), so a resumed suite still reports what its results cost. ``--pairs`` runs a subset
+(e.g. ``--pairs flow/cgan,recognition/ncars``), in the suite's order, into the same folders.
 """
 from __future__ import annotations
 
@@ -28,6 +29,26 @@ from .seeds import run_seeds
 EXPERIMENTS = {"flow": flow, "reconstruction": reconstruction, "recognition": recognition}
 PAIRS = [("flow", "evflownet", "synthetic"), ("flow", "cgan", "synthetic"), ("reconstruction", "cgan", "synthetic"),
          ("reconstruction", "bteb", "synthetic"), ("recognition", "est", "ncaltech101"), ("recognition", "est", "ncars")]
+
+
+def pair_name(pair) -> str:
+    """``("recognition", "est", "ncars") -> "recognition/ncars"``; ``flow/evflownet`` etc. for
+    the synthetic-data pairs (the model is what tells them apart)."""
+    exp, model, dataset = pair
+    return f"{exp}/{model if dataset == 'synthetic' else dataset}"
+
+
+def select_pairs(spec) -> List[tuple]:
+    """The pairs named by ``--pairs`` (comma-separated :func:`pair_name` values), in the
+    suite's order; all six for ``None``. An unknown name is refused, listing the known ones."""
+    if not spec:
+        return list(PAIRS)
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    known = [pair_name(p) for p in PAIRS]
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise SystemExit(f"--pairs {spec!r}: unknown {bad or 'empty list'}; choose from {','.join(known)}")
+    return [p for p in PAIRS if pair_name(p) in names]
 
 
 def experiment_args(name: str, **over) -> argparse.Namespace:
@@ -81,7 +102,7 @@ def run_all(args: argparse.Namespace) -> Dict:
     t0 = time.perf_counter()
     dest = Path(args.out or "runs/generalisation")
     log = WallLog(dest)
-    for exp, model, dataset in PAIRS:
+    for exp, model, dataset in select_pairs(getattr(args, "pairs", None)):
         t_pair = time.perf_counter()
         a = experiment_args(exp, model=model, dataset=dataset, preset=args.preset, seed=args.seed, seeds=args.seeds, work=Path(args.work),
                             world_seed=args.world_seed, out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
@@ -105,9 +126,12 @@ def run_all(args: argparse.Namespace) -> Dict:
               "| experiment | model | dataset | wall s | parts | this invocation s |\n|---|---|---|---|---|---|\n" + "\n".join(walls))
     dest.mkdir(parents=True, exist_ok=True)
     which = f"training seeds {args.seeds}" if args.seeds else f"seed {args.seed}"
+    if getattr(args, "pairs", None):
+        which += ", pairs " + ",".join(pair_name(q) for q in select_pairs(args.pairs))
     (dest / "table.md").write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"
                                    + table + "\n")
-    print(f"\nall generalisation experiments ({args.preset} preset, {time.perf_counter() - t0:.0f} s):")
+    print(f"\n{'the chosen' if getattr(args, 'pairs', None) else 'all'} generalisation experiments ({args.preset} preset, {which}, "
+          f"{time.perf_counter() - t0:.0f} s):")
     print(table)
     print(f"written: {dest}/table.md")
     return {"rows": rows}
@@ -119,6 +143,7 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--seeds", default=None, help="several training seeds (0,1,2): spread, paired CI and verdict per metric")
     p.add_argument("--world-seed", type=int, default=0, help="the synthetic data's seed")
+    p.add_argument("--pairs", default=None, help="a subset, comma-separated, in the suite's order: " + ",".join(pair_name(q) for q in PAIRS))
     p.add_argument("--out", default=None)
     p.add_argument("--work", type=Path, default=Path("runs/data"))
     p.set_defaults(fn=run_all)

@@ -8,7 +8,9 @@ baseline unless ``--ep2t``), or the registration rows of ``--reps`` in one ``--f
 The score is the one that selects each row's epoch (the validation split's: flow's AEE averaged
 over the dts, reconstruction's MSE, recognition's accuracy; registration: LCD's retrieval
 success, DeepI2P's loss, or with ``--score auc`` its frustum AUC, which a setting of the
-loss cannot move by itself), at the chosen epoch, averaged over the rows. Only the training stages
+loss cannot move by itself, or with ``--score pose`` the error of the poses its pose stage
+solves on the validation windows, what the test table reports), at the chosen epoch,
+averaged over the rows. Only the training stages
 and the per-epoch validation of the experiment protocol run: its ``evaluate`` (the test
 splits) never does. Prints one row per value, mean +- sd over seeds, and names the best mean;
 ``tune.json`` keeps every score. Rerunning the same command resumes or reuses finished runs
@@ -74,8 +76,8 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
     frameworks = args.frameworks.split(",")
     if len(frameworks) != 1 or frameworks[0] not in ("lcd", "deepi2p"):
         raise SystemExit(f"tune registration: --frameworks {args.frameworks!r}: name one, lcd or deepi2p (their scores differ)")
-    if args.score == "auc" and frameworks[0] != "deepi2p":
-        raise SystemExit("tune registration: --score auc scores DeepI2P's frustum classifier; use it with --frameworks deepi2p")
+    if args.score in ("auc", "pose") and frameworks[0] != "deepi2p":
+        raise SystemExit(f"tune registration: --score {args.score} scores DeepI2P's frustum labels or poses; use it with --frameworks deepi2p")
     a = registration_options(out=str(out), config=str(override), seed=args.world_seed, train_seed=seed, reps=args.reps,
                              frameworks=frameworks[0], work=str(args.work))
     exp = RegistrationExperiment(a)
@@ -90,10 +92,15 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
                     _train_stage(st, exp.dist)
                 exp.select(v, models)  # a frozen LCD EP2T read by a later DeepI2P row is the chosen one
                 rec = exp.selections[v].chosen()
-                if args.score == "auc":  # the chosen epoch, rescored by a measure the loss's weights do not enter
+                # the chosen epoch, rescored by a measure the loss's weights do not enter
+                if args.score == "auc":
                     model = models["deepi2p"]
                     rec = {**rec, "metric": "frustum_auc", "value": deepi2p_val_auc(model, exp.val, exp.prof, _collate_deepi2p(exp.prof)),
                            "selected_by": rec["metric"]}
+                elif args.score == "pose":  # what the table reports: the poses solved from the labels
+                    m = exp.deepi2p_val_pose(models["deepi2p"])
+                    rec = {**rec, "metric": "pose_error", "value": m["pose_error"], "success": m["success"], "RE_median": m["RE_median"],
+                           "TE_median": m["TE_median"], "selected_by": rec["metric"]}
                 records[v] = rec
     finally:
         exp.dist.close()
@@ -148,7 +155,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
                 + f"-{key}")
     scores: Dict[str, Dict[str, Dict[str, Dict]]] = {}  # value -> seed -> row -> selection record
     if reg:
-        metric, higher = ("success", True) if args.frameworks == "lcd" else ("frustum_auc", True) if args.score == "auc" else ("loss", False)
+        metric, higher = (("success", True) if args.frameworks == "lcd" else {"auc": ("frustum_auc", True), "pose": ("pose_error", False)}.get(args.score, ("loss", False)))
     else:
         metric, higher = cls.val_metric, cls.val_higher
     for value in values:
@@ -195,9 +202,11 @@ def add_parser(sub) -> None:
     p.add_argument("--ep2t", action="store_true", help="tune the + EP2T variant (default: the baseline)")
     p.add_argument("--reps", default=None, help="registration: the rows (representations) to train, e.g. gray,estat")
     p.add_argument("--frameworks", default="lcd", help="registration: lcd or deepi2p (one: their scores differ)")
-    p.add_argument("--score", choices=("select", "auc"), default="select",
+    p.add_argument("--score", choices=("select", "auc", "pose"), default="select",
                    help="registration, DeepI2P: 'select' scores a run by the validation loss that chose its epoch; 'auc' by the "
-                        "validation frustum AUC at that epoch (needed when the setting changes the loss, e.g. deepi2p_alpha)")
+                        "validation frustum AUC at that epoch (needed when the setting changes the loss, e.g. deepi2p_alpha); "
+                        "'pose' by the poses the pose stage solves from its labels on the validation windows "
+                        "(mean of TE / 0.5 m + RE / 5 deg, each clipped at 10; lower is better)")
     p.add_argument("--preset", choices=common.PRESETS, default="cpu")
     p.add_argument("--seeds", default="0", help="training seeds (0,1 or 0-2)")
     p.add_argument("--world-seed", type=int, default=0)

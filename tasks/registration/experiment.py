@@ -221,10 +221,24 @@ class RegistrationExperiment(Experiment):
         res["_figures"] = figs
         return res
 
-    def _evaluate_deepi2p(self, model: DeepI2PModel) -> Dict[str, Any]:
+    def _pose_stage_of(self, model: DeepI2PModel):
+        """A trained DeepI2P row's labeller and its pose-stage calibration (on the calibration
+        windows of :attr:`pose_context`: the validation flight's when there is one)."""
         inside_fraction, pitches, calib = self.pose_context
         labeller = network_labeller(model, self.prof, self.args.seed)
-        cal = calibrate_pose_stage(labeller, calib, self.items["train"], self.prof, inside_fraction, pitches)
+        return labeller, calibrate_pose_stage(labeller, calib, self.items["train"], self.prof, inside_fraction, pitches)
+
+    def deepi2p_val_pose(self, model: DeepI2PModel) -> Dict[str, Any]:
+        """The pose stage's metrics (success %, RE, TE, per-query values) on every validation
+        window, calibrated as for the test splits. The calibration windows are validation
+        windows too, so the score shares them; it does so alike for every setting compared."""
+        if not self.val:
+            raise ValueError("deepi2p_val_pose: this data has no validation split")
+        labeller, cal = self._pose_stage_of(model)
+        return eval_pose_stage(labeller, self.val, self.prof, cal)[0]
+
+    def _evaluate_deepi2p(self, model: DeepI2PModel) -> Dict[str, Any]:
+        labeller, cal = self._pose_stage_of(model)
         res, figs = {}, {}
         for split in self.test_splits:
             m, T_pred = eval_pose_stage(labeller, self.items[split], self.prof, cal)

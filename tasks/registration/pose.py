@@ -113,6 +113,13 @@ def calibration_items(train: List[Dict], trained_on: List[Dict], n: int) -> List
     return evenly([it for it in train if id(it) not in used] or list(trained_on), n)
 
 
+def pose_error_score(re: np.ndarray, te: np.ndarray) -> float:
+    """Mean over queries of ``TE / 0.5 m + RE / 5 deg``, each term clipped at 10 (lower is
+    better). In the success thresholds' units, so it ranks poses that all miss the thresholds,
+    which a success rate cannot; the clip stops a few lost queries from dominating."""
+    return float((np.minimum(np.asarray(te) / SUCCESS_TE_M, 10) + np.minimum(np.asarray(re) / SUCCESS_RE_DEG, 10)).mean())
+
+
 def calibrate_pose_stage(labeller, calib: List[Dict], train: List[Dict], prof: Profile, inside_fraction: float,
                          pitches: Tuple[float, ...]) -> PoseCalibration:
     """Measure the pose stage's settings for one labeller (never on a test split):
@@ -140,7 +147,7 @@ def calibrate_pose_stage(labeller, calib: List[Dict], train: List[Dict], prof: P
         cal = PoseCalibration(scale, float(w), prior_sigma, inside_fraction, pitches)
         T = np.stack([_pose_stage(it, prob[j], cell[j], prof, cal) for j, it in enumerate(calib)])
         re, te = pose_errors(np.stack([it["T_cw"] for it in calib]).astype(np.float64), T)
-        err = float((np.minimum(te / SUCCESS_TE_M, 10) + np.minimum(re / SUCCESS_RE_DEG, 10)).mean())
+        err = pose_error_score(re, te)
         if err < best_err:
             best, best_err = cal, err
     return best
@@ -154,7 +161,8 @@ def eval_pose_stage(labeller, items: List[Dict], prof: Profile, cal: PoseCalibra
     T_pred = np.stack([_pose_stage(it, prob[j], cell[j], prof, cal) for j, it in enumerate(items)])
     m = _pose_metrics(items, T_pred)
     labels = np.stack([_scene_labels_of(it)[0] for it in items])
-    m.update({"frustum_acc": float(((prob >= 0.5) == labels).mean()), "frustum_auc": roc_auc(prob.ravel(), labels.ravel()),
+    ps = m["per_sample"]
+    m.update({"pose_error": pose_error_score(ps["RE"], ps["TE"]), "frustum_acc": float(((prob >= 0.5) == labels).mean()), "frustum_auc": roc_auc(prob.ravel(), labels.ravel()),
               "label_weight": cal.label_weight, "cell_scale_px": [float(x) for x in cal.cell_scale],
               "prior_sigma_m": [float(x) for x in cal.prior_sigma], "ms_per_query": 1e3 * (time.perf_counter() - t0) / max(len(items), 1)})
     return m, T_pred
