@@ -21,7 +21,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import torch
 from torch import nn
 
-from ..checkpoint import save_atomic
+from ..best_epoch import BestEpoch
 from ..engine import Dist, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
@@ -156,27 +156,27 @@ class PairExperiment(Experiment):
         """After every epoch: the validation score; the best epoch's weights to ``best.pt``
         (atomic) and ``best.json`` (``{metric, value, epoch, split}``). A fresh training run (no
         checkpoint in the variant folder) first forgets an earlier run's selection."""
+        best = self._best(vdir)
         if not list(vdir.glob("*.ckpt")):
-            for f in ("best.pt", "best.json"):
-                (vdir / f).unlink(missing_ok=True)
+            best.forget()
 
         def fn(epoch: int) -> Dict[str, float]:
             value = float(self.validate(models))
-            best = vdir / "best.json"
-            old = json.loads(best.read_text())["value"] if best.exists() else None
-            if old is None or (value > old if self.val_higher else value < old):
-                save_atomic({k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in self.selected_models}, vdir / "best.pt")
-                common.write_json(best, {"metric": self.val_metric, "value": value, "epoch": epoch, "split": "val"})
+            best.offer(epoch, value, lambda: {k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in self.selected_models})
             for m in models.values():
                 m.train()
             return {f"val_{self.val_metric}": value}
 
         return fn
 
+    def _best(self, vdir: Path) -> BestEpoch:
+        """The variant's chosen epoch: ``best.pt`` (the selected models' weights) and ``best.json``."""
+        return BestEpoch(vdir / "best.pt", vdir / "best.json", self.val_metric, self.val_higher, ties_to_later=False)
+
     def select(self, variant: str, models: Dict[str, nn.Module]) -> None:
-        best = self.out / variant / "best.pt"
-        if best.exists():
-            state = torch.load(best, map_location="cpu", weights_only=True)
+        best = self._best(self.out / variant)
+        if best.chosen() is not None:
+            state = torch.load(best.weights, map_location="cpu", weights_only=True)
             for k, sd in state.items():
                 models[k].load_state_dict(sd)
 
@@ -185,10 +185,10 @@ class PairExperiment(Experiment):
 
     def evaluate(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, Any]:
         res = self.test(models)
-        best = self.out / variant / "best.json"
-        res["selection_split"] = "val" if best.exists() else "none (last epoch)"
-        if best.exists():
-            res["selected"] = json.loads(best.read_text())
+        chosen = self._best(self.out / variant).chosen()
+        res["selection_split"] = "val" if chosen is not None else "none (last epoch)"
+        if chosen is not None:
+            res["selected"] = chosen
         res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
         res["run_key"] = run_key(self.name, self.args, self.cfg)
         return res

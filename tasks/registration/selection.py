@@ -17,7 +17,6 @@ validation trains exactly the weights of a run without it.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
@@ -27,7 +26,7 @@ from torch import nn
 
 from adapters.deepi2p import deepi2p_loss
 
-from ..checkpoint import save_atomic
+from ..best_epoch import BestEpoch
 from ..engine import _to_device
 from ..metrics import roc_auc
 from .lcd import LCDModel, _Split, describe
@@ -37,7 +36,8 @@ from .profile import Profile
 
 class EpochSelection:
     """Best-epoch bookkeeping of one row: ``<stem>.best.pt`` (the model's weights) and
-    ``<stem>.best.json`` (``{metric, value, epoch, split: "val"}``).
+    ``<stem>.best.json`` (``{metric, value, epoch, split: "val"}``), kept by
+    :class:`tasks.best_epoch.BestEpoch`.
 
     Used as the engine's ``on_epoch_end``: scores the model with ``score()`` when ``epoch`` is
     due (every ``every`` epochs, and the last of ``epochs``). ``higher``: a higher score is
@@ -47,12 +47,12 @@ class EpochSelection:
 
     def __init__(self, stem: Path, model: nn.Module, score: Callable[[], float], metric: str, higher: bool,
                  every: int, epochs: int, ckpt: Path) -> None:
-        self.weights, self.record = Path(f"{stem}.best.pt"), Path(f"{stem}.best.json")
+        self.best = BestEpoch(Path(f"{stem}.best.pt"), Path(f"{stem}.best.json"), metric, higher, ties_to_later=True)
+        self.weights, self.record = self.best.weights, self.best.record
         self.model, self.score, self.metric, self.higher = model, score, metric, higher
         self.every, self.epochs = max(int(every), 1), epochs
         if not Path(ckpt).exists():
-            self.weights.unlink(missing_ok=True)
-            self.record.unlink(missing_ok=True)
+            self.best.forget()
 
     def due(self, epoch: int) -> bool:
         return (epoch + 1) % self.every == 0 or epoch + 1 == self.epochs
@@ -61,19 +61,13 @@ class EpochSelection:
         if not self.due(epoch):
             return {}
         value = float(self.score())
-        old = self.chosen()
-        if old is None or (value >= old["value"] if self.higher else value <= old["value"]):
-            save_atomic({k: v.detach().cpu() for k, v in self.model.state_dict().items()}, self.weights)
-            # the record after the weights: a record always names weights that exist
-            tmp = self.record.with_name(self.record.name + ".partial")
-            tmp.write_text(json.dumps({"metric": self.metric, "value": value, "epoch": epoch, "split": "val"}))
-            tmp.replace(self.record)
+        self.best.offer(epoch, value, lambda: {k: v.detach().cpu() for k, v in self.model.state_dict().items()})
         self.model.train()
         return {f"val_{self.metric}": value}
 
     def chosen(self) -> Optional[Dict]:
         """The selection so far (``None`` before the first validation)."""
-        return json.loads(self.record.read_text()) if self.record.exists() and self.weights.exists() else None
+        return self.best.chosen()
 
     def load(self) -> Optional[Dict]:
         """Load the chosen weights into the model; returns the record (``None``: nothing chosen)."""

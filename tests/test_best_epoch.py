@@ -1,0 +1,44 @@
+"""tasks.best_epoch: the kept validation choice of a training run."""
+import json
+
+import torch
+
+from tasks.best_epoch import BestEpoch
+
+
+def _offer_all(best, values):
+    """Offer epochs 0.. with ``values``; the state saved is the epoch number as a tensor."""
+    return [best.offer(e, v, lambda e=e: {"w": torch.tensor(float(e))}) for e, v in enumerate(values)]
+
+
+def test_ties_go_where_asked_and_lower_is_better_works(tmp_path):
+    later = BestEpoch(tmp_path / "a.pt", tmp_path / "a.json", "acc", higher=True, ties_to_later=True)
+    assert _offer_all(later, [0.5, 0.7, 0.7, 0.6]) == [True, True, True, False]
+    assert later.chosen() == {"metric": "acc", "value": 0.7, "epoch": 2, "split": "val"}
+    assert torch.load(later.weights, weights_only=True)["w"].item() == 2.0  # the weights the record names
+    earlier = BestEpoch(tmp_path / "b.pt", tmp_path / "b.json", "acc", higher=True, ties_to_later=False)
+    assert _offer_all(earlier, [0.5, 0.7, 0.7, 0.6]) == [True, True, False, False]
+    assert earlier.chosen()["epoch"] == 1
+    low = BestEpoch(tmp_path / "c.pt", tmp_path / "c.json", "aee", higher=False, ties_to_later=False)
+    _offer_all(low, [3.0, 2.0, 2.5, float("nan")])  # a NaN score never replaces a real one
+    assert low.chosen()["epoch"] == 1 and low.chosen()["value"] == 2.0
+
+
+def test_state_is_built_only_when_kept_and_half_written_choices_are_not_read(tmp_path):
+    best = BestEpoch(tmp_path / "w.pt", tmp_path / "w.json", "acc", higher=True, ties_to_later=False)
+    assert best.chosen() is None
+    built = []
+    best.offer(0, 0.5, lambda: built.append(0) or {"w": torch.zeros(1)})
+    best.offer(1, 0.4, lambda: built.append(1) or {"w": torch.ones(1)})
+    assert built == [0]  # a worse epoch's state is never built or written
+    # a record without its weights (weights deleted or never written) is no choice
+    best.weights.unlink()
+    assert best.chosen() is None
+    # weights without a record (interrupted between the two writes of the first choice) neither
+    best.record.unlink()
+    torch.save({"w": torch.zeros(1)}, best.weights)
+    assert best.chosen() is None and best.improves(-1.0)
+    best.offer(3, 0.1, lambda: {"w": torch.full((1,), 3.0)})
+    assert json.loads(best.record.read_text())["epoch"] == 3 and not list(tmp_path.glob("*.partial"))
+    best.forget()
+    assert not best.weights.exists() and not best.record.exists() and best.chosen() is None
