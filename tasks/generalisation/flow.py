@@ -5,7 +5,10 @@ Data: MVSEC-layout sequences with GT flow (``davis/left/flow_dist``). Synthetic 
 ``--dataset mvsec --data DIR`` with ``--train-seqs`` / ``--test-seqs`` [/ ``--val-seqs``] names in DIR.
 Model selection: after every epoch the validation AEE (every 4th window, mean over the dts)
 is measured and the best epoch's network is evaluated on test (``FlowExperiment.validate``;
-without a validation sequence, the last epoch).
+without a validation sequence, the last epoch). One network serves both dts, so one epoch
+is chosen for both; the plain mean of their AEEs weighs dt=4 more, in proportion to its
+larger flows (about 4x the pixels), i.e. it ranks epochs by the mean endpoint error over all
+validation samples of both dts.
 
 Samples are the events between grayscale frames ``i`` and ``i + dt`` (dt = 1 and dt = 4
 frame intervals, both used for training), cropped (random crop + horizontal flip for
