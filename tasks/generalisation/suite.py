@@ -102,7 +102,8 @@ def run_all(args: argparse.Namespace) -> Dict:
     t0 = time.perf_counter()
     dest = Path(args.out or "runs/generalisation")
     log = WallLog(dest)
-    for exp, model, dataset in select_pairs(getattr(args, "pairs", None)):
+    pairs = select_pairs(getattr(args, "pairs", None))  # refuses an unknown name before anything runs
+    for exp, model, dataset in pairs:
         t_pair = time.perf_counter()
         a = experiment_args(exp, model=model, dataset=dataset, preset=args.preset, seed=args.seed, seeds=args.seeds, work=Path(args.work),
                             world_seed=args.world_seed, out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
@@ -127,7 +128,7 @@ def run_all(args: argparse.Namespace) -> Dict:
     dest.mkdir(parents=True, exist_ok=True)
     which = f"training seeds {args.seeds}" if args.seeds else f"seed {args.seed}"
     if getattr(args, "pairs", None):
-        which += ", pairs " + ",".join(pair_name(q) for q in select_pairs(args.pairs))
+        which += ", pairs " + ",".join(pair_name(q) for q in pairs)
     (dest / "table.md").write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"
                                    + table + "\n")
     print(f"\n{'the chosen' if getattr(args, 'pairs', None) else 'all'} generalisation experiments ({args.preset} preset, {which}, "

@@ -66,6 +66,10 @@ def registration_options(**over: Any) -> argparse.Namespace:
     return a
 
 
+# DeepI2P's run score per ``--score``: (metric, higher is better)
+DEEPI2P_SCORES = {"select": ("loss", False), "auc": ("frustum_auc", True), "pose": ("pose_error", False)}
+
+
 def _train_registration(args: argparse.Namespace, out: Path, override: Path, seed: int) -> Dict[str, Dict]:
     """Train the rows of ``--reps`` in ``--frameworks`` (one framework) with the override; each
     row's validation selection record."""
@@ -155,7 +159,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
                 + f"-{key}")
     scores: Dict[str, Dict[str, Dict[str, Dict]]] = {}  # value -> seed -> row -> selection record
     if reg:
-        metric, higher = (("success", True) if args.frameworks == "lcd" else {"auc": ("frustum_auc", True), "pose": ("pose_error", False)}.get(args.score, ("loss", False)))
+        metric, higher = ("success", True) if args.frameworks == "lcd" else DEEPI2P_SCORES[args.score]
     else:
         metric, higher = cls.val_metric, cls.val_higher
     for value in values:
