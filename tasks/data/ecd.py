@@ -2,6 +2,7 @@
 groundtruth.txt, calib.txt (text files: read once, kept in memory)."""
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -19,7 +20,10 @@ class ECDSequence:
             raise FileNotFoundError(f"ECD sequence folder not found: {self.folder}")
         ev_path = require_file(self.folder / "events.txt", "ECD events.txt")
         try:
-            ev = np.loadtxt(ev_path, ndmin=2)
+            with warnings.catch_warnings():
+                # an empty events.txt is a legal sequence without events, not something to warn about
+                warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
+                ev = np.loadtxt(ev_path, ndmin=2)
         except ValueError as e:
             raise ValueError(f"{ev_path}: malformed line ({e}); expected 't x y p'") from None
         if ev.size and ev.shape[1] != 4:
