@@ -1,6 +1,7 @@
-"""Shared helpers: file checks with clear errors, HDF5 access, SE(3) interpolation, calibration."""
+"""Shared helpers: file checks with clear errors, quiet text tables, HDF5 access, SE(3) interpolation, calibration."""
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -15,6 +16,15 @@ def require_file(path, what: str, fix: str = "") -> Path:
     if not p.is_file():
         raise FileNotFoundError(f"{what} not found: {p}" + (f"; {fix}" if fix else ""))
     return p
+
+
+def loadtxt_quiet(source, **kwargs) -> np.ndarray:
+    """``np.loadtxt(source, **kwargs)`` without numpy's "input contained no data" warning: an
+    empty file comes back as an empty array and each reader decides what that means (a legal
+    sequence without events, or a column-count error naming the file)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
+        return np.loadtxt(source, **kwargs)
 
 
 def open_h5(path: Path, what: str):

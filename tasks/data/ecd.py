@@ -2,7 +2,6 @@
 groundtruth.txt, calib.txt (text files: read once, kept in memory)."""
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -10,7 +9,7 @@ import numpy as np
 
 from adapters.geometry import quat_to_rot
 
-from .common import PoseTrack, require_file
+from .common import PoseTrack, loadtxt_quiet, require_file
 
 
 class ECDSequence:
@@ -20,10 +19,7 @@ class ECDSequence:
             raise FileNotFoundError(f"ECD sequence folder not found: {self.folder}")
         ev_path = require_file(self.folder / "events.txt", "ECD events.txt")
         try:
-            with warnings.catch_warnings():
-                # an empty events.txt is a legal sequence without events, not something to warn about
-                warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
-                ev = np.loadtxt(ev_path, ndmin=2)
+            ev = loadtxt_quiet(ev_path, ndmin=2)  # an empty events.txt is a legal sequence without events
         except ValueError as e:
             raise ValueError(f"{ev_path}: malformed line ({e}); expected 't x y p'") from None
         if ev.size and ev.shape[1] != 4:
@@ -86,7 +82,7 @@ class ECDSequence:
         if self._poses is None:
             path = require_file(self.folder / "groundtruth.txt", "ECD groundtruth.txt")
             try:
-                gt = np.loadtxt(path, ndmin=2)
+                gt = loadtxt_quiet(path, ndmin=2)
             except ValueError as e:
                 raise ValueError(f"{path}: malformed line ({e}); expected 'timestamp px py pz qx qy qz qw'") from None
             if gt.shape[1] != 8:
@@ -102,7 +98,7 @@ class ECDSequence:
     def calibration(self) -> dict:
         path = require_file(self.folder / "calib.txt", "ECD calib.txt")
         try:
-            v = np.loadtxt(path, ndmin=1)
+            v = loadtxt_quiet(path, ndmin=1)
         except ValueError as e:
             raise ValueError(f"{path}: not numbers ({e}); expected one line 'fx fy cx cy k1 k2 p1 p2 k3'") from None
         if v.ndim != 1 or not 4 <= v.size <= 9 or not np.isfinite(v).all() or v[0] <= 0 or v[1] <= 0:

@@ -2,7 +2,6 @@
 calibration yamls, dense ``.pcd`` map."""
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Dict, Optional
 
@@ -10,7 +9,7 @@ import numpy as np
 
 from adapters.geometry import invert, quat_to_rot
 
-from .common import PoseTrack, check_sorted_column, h5_dataset, open_h5, parse_simple_yaml, require_file
+from .common import PoseTrack, check_sorted_column, h5_dataset, loadtxt_quiet, open_h5, parse_simple_yaml, require_file
 
 
 class VECtorSequence:
@@ -130,9 +129,7 @@ def read_gt_txt(path) -> np.ndarray:
     """``[P, 8]`` rows ``ts x y z qx qy qz qw`` after the two header lines."""
     p = require_file(path, "VECtor gt.txt")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # an empty file is reported below, by column count
-            gt = np.loadtxt(p, skiprows=2, ndmin=2)
+        gt = loadtxt_quiet(p, skiprows=2, ndmin=2)  # an empty file is reported below, by column count
     except (ValueError, UnicodeDecodeError) as e:
         raise ValueError(f"{p}: malformed ground truth ({type(e).__name__}: {str(e)[:80]}); expected 2 header lines "
                          "then 'ts x y z qx qy qz qw'") from None

@@ -49,8 +49,8 @@ class Profile:
     # fusion film 0.983 +- 0.001, concat 0.965 +- 0.011; point features direction 0.983 +- 0.001,
     # xyz 0.963 +- 0.012; alpha 0.5 0.983 +- 0.001, balanced 0.980 +- 0.003 (within the spread: 0.5 kept);
     # re-compared by validation pose error (--score pose, seeds 0,1; lower is better), each default kept:
-    # fusion film 3.77 +- 0.004, concat 5.69 +- 0.39; point features direction 3.77, xyz 7.53 +- 3.0;
-    # alpha 0.5 3.77, balanced 7.40 +- 4.0
+    # fusion film 3.77 +- 0.004, concat 5.69 +- 0.39; point features direction 3.77 +- 0.004, xyz 7.53 +- 3.0;
+    # alpha 0.5 3.77 +- 0.004, balanced 7.40 +- 4.0
     deepi2p_fusion: str = "film"
     deepi2p_point_features: str = "direction"
     deepi2p_alpha: object = 0.5
