@@ -1,6 +1,7 @@
 """tasks.best_epoch: the kept validation choice of a training run."""
 import json
 
+import pytest
 import torch
 
 from tasks.best_epoch import BestEpoch
@@ -42,3 +43,20 @@ def test_state_is_built_only_when_kept_and_half_written_choices_are_not_read(tmp
     assert json.loads(best.record.read_text())["epoch"] == 3 and not list(tmp_path.glob("*.partial"))
     best.forget()
     assert not best.weights.exists() and not best.record.exists() and best.chosen() is None
+
+
+def test_a_tie_is_broken_by_the_lower_second_score(tmp_path):
+    """Validation accuracy 1.0 at epochs 1, 2 and 3 (a saturated split): the epoch with the
+    lowest validation loss among them is kept, not the first one that reached 1.0."""
+    best = BestEpoch(tmp_path / "t.pt", tmp_path / "t.json", "accuracy", higher=True, ties_to_later=False, tie_metric="loss")
+    accs, losses = [0.8, 1.0, 1.0, 1.0, 0.9], [0.9, 0.40, 0.20, 0.30, 0.10]
+    kept = [best.offer(e, a, lambda e=e: {"w": torch.tensor(float(e))}, tie=l) for e, (a, l) in enumerate(zip(accs, losses))]
+    assert kept == [True, True, True, False, False]  # a lower loss never outweighs a lower accuracy (epoch 4)
+    assert best.chosen() == {"metric": "accuracy", "value": 1.0, "epoch": 2, "split": "val", "tie_metric": "loss", "tie_value": 0.2}
+    assert torch.load(best.weights, weights_only=True)["w"].item() == 2.0
+    # an equal tie-break score falls back to ties_to_later; a NaN one never replaces
+    assert not best.improves(1.0, 0.2) and not best.improves(1.0, float("nan")) and best.improves(1.0, 0.19)
+    # a tie-break score needs a named tie metric
+    plain = BestEpoch(tmp_path / "p.pt", tmp_path / "p.json", "accuracy", higher=True, ties_to_later=False)
+    with pytest.raises(ValueError, match="tie_metric"):
+        plain.offer(0, 1.0, lambda: {"w": torch.zeros(1)}, tie=0.5)

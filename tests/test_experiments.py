@@ -174,6 +174,13 @@ def test_recognition_experiment(work, tmp_path, dataset):
     assert (tmp_path / "c" / "baseline" / "best.pt").exists()  # selected on validation
     stored = json.loads((tmp_path / "c" / "baseline" / "metrics.json").read_text())
     assert stored["selection_split"] == "val" and stored["selected"]["metric"] == "accuracy" and stored["selected"]["split"] == "val"
+    # ties of the validation accuracy are broken by the validation loss: the kept epoch has the
+    # lowest loss among the epochs with the best accuracy (read back from the training log)
+    assert stored["selected"]["tie_metric"] == "loss" and "ties: lower val loss" in stored["run_key"]["selection"]
+    epochs = [r for r in map(json.loads, (tmp_path / "c" / "baseline" / "log.jsonl").read_text().splitlines()) if "val_accuracy" in r]
+    top = max(r["val_accuracy"] for r in epochs)
+    assert stored["selected"]["value"] == top
+    assert stored["selected"]["tie_value"] == min(r["val_loss"] for r in epochs if r["val_accuracy"] == top)
 
 
 def test_config_file_and_errors(work, tmp_path):

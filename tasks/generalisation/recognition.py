@@ -131,23 +131,33 @@ def step(ctx, b) -> Dict[str, float]:
 
 @torch.no_grad()
 def predict(net: nn.Module, ds: Recognition, batch: int, device) -> Tuple[np.ndarray, np.ndarray, float]:
+    """``(logits [N, K] float32, labels [N] int, ms per sample)`` of ``net`` in eval mode."""
     net.eval()
-    preds, labels, t = [], [], 0.0
+    logits, labels, t = [], [], 0.0
     for s in range(0, len(ds), batch):
         b = collate([ds[i] for i in range(s, min(s + batch, len(ds)))])
         t0 = time.perf_counter()
-        preds.append(net(b["events"].to(device), ep2t_events=b["ep2t_events"].to(device)).argmax(1).cpu().numpy())
+        logits.append(net(b["events"].to(device), ep2t_events=b["ep2t_events"].to(device)).float().cpu().numpy())
         t += time.perf_counter() - t0
         labels.append(b["label"].numpy())
-    return np.concatenate(preds), np.concatenate(labels), 1e3 * t / max(len(ds), 1)
+    return np.concatenate(logits), np.concatenate(labels), 1e3 * t / max(len(ds), 1)
+
+
+def mean_cross_entropy(logits: np.ndarray, labels: np.ndarray) -> float:
+    """The mean cross-entropy (nats) of ``logits`` [N, K] for integer ``labels`` [N]."""
+    return float(nn.functional.cross_entropy(torch.from_numpy(logits).double(), torch.from_numpy(labels).long()))
 
 
 class RecognitionExperiment(PairExperiment):
     """EST with and without EP2T: top-1 accuracy on the test split, the epoch chosen on the
-    validation split's accuracy (the protocol of :class:`tasks.experiment.Experiment`)."""
+    validation split's accuracy, ties broken by the validation loss (the protocol of
+    :class:`tasks.experiment.Experiment`)."""
 
     name = "recognition"
     val_metric, val_higher = "accuracy", True
+    # the validation split is small (20 N-Cars-like samples): its accuracy often reaches 1.0 at
+    # several epochs, and the validation loss tells those epochs apart
+    val_tie_metric = "loss"
 
     def __init__(self, args: argparse.Namespace) -> None:
         super().__init__(args, common.resolve_config(RecogConfig.preset(args.preset), args))
@@ -181,12 +191,14 @@ class RecognitionExperiment(PairExperiment):
     def has_validation(self) -> bool:
         return True
 
-    def validate(self, models: Dict[str, nn.Module]) -> float:
-        p, y, _ = predict(models["net"], self.splits["val"], self.cfg.batch, self.device(models))
-        return float((p == y).mean())
+    def validate(self, models: Dict[str, nn.Module]) -> Tuple[float, float]:
+        """``(accuracy, mean cross-entropy)`` on the validation split."""
+        z, y, _ = predict(models["net"], self.splits["val"], self.cfg.batch, self.device(models))
+        return float((z.argmax(1) == y).mean()), mean_cross_entropy(z, y)
 
     def test(self, models: Dict[str, nn.Module]) -> Dict:
-        p, y, ms = predict(models["net"], self.splits["test"], self.cfg.batch, self.device(models))
+        z, y, ms = predict(models["net"], self.splits["test"], self.cfg.batch, self.device(models))
+        p = z.argmax(1)
         k = len(self.classes)
         cm = np.zeros((k, k), int)
         np.add.at(cm, (y, p), 1)

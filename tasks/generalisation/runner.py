@@ -16,7 +16,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import torch
 from torch import nn
@@ -45,11 +45,15 @@ class Training:
     shared: bool = False
 
 
-def run_key(name: str, args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
+def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[str] = None) -> Dict[str, Any]:
     """What a variant's results depend on besides the variant: a stored result is shown beside
-    this run's only when its key is equal (see :func:`merge_results`)."""
-    return {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
-            "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
+    this run's only when its key is equal (see :func:`merge_results`). ``selection``: the epoch
+    selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`)."""
+    key = {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
+           "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
+    if selection is not None:
+        key["selection"] = selection
+    return key
 
 
 def merge_results(stored: Dict[str, Dict], current: Dict[str, Dict], key: Dict[str, Any],
@@ -86,6 +90,9 @@ class PairExperiment(Experiment):
 
     val_metric: str = ""  # the validation score's name (``val_<metric>`` in log.jsonl)
     val_higher: bool = False
+    # a second validation score, lower is better, that breaks ties of the first (``validate``
+    # then returns both); "" when the first score is fine-grained enough to rarely tie
+    val_tie_metric: str = ""
     selected_models: Tuple[str, ...] = ("net",)
 
     def __init__(self, args: argparse.Namespace, cfg: Any) -> None:
@@ -105,9 +112,19 @@ class PairExperiment(Experiment):
         """``(optimisers, schedulers)`` per model name (default: Adam, StepLR)."""
         return common.adam_optimisers(models, self.cfg.lr, self.cfg.epochs)
 
-    def validate(self, models: Dict[str, nn.Module]) -> Optional[float]:
-        """The validation score of the current weights, or ``None`` (no validation split)."""
+    def validate(self, models: Dict[str, nn.Module]) -> Union[None, float, Tuple[float, float]]:
+        """The validation score of the current weights, or ``None`` (no validation split); with
+        ``val_tie_metric`` set, the pair ``(score, tie-break score)``."""
         return None
+
+    def selection_rule(self) -> Optional[str]:
+        """The epoch selection rule, in words, where ties are broken by a second score (it is
+        part of the checkpoint config and the run key, so a run chosen by another rule is never
+        resumed or merged); ``None`` for the plain rule."""
+        if not self.val_tie_metric:
+            return None
+        return (f"val {self.val_metric} ({'higher' if self.val_higher else 'lower'} is better); "
+                f"ties: lower val {self.val_tie_metric}, then the earlier epoch")
 
     def has_validation(self) -> bool:
         return False
@@ -146,7 +163,8 @@ class PairExperiment(Experiment):
             spec = TaskSpec({k: models[k] for k in tr.models}, {k: opts[k] for k in tr.models}, tr.step, tr.dataset, tr.collate,
                             {k: scheds[k] for k in tr.models if k in scheds},
                             config={"experiment": self.name, "model": a.model, "variant": "shared" if tr.shared else variant, "dataset": a.dataset,
-                                    "stage": tr.name, "seed": a.seed, "cfg": dataclasses.asdict(self.cfg)},
+                                    "stage": tr.name, "seed": a.seed, "cfg": dataclasses.asdict(self.cfg),
+                                    **({"selection": self.selection_rule()} if self.selection_rule() else {})},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
             out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl", shared=tr.shared))
@@ -161,17 +179,20 @@ class PairExperiment(Experiment):
             best.forget()
 
         def fn(epoch: int) -> Dict[str, float]:
-            value = float(self.validate(models))
-            best.offer(epoch, value, lambda: {k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in self.selected_models})
+            score = self.validate(models)
+            value, tie = (float(score[0]), float(score[1])) if self.val_tie_metric else (float(score), None)
+            best.offer(epoch, value, lambda: {k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in self.selected_models},
+                       tie=tie)
             for m in models.values():
                 m.train()
-            return {f"val_{self.val_metric}": value}
+            return {f"val_{self.val_metric}": value, **({f"val_{self.val_tie_metric}": tie} if tie is not None else {})}
 
         return fn
 
     def _best(self, vdir: Path) -> BestEpoch:
         """The variant's chosen epoch: ``best.pt`` (the selected models' weights) and ``best.json``."""
-        return BestEpoch(vdir / "best.pt", vdir / "best.json", self.val_metric, self.val_higher, ties_to_later=False)
+        return BestEpoch(vdir / "best.pt", vdir / "best.json", self.val_metric, self.val_higher, ties_to_later=False,
+                         tie_metric=self.val_tie_metric or None)
 
     def select(self, variant: str, models: Dict[str, nn.Module]) -> None:
         best = self._best(self.out / variant)
@@ -190,7 +211,7 @@ class PairExperiment(Experiment):
         if chosen is not None:
             res["selected"] = chosen
         res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
-        res["run_key"] = run_key(self.name, self.args, self.cfg)
+        res["run_key"] = run_key(self.name, self.args, self.cfg, self.selection_rule())
         return res
 
     def figures(self, variant: str, result: Dict[str, Any]) -> None:
@@ -208,7 +229,7 @@ class PairExperiment(Experiment):
         head = f"{self.name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - self.t_start:.0f} s"
         common.write_json(out / "config.json", {"experiment": self.name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
         prev = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
-        merged = merge_results(prev.get("results", {}), results, run_key(self.name, args, cfg))
+        merged = merge_results(prev.get("results", {}), results, run_key(self.name, args, cfg, self.selection_rule()))
         common.write_json(out / "metrics.json", {"results": merged, "rows": self.rows(merged), "train": train_info, "label": label})
         (out / "table.md").write_text(head + "\n\n" + common.table3(self.rows(merged)) + "\n")
         print("\n" + head)
