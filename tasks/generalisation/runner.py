@@ -153,6 +153,7 @@ class PairExperiment(Experiment):
         vdir = self.out / variant
         opts, scheds = self.optimisers(models)
         plan = self.training(models)
+        rule = self.selection_rule()
         out = []
         for tr in plan:
             ckpt = (self.out if tr.shared else vdir) / (f"{tr.name}.ckpt" if len(plan) > 1 else "last.ckpt")
@@ -164,7 +165,7 @@ class PairExperiment(Experiment):
                             {k: scheds[k] for k in tr.models if k in scheds},
                             config={"experiment": self.name, "model": a.model, "variant": "shared" if tr.shared else variant, "dataset": a.dataset,
                                     "stage": tr.name, "seed": a.seed, "cfg": dataclasses.asdict(self.cfg),
-                                    **({"selection": self.selection_rule()} if self.selection_rule() else {})},
+                                    **({"selection": rule} if rule else {})},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
             out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl", shared=tr.shared))
