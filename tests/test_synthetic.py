@@ -373,3 +373,33 @@ def test_the_shape_oracle_recognises_clean_samples_and_caches(tmp_path):
     ds.items = ds.items[:3]
     with pytest.raises(ValueError, match="plane"):
         oracle_accuracy(ds, (120, 90), tmp_path / "ceiling.json")
+
+
+def test_ncars_like_scenes_show_a_car_only_in_car_samples_and_are_seeded(tmp_path):
+    """N-Cars-like scenes: intensities stay in the simulator's range, a drawn car is always at
+    least half inside the view (cut by the frame edge at most), a static scene gives shot noise
+    only, at the documented rate, and the writer is deterministic per seed."""
+    from tasks.data.recognition import ncars
+    from tasks.synthetic.esim import SimulatorConfig
+    from tasks.synthetic.recognition import NCARS_NOISE_HZ, NCARS_SIZE, _car, moving_sample, street_scene, write_ncars_like
+
+    w, h = NCARS_SIZE
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rng = np.random.default_rng(0)
+    for i in range(30):
+        img = street_scene(rng, w, h, with_car=bool(i % 2))(xs, ys)
+        assert np.isfinite(img).all() and img.min() >= 0.04 and img.max() <= 1.0
+        alpha, level = _car(rng, w, h, 0.4)
+        big = np.mgrid[-h:2 * h, -w:2 * w].astype(np.float64)  # the car's whole mask, frame or not
+        assert alpha(xs, ys).sum() >= 0.5 * alpha(big[1], big[0]).sum() > 100
+    still = moving_sample(street_scene(rng, w, h, True), w, h, (0.0, 0.0), SimulatorConfig(shot_noise_hz=NCARS_NOISE_HZ), seed=1)
+    expected = NCARS_NOISE_HZ * w * h * 0.1
+    assert abs(len(still) - expected) < 5 * np.sqrt(expected)
+    assert set(np.unique(still["p"])) == {-1, 1}
+
+    write_ncars_like(tmp_path / "a", 3, 2, seed=4)
+    write_ncars_like(tmp_path / "b", 3, 2, seed=4)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*.dat"))
+    assert len(files) == 10 and all((tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes() for f in files)
+    test = ncars(tmp_path / "a", "test")
+    assert [label for _, label in test.items] == [0, 0, 1, 1] and all(len(test[i][0]) > 100 for i in range(4))

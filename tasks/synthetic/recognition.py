@@ -3,13 +3,13 @@
 Patterns are analytic images (signed-distance shapes with soft edges over a faint
 background texture), so any sub-pixel shift is rendered exactly. N-Caltech101-style
 samples: the sensor makes three saccades (a triangle of ~100 ms each) in front of the
-static pattern; N-Cars-style samples: 120x100, 100 ms, a car-like silhouette or clutter
-moving across the view.
+static pattern; N-Cars-style samples: 120x100, 100 ms, a cluttered street scene under
+ego-motion, with or without a car (``street_scene``), and sensor shot noise.
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Dict, Tuple
+from typing import Callable, Dict, List, Tuple
 
 import numpy as np
 
@@ -113,21 +113,33 @@ def write_ncaltech_like(out: Path, n_classes: int, per_class: int, seed: int, si
     return counts
 
 
+# N-Cars-like scenes (data version 4). Earlier versions drew a lone car silhouette on a flat
+# background against rotated shapes: every trained model reached 1.0 validation accuracy within
+# a few epochs, so the set could not tell two models apart. Like the real recordings (a camera
+# on a driving car), both classes now show a cluttered scene under ego-motion, background clutter
+# includes car parts (boxes, discs), a car may be cut by the frame edge or partly occluded and
+# may be darker or brighter than the road, and the sensor has shot noise.
+NCARS_SIZE = (120, 100)  # (W, H)
+NCARS_NOISE_HZ = 2.0  # shot noise, events per pixel per second (both polarities)
+CLUTTER = SHAPES + ["box", "disc"]  # "box" and "disc" are car parts without the car
+
+
 def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed: int, progress=None) -> Dict[str, int]:
-    """``out/n-cars_{train,test}/{cars,background}/obj_XXXXX_td.dat``, 120x100, 100 ms."""
+    """``out/n-cars_{train,test}/{cars,background}/obj_XXXXX_td.dat``, 120x100, 100 ms.
+
+    A sample is a scene of 1-3 clutter objects (``CLUTTER``) over a textured road, moved by
+    the ego-motion (30-200 px/s sideways); a ``cars`` sample adds one car at a random depth
+    among the clutter layers (so clutter may occlude it)."""
     rng = np.random.default_rng(seed)
-    w, h = 120, 100
-    cfg = SimulatorConfig(min_dt=5e-4, max_dt=2e-3)
+    w, h = NCARS_SIZE
+    cfg = SimulatorConfig(min_dt=5e-4, max_dt=2e-3, shot_noise_hz=NCARS_NOISE_HZ)
     counts = {}
     k = 0
     for split, n in (("n-cars_train", per_class_train), ("n-cars_test", per_class_test)):
         for cls in ("cars", "background"):
             for i in range(n):
-                if cls == "cars":
-                    f = _car(rng, w, h)
-                else:
-                    f = pattern(SHAPES[int(rng.integers(len(SHAPES)))], rng, w, h)
-                vel = (rng.uniform(60, 200) * rng.choice([-1, 1]), rng.uniform(-20, 20))
+                f = street_scene(rng, w, h, with_car=cls == "cars")
+                vel = (rng.uniform(30, 200) * rng.choice([-1, 1]), rng.uniform(-20, 20))
                 ev = moving_sample(f, w, h, vel, cfg, seed * 7919 + k)
                 k += 1
                 write_ncars_dat(out / split / cls / f"obj_{i:05d}_td.dat", ev["x"], ev["y"],
@@ -138,15 +150,72 @@ def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed:
     return counts
 
 
-def _car(rng: np.random.Generator, w: int, h: int):
-    cx, cy = rng.uniform(0.35, 0.65) * w, rng.uniform(0.45, 0.6) * h
-    L, H = rng.uniform(0.45, 0.6) * w, rng.uniform(0.18, 0.25) * h
+Layer = Tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], float]  # (soft mask alpha(x, y) in [0, 1], intensity)
 
-    def f(x, y):
-        body = np.maximum(np.abs(x - cx) - L / 2, np.abs(y - cy) - H / 2)
-        cabin = np.maximum(np.abs(x - cx + L * 0.05) - L * 0.25, np.abs(y - (cy - H * 0.9)) - H * 0.45)
-        wheels = np.minimum(np.hypot(x - (cx - L * 0.3), y - (cy + H / 2)), np.hypot(x - (cx + L * 0.3), y - (cy + H / 2))) - H * 0.4
-        d = np.minimum(np.minimum(body, cabin), wheels)
-        return 0.3 + 0.5 / (1 + np.exp(np.clip(d / 0.8, -50, 50)))
+
+def street_scene(rng: np.random.Generator, w: int, h: int, with_car: bool):
+    """Intensity ``f(x, y)`` of one N-Cars-like scene (in the scene frame; ``moving_sample``
+    applies the ego-motion): the road texture, then the layers back to front (painter's
+    order), each blending its own intensity in by its soft mask."""
+    base = rng.uniform(0.3, 0.45)
+    fx, fy, ph = rng.uniform(0.05, 0.2), rng.uniform(0.05, 0.2), rng.uniform(0, 6.28)
+    layers: List[Layer] = [_clutter(rng, w, h, str(rng.choice(CLUTTER)), base) for _ in range(int(rng.integers(1, 4)))]
+    if with_car:
+        layers.insert(int(rng.integers(0, len(layers) + 1)), _car(rng, w, h, base))
+
+    def f(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        img = base + 0.06 * np.sin(x * fx + ph) * np.sin(y * fy)
+        for alpha, level in layers:
+            a = alpha(x, y)
+            img = img * (1 - a) + level * a
+        return img
 
     return f
+
+
+def _level(rng: np.random.Generator, base: float) -> float:
+    """An object's intensity: darker or brighter than the road, by a random contrast."""
+    return float(np.clip(base * np.exp(rng.choice([-1, 1]) * rng.uniform(0.5, 1.2)), 0.05, 1.0))
+
+
+def _soft(d: np.ndarray, edge: float = 0.8) -> np.ndarray:
+    """The soft mask of a signed distance in pixels (negative inside)."""
+    return 1 / (1 + np.exp(np.clip(d / edge, -50, 50)))
+
+
+def _clutter(rng: np.random.Generator, w: int, h: int, kind: str, base: float) -> Layer:
+    """One clutter object anywhere in the view (it may be cut by the frame edge)."""
+    cx, cy = rng.uniform(0, 1) * w, rng.uniform(0.1, 0.9) * h
+    scale = rng.uniform(0.1, 0.3) * min(w, h)
+    ang = rng.uniform(0, 2 * np.pi)
+    ca, sa = np.cos(ang), np.sin(ang)
+    if kind == "box":  # an axis-aligned car-body-like rectangle
+        hw, hh = rng.uniform(0.1, 0.3) * w, rng.uniform(0.05, 0.12) * h
+        return (lambda x, y: _soft(np.maximum(np.abs(x - cx) - hw, np.abs(y - cy) - hh))), _level(rng, base)
+    if kind == "disc":  # a wheel-sized disc
+        r = rng.uniform(0.04, 0.1) * h
+        return (lambda x, y: _soft(np.hypot(x - cx, y - cy) - r)), _level(rng, base)
+
+    def alpha(x, y):
+        u, v = (x - cx) / scale, (y - cy) / scale
+        u, v = ca * u + sa * v, -sa * u + ca * v
+        return _soft(shape_sdf(kind, u, v) * scale)
+
+    return alpha, _level(rng, base)
+
+
+def _car(rng: np.random.Generator, w: int, h: int, base: float) -> Layer:
+    """A side-view car (body, cabin, two wheels), 0.35-0.75 of the view long, its centre
+    anywhere from 0.15 to 0.85 of the width (so long cars leave the frame), facing left or right."""
+    cx, cy = rng.uniform(0.15, 0.85) * w, rng.uniform(0.4, 0.7) * h
+    L = rng.uniform(0.35, 0.75) * w
+    H = L * rng.uniform(0.3, 0.45) * 0.5  # body height
+    face = rng.choice([-1, 1])  # which side the cabin leans to
+
+    def alpha(x, y):
+        body = np.maximum(np.abs(x - cx) - L / 2, np.abs(y - cy) - H / 2)
+        cabin = np.maximum(np.abs(x - cx + face * L * 0.05) - L * 0.25, np.abs(y - (cy - H * 0.9)) - H * 0.45)
+        wheels = np.minimum(np.hypot(x - (cx - L * 0.3), y - (cy + H / 2)), np.hypot(x - (cx + L * 0.3), y - (cy + H / 2))) - H * 0.4
+        return _soft(np.minimum(np.minimum(body, cabin), wheels))
+
+    return alpha, _level(rng, base)
