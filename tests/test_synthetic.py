@@ -375,7 +375,7 @@ def test_the_shape_oracle_recognises_clean_samples_and_caches(tmp_path):
         oracle_accuracy(ds, (120, 90), tmp_path / "ceiling.json")
 
 
-def test_ncars_like_scenes_show_a_car_only_in_car_samples_and_are_seeded(tmp_path):
+def test_ncars_like_scenes_keep_the_car_in_view_and_are_seeded(tmp_path):
     """N-Cars-like scenes: intensities stay in the simulator's range, a drawn car is always at
     least half inside the view (cut by the frame edge at most), a static scene gives shot noise
     only, at the documented rate, and the writer is deterministic per seed."""
