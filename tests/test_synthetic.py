@@ -385,12 +385,12 @@ def test_ncars_like_scenes_keep_the_car_in_view_and_are_seeded(tmp_path):
 
     w, h = NCARS_SIZE
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    big = np.mgrid[-h:2 * h, -w:2 * w].astype(np.float64)  # the car's whole mask, frame or not
     rng = np.random.default_rng(0)
     for i in range(30):
         img = street_scene(rng, w, h, with_car=bool(i % 2))(xs, ys)
         assert np.isfinite(img).all() and img.min() >= 0.04 and img.max() <= 1.0
         alpha, level = _car(rng, w, h, 0.4)
-        big = np.mgrid[-h:2 * h, -w:2 * w].astype(np.float64)  # the car's whole mask, frame or not
         assert alpha(xs, ys).sum() >= 0.5 * alpha(big[1], big[0]).sum() > 100
     still = moving_sample(street_scene(rng, w, h, True), w, h, (0.0, 0.0), SimulatorConfig(shot_noise_hz=NCARS_NOISE_HZ), seed=1)
     expected = NCARS_NOISE_HZ * w * h * 0.1

@@ -48,6 +48,24 @@ def shape_sdf(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     raise ValueError(name)
 
 
+def _soft(d: np.ndarray, edge: float = 0.8) -> np.ndarray:
+    """The soft mask (1 inside, 0 outside) of a signed distance in pixels (negative inside),
+    ``edge`` pixels wide."""
+    return 1 / (1 + np.exp(np.clip(d / edge, -50, 50)))
+
+
+def shape_mask(name: str, cx: float, cy: float, scale: float, ca: float, sa: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """Soft mask ``alpha(x, y)`` of shape ``name`` centred at ``(cx, cy)``, ``scale`` pixels
+    per unit, turned by the angle whose cosine and sine are ``ca``, ``sa``."""
+
+    def alpha(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        u, v = (x - cx) / scale, (y - cy) / scale
+        u, v = ca * u + sa * v, -sa * u + ca * v
+        return _soft(shape_sdf(name, u, v) * scale)
+
+    return alpha
+
+
 def pattern(name: str, rng: np.random.Generator, width: int, height: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """Intensity function ``f(x, y)`` of one random instance of class ``name``."""
     cx, cy = rng.uniform(0.35, 0.65) * width, rng.uniform(0.35, 0.65) * height
@@ -55,13 +73,11 @@ def pattern(name: str, rng: np.random.Generator, width: int, height: int) -> Cal
     ang = rng.uniform(0, 2 * np.pi)
     ca, sa = np.cos(ang), np.sin(ang)
     fx, fy, ph = rng.uniform(0.05, 0.15), rng.uniform(0.05, 0.15), rng.uniform(0, 6.28)
+    inside = shape_mask(name, cx, cy, scale, ca, sa)
 
     def f(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        u, v = (x - cx) / scale, (y - cy) / scale
-        u, v = ca * u + sa * v, -sa * u + ca * v
-        inside = 1 / (1 + np.exp(np.clip(shape_sdf(name, u, v) * scale / 0.8, -50, 50)))
         background = 0.25 + 0.05 * np.sin(x * fx + ph) * np.sin(y * fy)
-        return background + 0.55 * inside
+        return background + 0.55 * inside(x, y)
 
     return f
 
@@ -178,11 +194,6 @@ def _level(rng: np.random.Generator, base: float) -> float:
     return float(np.clip(base * np.exp(rng.choice([-1, 1]) * rng.uniform(0.5, 1.2)), 0.05, 1.0))
 
 
-def _soft(d: np.ndarray, edge: float = 0.8) -> np.ndarray:
-    """The soft mask of a signed distance in pixels (negative inside)."""
-    return 1 / (1 + np.exp(np.clip(d / edge, -50, 50)))
-
-
 def _clutter(rng: np.random.Generator, w: int, h: int, kind: str, base: float) -> Layer:
     """One clutter object anywhere in the view (it may be cut by the frame edge)."""
     cx, cy = rng.uniform(0, 1) * w, rng.uniform(0.1, 0.9) * h
@@ -195,13 +206,7 @@ def _clutter(rng: np.random.Generator, w: int, h: int, kind: str, base: float) -
     if kind == "disc":  # a wheel-sized disc
         r = rng.uniform(0.04, 0.1) * h
         return (lambda x, y: _soft(np.hypot(x - cx, y - cy) - r)), _level(rng, base)
-
-    def alpha(x, y):
-        u, v = (x - cx) / scale, (y - cy) / scale
-        u, v = ca * u + sa * v, -sa * u + ca * v
-        return _soft(shape_sdf(kind, u, v) * scale)
-
-    return alpha, _level(rng, base)
+    return shape_mask(kind, cx, cy, scale, ca, sa), _level(rng, base)
 
 
 def _car(rng: np.random.Generator, w: int, h: int, base: float) -> Layer:
