@@ -247,24 +247,40 @@ def test_ncars_dat_layout(tmp_path):
     np.testing.assert_array_equal((rec["a"] & 0x10000000) >> 28, (p > 0).astype(int))
 
 
-def test_render_is_bit_identical_across_threads_and_memory_layout(scene):
+def test_render_is_bit_identical_across_threads_and_memory_layout(scene, monkeypatch):
     """The event simulator turns last-bit intensity differences into different events, so a
-    render must not depend on the thread count or on where the inputs sit in memory."""
-    from tasks.synthetic.geometry import apply_linear
+    render must not depend on the caller's thread count or on where the inputs sit in memory.
 
-    r = Renderer(scene, Pinhole(width=64, height=48, fx=50, fy=50, cx=32, cy=24))
-    lo, hi = scene.free_space()
-    T = np.eye(4)
-    T[:3, 3] = (lo + hi) / 2
+    torch's vectorised sin/tanh give the scalar tail of each thread's chunk a result one bit
+    off, so an unpinned render moves with the thread count: at the full-size pose below
+    (world 0's validation flight) 1 and 2 threads once differed in a pixel. Renders and LiDAR
+    scans therefore run with RENDER_THREADS threads whatever the caller set."""
+    from tasks.synthetic.geometry import apply_linear
+    from tasks.synthetic.render import RENDER_THREADS
+    from tasks.synthetic.world import Conditions, flight_trajectory
+
+    seen = []
+    intersect = Scene.intersect
+    monkeypatch.setattr(Scene, "intersect", lambda self, o, d: (seen.append(torch.get_num_threads()), intersect(self, o, d))[1])
+    room = Scene.room(0)
+    pose = flight_trajectory(room, Conditions.preset("normal", 3.0), 5, base_seed=7).pose(float(np.linspace(0, 3, 40)[36]))
+    r = Renderer(room, Pinhole())
+    lidar = Lidar(room, LidarConfig(), T_CAM_LIDAR, 0)
     n = torch.get_num_threads()
     try:
-        out = []
-        for threads in (1, 2):
+        out, scans = [], []
+        for threads in (1, 2, 3):
             torch.set_num_threads(threads)
-            out.append(r.render(T)["irradiance"])
+            out.append(r.render(pose)["irradiance"])
+            lidar.rng = np.random.default_rng(0)
+            scans.append(lidar.scan(pose))
+            assert torch.get_num_threads() == threads  # the caller's count is restored
     finally:
         torch.set_num_threads(n)
-    np.testing.assert_array_equal(out[0], out[1])
+    assert seen == [RENDER_THREADS] * 6
+    for o, sc in zip(out[1:], scans[1:]):
+        np.testing.assert_array_equal(out[0], o)
+        np.testing.assert_array_equal(scans[0], sc)
     x = torch.randn(1001, 3)
     M = torch.randn(5, 3)
     buf = torch.empty(1001 * 3 + 1)

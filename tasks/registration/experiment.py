@@ -299,7 +299,9 @@ class RegistrationExperiment(Experiment):
         out, config, world = self.out, self.config, self.world
         (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
                                                       "selection_split": config["selection_split"], "selected": selected,
-                                                      "wall_s": wall, "config": config}, indent=2))
+                                                      "wall_s": wall, "config": config,
+                                                      # training's last bits depend on it (see the README)
+                                                      "torch_threads": torch.get_num_threads()}, indent=2))
         (out / "table.md").write_text(table + "\n")
         print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
               + ", ".join(f"{len(self.items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"

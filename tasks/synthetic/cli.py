@@ -32,6 +32,7 @@ import numpy as np
 from ..progress import progress
 from ..viz import pyplot, save
 from .geometry import Pinhole
+from .render import render_threads
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
 from .world import Conditions, EventRate, flight_trajectory, log_variation, record_sequence, sequence_figure, write_manifest
@@ -85,7 +86,13 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     ``attempt`` (e2p only) redraws the flights' paths in the same room, deterministically:
     attempt ``k`` of seed ``s`` draws its paths from ``s + 100000 k`` (attempt 0 is the seed's
     own world). A caller that refuses a world (too few queries, no revisited views) asks for
-    the next attempt."""
+    the next attempt. The files are the same on every machine: rendering runs with a fixed
+    thread count (:data:`tasks.synthetic.render.RENDER_THREADS`), set once here."""
+    with render_threads():
+        return _run_preset(preset, out, seed, tiny, duration, attempt)
+
+
+def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int) -> Dict:
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} not in {PRESETS}")
     if attempt and preset != "e2p":

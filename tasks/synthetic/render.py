@@ -1,7 +1,8 @@
 """Rendering views of a scene: irradiance, depth and surface points per pixel; GT flow."""
 from __future__ import annotations
 
-from typing import Dict
+import contextlib
+from typing import Dict, Iterator
 
 import numpy as np
 import torch
@@ -12,12 +13,36 @@ from .geometry import Pinhole, apply_linear
 from .scene import Scene
 
 
+# The intra-op thread count every render and LiDAR scan runs with, whatever the machine has.
+# Why fixed: torch splits an elementwise op over its threads, and its vectorised sin/tanh/
+# sigmoid give the last elements of a thread's chunk (the scalar tail) a result one bit off
+# the vector lanes' one; the chunks' borders move with the thread count, so a 346x260 render
+# differed in a pixel between 1 and 2 threads, and the event simulator turns such a bit into
+# different events. 2 is the count of the 2-core machines the published synthetic worlds were
+# generated on, so their files are reproduced on machines with any number of cores.
+RENDER_THREADS = 2
+
+
+@contextlib.contextmanager
+def render_threads(n: int = RENDER_THREADS) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, then restore the caller's count."""
+    old = torch.get_num_threads()
+    if old != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if old != n:
+            torch.set_num_threads(old)
+
+
 class Renderer:
     """Casts one ray per pixel through ``camera`` for poses ``T_wc``.
 
     ``render(T_wc)`` -> dict of numpy float32 arrays: ``irradiance`` ``[H, W]`` (linear,
     walls ~0.1-1, emitters up to ~1000), ``depth`` ``[H, W]`` (camera z, metres) and
-    ``points`` ``[H, W, 3]`` (world).
+    ``points`` ``[H, W, 3]`` (world). On the CPU it runs with :data:`RENDER_THREADS`
+    threads, so a pose renders to the same bits on every machine.
     """
 
     def __init__(self, scene: Scene, camera: Pinhole, device: str = "cpu") -> None:
@@ -25,6 +50,10 @@ class Renderer:
         self._rays = torch.from_numpy(camera.rays().reshape(-1, 3)).float().to(self.device)
 
     def render(self, T_wc: np.ndarray) -> Dict[str, np.ndarray]:
+        with render_threads():
+            return self._render(T_wc)
+
+    def _render(self, T_wc: np.ndarray) -> Dict[str, np.ndarray]:
         T = torch.from_numpy(np.asarray(T_wc, dtype=np.float64)).float().to(self.device)
         R, t = T[:3, :3], T[:3, 3]
         dirs_w = apply_linear(self._rays, R)  # rays rotated into the world (not @: see apply_linear)

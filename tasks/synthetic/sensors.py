@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from .geometry import apply_linear
+from .render import render_threads
 from .scene import Scene
 
 
@@ -80,9 +81,11 @@ class Lidar:
         T_wl = T_wc @ self.T_cam_lidar
         d = torch.from_numpy(apply_linear(self.dirs, T_wl[:3, :3])).float()
         o = torch.from_numpy(T_wl[:3, 3]).float().expand_as(d)
-        hit = self.scene.intersect(o, d)
+        with render_threads():  # the same bits on every machine (see RENDER_THREADS)
+            hit = self.scene.intersect(o, d)
         r = hit["t"].numpy().astype(np.float64) + self.rng.normal(0, self.cfg.range_noise, len(d))
         ok = (r > self.cfg.min_range) & (r < self.cfg.max_range)
         pts = self.dirs[ok] * r[ok, None]
-        intensity = np.clip(self.scene.albedo(hit["point"][ok]).numpy(), 0, 1)
+        with render_threads():
+            intensity = np.clip(self.scene.albedo(hit["point"][ok]).numpy(), 0, 1)
         return np.concatenate([pts, intensity[:, None]], 1).astype(np.float32)
