@@ -19,6 +19,13 @@ process (``python -m tasks flow|reconstruction|recognition|registration|generali
             result = exp.evaluate(variant, models)         # the test splits, per sample
             exp.figures(variant, result)
         return exp.report({variant: VariantRun, ...})
+
+With ``workers > 1`` (:mod:`tasks.parallel`) the variants run side by side in spawned
+processes, each re-creating the experiment (:meth:`Experiment.factory`) and running
+:func:`run_variant`; a variant that reads another's trained weights names it in
+:meth:`Experiment.requires`. An experiment that sets :attr:`Experiment.variant_threads`
+trains every variant with that many torch threads on a CPU, in process or not, so that its
+numbers do not depend on the number of workers or cores.
 """
 from __future__ import annotations
 
@@ -26,14 +33,15 @@ import contextlib
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any, ContextManager, Dict, List, Optional
+from typing import Any, Callable, ContextManager, Dict, List, Optional
 
 from torch import nn
 
 from .checkpoint import CheckpointError, load_checkpoint
 from .engine import Dist, EngineConfig, TaskSpec, fit
+from .parallel import pinned_threads
 
-__all__ = ["Experiment", "Stage", "VariantRun", "run"]
+__all__ = ["Experiment", "Stage", "VariantRun", "run", "run_variant"]
 
 
 @dataclasses.dataclass
@@ -111,6 +119,31 @@ class Experiment:
         """A context around the whole run (e.g. one progress bar over every variant's steps)."""
         return contextlib.nullcontext()
 
+    # --- running variants in other processes (tasks.parallel) ----------------------------
+    # torch threads per variant on a CPU (None: torch's default, and only in-process runs)
+    variant_threads: Optional[int] = None
+
+    def factory(self) -> Optional[Callable[[], "Experiment"]]:
+        """A picklable callable that re-creates this experiment in a worker process, on the
+        data this one prepared (``None``: variants run in process only)."""
+        return None
+
+    def requires(self, variant: str) -> List[str]:
+        """The variants whose trained weights ``variant`` reads (they run first)."""
+        return []
+
+    def cost(self, variant: str) -> float:
+        """A relative estimate of ``variant``'s run time, to start the longest chains first."""
+        return 1.0
+
+    def progress_bar(self) -> Any:
+        """The outer progress bar inside :meth:`session` (``None``: none), which a worker's
+        steps advance."""
+        return None
+
+    def attach_progress(self, bar: Any) -> None:
+        """In a worker: the bar (a proxy of the parent's) the training stages advance."""
+
 
 def _load_stage(st: Stage) -> None:
     """``eval``: the stage's trained weights from its checkpoint."""
@@ -138,32 +171,48 @@ def public(result: Dict[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in result.items() if not k.startswith("_")}
 
 
-def run(exp: Experiment) -> Dict[str, Any]:
-    """Drive ``exp`` through every variant (see the module docstring); returns ``exp.report``'s
-    value on rank 0 and ``{}`` on the other ranks."""
+def run_variant(exp: Experiment, v: str) -> Optional[VariantRun]:
+    """Build, train (or load), select, evaluate and draw one variant; ``None`` on the
+    non-main ranks of a distributed run (they only train)."""
     dist = exp.dist
-    runs: Dict[str, VariantRun] = {}
+    models = exp.build(v)
+    digest = exp.init_digest(v, models)  # before any training step
+    t0 = time.perf_counter()
+    train: Dict[str, Dict] = {}
+    for st in exp.stages(v, models):
+        if exp.action == "train":
+            train[st.name] = _train_stage(st, dist)
+        else:
+            _load_stage(st)
+    wall = time.perf_counter() - t0
+    if not dist.main:
+        return None
+    for m in models.values():
+        m.to(dist.device).eval()
+    exp.select(v, models)
+    result = exp.evaluate(v, models)
+    exp.figures(v, result)
+    return VariantRun(public(result), digest, train, round(wall, 1))
+
+
+def run(exp: Experiment, workers: int = 1) -> Dict[str, Any]:
+    """Drive ``exp`` through every variant (see the module docstring), in process or, with
+    ``workers > 1`` and an experiment that has a :meth:`Experiment.factory`, in a pool of
+    worker processes; returns ``exp.report``'s value on rank 0 and ``{}`` on the other ranks."""
+    dist = exp.dist
+    threads = exp.variant_threads if dist.device.type == "cpu" and not dist.distributed else None
     try:
+        if workers > 1 and not dist.distributed and exp.factory() is not None:
+            from .parallel import run_parallel
+
+            return run_parallel(exp, workers, run_variant)
+        runs: Dict[str, VariantRun] = {}
         with exp.session():
             for v in exp.variants():
-                models = exp.build(v)
-                digest = exp.init_digest(v, models)  # before any training step
-                t0 = time.perf_counter()
-                train: Dict[str, Dict] = {}
-                for st in exp.stages(v, models):
-                    if exp.action == "train":
-                        train[st.name] = _train_stage(st, dist)
-                    else:
-                        _load_stage(st)
-                wall = time.perf_counter() - t0
-                if not dist.main:
-                    continue
-                for m in models.values():
-                    m.to(dist.device).eval()
-                exp.select(v, models)
-                result = exp.evaluate(v, models)
-                exp.figures(v, result)
-                runs[v] = VariantRun(public(result), digest, train, round(wall, 1))
+                with pinned_threads(threads):
+                    r = run_variant(exp, v)
+                if r is not None:
+                    runs[v] = r
             return exp.report(runs) if dist.main else {}
     except CheckpointError as e:
         raise SystemExit(str(e)) from None

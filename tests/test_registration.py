@@ -439,3 +439,48 @@ def test_seed_table_keeps_the_deepi2p_marks_and_recomputes_from_metrics(tmp_path
     (tmp_path / "metrics.json").write_text(json.dumps({"seeds": [0, 1], "world_seed": 3, "wall_s": 5.0, **summary,
                                                        "per_seed": {str(s): r for s, r in per_seed.items()}}))
     assert table_from_metrics(tmp_path / "metrics.json", draws=500) == summary_text(summary, [0, 1], 3, 5.0)
+
+
+def _without_timings(x):
+    """``x`` (metrics) without its wall-clock fields."""
+    if isinstance(x, dict):
+        return {k: _without_timings(v) for k, v in x.items() if k != "ms_per_query"}
+    if isinstance(x, list):
+        return [_without_timings(v) for v in x]
+    return x
+
+
+def test_rows_in_worker_processes_give_the_numbers_of_rows_in_process(tmp_path, capsys):
+    """``--workers 2``: rows in two spawned one-thread processes, DeepI2P + EP2T waiting for
+    LCD's EP2T (read from that row's kept weights) gives exactly the per-query numbers of
+    ``--workers 1`` (every row in process, one thread), and the run records both settings."""
+    from tasks.data.cli import build
+    from tasks.registration import run
+    from tasks.synthetic.cli import run_preset
+
+    run_preset("e2p", tmp_path / "raw", seed=0, tiny=True, duration=0.6)
+    build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "val": ["indoor_flying5"],
+                                                 "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32, scene_points=128)
+    (tmp_path / "cfg.json").write_text(json.dumps({"deepi2p_epochs": 2, "solver_calib": 4, "solver_weights": [1.0, 0.1]}))
+    stored = {}
+    for workers in (1, 2):
+        args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / f"w{workers}"), work=str(tmp_path),
+                                  reps="gray,ep2t", epochs=2, protocol="strict", seed=0, ablation=False, amp="off", train_seed=None,
+                                  frameworks="lcd,deepi2p", config=str(tmp_path / "cfg.json"), workers=workers)
+        run(args)
+        stored[workers] = json.loads((tmp_path / f"w{workers}" / "metrics.json").read_text())
+    assert stored[2]["workers"] == 2 and stored[1]["workers"] == 1 and stored[1]["torch_threads"] == stored[2]["torch_threads"] == 1
+    assert (tmp_path / "w2" / "ep2t.best.pt").exists()  # the LCD EP2T row kept a validation choice, which DeepI2P read
+    for key in ("results", "results_deepi2p", "selected", "backbone_init_sha256"):
+        assert _without_timings(stored[2][key]) == _without_timings(stored[1][key]), key
+    assert "EP2T (E2PNet), frozen from LCD" in capsys.readouterr().out
+
+
+def test_worker_scheduling_starts_the_critical_chain_first():
+    from tasks.parallel import chain_priority
+
+    req = {"a": [], "b": [], "c": ["a"], "d": ["c"]}
+    prio = chain_priority(list(req), req.__getitem__, lambda v: {"a": 1.0, "b": 2.5, "c": 1.0, "d": 1.0}[v])
+    assert prio == {"a": 3.0, "b": 2.5, "c": 2.0, "d": 1.0}  # a heads the chain a -> c -> d, so it starts before b
+    with pytest.raises(ValueError, match="cycle"):
+        chain_priority(["x", "y"], {"x": ["y"], "y": ["x"]}.__getitem__, lambda v: 1.0)

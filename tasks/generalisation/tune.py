@@ -73,6 +73,7 @@ DEEPI2P_SCORES = {"select": ("loss", False), "auc": ("frustum_auc", True), "pose
 def _train_registration(args: argparse.Namespace, out: Path, override: Path, seed: int) -> Dict[str, Dict]:
     """Train the rows of ``--reps`` in ``--frameworks`` (one framework) with the override; each
     row's validation selection record."""
+    from ..parallel import pinned_threads
     from ..registration import RegistrationExperiment
     from ..registration.deepi2p import _collate_deepi2p
     from ..registration.selection import deepi2p_val_auc
@@ -89,7 +90,9 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
         raise SystemExit("tune registration: this data has no validation split; nothing to choose on")
     records = {}
     try:
-        with exp.session():
+        # one torch thread per row, as the registration table trains its rows
+        threads = exp.variant_threads if exp.dist.device.type == "cpu" else None
+        with exp.session(), pinned_threads(threads):
             for v in exp.variants():
                 models = exp.build(v)
                 for st in exp.stages(v, models):

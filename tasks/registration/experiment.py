@@ -32,6 +32,7 @@ from adapters.geometry import pose_errors
 
 from ..data.e2p import E2PDataset, map_from_scans
 from ..data.mvsec import MVSECSequence
+from ..checkpoint import load_checkpoint
 from ..engine import Dist, EngineConfig, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
@@ -60,7 +61,13 @@ class RegistrationExperiment(Experiment):
 
     name = "registration"
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    # every row trains and is evaluated with one torch thread on a CPU, in a pool of worker
+    # processes (tasks.parallel; --workers): a row's numbers do not depend on the core count
+    variant_threads = 1
+
+    def __init__(self, args: argparse.Namespace, worker: bool = False) -> None:
+        """``worker``: re-created in a worker process (:meth:`factory`): the data is ready, and
+        the parent writes ``config.json`` and prints the notes."""
         self.args = args
         prof = Profile.get(args.profile)
         if getattr(args, "config", None) is not None:  # a JSON file of profile fields
@@ -88,7 +95,8 @@ class RegistrationExperiment(Experiment):
         else:  # a synthetic world, checked to be a well-posed benchmark (redrawn if not); rank 0 generates it
             if not dist.main:
                 dist.barrier()
-            world = prepare_world(prof.name, args.seed, Path(args.work), prof.seconds, build_kwargs(prof), prof.world_bounds, generate=dist.main)
+            world = prepare_world(prof.name, args.seed, Path(args.work), prof.seconds, build_kwargs(prof), prof.world_bounds,
+                                  generate=dist.main and not worker)
             if dist.main:
                 dist.barrier()  # the data is ready for the other ranks
             cache = world.cache
@@ -99,7 +107,7 @@ class RegistrationExperiment(Experiment):
         self.items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
         self.test_splits = [s for s in self.items if s not in ("train", "val")]
         self.val = self.items.get("val")
-        if not self.val and dist.main:
+        if not self.val and dist.main and not worker:
             print(f"note: {cache} has no val.h5: every row keeps its last epoch and DeepI2P's pose stage is calibrated on training "
                   "windows it did not train on (build a validation split with python -m tasks e2p-build --split val=SEQ)")
         # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
@@ -110,7 +118,8 @@ class RegistrationExperiment(Experiment):
                        "world_checks": world.checks if world else split_checks(cache) if (cache / "manifest.json").exists() else None,
                        "protocol": args.protocol, "label": f"{prof.name} profile, synthetic data" if not args.data else prof.name,
                        "selection_split": "val" if self.val else "none (last epoch)", "splits": split_sequences(cache, list(self.items))}
-        (out / "config.json").write_text(json.dumps(self.config, indent=2))
+        if not worker:
+            (out / "config.json").write_text(json.dumps(self.config, indent=2))
         self.train_items = training_subset(self.items["train"], prof)
         frameworks = args.frameworks.split(",") if getattr(args, "frameworks", None) else ["lcd", "deepi2p"]
         self.d_reps = [r for r in reps if r in DEEPI2P_REPS] if "deepi2p" in frameworks and not ablation else []
@@ -121,6 +130,43 @@ class RegistrationExperiment(Experiment):
         self.world_maps: Dict[str, Any] = {}
         self.selections: Dict[str, EpochSelection] = {}  # per variant, when there is a validation split
         self.bar = None
+        self.workers = 1  # rows at a time (set by tasks.registration.run)
+
+    # --- rows in worker processes (tasks.parallel) ----------------------------------------
+    def factory(self):
+        """This experiment re-created in a worker (its options without the command's callback)."""
+        args = argparse.Namespace(**{k: v for k, v in vars(self.args).items() if not callable(v)})
+        return functools.partial(RegistrationExperiment, args, worker=True)
+
+    def requires(self, variant: str) -> List[str]:
+        """DeepI2P + EP2T reads LCD's trained EP2T (frozen) in the quick profile."""
+        if variant == "deepi2p:ep2t" and self.prof.deepi2p_ep2t == "lcd" and "ep2t" in self.reps:
+            return ["lcd:ep2t"]
+        return []
+
+    def cost(self, variant: str) -> float:
+        """Training steps, EP2T rows counted twice (an EP2T step costs about two grid steps),
+        DeepI2P's pose stage as three epochs."""
+        framework, rep = variant.split(":")
+        epochs = self.prof.epochs if framework == "lcd" else self.prof.deepi2p_epochs + 3
+        return epochs * (2.0 if rep.startswith("ep2t") else 1.0)
+
+    def progress_bar(self):
+        return self.bar
+
+    def attach_progress(self, bar) -> None:
+        self.bar = bar
+
+    def _trained_lcd_ep2t(self) -> nn.Module:
+        """LCD's trained EP2T with the weights its row kept (chosen on validation, else the
+        last epoch's), read from that row's files: the row ran in another worker."""
+        model = LCDModel("ep2t", self.prof, self.tseed)
+        best = self.out / "ep2t.best.pt"
+        if self.val and best.exists():
+            model.load_state_dict(torch.load(best, map_location="cpu", weights_only=True))
+        else:
+            model.load_state_dict(load_checkpoint(self.out / "ep2t.ckpt")["models"]["lcd"])
+        return model.eval().ep2t
 
     # --- the protocol -------------------------------------------------------------------
     def variants(self) -> List[str]:
@@ -142,13 +188,20 @@ class RegistrationExperiment(Experiment):
             if rep == "ep2t":
                 self.lcd_ep2t = model.ep2t  # trained in place by its stage, before any DeepI2P row is built
             return {"lcd": model}
-        if self.pose_context is None:  # the pose stage's calibration windows and pitch grid (no random draw)
-            self.pose_context = pose_stage_context(self.items["train"], self.train_items, self.prof, self.val)
+        self._pose_context()
+        frozen = None
+        if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd":
+            frozen = self.lcd_ep2t if self.lcd_ep2t is not None or "ep2t" not in self.reps else self._trained_lcd_ep2t()
         torch.manual_seed(self.tseed)
-        frozen = self.lcd_ep2t if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd" else None
         if rep == "ep2t" and self.prof.deepi2p_ep2t == "lcd" and frozen is None:
             print("DeepI2P + EP2T: no LCD-trained EP2T in this run (ep2t not among the LCD representations): training it jointly")
         return {"deepi2p": DeepI2PModel(rep, self.prof, frozen, self.tseed)}
+
+    def _pose_context(self):
+        """The pose stage's calibration windows, pitch grid and in-view share (no random draw)."""
+        if self.pose_context is None:
+            self.pose_context = pose_stage_context(self.items["train"], self.train_items, self.prof, self.val)
+        return self.pose_context
 
     def init_digest(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, str]:
         return next(iter(models.values())).init_sha256
@@ -224,7 +277,7 @@ class RegistrationExperiment(Experiment):
     def _pose_stage_of(self, model: DeepI2PModel):
         """A trained DeepI2P row's labeller and its pose-stage calibration (on the calibration
         windows of :attr:`pose_context`: the validation flight's when there is one)."""
-        inside_fraction, pitches, calib = self.pose_context
+        inside_fraction, pitches, calib = self._pose_context()
         labeller = network_labeller(model, self.prof, self.args.seed)
         return labeller, calibrate_pose_stage(labeller, calib, self.items["train"], self.prof, inside_fraction, pitches)
 
@@ -277,7 +330,7 @@ class RegistrationExperiment(Experiment):
             for split in self.test_splits:
                 (results if framework == "lcd" else results_d)[split][rep] = r.result[split]
         if self.d_reps:
-            inside_fraction, pitches, calib = self.pose_context
+            inside_fraction, pitches, calib = self._pose_context()
             gt_cal = calibrate_pose_stage(gt_labeller, calib, self.items["train"], prof, inside_fraction, pitches)
         for split in self.test_splits:
             refs = reference_metrics(self.items[split], self.g_pose, args.seed)
@@ -300,8 +353,9 @@ class RegistrationExperiment(Experiment):
         (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
                                                       "selection_split": config["selection_split"], "selected": selected,
                                                       "wall_s": wall, "config": config,
-                                                      # training's last bits depend on it (see the README)
-                                                      "torch_threads": torch.get_num_threads()}, indent=2))
+                                                      # torch threads per row (training's last bits depend on it) and rows at a time
+                                                      "torch_threads": self.variant_threads if self.dist.device.type == "cpu" else torch.get_num_threads(),
+                                                      "workers": self.workers}, indent=2))
         (out / "table.md").write_text(table + "\n")
         print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
               + ", ".join(f"{len(self.items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"

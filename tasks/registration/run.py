@@ -7,14 +7,21 @@ import argparse
 from typing import Dict
 
 from ..experiment import run as run_experiment
+from ..parallel import auto_workers
 from .experiment import RegistrationExperiment
 from .profile import REPRESENTATIONS
 from .seeds import run_seeds
 
 
 def run(args: argparse.Namespace) -> Dict:
-    """One training seed: train, evaluate and report every row (see the package docstring)."""
-    return run_experiment(RegistrationExperiment(args))
+    """One training seed: train, evaluate and report every row (see the package docstring),
+    ``args.workers`` rows at a time (default: one per CPU core, at most one per row; 1 on a GPU)."""
+    exp = RegistrationExperiment(args)
+    workers = getattr(args, "workers", None)
+    if workers is not None and workers < 1:
+        raise SystemExit(f"--workers {workers}: give at least 1 (rows run in process with 1)")
+    exp.workers = workers or auto_workers(len(exp.variants()), exp.dist.device, exp.dist.distributed)
+    return run_experiment(exp, exp.workers)
 
 
 def add_parser(sub) -> None:
@@ -37,5 +44,8 @@ def add_parser(sub) -> None:
     p.add_argument("--min-oracle", type=float, default=None,
                    help="refuse (and redraw) a synthetic world whose retrieval oracle is below this share on a test split (default 0.5)")
     p.add_argument("--frameworks", default="lcd,deepi2p", help="lcd (retrieval), deepi2p (classification + pose solve), or both")
+    p.add_argument("--workers", type=int, default=None,
+                   help="rows trained side by side, each in a process of one torch thread (default: one per CPU core, at most "
+                        "one per row; 1 on a GPU); the numbers do not depend on it")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default="off", help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.set_defaults(fn=lambda a: run_seeds(run, a))

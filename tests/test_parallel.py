@@ -1,0 +1,69 @@
+"""The worker-process runner (tasks.parallel): order, requirements, errors, threads."""
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from tasks.engine import Dist
+from tasks.experiment import Experiment, run
+
+
+class Toy(Experiment):
+    """Three variants; ``c`` reads the file ``a`` writes, ``fail`` raises. Each records the
+    process and torch thread count it ran with."""
+
+    name = "toy"
+    variant_threads = 1
+
+    def __init__(self, folder: str, names=("a", "b", "c")) -> None:
+        self.folder, self.names, self.dist = Path(folder), list(names), Dist("cpu")
+
+    def factory(self):
+        return functools.partial(Toy, str(self.folder), tuple(self.names))
+
+    def variants(self):
+        return self.names
+
+    def requires(self, variant):
+        return ["a"] if variant == "c" else []
+
+    def build(self, variant):
+        return {}
+
+    def init_digest(self, variant, models):
+        return variant
+
+    def stages(self, variant, models):
+        return []
+
+    def evaluate(self, variant, models):
+        if variant == "fail":
+            raise RuntimeError("toy variant broke on purpose")
+        if variant == "c":
+            assert (self.folder / "a.done").exists(), "c ran before a finished"
+        (self.folder / f"{variant}.done").write_text("")
+        return {"pid": os.getpid(), "threads": torch.get_num_threads(), "_private": 1}
+
+    def report(self, runs):
+        return {v: r.result for v, r in runs.items()}
+
+
+def test_workers_run_every_variant_in_order_after_what_it_requires(tmp_path):
+    res = run(Toy(str(tmp_path)), workers=2)
+    assert list(res) == ["a", "b", "c"]  # the report sees the variants in their own order
+    assert all(r["threads"] == 1 for r in res.values()) and all("_private" not in r for r in res.values())
+    assert all(r["pid"] != os.getpid() for r in res.values())  # they ran in the workers
+    before = torch.get_num_threads()
+    (tmp_path / "in").mkdir()
+    inproc = run(Toy(str(tmp_path / "in")), workers=1)
+    assert all(r["pid"] == os.getpid() and r["threads"] == 1 for r in inproc.values())
+    assert torch.get_num_threads() == before  # the pin is undone after each variant
+
+
+def test_a_failing_variant_stops_the_run_with_its_error(tmp_path):
+    with pytest.raises(SystemExit, match="variant fail failed in a worker process(.|\n)*toy variant broke on purpose"):
+        run(Toy(str(tmp_path), ("a", "fail", "b")), workers=2)
