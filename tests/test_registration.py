@@ -484,3 +484,25 @@ def test_worker_scheduling_starts_the_critical_chain_first():
     assert prio == {"a": 3.0, "b": 2.5, "c": 2.0, "d": 1.0}  # a heads the chain a -> c -> d, so it starts before b
     with pytest.raises(ValueError, match="cycle"):
         chain_priority(["x", "y"], {"x": ["y"], "y": ["x"]}.__getitem__, lambda v: 1.0)
+
+
+def test_a_worker_writes_into_the_parents_default_output_folder(tmp_path, monkeypatch):
+    """Without ``--out`` the folder is named by the time; a worker re-created later must use
+    the parent's folder, not name a new one (DeepI2P + EP2T reads LCD's files from it)."""
+    from tasks.data.cli import build
+    from tasks.registration import RegistrationExperiment
+    from tasks.synthetic.cli import run_preset
+
+    run_preset("e2p", tmp_path / "raw", seed=0, tiny=True, duration=0.6)
+    build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
+                                                 "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32, scene_points=128)
+    monkeypatch.chdir(tmp_path)
+    args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=None, work=str(tmp_path), reps="gray", epochs=1,
+                              protocol="strict", seed=0, ablation=False, amp="off", train_seed=None, fn=lambda a: None)
+    parent = RegistrationExperiment(args)
+    import time as _time
+
+    monkeypatch.setattr(_time, "strftime", lambda fmt, *a: "a-later-second")
+    worker = parent.factory()()
+    assert worker.out == parent.out and (parent.out / "config.json").exists()
+    assert not (tmp_path / "runs" / "registration" / "a-later-second").exists()

@@ -134,8 +134,10 @@ class RegistrationExperiment(Experiment):
 
     # --- rows in worker processes (tasks.parallel) ----------------------------------------
     def factory(self):
-        """This experiment re-created in a worker (its options without the command's callback)."""
+        """This experiment re-created in a worker: its options without the command's callback,
+        and this run's output folder (a default one is named by the time it was made)."""
         args = argparse.Namespace(**{k: v for k, v in vars(self.args).items() if not callable(v)})
+        args.out = str(self.out)
         return functools.partial(RegistrationExperiment, args, worker=True)
 
     def requires(self, variant: str) -> List[str]:
