@@ -1,14 +1,14 @@
 """Rendering views of a scene: irradiance, depth and surface points per pixel; GT flow."""
 from __future__ import annotations
 
-import contextlib
-from typing import Dict, Iterator
+from typing import ContextManager, Dict
 
 import numpy as np
 import torch
 
 from adapters.geometry import invert
 
+from ..parallel import pinned_threads
 from .geometry import Pinhole, apply_linear
 from .scene import Scene
 
@@ -23,17 +23,9 @@ from .scene import Scene
 RENDER_THREADS = 2
 
 
-@contextlib.contextmanager
-def render_threads(n: int = RENDER_THREADS) -> Iterator[None]:
+def render_threads(n: int = RENDER_THREADS) -> ContextManager[None]:
     """Run the block with ``n`` torch intra-op threads, then restore the caller's count."""
-    old = torch.get_num_threads()
-    if old != n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if old != n:
-            torch.set_num_threads(old)
+    return pinned_threads(n)
 
 
 class Renderer:

@@ -83,9 +83,8 @@ class Lidar:
         o = torch.from_numpy(T_wl[:3, 3]).float().expand_as(d)
         with render_threads():  # the same bits on every machine (see RENDER_THREADS)
             hit = self.scene.intersect(o, d)
-        r = hit["t"].numpy().astype(np.float64) + self.rng.normal(0, self.cfg.range_noise, len(d))
-        ok = (r > self.cfg.min_range) & (r < self.cfg.max_range)
-        pts = self.dirs[ok] * r[ok, None]
-        with render_threads():
+            r = hit["t"].numpy().astype(np.float64) + self.rng.normal(0, self.cfg.range_noise, len(d))
+            ok = (r > self.cfg.min_range) & (r < self.cfg.max_range)
+            pts = self.dirs[ok] * r[ok, None]
             intensity = np.clip(self.scene.albedo(hit["point"][ok]).numpy(), 0, 1)
         return np.concatenate([pts, intensity[:, None]], 1).astype(np.float32)
