@@ -6,6 +6,7 @@
     python -m tasks.benchmark frustum        # E2P frustum selection vs projection
     python -m tasks.benchmark gpu            # on a CUDA machine: CUDA tests, EP2T at B=1/8, bf16 steps
     python -m tasks.benchmark worlds --seeds 0-9   # synthetic registration worlds: queries, oracle, floor, ceiling
+    python -m tasks.benchmark speeds --seeds 0-9   # flow / reconstruction sequences: image speed per world, drawn vs timed
 """
 from __future__ import annotations
 
@@ -88,6 +89,7 @@ def main(argv: List[str] | None = None) -> int:
     from .bench_frustum import add_parser as add_frustum
     from .bench_gpu import add_parser as add_gpu
     from .bench_synth import add_parser as add_synth
+    from .bench_speeds import add_parser as add_speeds
     from .bench_worlds import add_parser as add_worlds
 
     add_ep2t(sub)
@@ -95,6 +97,7 @@ def main(argv: List[str] | None = None) -> int:
     add_frustum(sub)
     add_gpu(sub)
     add_worlds(sub)
+    add_speeds(sub)
     args = parser.parse_args(argv)
     args.fn(args)
     return 0

@@ -251,3 +251,58 @@ def test_scene_radius_coverage_matches_the_cache_and_is_chosen_on_validation(tmp
     assert choose_radius(cov) == 6.0 or cov[6.0]["empty"] > 0
     assert choose_radius({4.0: {"empty": 2, "inside_share": 0.3}, 6.0: {"empty": 0, "inside_share": 0.1},
                           8.0: {"empty": 0, "inside_share": 0.1}}) == 6.0
+
+
+def test_speed_matched_paths_move_the_image_equally_fast():
+    """Independent random paths differ several-fold in image motion; timed by
+    ``speed_matched_trajectory`` they keep their shape and all give the target mean flow
+    (measured on every frame interval, as the written GT flow is), and a path that cannot
+    reach the target is flown whole and reported clipped."""
+    from tasks.synthetic.cli import _tiny_camera
+    from tasks.synthetic.render import Renderer, flow_from_depth
+    from tasks.synthetic.scene import Scene
+    from tasks.synthetic.world import Conditions, ImageSpeed, flight_trajectory, image_speed, speed_matched_trajectory
+
+    cam, dur = _tiny_camera(), 0.6
+    cond = Conditions.preset("normal", dur)
+    rate = cond.frames.rate
+    spec = ImageSpeed(coarse=24, fine=32, samples=8)
+    target = spec.target_px(cam, cond)
+
+    def every_frame(scene, traj):  # the written data's mean flow: every frame interval of the recording
+        ren = Renderer(scene, cam)
+        ts = np.arange(0.5 / rate, dur, 1 / rate)
+        return np.mean([np.hypot(*flow_from_depth(cam, ren.render(traj.pose(t))["depth"], traj.pose(t), traj.pose(min(t + 1 / rate, dur)))).mean()
+                        for t in ts])
+
+    raw, timed = [], []
+    for world, seed in ((0, 1), (11, 111), (11, 112), (1, 12)):
+        scene = Scene.room(world)
+        plain = flight_trajectory(scene, cond, seed)
+        raw.append(image_speed(scene, cam, plain, dur, rate, 8))
+        traj, info = speed_matched_trajectory(scene, cam, cond, seed, spec)
+        np.testing.assert_array_equal(traj.waypoints, plain.waypoints)  # the same path, timed anew
+        np.testing.assert_array_equal(traj.targets, plain.targets)
+        assert not info["clipped"] and info["target_px_per_frame"] == pytest.approx(target, abs=1e-4)
+        timed.append(every_frame(scene, traj))
+    assert max(raw) / min(raw) > 2  # the unfairness being removed
+    assert all(abs(v / target - 1) < 0.15 for v in timed), (timed, target)
+    # the challenging conditions' speed factor doubles the target
+    fast = Conditions.preset("challenging", dur)
+    assert spec.target_px(cam, fast) == pytest.approx(2 * target)
+    # an unreachable target: the whole path in the recording's time, reported clipped
+    scene = Scene.room(0)
+    traj, info = speed_matched_trajectory(scene, cam, cond, 1, ImageSpeed(target=1.0, coarse=12, fine=12, samples=4))
+    assert info["clipped"] and traj.duration == pytest.approx(dur) and info["pilot_px_per_frame"] < info["target_px_per_frame"]
+
+
+def test_flow_and_recon_presets_record_their_image_speed(tmp_path):
+    """Every flow sequence's manifest entry holds the pilot and the written GT flow's mean
+    speed, and train, validation and test agree within 15 % of the target."""
+    from tasks.synthetic.cli import run_preset
+
+    info = run_preset("flow", tmp_path, seed=11, tiny=True, duration=0.5)
+    speeds = {n: (q["image_speed"]["target_px_per_frame"], q["gt_flow_px_per_frame"]) for n, q in info["sequences"].items()}
+    assert set(speeds) == {"flow_train", "flow_val", "flow_test"}
+    assert all(abs(gt / t - 1) < 0.15 for t, gt in speeds.values()), speeds
+    assert "gt_flow_px_per_frame" in (tmp_path / "MANIFEST.md").read_text()

@@ -15,6 +15,10 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
   (as ECD's scenes are): ``recon_seq1``, ``recon_seq4``, ``recon_seq5`` (train, as ECD's
   several training sequences), ``recon_seq6`` (validation: model selection), ``recon_seq3``
   (test), ``recon_seq2`` (challenging test).
+  The flow and recon sequences are independent random paths, each retimed to one image speed
+  (``tasks.synthetic.world.ImageSpeed``: 1.5 px of mean GT flow per frame at normal speed on
+  the DAVIS lens), so that train, validation and test move the image equally fast in every
+  world; each sequence's ``image_speed`` and ``gt_flow_px_per_frame`` in the manifest say so.
 * ``recognition``: an N-Caltech101-like tree of ``.bin`` files and an N-Cars-like tree of
   ``.dat`` files.
 Every preset writes ``manifest.json`` / ``MANIFEST.md`` and a figure per sequence.
@@ -25,7 +29,7 @@ import dataclasses
 import hashlib
 import time
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -35,7 +39,8 @@ from .geometry import Pinhole
 from .render import render_threads
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
-from .world import Conditions, EventRate, flight_trajectory, log_variation, record_sequence, sequence_figure, write_manifest
+from .world import (Conditions, EventRate, ImageSpeed, flight_trajectory, log_variation, record_sequence, sequence_figure,
+                    speed_matched_trajectory, write_manifest)
 from .writers import write_ecd, write_mvsec, write_pcd, write_vector
 
 PRESETS = ("e2p", "flow", "recon", "recognition")
@@ -50,7 +55,7 @@ def _bar(total: float, desc: str):
                     bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
 
 
-def _record(scene, camera, cond, seed, desc, base_seed=None) -> Dict:
+def _record(scene, camera, cond, seed, desc, base_seed=None, trajectory=None) -> Dict:
     bar = _bar(cond.duration, desc)
     last = [0.0]
 
@@ -58,7 +63,7 @@ def _record(scene, camera, cond, seed, desc, base_seed=None) -> Dict:
         bar.update(t - last[0])
         last[0] = t
 
-    rec = record_sequence(scene, camera, cond, seed, progress=progress, base_seed=base_seed)
+    rec = record_sequence(scene, camera, cond, seed, progress=progress, base_seed=base_seed, trajectory=trajectory)
     bar.close()
     return rec
 
@@ -75,9 +80,42 @@ def _seq_info(rec: Dict, cond: Conditions) -> Dict:
             "events_sha1": events_fingerprint(ev)}
 
 
+def gt_flow_speed(flow: np.ndarray) -> float:
+    """Mean GT flow magnitude (px per frame interval) of ``flow [N, 2, H, W]`` over all
+    frames and pixels (the written data's own check of :class:`ImageSpeed`'s pilot)."""
+    return round(float(np.hypot(flow[:, 0], flow[:, 1]).mean()), 4) if len(flow) else 0.0
+
+
 def events_fingerprint(events: np.ndarray) -> str:
     """SHA-1 (first 16 hex digits) of an event array's bytes: equal iff the events are bit-identical."""
     return hashlib.sha1(np.ascontiguousarray(events).tobytes()).hexdigest()[:16]
+
+
+def sequence_plan(preset: str, seed: int, attempt: int = 0) -> List[Tuple[str, str, int]]:
+    """``(name, conditions, path seed)`` of every sequence a sequence preset records, in order."""
+    paths = seed + 100_000 * attempt
+    if preset == "e2p":
+        names = [(f"indoor_flying{i}", "normal", paths * 10 + i) for i in (1, 2, 3, 4)]
+        names.append(("indoor_flying4_challenging", "challenging", paths * 10 + 4))
+        # the validation flight last, from a seed of its own: flights 1-4 stay those of earlier versions
+        names.append(("indoor_flying5", "normal", paths * 10 + 5))
+        return names
+    if preset == "flow":
+        return [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3)]
+    if preset == "recon":
+        return [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
+                ("recon_seq3", "normal", seed * 10 + 3), ("recon_seq4", "normal", seed * 10 + 4),
+                ("recon_seq5", "normal", seed * 10 + 5), ("recon_seq6", "normal", seed * 10 + 6)]
+    raise ValueError(f"preset {preset!r} records no sequences (one of 'e2p', 'flow', 'recon')")
+
+
+def preset_scene(preset: str, seed: int, hdr: bool = False) -> Scene:
+    """The room of a sequence preset's world ``seed`` (``hdr``: with the challenging emitters)."""
+    # ECD's sequences (shapes, poster, boxes, dynamic) are textured almost everywhere; the
+    # reconstruction preset's room is too (posters over ~half of the surface, stronger
+    # contrast), so a mean image is no longer a near-perfect guess of every frame.
+    texture = dict(patch_level=0.0, stripe_contrast=0.5) if preset == "recon" else {}
+    return dataclasses.replace(Scene.room(seed, hdr=hdr), **texture)
 
 
 def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None, attempt: int = 0) -> Dict:
@@ -109,24 +147,9 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
     if duration is not None:
         dur = float(duration)
     if preset in ("e2p", "flow", "recon"):
-        # ECD's sequences (shapes, poster, boxes, dynamic) are textured almost everywhere; the
-        # reconstruction preset's room is too (posters over ~half of the surface, stronger
-        # contrast), so a mean image is no longer a near-perfect guess of every frame.
-        texture = dict(patch_level=0.0, stripe_contrast=0.5) if preset == "recon" else {}
-        scene = dataclasses.replace(Scene.room(seed), **texture)
-        names: List = []
+        scene = preset_scene(preset, seed)
         paths = seed + 100_000 * attempt  # the seed the flights' paths are drawn from
-        if preset == "e2p":
-            names = [(f"indoor_flying{i}", "normal", paths * 10 + i) for i in (1, 2, 3, 4)]
-            names.append(("indoor_flying4_challenging", "challenging", paths * 10 + 4))
-            # the validation flight last, from a seed of its own: flights 1-4 stay those of earlier versions
-            names.append(("indoor_flying5", "normal", paths * 10 + 5))
-        elif preset == "flow":
-            names = [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3)]
-        else:
-            names = [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
-                     ("recon_seq3", "normal", seed * 10 + 3), ("recon_seq4", "normal", seed * 10 + 4),
-                     ("recon_seq5", "normal", seed * 10 + 5), ("recon_seq6", "normal", seed * 10 + 6)]
+        names = sequence_plan(preset, seed, attempt)
         sensor = {}
         if preset == "e2p":
             # one sensor threshold per world, set by a pilot along the base path, so that every
@@ -144,9 +167,16 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
             cond = Conditions.preset(cond_name, dur)
             if sensor:
                 cond = dataclasses.replace(cond, sim=dataclasses.replace(cond.sim, **sensor))
-            sc = dataclasses.replace(Scene.room(seed, hdr=True), **texture) if cond.hdr else scene
-            # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
-            rec = _record(sc, camera, cond, s, name, base_seed=paths * 10 + 7 if preset == "e2p" else None)
+            sc = preset_scene(preset, seed, hdr=True) if cond.hdr else scene
+            speed = None
+            if preset == "e2p":
+                # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
+                rec = _record(sc, camera, cond, s, name, base_seed=paths * 10 + 7)
+            else:
+                # independent paths, each retimed to one image speed: train, validation and test
+                # (and every world) then differ in what they see, not in how fast it moves
+                traj, speed = speed_matched_trajectory(sc, camera, cond, s, ImageSpeed())
+                rec = _record(sc, camera, cond, s, name, trajectory=traj)
             first = first or rec
             if preset == "recon":
                 write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
@@ -156,6 +186,9 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
                             camera, T_CAM_LIDAR)
             sequence_figure(out / f"{name}.png", rec, camera, title=f"{preset}: {name} ({cond_name})")
             info["sequences"][name] = _seq_info(rec, cond)
+            if speed is not None:
+                info["sequences"][name]["image_speed"] = speed
+                info["sequences"][name]["gt_flow_px_per_frame"] = gt_flow_speed(rec["flow"])
         dense = scene.sample_surface(np.random.default_rng(seed), density=50 if tiny else 400)
         write_pcd(out / "dense_map.pcd", dense)
         info["dense_map_points"] = int(len(dense))

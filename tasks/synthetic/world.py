@@ -5,7 +5,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -141,18 +141,115 @@ def log_variation(scene: Scene, camera: Pinhole, traj: Trajectory, duration: flo
     return total / rate.samples
 
 
+@dataclasses.dataclass(frozen=True)
+class ImageSpeed:
+    """How the flow and reconstruction presets time their independent paths so that every
+    sequence of every world moves the image equally fast.
+
+    Random paths through a room differ several-fold in image motion: one that faces the far
+    wall moves the image slowly, one that skims a near wall fast (mean GT flow 1.1-10 px per
+    frame over the paths of worlds 0-2 and 11 before this timing). A network trained on a fast
+    path and tested on a slow one over-predicts, so the comparison would measure the paths,
+    not the networks. Each path is therefore timed so that its recording has a mean flow of
+    ``target * fx * conditions.speed`` pixels per frame interval: 1.5 px for the DAVIS
+    346x260 lens at normal speed, the regime of world 0's paths (1.2-1.7 px) on which the
+    flow and reconstruction settings were developed; the challenging conditions' speed
+    factor doubles it. The target is an angle (rad per frame interval), so a ``--tiny``
+    camera keeps the same motion relative to its field of view."""
+
+    target: float = 1.5 / 226.4  # mean |flow| / fx per frame interval
+    coarse: int = 48  # image-speed samples along the whole path (to bracket the end point)
+    fine: int = 64  # samples over the bracketed part (to place the end point)
+    step: float = 0.01  # spline-parameter step of one sample's flow
+    samples: int = 32  # frame pairs of the check on the timed path (:func:`image_speed`)
+
+    def target_px(self, camera: Pinhole, conditions: "Conditions") -> float:
+        return self.target * camera.fx * conditions.speed
+
+
+def image_speed(scene: Scene, camera: Pinhole, traj: Trajectory, duration: float, rate: float, samples: int) -> float:
+    """Mean GT flow magnitude (px per frame interval ``1 / rate``) over all pixels of
+    ``samples`` frames evenly spread over ``[0, duration]``, as :func:`record_sequence`
+    computes its flow."""
+    renderer = Renderer(scene, camera)
+    total = 0.0
+    for t in (np.arange(samples) + 0.5) / samples * (duration - 1.0 / rate):
+        t0, t1 = float(t), float(t) + 1.0 / rate
+        flow = flow_from_depth(camera, renderer.render(traj.pose(t0))["depth"], traj.pose(t0), traj.pose(t1))
+        total += float(np.hypot(flow[0], flow[1]).mean())
+    return total / samples
+
+
+def _image_distance(renderer: Renderer, camera: Pinhole, traj: Trajectory, u: np.ndarray, step: float) -> np.ndarray:
+    """Cumulative image motion ``D(u)`` (px; ``D(u[0]) = 0``) along ``traj``'s spline
+    parameter ``u`` [N] (increasing): the trapezoidal integral of the mean flow magnitude per
+    unit ``u``, each sample a flow over ``step``. ``traj.duration`` must be ``P - 1`` (time = ``u``)."""
+    rate = np.empty(len(u))
+    for i, ui in enumerate(u):
+        a, b = float(ui), float(ui) + step
+        flow = flow_from_depth(camera, renderer.render(traj.pose(a))["depth"], traj.pose(a), traj.pose(b))
+        rate[i] = np.hypot(flow[0], flow[1]).mean() / step
+    return np.concatenate([[0.0], np.cumsum(np.diff(u) * (rate[1:] + rate[:-1]) / 2)])
+
+
+def speed_matched_trajectory(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
+                             spec: ImageSpeed = ImageSpeed()) -> Tuple[Trajectory, Dict]:
+    """A random path through ``scene`` (drawn from ``seed``), timed so that its recording of
+    ``conditions.duration`` s has a mean GT flow of ``spec.target_px`` per frame interval
+    (see :class:`ImageSpeed`).
+
+    The path is flown at a constant rate of its spline parameter ``u`` (as every
+    :class:`Trajectory`), from ``u = 0`` to an end point ``U``. The recording's mean flow per
+    frame is then the image motion accumulated over ``[0, U]``, divided by its frame count,
+    and that accumulated motion ``D(U)`` grows with ``U``: the end point is the one solution
+    of ``D(U) = target * frames``, placed by a coarse then a fine sampling of ``D``, and the
+    path's duration is set so that ``U`` is reached at the recording's end. A path whose
+    whole length moves the image less is flown whole and reported ``clipped``. The returned
+    dict (for the manifest) also holds a check: :func:`image_speed` measured on the timed
+    path."""
+    lo, hi = scene.free_space()
+    c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
+    dur, rate = conditions.duration, conditions.frames.rate
+    u_max = float(conditions.n_waypoints - 1)
+    # the path :func:`flight_trajectory` draws from ``seed`` (the same waypoints and targets), timed anew
+    traj = Trajectory.random(np.random.default_rng(seed), c - half, c + half, u_max, conditions.n_waypoints,
+                             look_spread=conditions.look_spread)
+    need = spec.target_px(camera, conditions) * dur * rate  # px of image motion over the recording
+    renderer = Renderer(scene, camera)
+    hi_u = u_max
+    for n in (spec.coarse, spec.fine):
+        u = np.linspace(0.0, hi_u, n)
+        dist = _image_distance(renderer, camera, traj, u, spec.step)
+        if dist[-1] < need:  # the bracket's end moves the image too little (whole path: clipped)
+            end = hi_u
+            if hi_u >= u_max:
+                break
+            continue
+        k = int(np.searchsorted(dist, need))  # dist[k-1] < need <= dist[k]
+        end = float(np.interp(need, dist[k - 1:k + 1], u[k - 1:k + 1])) if k > 0 else float(u[0])
+        hi_u = min(u_max, u[min(k + 1, n - 1)] * 1.05)  # the fine pass covers the coarse bracket
+    clipped = bool(end >= u_max and dist[-1] < need)
+    traj.duration = dur * u_max / max(end, 1e-9)
+    check = image_speed(scene, camera, traj, dur, rate, spec.samples)
+    info = {"target_px_per_frame": round(need / (dur * rate), 4), "pilot_px_per_frame": round(check, 4),
+            "path_end_u": round(end, 4), "path_duration_s": round(traj.duration, 4), "clipped": clipped}
+    return traj, info
+
+
 def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
                     progress: Optional[Callable[[float], None]] = None, lidar: bool = True,
-                    base_seed: Optional[int] = None, flights: RepeatedFlights = RepeatedFlights()) -> Dict[str, np.ndarray]:
+                    base_seed: Optional[int] = None, flights: RepeatedFlights = RepeatedFlights(),
+                    trajectory: Optional[Trajectory] = None) -> Dict[str, np.ndarray]:
     """Simulate one sequence: events, frames, depth, flow, poses, LiDAR scans.
 
     With ``base_seed`` the path is a shared base path (drawn from ``base_seed``), flown as
     one of several repeated flights (:func:`repeated_flight`, jitter drawn from ``seed``):
     like MVSEC's indoor_flying1-4, repeated flights through the same room, at
-    ``flights.speed`` m/s (times ``conditions.speed``). Returns numpy arrays; times in
-    seconds from the sequence start.
+    ``flights.speed`` m/s (times ``conditions.speed``). A given ``trajectory`` (e.g. from
+    :func:`speed_matched_trajectory`) replaces the path; ``seed`` still seeds the sensors.
+    Returns numpy arrays; times in seconds from the sequence start.
     """
-    traj = flight_trajectory(scene, conditions, seed, base_seed, flights)
+    traj = trajectory if trajectory is not None else flight_trajectory(scene, conditions, seed, base_seed, flights)
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}
