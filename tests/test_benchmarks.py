@@ -36,11 +36,11 @@ def test_speeds_benchmark_prints_drawn_and_timed_spread(tmp_path):
 
     out = tmp_path / "speeds.json"
     r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "speeds", "--seeds", "11", "--presets", "flow", "--tiny",
-                        "--duration", "0.5", "--samples", "6", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        "--duration", "0.5", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "fastest/slowest drawn" in r.stdout and "timed fastest/slowest" in r.stdout
     rows = json.loads(out.read_text())["sequences"]
     assert [q["sequence"] for q in rows] == ["flow_train", "flow_test", "flow_val"]
     drawn = [q["drawn px/frame"] for q in rows]
     timed = [q["timed px/frame"] for q in rows]
-    assert max(timed) / min(timed) < max(drawn) / min(drawn) and all(abs(t / rows[0]["target"] - 1) < 0.2 for t in timed)
+    assert max(timed) / min(timed) < max(drawn) / min(drawn) and all(abs(t / rows[0]["target"] - 1) <= 0.15 for t in timed)

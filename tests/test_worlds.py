@@ -285,11 +285,16 @@ def test_speed_matched_paths_move_the_image_equally_fast():
         np.testing.assert_array_equal(traj.targets, plain.targets)
         assert not info["clipped"] and info["target_px_per_frame"] == pytest.approx(target, abs=1e-4)
         timed.append(every_frame(scene, traj))
+        assert info["recording_px_per_frame"] == pytest.approx(timed[-1], abs=1e-4)  # the manifest's check is the written flow's mean
     assert max(raw) / min(raw) > 2  # the unfairness being removed
     assert all(abs(v / target - 1) < 0.15 for v in timed), (timed, target)
     # the challenging conditions' speed factor doubles the target
     fast = Conditions.preset("challenging", dur)
     assert spec.target_px(cam, fast) == pytest.approx(2 * target)
+    # a crude first estimate (2 samples of the image distance) misses; the every-frame check refines it
+    scene = Scene.room(11)
+    traj, info = speed_matched_trajectory(scene, cam, cond, 111, ImageSpeed(coarse=2, fine=2, samples=4))
+    assert info["refine_steps"] > 0 and abs(every_frame(scene, traj) / target - 1) <= 0.15 and not info["clipped"]
     # an unreachable target: the whole path in the recording's time, reported clipped
     scene = Scene.room(0)
     traj, info = speed_matched_trajectory(scene, cam, cond, 1, ImageSpeed(target=1.0, coarse=12, fine=12, samples=4))

@@ -155,13 +155,17 @@ class ImageSpeed:
     346x260 lens at normal speed, the regime of world 0's paths (1.2-1.7 px) on which the
     flow and reconstruction settings were developed; the challenging conditions' speed
     factor doubles it. The target is an angle (rad per frame interval), so a ``--tiny``
-    camera keeps the same motion relative to its field of view."""
+    camera keeps the same motion relative to its field of view. The timing is checked on every
+    frame of the recording (:func:`recording_speed`) and refined until its mean flow is within
+    ``tolerance`` of the target; the manifest records both."""
 
     target: float = 1.5 / 226.4  # mean |flow| / fx per frame interval
     coarse: int = 48  # image-speed samples along the whole path (to bracket the end point)
     fine: int = 64  # samples over the bracketed part (to place the end point)
     step: float = 0.01  # spline-parameter step of one sample's flow
-    samples: int = 32  # frame pairs of the check on the timed path (:func:`image_speed`)
+    samples: int = 32  # frame pairs of the quick check on the timed path (:func:`image_speed`)
+    tolerance: float = 0.15  # accepted relative error of the recording's mean flow (every frame)
+    refine_steps: int = 10  # at most this many bisection steps when the first end point misses
 
     def target_px(self, camera: Pinhole, conditions: "Conditions") -> float:
         return self.target * camera.fx * conditions.speed
@@ -178,6 +182,17 @@ def image_speed(scene: Scene, camera: Pinhole, traj: Trajectory, duration: float
         flow = flow_from_depth(camera, renderer.render(traj.pose(t0))["depth"], traj.pose(t0), traj.pose(t1))
         total += float(np.hypot(flow[0], flow[1]).mean())
     return total / samples
+
+
+def recording_speed(scene: Scene, camera: Pinhole, traj: Trajectory, conditions: Conditions, stride: int = 1) -> float:
+    """Mean GT flow magnitude (px per frame interval) over all pixels of every ``stride``-th
+    frame of a recording along ``traj``: the frames and flows :func:`record_sequence` writes
+    (``stride=1`` gives the written GT flow's mean exactly)."""
+    renderer = Renderer(scene, camera)
+    dur, rate = conditions.duration, conditions.frames.rate
+    ts = np.arange(0.5 / rate, dur, 1 / rate)[::stride]
+    return float(np.mean([np.hypot(*flow_from_depth(camera, renderer.render(traj.pose(float(t)))["depth"], traj.pose(float(t)),
+                                                     traj.pose(min(float(t) + 1 / rate, dur)))).mean() for t in ts])) if len(ts) else 0.0
 
 
 def _image_distance(renderer: Renderer, camera: Pinhole, traj: Trajectory, u: np.ndarray, step: float) -> np.ndarray:
@@ -203,10 +218,11 @@ def speed_matched_trajectory(scene: Scene, camera: Pinhole, conditions: Conditio
     frame is then the image motion accumulated over ``[0, U]``, divided by its frame count,
     and that accumulated motion ``D(U)`` grows with ``U``: the end point is the one solution
     of ``D(U) = target * frames``, placed by a coarse then a fine sampling of ``D``, and the
-    path's duration is set so that ``U`` is reached at the recording's end. A path whose
-    whole length moves the image less is flown whole and reported ``clipped``. The returned
-    dict (for the manifest) also holds a check: :func:`image_speed` measured on the timed
-    path."""
+    path's duration is set so that ``U`` is reached at the recording's end; every frame of the
+    recording then checks it, and a miss is refined by bisection (:func:`_refine_end`). A path
+    whose whole length moves the image less is flown whole and reported ``clipped``. The
+    returned dict (for the manifest) holds the target, the recording's mean flow, the refinement
+    steps and a quick check (:func:`image_speed`)."""
     lo, hi = scene.free_space()
     c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
     dur, rate = conditions.duration, conditions.frames.rate
@@ -228,12 +244,67 @@ def speed_matched_trajectory(scene: Scene, camera: Pinhole, conditions: Conditio
         k = int(np.searchsorted(dist, need))  # dist[k-1] < need <= dist[k]
         end = float(np.interp(need, dist[k - 1:k + 1], u[k - 1:k + 1])) if k > 0 else float(u[0])
         hi_u = min(u_max, u[min(k + 1, n - 1)] * 1.05)  # the fine pass covers the coarse bracket
-    clipped = bool(end >= u_max and dist[-1] < need)
+    target = need / (dur * rate)
+    end, recorded, steps = _refine_end(scene, camera, traj, conditions, end, target, spec)
+    clipped = bool(end >= u_max and recorded < target * (1 - spec.tolerance))
     traj.duration = dur * u_max / max(end, 1e-9)
     check = image_speed(scene, camera, traj, dur, rate, spec.samples)
-    info = {"target_px_per_frame": round(need / (dur * rate), 4), "pilot_px_per_frame": round(check, 4),
+    info = {"target_px_per_frame": round(target, 4), "pilot_px_per_frame": round(check, 4),
+            "recording_px_per_frame": round(recorded, 4), "refine_steps": steps,
             "path_end_u": round(end, 4), "path_duration_s": round(traj.duration, 4), "clipped": clipped}
     return traj, info
+
+
+def _refine_end(scene: Scene, camera: Pinhole, traj: Trajectory, conditions: Conditions, end: float, target: float,
+                spec: ImageSpeed) -> Tuple[float, float, int]:
+    """The end point ``U`` checked on every frame of the recording (:func:`recording_speed`):
+    kept when its mean flow is within ``spec.tolerance`` of ``target``, otherwise bracketed and
+    bisected (in ``log U``; the recording's flow grows with ``U``) until it is. The sampled
+    image distance misses when the flow is dominated by a few close surfaces passing by.
+    Returns ``(U, recording's mean flow, bisection steps)``."""
+    dur = conditions.duration
+    u_max = float(len(traj.waypoints) - 1)
+
+    def speed(u: float) -> float:
+        traj.duration = dur * u_max / max(u, 1e-9)
+        return recording_speed(scene, camera, traj, conditions)
+
+    m = speed(end)
+    if abs(m / target - 1) <= spec.tolerance:
+        return end, m, 0
+    # a bracket [lo, hi] with speed(lo) < target < speed(hi), widened by factors of 2
+    lo, hi, m_lo, m_hi = (end, None, m, None) if m < target else (None, end, None, m)
+    steps = 0
+    while steps < spec.refine_steps and (lo is None or hi is None):
+        steps += 1
+        if hi is None:
+            u = min(2 * lo, u_max)
+            mu = speed(u)
+            if mu >= target:
+                hi, m_hi = u, mu
+            elif u >= u_max:  # the whole path is too slow: flown whole (clipped)
+                return u, mu, steps
+            else:
+                lo, m_lo = u, mu
+        else:
+            u = hi / 2
+            mu = speed(u)
+            if mu <= target:
+                lo, m_lo = u, mu
+            else:
+                hi, m_hi = u, mu
+    best = min(((u, mu) for u, mu in ((lo, m_lo), (hi, m_hi)) if u is not None), key=lambda x: abs(x[1] / target - 1))
+    while steps < spec.refine_steps and abs(best[1] / target - 1) > spec.tolerance and lo is not None and hi is not None:
+        steps += 1
+        u = float(np.sqrt(lo * hi))
+        mu = speed(u)
+        if mu < target:
+            lo, m_lo = u, mu
+        else:
+            hi, m_hi = u, mu
+        if abs(mu / target - 1) < abs(best[1] / target - 1):
+            best = (u, mu)
+    return best[0], best[1], steps
 
 
 def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed: int,
