@@ -175,35 +175,35 @@ def image_speed(scene: Scene, camera: Pinhole, traj: Trajectory, duration: float
     """Mean GT flow magnitude (px per frame interval ``1 / rate``) over all pixels of
     ``samples`` frames evenly spread over ``[0, duration]``, as :func:`record_sequence`
     computes its flow."""
-    renderer = Renderer(scene, camera)
-    total = 0.0
-    for t in (np.arange(samples) + 0.5) / samples * (duration - 1.0 / rate):
-        t0, t1 = float(t), float(t) + 1.0 / rate
-        flow = flow_from_depth(camera, renderer.render(traj.pose(t0))["depth"], traj.pose(t0), traj.pose(t1))
-        total += float(np.hypot(flow[0], flow[1]).mean())
-    return total / samples
+    t0 = (np.arange(samples) + 0.5) / samples * (duration - 1.0 / rate)
+    return sum(float(m) for m in _mean_flows(Renderer(scene, camera), camera, traj, t0, t0 + 1.0 / rate)) / samples
+
+
+def _mean_flows(renderer: Renderer, camera: Pinhole, traj: Trajectory, t0: np.ndarray, t1: np.ndarray) -> List[np.floating]:
+    """Mean GT flow magnitude over all pixels from ``traj``'s pose at each ``t0`` to the one at
+    the matching ``t1`` (:func:`flow_from_depth` on the depth rendered at ``t0``)."""
+    out = []
+    for a, b in zip(t0, t1):
+        a, b = float(a), float(b)
+        flow = flow_from_depth(camera, renderer.render(traj.pose(a))["depth"], traj.pose(a), traj.pose(b))
+        out.append(np.hypot(flow[0], flow[1]).mean())
+    return out
 
 
 def recording_speed(scene: Scene, camera: Pinhole, traj: Trajectory, conditions: Conditions, stride: int = 1) -> float:
     """Mean GT flow magnitude (px per frame interval) over all pixels of every ``stride``-th
     frame of a recording along ``traj``: the frames and flows :func:`record_sequence` writes
     (``stride=1`` gives the written GT flow's mean exactly)."""
-    renderer = Renderer(scene, camera)
     dur, rate = conditions.duration, conditions.frames.rate
     ts = np.arange(0.5 / rate, dur, 1 / rate)[::stride]
-    return float(np.mean([np.hypot(*flow_from_depth(camera, renderer.render(traj.pose(float(t)))["depth"], traj.pose(float(t)),
-                                                     traj.pose(min(float(t) + 1 / rate, dur)))).mean() for t in ts])) if len(ts) else 0.0
+    return float(np.mean(_mean_flows(Renderer(scene, camera), camera, traj, ts, np.minimum(ts + 1 / rate, dur)))) if len(ts) else 0.0
 
 
 def _image_distance(renderer: Renderer, camera: Pinhole, traj: Trajectory, u: np.ndarray, step: float) -> np.ndarray:
     """Cumulative image motion ``D(u)`` (px; ``D(u[0]) = 0``) along ``traj``'s spline
     parameter ``u`` [N] (increasing): the trapezoidal integral of the mean flow magnitude per
     unit ``u``, each sample a flow over ``step``. ``traj.duration`` must be ``P - 1`` (time = ``u``)."""
-    rate = np.empty(len(u))
-    for i, ui in enumerate(u):
-        a, b = float(ui), float(ui) + step
-        flow = flow_from_depth(camera, renderer.render(traj.pose(a))["depth"], traj.pose(a), traj.pose(b))
-        rate[i] = np.hypot(flow[0], flow[1]).mean() / step
+    rate = np.array([m / step for m in _mean_flows(renderer, camera, traj, u, u + step)], dtype=np.float64)
     return np.concatenate([[0.0], np.cumsum(np.diff(u) * (rate[1:] + rate[:-1]) / 2)])
 
 
@@ -223,13 +223,12 @@ def speed_matched_trajectory(scene: Scene, camera: Pinhole, conditions: Conditio
     whose whole length moves the image less is flown whole and reported ``clipped``. The
     returned dict (for the manifest) holds the target, the recording's mean flow, the refinement
     steps and a quick check (:func:`image_speed`)."""
-    lo, hi = scene.free_space()
-    c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.5
     dur, rate = conditions.duration, conditions.frames.rate
     u_max = float(conditions.n_waypoints - 1)
-    # the path :func:`flight_trajectory` draws from ``seed`` (the same waypoints and targets), timed anew
-    traj = Trajectory.random(np.random.default_rng(seed), c - half, c + half, u_max, conditions.n_waypoints,
-                             look_spread=conditions.look_spread)
+    # the path :func:`flight_trajectory` draws from ``seed`` (the same waypoints and targets), timed
+    # anew; while the end point is sought, time equals the spline parameter
+    traj = flight_trajectory(scene, conditions, seed)
+    traj.duration = u_max
     need = spec.target_px(camera, conditions) * dur * rate  # px of image motion over the recording
     renderer = Renderer(scene, camera)
     hi_u = u_max
