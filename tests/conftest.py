@@ -1,6 +1,10 @@
 """Shared helpers and hypothesis settings for the test suite."""
 from __future__ import annotations
 
+# ``tasks`` first: it pins numpy's and torch's kernels to one instruction set before they load
+# (tasks.isa), so the tests generate the same synthetic data as ``python -m tasks`` does
+import tasks  # noqa: F401
+
 import numpy as np
 import pytest
 import torch

@@ -21,6 +21,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 import torch
 from torch import nn
 
+from .. import isa
 from ..best_epoch import BestEpoch
 from ..engine import Dist, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
@@ -221,7 +222,7 @@ class PairExperiment(Experiment):
     def report(self, runs: Dict[str, VariantRun]) -> Dict[str, Any]:
         results: Dict[str, Dict] = {}
         for v, r in runs.items():
-            results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest)
+            results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest, cpu=isa.state())
             common.write_json(self.out / v / "metrics.json", results[v])
         train_info = {f"{v}/{st}": info for v, r in runs.items() for st, info in r.train.items()}
         args, cfg, out = self.args, self.cfg, self.out

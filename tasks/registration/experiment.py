@@ -30,6 +30,7 @@ from torch import nn
 
 from adapters.geometry import pose_errors
 
+from .. import isa
 from ..data.e2p import E2PDataset, map_from_scans
 from ..data.mvsec import MVSECSequence
 from ..checkpoint import load_checkpoint
@@ -357,11 +358,13 @@ class RegistrationExperiment(Experiment):
                                                       "wall_s": wall, "config": config,
                                                       # torch threads per row (training's last bits depend on it) and rows at a time
                                                       "torch_threads": self.variant_threads if self.dist.device.type == "cpu" else torch.get_num_threads(),
-                                                      "workers": self.workers}, indent=2))
+                                                      "workers": self.workers,
+                                                      # the kernels' instruction set (bits match across machines when pinned)
+                                                      "cpu": isa.state()}, indent=2))
         (out / "table.md").write_text(table + "\n")
         print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
               + ", ".join(f"{len(self.items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"
-              + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "")
+              + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "") + f"; {isa.describe()}"
               + (f"\nworld seed {args.seed}" + (f" (redraw {world.attempt})" if world and world.attempt else "") + ": "
                  + describe_checks(config["world_checks"]) if config["world_checks"] else "")
               + "\n" + describe_selection(selected, config["splits"].get("val"), len(self.val or ())))

@@ -27,12 +27,17 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from .. import isa
 from ..progress import progress
 from ..viz import pyplot, save
 from .geometry import Pinhole
@@ -125,9 +130,32 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     attempt ``k`` of seed ``s`` draws its paths from ``s + 100000 k`` (attempt 0 is the seed's
     own world). A caller that refuses a world (too few queries, no revisited views) asks for
     the next attempt. The files are the same on every machine: rendering runs with a fixed
-    thread count (:data:`tasks.synthetic.render.RENDER_THREADS`), set once here."""
+    thread count (:data:`tasks.synthetic.render.RENDER_THREADS`), set once here, and with
+    numpy's and torch's kernels pinned to one instruction set (:mod:`tasks.isa`): a caller
+    that loaded numpy or torch before ``tasks`` (so is not pinned) gets its data from a
+    pinned child process, ``python -m tasks synth``. ``manifest.json`` records under ``cpu``
+    what the generating process ran."""
+    if not isa.is_pinned() and isa.pinnable() and not isa.opted_out() and not isa.in_pinned_child():
+        return _run_in_pinned_child(preset, Path(out), seed, tiny, duration, attempt)
     with render_threads():
         return _run_preset(preset, out, seed, tiny, duration, attempt)
+
+
+def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int) -> Dict:
+    """:func:`run_preset` in a fresh interpreter whose numpy and torch load pinned; returns its manifest."""
+    cmd = [sys.executable, "-m", "tasks", "synth", "--preset", preset, "--out", str(out), "--seed", str(seed), "--attempt", str(attempt)]
+    cmd += ["--tiny"] if tiny else []
+    cmd += ["--duration", repr(float(duration))] if duration is not None else []
+    env = isa.child_env()
+    # the child imports this checkout's ``tasks`` even where the project is not installed
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    done = subprocess.run(cmd, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"generating the synthetic {preset!r} preset in a pinned child process failed (exit {done.returncode}): "
+                           f"{' '.join(cmd)}; its error is printed above. EP2T_NATIVE_CPU=1 generates in this process instead "
+                           "(data then match only machines of this instruction set)")
+    return json.loads((out / "manifest.json").read_text())
 
 
 def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int) -> Dict:
@@ -140,6 +168,7 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
     t_start = time.perf_counter()
     camera = _tiny_camera() if tiny else Pinhole()
     info: Dict = {"preset": preset, "seed": seed, "tiny": tiny, "sensor": f"{camera.width}x{camera.height}", "attempt": attempt,
+                  "cpu": isa.state(),  # the kernels' instruction set: bits match across machines when "pinned"
                   "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "sequences": {}}
     dur = {"e2p": 10.0, "flow": 5.0, "recon": 5.0}.get(preset, 0.0)
     if tiny:
@@ -243,4 +272,6 @@ def add_parser(sub) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tiny", action="store_true", help="a seconds-long miniature (for tests)")
-    p.set_defaults(fn=lambda a: run_preset(a.preset, a.out, a.seed, a.tiny))
+    p.add_argument("--duration", type=float, default=None, help="seconds per sequence (default: the preset's)")
+    p.add_argument("--attempt", type=int, default=0, help="e2p only: redraw the flights' paths in the same room (0: the seed's own)")
+    p.set_defaults(fn=lambda a: run_preset(a.preset, a.out, a.seed, a.tiny, a.duration, a.attempt))
