@@ -173,8 +173,12 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     prof = Profile.get("quick")
     items = [E2PDataset(tmp_path / "cache" / "train.h5")[i] for i in range(10)]
     model = LCDModel("ep2t", prof).eval()
+    split = _Split(items, prof, 0, False)
     with torch.no_grad():
-        ref = model.pointnet(_collate([_Split(items, prof, 0, False)[i] for i in range(10)], prof.grid)["points_n"])[0]
+        # batch by batch as describe() runs (prof.batch = 8: 8 + 2): a sample's last bits may
+        # depend on how many share its batch (the GEMM's blocking), not on the path
+        ref = torch.cat([model.pointnet(_collate([split[i] for i in range(s, min(s + prof.batch, 10))], prof.grid)["points_n"])[0]
+                         for s in range(0, 10, prof.batch)])
     assert np.array_equal(describe(model, items, prof, "3d")[0], ref.numpy())
     # this cache has no validation split: the last epochs are evaluated, and the output says so
     stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
