@@ -76,3 +76,17 @@ def test_a_failing_child_names_its_command(tmp_path, monkeypatch):
 
     with pytest.raises(RuntimeError, match="pinned child process failed.*synth --preset nonsense"):
         cli._run_in_pinned_child("nonsense", tmp_path, 0, True, None, 0)
+
+
+def test_no_pin_where_the_kernels_cannot_run(monkeypatch):
+    """ARM (or x86 without AVX2/FMA): nothing is set, so numpy and torch keep their own kernels."""
+    monkeypatch.setattr(isa.platform, "machine", lambda: "arm64")
+    assert not isa.pinnable()
+    monkeypatch.setattr(isa.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(isa, "_cpu_flags", lambda: {"sse4_2", "avx"})
+    assert not isa.pinnable()
+    monkeypatch.setattr(isa, "_cpu_flags", lambda: {"avx2", "fma", "avx512f"})
+    assert isa.pinnable()
+    # numpy and torch are loaded in this process: too late to pin, and os.environ is left alone
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
+    assert not isa.pin_process() and "ATEN_CPU_CAPABILITY" not in os.environ
