@@ -99,12 +99,10 @@ def in_pinned_child() -> bool:
 
 def numpy_targets():
     """numpy's dispatch targets that are active in this process (e.g. ``['X86_V3']``)."""
-    import numpy as np
     try:
         from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
     except ImportError:  # numpy 1.x
         from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-    del np
     return [t for t in __cpu_dispatch__ if __cpu_features__.get(t)]
 
 
@@ -115,7 +113,8 @@ def state() -> Dict:
     capability = torch.backends.cpu.get_cpu_capability()
     targets = numpy_targets()
     numpy_ok = not any("512" in t or t == "X86_V4" for t in targets)
-    env_ok = all(os.environ.get(k) == v for k, v in PINNED_ENV.items() if k in ("OPENBLAS_CORETYPE", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA"))
+    # the BLAS/DNN libraries report no dispatch state: their caps are checked in the environment
+    env_ok = all(os.environ.get(k) == PINNED_ENV[k] for k in ("OPENBLAS_CORETYPE", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA"))
     return {"torch_cpu_capability": capability, "numpy_dispatch": targets,
             "pinned": capability == "AVX2" and numpy_ok and env_ok, "native_requested": opted_out()}
 

@@ -353,6 +353,7 @@ class RegistrationExperiment(Experiment):
         table += NOTES
         wall = time.perf_counter() - self.t_start
         out, config, world = self.out, self.config, self.world
+        cpu = isa.state()
         (out / "metrics.json").write_text(json.dumps({"results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
                                                       "selection_split": config["selection_split"], "selected": selected,
                                                       "wall_s": wall, "config": config,
@@ -360,11 +361,11 @@ class RegistrationExperiment(Experiment):
                                                       "torch_threads": self.variant_threads if self.dist.device.type == "cpu" else torch.get_num_threads(),
                                                       "workers": self.workers,
                                                       # the kernels' instruction set (bits match across machines when pinned)
-                                                      "cpu": isa.state()}, indent=2))
+                                                      "cpu": cpu}, indent=2))
         (out / "table.md").write_text(table + "\n")
         print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
               + ", ".join(f"{len(self.items[s])} {s} queries" for s in results) + f"; {wall:.0f} s in all"
-              + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "") + f"; {isa.describe()}"
+              + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "") + f"; {isa.describe(cpu)}"
               + (f"\nworld seed {args.seed}" + (f" (redraw {world.attempt})" if world and world.attempt else "") + ": "
                  + describe_checks(config["world_checks"]) if config["world_checks"] else "")
               + "\n" + describe_selection(selected, config["splits"].get("val"), len(self.val or ())))

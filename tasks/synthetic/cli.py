@@ -135,7 +135,8 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     that loaded numpy or torch before ``tasks`` (so is not pinned) gets its data from a
     pinned child process, ``python -m tasks synth``. ``manifest.json`` records under ``cpu``
     what the generating process ran."""
-    if not isa.is_pinned() and isa.pinnable() and not isa.opted_out() and not isa.in_pinned_child():
+    # cheap checks first: is_pinned() reads numpy's and torch's dispatch state
+    if isa.pinnable() and not isa.opted_out() and not isa.in_pinned_child() and not isa.is_pinned():
         return _run_in_pinned_child(preset, Path(out), seed, tiny, duration, attempt)
     with render_threads():
         return _run_preset(preset, out, seed, tiny, duration, attempt)
