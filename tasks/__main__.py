@@ -10,6 +10,7 @@
     python -m tasks synth --preset e2p --out data/e2p      # synthetic data
     python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
+    python -m tasks kernel-trace --out trace.json          # per-operation SHA-1s of one training step (machine A/B)
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from .generalisation.suite import add_parser as add_generalisation
     from .generalisation.tune import add_parser as add_tune
     from .demo import add_parser as add_demo
+    from .kernel_trace import add_parser as add_kernel_trace
     from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth
 
@@ -44,6 +46,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_recognition(sub)
     add_generalisation(sub)
     add_tune(sub)
+    add_kernel_trace(sub)
     args = parser.parse_args(argv)
     if args.command == "benchmark":
         from .benchmark import main as bench_main
