@@ -60,6 +60,24 @@ def _code_version() -> Optional[str]:
         return None
 
 
+def machine() -> Dict:
+    """The CPU as Linux reports it: model name, whether it has AVX-512, and the cache sizes
+    (kernels may choose their blocking from them); empty fields elsewhere."""
+    out: Dict = {"model": platform.processor() or platform.machine(), "avx512f": None, "caches": {}}
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+        model = [ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")]
+        out["model"], out["avx512f"] = (model[0] if model else out["model"]), " avx512f" in info
+        base = "/sys/devices/system/cpu/cpu0/cache"
+        for d in sorted(os.listdir(base)):
+            with open(f"{base}/{d}/level") as f1, open(f"{base}/{d}/type") as f2, open(f"{base}/{d}/size") as f3:
+                out["caches"][f"L{f1.read().strip()}{f2.read().strip()[0].lower()}"] = f3.read().strip()
+    except OSError:
+        pass
+    return out
+
+
 def tensor_digest(t: torch.Tensor) -> str:
     """First 16 hex digits of the SHA-1 of ``t``'s values (row-major bytes; dtype and shape
     are recorded beside it)."""
@@ -145,7 +163,7 @@ def trace_step(rep: str = "ep2t", batch: int = 8, events: int = 1024, seed: int 
         opt.step()
     meta = {"rep": rep, "batch": batch, "events": events, "seed": seed, "code": _code_version(), "torch": torch.__version__,
             "numpy": np.__version__, "threads": torch.get_num_threads(), "cpu": isa.state(),
-            "machine": platform.processor() or platform.machine(), "loss": float(loss.detach())}
+            "machine": machine(), "loss": float(loss.detach())}
     return {"meta": meta, "params": params, "records": rec.records}
 
 
@@ -222,6 +240,8 @@ def run(args: argparse.Namespace) -> Dict:
         if {k: other["meta"].get(k) for k in ("rep", "batch", "events", "seed")} != \
                 {k: tr["meta"][k] for k in ("rep", "batch", "events", "seed")}:
             raise SystemExit(f"{args.compare} traced another step ({other['meta']}); rerun with its --rep, --batch, --events, --seed")
+        print(f"here: {tr['meta']['machine']}, {isa.describe(tr['meta']['cpu'])}; "
+              f"there: {other['meta'].get('machine')}, {isa.describe(other['meta']['cpu'])}")
         c = compare(tr, other)
         if c["kind"] == "same":
             print(f"same bits as {args.compare} in every operation")
