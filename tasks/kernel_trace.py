@@ -19,7 +19,7 @@ machine. A row that reproduces across machines (``--rep estat``) is the control.
 
 ``tasks/reference/`` holds the traces of the rows ``ep2t``, ``ep2t_wo_tr`` and ``estat`` from a
 2-core AMD EPYC with AVX-512, kernels pinned to AVX2, torch 2.14.1, one thread; their ``meta``
-records the code's commit. On this machine the pinned and the native (``EP2T_NATIVE_CPU=1``)
+records a digest of the source files the step runs (``code_digest``). On this machine the pinned and the native (``EP2T_NATIVE_CPU=1``)
 kernels first differ in the ``addmm`` of EP2T's per-event weight head (``ep2t`` row) and in the first convolution
 of PatchNet (``estat`` row).
 
@@ -48,16 +48,20 @@ _ALLOCATIONS = {"empty", "new_empty", "empty_like", "empty_strided", "new_empty_
 _OWN = (os.sep + "ep2t" + os.sep, os.sep + "adapters" + os.sep, os.sep + "tasks" + os.sep)
 
 
-def _code_version() -> Optional[str]:
-    """The git commit of this checkout (``None`` outside a git checkout): a trace is comparable
-    only with one of the same code, whose operations are the same sequence."""
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=os.path.dirname(os.path.abspath(__file__)),
-                              capture_output=True, text=True, timeout=10, check=True).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
+def code_digest() -> str:
+    """SHA-1 (12 hex digits) of the source files the traced step runs: ``ep2t/``, ``adapters/``,
+    ``tasks/registration/`` and this module. Two traces with the same digest ran the same
+    sequence of operations; another digest (a changed model) gives another sequence."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    h = hashlib.sha1()
+    for sub in ("ep2t", "adapters", os.path.join("tasks", "registration")):
+        for name in sorted(os.listdir(os.path.join(root, sub))):
+            if name.endswith(".py"):
+                with open(os.path.join(root, sub, name), "rb") as f:
+                    h.update(f"{sub}/{name}\n".encode() + f.read())
+    with open(os.path.abspath(__file__), "rb") as f:
+        h.update(f.read())
+    return h.hexdigest()[:12]
 
 
 def machine() -> Dict:
@@ -161,7 +165,7 @@ def trace_step(rep: str = "ep2t", batch: int = 8, events: int = 1024, seed: int 
         opt.zero_grad()
         loss.backward()
         opt.step()
-    meta = {"rep": rep, "batch": batch, "events": events, "seed": seed, "code": _code_version(), "torch": torch.__version__,
+    meta = {"rep": rep, "batch": batch, "events": events, "seed": seed, "code": code_digest(), "torch": torch.__version__,
             "numpy": np.__version__, "threads": torch.get_num_threads(), "cpu": isa.state(),
             "machine": machine(), "loss": float(loss.detach())}
     return {"meta": meta, "params": params, "records": rec.records}
@@ -232,8 +236,8 @@ def run(args: argparse.Namespace) -> Dict:
     if args.compare:
         other = load(args.compare)
         if other["meta"].get("code") != tr["meta"]["code"]:
-            print(f"note: {args.compare} was traced at code {other['meta'].get('code')}, this is {tr['meta']['code']}: "
-                  "a changed model gives another sequence of operations")
+            print(f"note: {args.compare} was traced from other source files (code digest {other['meta'].get('code')}, "
+                  f"here {tr['meta']['code']}): a changed model gives another sequence of operations")
         if other["meta"].get("torch") != tr["meta"]["torch"]:
             print(f"note: {args.compare} was traced with torch {other['meta'].get('torch')}, this is {tr['meta']['torch']}: "
                   "other kernels are expected")
