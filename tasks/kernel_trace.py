@@ -19,9 +19,9 @@ machine. A row that reproduces across machines (``--rep estat``) is the control.
 
 ``tasks/reference/`` holds the traces of the rows ``ep2t``, ``ep2t_wo_tr`` and ``estat`` from a
 2-core AMD EPYC with AVX-512, kernels pinned to AVX2, torch 2.14.1, one thread; their ``meta``
-records a digest of the source files the step runs (``code_digest``). On this machine the pinned and the native (``EP2T_NATIVE_CPU=1``)
-kernels first differ in the ``addmm`` of EP2T's per-event weight head (``ep2t`` row) and in the first convolution
-of PatchNet (``estat`` row).
+records the machine and a digest of the source files the step runs (``code_digest``). On that
+machine the pinned and the native (``EP2T_NATIVE_CPU=1``) kernels first differ in the ``addmm``
+of EP2T's per-event weight head (``ep2t`` row) and in PatchNet's first convolution (``estat``).
 
 The trace uses ``torch.utils._python_dispatch.TorchDispatchMode``, a private torch API that the
 operator-level tooling of torch itself is built on; it sees the backward pass's operations too.
