@@ -50,7 +50,7 @@ _OWN = (os.sep + "ep2t" + os.sep, os.sep + "adapters" + os.sep, os.sep + "tasks"
 
 def code_digest() -> str:
     """SHA-1 (12 hex digits) of the source files the traced step runs: ``ep2t/``, ``adapters/``,
-    ``tasks/registration/`` and this module. Two traces with the same digest ran the same
+    ``tasks/registration/`` and the step's definition here. Two traces with the same digest ran the same
     sequence of operations; another digest (a changed model) gives another sequence."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     h = hashlib.sha1()
@@ -59,8 +59,10 @@ def code_digest() -> str:
             if name.endswith(".py"):
                 with open(os.path.join(root, sub, name), "rb") as f:
                     h.update(f"{sub}/{name}\n".encode() + f.read())
-    with open(os.path.abspath(__file__), "rb") as f:
-        h.update(f.read())
+    import inspect
+
+    for fn in (_inputs, trace_step):  # the step's definition here (not this module's docs)
+        h.update(inspect.getsource(fn).encode())
     return h.hexdigest()[:12]
 
 
