@@ -67,14 +67,18 @@ def code_digest() -> str:
 
 
 def machine() -> Dict:
-    """The CPU as Linux reports it: model name, whether it has AVX-512, and the cache sizes
-    (kernels may choose their blocking from them); empty fields elsewhere."""
-    out: Dict = {"model": platform.processor() or platform.machine(), "avx512f": None, "caches": {}}
+    """The CPU as Linux reports it: model name, whether it has AVX-512 (``tasks.isa``'s flag
+    reader), and the cache sizes (kernels may choose their blocking from them); empty fields
+    elsewhere."""
+    from . import isa
+
+    flags = isa._cpu_flags()
+    out: Dict = {"model": platform.processor() or platform.machine(),
+                 "avx512f": None if flags is None else "avx512f" in flags, "caches": {}}
     try:
         with open("/proc/cpuinfo") as f:
-            info = f.read()
-        model = [ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")]
-        out["model"], out["avx512f"] = (model[0] if model else out["model"]), " avx512f" in info
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
+        out["model"] = model or out["model"]
         base = "/sys/devices/system/cpu/cpu0/cache"
         for d in sorted(os.listdir(base)):
             with open(f"{base}/{d}/level") as f1, open(f"{base}/{d}/type") as f2, open(f"{base}/{d}/size") as f3:
@@ -225,9 +229,10 @@ def _describe(r: Optional[Dict]) -> str:
 
 def run(args: argparse.Namespace) -> Dict:
     from . import isa
+    from .parallel import pinned_threads
 
-    torch.set_num_threads(args.threads)  # a row trains on one thread (RegistrationExperiment.variant_threads)
-    tr = trace_step(args.rep, args.batch, args.events, args.seed)
+    with pinned_threads(args.threads):  # a row trains on one thread (RegistrationExperiment.variant_threads)
+        tr = trace_step(args.rep, args.batch, args.events, args.seed)
     recs = tr["records"]
     whole = hashlib.sha1("".join(d for r in recs for d in r["digests"]).encode()).hexdigest()[:12]
     print(f"{args.rep}: one LCD training step, {len(recs)} operations, {len(tr['params'])} parameter tensors; "
