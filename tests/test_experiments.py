@@ -100,7 +100,18 @@ def test_generalisation_suite_runs_the_named_pairs_in_its_order(tmp_path, monkey
                               pairs="recognition/ncars,flow/cgan")
     suite.run_all(args)
     assert calls == [("flow", "cgan", "synthetic"), ("recognition", "est", "ncars")]
-    assert "pairs flow/cgan,recognition/ncars" in (tmp_path / "g" / "table.md").read_text()
+    # a subset's table has its own name: the six-pair table.md is never overwritten with fewer rows
+    assert not (tmp_path / "g" / "table.md").exists()
+    assert "pairs flow/cgan,recognition/ncars" in (tmp_path / "g" / "table.flow-cgan+recognition-ncars.md").read_text()
+    (tmp_path / "g" / "table.md").write_text("six pairs")
+    args.pairs = "recognition/ncars"
+    suite.run_all(args)
+    assert (tmp_path / "g" / "table.md").read_text() == "six pairs"
+    assert (tmp_path / "g" / "table.recognition-ncars.md").exists()
+    calls.clear()
+    args.pairs = ",".join(suite.pair_name(q) for q in reversed(suite.PAIRS))  # all six named: the whole suite's table
+    suite.run_all(args)
+    assert len(calls) == 6 and (tmp_path / "g" / "table.md").read_text() != "six pairs"
     assert [suite.pair_name(q) for q in suite.select_pairs(None)] == [suite.pair_name(q) for q in suite.PAIRS]
     calls.clear()
     args.pairs = "flow/cgan,flow/unet"

@@ -10,7 +10,11 @@ SIGTERM) and rerun: every experiment resumes from its checkpoints. ``<out>/wall.
 records each invocation's seconds per experiment, interrupted ones included, and the table's
 wall time is their sum up to the invocation that finished the experiment (with the number
 of parts), so a resumed suite still reports what its results cost. ``--pairs`` runs a subset
-(e.g. ``--pairs flow/cgan,recognition/ncars``), in the suite's order, into the same folders.
+(e.g. ``--pairs flow/cgan,recognition/ncars``), in the suite's order, into the same folders;
+its table goes to ``<out>/table.<pairs>.md`` (:func:`table_name`), so that ``<out>/table.md``
+is only ever written by a run of all six pairs. Such a run after subsets reads the finished
+pairs back from their checkpoints (seconds per seed: every experiment resumes, and the engine
+refuses a checkpoint written for another config or seed) and trains only what is missing.
 """
 from __future__ import annotations
 
@@ -49,6 +53,15 @@ def select_pairs(spec) -> List[tuple]:
     if bad or not names:
         raise SystemExit(f"--pairs {spec!r}: unknown {bad or 'empty list'}; choose from {','.join(known)}")
     return [p for p in PAIRS if pair_name(p) in names]
+
+
+def table_name(pairs, chosen: bool) -> str:
+    """The table's file name: ``table.md`` for all six pairs, and for a ``--pairs`` subset
+    ``table.<names>.md`` (e.g. ``table.flow-cgan+recognition-ncars.md``), so that a subset never
+    overwrites the six-pair table with fewer rows."""
+    if not chosen:
+        return "table.md"
+    return "table." + "+".join(pair_name(q).replace("/", "-") for q in pairs) + ".md"
 
 
 def experiment_args(name: str, **over) -> argparse.Namespace:
@@ -126,15 +139,18 @@ def run_all(args: argparse.Namespace) -> Dict:
               "an experiment resumed after an interruption sums its parts, the interrupted ones included)\n"
               "| experiment | model | dataset | wall s | parts | this invocation s |\n|---|---|---|---|---|---|\n" + "\n".join(walls))
     dest.mkdir(parents=True, exist_ok=True)
+    chosen = len(pairs) < len(PAIRS)  # --pairs naming all six is the whole suite
     which = f"training seeds {args.seeds}" if args.seeds else f"seed {args.seed}"
-    if getattr(args, "pairs", None):
+    if chosen:
         which += ", pairs " + ",".join(pair_name(q) for q in pairs)
-    (dest / "table.md").write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"
+    written = dest / table_name(pairs, chosen)
+    written.write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"
                                    + table + "\n")
-    print(f"\n{'the chosen' if getattr(args, 'pairs', None) else 'all'} generalisation experiments ({args.preset} preset, {which}, "
+    print(f"\n{'the chosen' if chosen else 'all'} generalisation experiments ({args.preset} preset, {which}, "
           f"{time.perf_counter() - t0:.0f} s):")
     print(table)
-    print(f"written: {dest}/table.md")
+    print(f"written: {written}" + (f" (the six-pair {dest / 'table.md'} comes from a run without --pairs; it rereads the "
+                                   "finished pairs from their checkpoints)" if chosen else ""))
     return {"rows": rows}
 
 
