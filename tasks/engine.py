@@ -266,8 +266,12 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
     start_epoch, start_step, resumed = 0, 0, None
     if ckpt is not None and Path(ckpt).exists():
         state = load_checkpoint(Path(ckpt))
-        if state.get("task_config") != json.loads(json.dumps(spec.config)):
-            raise CheckpointError(f"{ckpt}: written for another configuration; use a new --out or delete it\n"
+        now_cfg = json.loads(json.dumps(spec.config))
+        if state.get("task_config") != now_cfg:
+            old_cfg = state.get("task_config") or {}
+            differ = ", ".join(f"{k}: checkpoint {old_cfg.get(k)!r} vs now {now_cfg.get(k)!r}"
+                               for k in sorted(set(old_cfg) | set(now_cfg), key=str) if old_cfg.get(k) != now_cfg.get(k))
+            raise CheckpointError(f"{ckpt}: written for another configuration ({differ}); use a new --out or delete it\n"
                                   f"  checkpoint: {state.get('task_config')}\n  now:        {spec.config}")
         now = json.loads(json.dumps(_numerics(cfg, dist, raw)))
         if state.get("numerics") != now:

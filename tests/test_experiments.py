@@ -370,6 +370,54 @@ def test_a_stored_variant_with_other_options_is_never_merged(work, tmp_path, cap
     assert set(kept) == {"a"}
 
 
+def test_results_and_checkpoints_from_other_data_are_never_reused(work, tmp_path, capsys):
+    """The data fingerprint is part of the run key and of every checkpoint's config: after the
+    data change (here one sequence's recorded events digest, as a regenerated or differently
+    built world would), the stored baseline is not shown beside a new EP2T run, and its
+    checkpoint is refused rather than resumed."""
+    from tasks.synthetic.fingerprint import data_fingerprint
+
+    src = next(work.glob("flow_tiny_seed0_v*"))
+    w2 = tmp_path / "w"
+    shutil.copytree(src, w2 / src.name)
+    out = tmp_path / "f"
+    base = _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], w2, out)
+    before = data_fingerprint(w2 / src.name)
+    assert before and base["results"]["baseline"]["run_key"]["data_fingerprint"] == before
+    assert f"data fingerprint {before}" in capsys.readouterr().out
+    manifest = w2 / src.name / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["sequences"]["flow_train"]["events_sha1"] = "0" * 16
+    manifest.write_text(json.dumps(m))
+    after = data_fingerprint(w2 / src.name)
+    assert after != before
+    other = _run(["flow", "train", "--model", "evflownet", "--ep2t"], w2, out)
+    assert set(other["results"]) == {"ep2t"}
+    assert f"data_fingerprint: stored {before!r} vs now {after!r}" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match=f"another configuration \\(data_fingerprint: checkpoint '{before}' vs now '{after}'\\)"):
+        _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], w2, out)
+
+
+def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):
+    """Recognition data (no sequences in the manifest): every sample file's bytes count, the
+    files an experiment caches beside them do not."""
+    from tasks.synthetic.fingerprint import data_fingerprint
+
+    src = next(work.glob("recognition_tiny_seed0_v*"))
+    root = tmp_path / src.name
+    shutil.copytree(src, root)
+    fp = data_fingerprint(root)
+    assert fp and fp == data_fingerprint(src)
+    (root / "ncaltech101" / "ceiling_test_split0.json").write_text("{}")
+    assert data_fingerprint(root) == fp
+    sample = sorted(root.rglob("*.bin"))[0]
+    raw = bytearray(sample.read_bytes())
+    raw[-1] ^= 1
+    sample.write_bytes(bytes(raw))
+    assert data_fingerprint(root) != fp
+    assert data_fingerprint(tmp_path / "none") is None
+
+
 @pytest.mark.parametrize("name", ["flow", "reconstruction", "recognition"])
 def test_in_process_options_equal_the_command_line_defaults(name):
     """``python -m tasks generalisation`` builds each experiment's options without a command

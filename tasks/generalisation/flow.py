@@ -285,6 +285,8 @@ class FlowExperiment(PairExperiment):
             raise SystemExit(f"loss={cfg.loss!r} must be auto, supervised or photometric")
         super().__init__(args, cfg)
         self.train_ds, self.val_ds, self.test_ds = datasets(args, cfg)
+        # the folder read: a generated world's (its manifest gives the fingerprint) or --data's
+        self.data_root = args.data if args.data is not None else common.synthetic_root("flow", args.work, args.world_seed, tiny=args.preset == "tiny")
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)

@@ -164,8 +164,9 @@ class RecognitionExperiment(PairExperiment):
         if args.data is None:
             root = common.synthetic_root("recognition", args.work, args.world_seed, tiny=args.preset == "tiny")
             data = root / ("ncaltech101" if args.dataset == "ncaltech101" else "ncars")
+            self.data_root = root
         else:
-            data = args.data
+            data = self.data_root = args.data
         make = ncaltech101 if args.dataset == "ncaltech101" else ncars
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
         self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}

@@ -321,12 +321,14 @@ class ReconstructionExperiment(PairExperiment):
             train_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"]
             test_f = {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
             val_f = [root / "recon_seq6"]
+            self.data_root = root
         else:
             if args.data is None:
                 raise SystemExit("--dataset ecd needs --data DIR holding the ECD sequence folders")
             train_f = [args.data / s for s in args.train_seqs.split(",")]
             test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
             val_f = [args.data / s for s in args.val_seqs.split(",")] if args.val_seqs else None
+            self.data_root = args.data
         align = "centre" if args.model == "cgan" else "end"
         self.train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
         self.flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None

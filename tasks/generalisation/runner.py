@@ -26,6 +26,7 @@ from ..best_epoch import BestEpoch
 from ..engine import Dist, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
+from ..synthetic.fingerprint import data_fingerprint
 from . import common
 
 __all__ = ["PairExperiment", "Training", "merge_results", "run_key", "run_experiment"]
@@ -46,11 +47,15 @@ class Training:
     shared: bool = False
 
 
-def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[str] = None) -> Dict[str, Any]:
+def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[str] = None,
+            fingerprint: Optional[str] = None) -> Dict[str, Any]:
     """What a variant's results depend on besides the variant: a stored result is shown beside
     this run's only when its key is equal (see :func:`merge_results`). ``selection``: the epoch
-    selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`)."""
+    selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`);
+    ``fingerprint``: the data's (:func:`tasks.synthetic.fingerprint.data_fingerprint`; ``None``
+    for data without a generator's manifest, whose path then stands for them)."""
     key = {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
+           "data_fingerprint": fingerprint,
            "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
     if selection is not None:
         key["selection"] = selection
@@ -101,6 +106,9 @@ class PairExperiment(Experiment):
         self.dist = Dist(args.device)
         self.out = Path(common.out_dir(args, self.name))
         self.t_start = time.perf_counter()
+        self.data_root: Optional[Path] = None  # the folder the subclass reads (set in its __init__)
+        self._fingerprint: Optional[str] = None
+        self._fingerprint_read = False
 
     # --- what a subclass provides -----------------------------------------------------
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
@@ -129,6 +137,18 @@ class PairExperiment(Experiment):
 
     def has_validation(self) -> bool:
         return False
+
+    def data_fingerprint(self) -> Optional[str]:
+        """The data's fingerprint (read once): part of every checkpoint's config and of the run
+        key, so that nothing trained or measured on other data is resumed or shown."""
+        if not self._fingerprint_read:
+            self._fingerprint = data_fingerprint(self.data_root) if self.data_root is not None else None
+            self._fingerprint_read = True
+        return self._fingerprint
+
+    def key(self) -> Dict[str, Any]:
+        """This run's :func:`run_key`."""
+        return run_key(self.name, self.args, self.cfg, self.selection_rule(), self.data_fingerprint())
 
     def test(self, models: Dict[str, nn.Module]) -> Dict[str, Any]:
         raise NotImplementedError
@@ -165,7 +185,7 @@ class PairExperiment(Experiment):
             spec = TaskSpec({k: models[k] for k in tr.models}, {k: opts[k] for k in tr.models}, tr.step, tr.dataset, tr.collate,
                             {k: scheds[k] for k in tr.models if k in scheds},
                             config={"experiment": self.name, "model": a.model, "variant": "shared" if tr.shared else variant, "dataset": a.dataset,
-                                    "stage": tr.name, "seed": a.seed, "cfg": dataclasses.asdict(self.cfg),
+                                    "stage": tr.name, "seed": a.seed, "data_fingerprint": self.data_fingerprint(), "cfg": dataclasses.asdict(self.cfg),
                                     **({"selection": rule} if rule else {})},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
@@ -213,7 +233,7 @@ class PairExperiment(Experiment):
         if chosen is not None:
             res["selected"] = chosen
         res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
-        res["run_key"] = run_key(self.name, self.args, self.cfg, self.selection_rule())
+        res["run_key"] = self.key()
         return res
 
     def figures(self, variant: str, result: Dict[str, Any]) -> None:
@@ -228,10 +248,12 @@ class PairExperiment(Experiment):
         args, cfg, out = self.args, self.cfg, self.out
         table_rows = self.rows(results)
         label = getattr(cfg, "label", args.preset)
-        head = f"{self.name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - self.t_start:.0f} s"
+        fp = self.data_fingerprint()
+        head = (f"{self.name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - self.t_start:.0f} s"
+                + (f"; data fingerprint {fp}" if fp else ""))
         common.write_json(out / "config.json", {"experiment": self.name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
         prev = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
-        merged = merge_results(prev.get("results", {}), results, run_key(self.name, args, cfg, self.selection_rule()))
+        merged = merge_results(prev.get("results", {}), results, self.key())
         common.write_json(out / "metrics.json", {"results": merged, "rows": self.rows(merged), "train": train_info, "label": label})
         (out / "table.md").write_text(head + "\n\n" + common.table3(self.rows(merged)) + "\n")
         print("\n" + head)

@@ -14,7 +14,8 @@ of parts), so a resumed suite still reports what its results cost. ``--pairs`` r
 its table goes to ``<out>/table.<pairs>.md`` (:func:`table_name`), so that ``<out>/table.md``
 is only ever written by a run of all six pairs. Such a run after subsets reads the finished
 pairs back from their checkpoints (seconds per seed: every experiment resumes, and the engine
-refuses a checkpoint written for another config or seed) and trains only what is missing.
+refuses a checkpoint written for another config, seed or data fingerprint) and trains only
+what is missing.
 """
 from __future__ import annotations
 

@@ -39,6 +39,7 @@ the EP2T trained with LCD, frozen, instead of training a second one jointly.
 """
 from __future__ import annotations
 
+from ..synthetic.fingerprint import data_fingerprint
 from .deepi2p import CELL_GRID, DeepI2PModel
 from .experiment import RegistrationExperiment
 from .inputs import PointFeatureInput, RowInput, row_input
@@ -48,7 +49,7 @@ from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import (PoseCalibration, calibrate_pose_stage, calibration_items, eval_pose_stage, gt_labeller, network_labeller,
                    pitch_grid, pose_stage_context, training_subset)
 from .profile import ABLATION_FLAGS, ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile
-from .report import data_fingerprint, format_deepi2p_table, format_table, projection_figure
+from .report import format_deepi2p_table, format_table, projection_figure
 from .run import add_parser, run
 
 __all__ = ["ABLATIONS", "ABLATION_FLAGS", "CELL_GRID", "DEEPI2P_REPS", "DeepI2PModel", "LABELS", "LCDModel", "PoseCalibration",

@@ -37,6 +37,7 @@ from ..checkpoint import load_checkpoint
 from ..engine import Dist, EngineConfig, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
+from ..synthetic.fingerprint import data_fingerprint
 from ..worlds import build_kwargs, describe_checks, prepare_world, split_checks
 from .deepi2p import DeepI2PModel, _collate_deepi2p, _deepi2p_step
 from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
@@ -44,7 +45,7 @@ from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from .profile import ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile, with_overrides
-from .report import data_fingerprint, format_deepi2p_table, format_table, projection_figure
+from .report import format_deepi2p_table, format_table, projection_figure
 
 NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
          " distinct top-1 = different gallery samples retrieved first over all queries (few = collapse onto 'hub' descriptors);"

@@ -1,9 +1,6 @@
-"""What a registration run shows: the tables in the paper's layout, the projection figures
-and the data fingerprint."""
+"""What a registration run shows: the tables in the paper's layout and the projection figures."""
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Dict, Optional
 
@@ -96,13 +93,3 @@ def format_deepi2p_table(results: Dict[str, Dict[str, Dict[str, float]]], ep2t_f
     return "\n".join(lines)
 
 
-def data_fingerprint(raw: Path) -> Optional[str]:
-    """One hex string for the generated sequences (their ``events_sha1`` in the manifest):
-    two runs with equal fingerprints trained and tested on bit-identical events."""
-
-    try:
-        seqs = json.loads((raw / "manifest.json").read_text())["sequences"]
-        parts = [f"{name}:{seqs[name]['events_sha1']}" for name in sorted(seqs)]
-    except (OSError, KeyError, ValueError):
-        return None  # data made by an older generator (no fingerprints)
-    return hashlib.sha1(",".join(parts).encode()).hexdigest()[:12]
