@@ -398,6 +398,24 @@ def test_results_and_checkpoints_from_other_data_are_never_reused(work, tmp_path
         _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], w2, out)
 
 
+def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, capsys):
+    """``flow train --seeds 0,1``: one run per seed in ``seed<S>/``, the table with the spread,
+    the paired interval and a verdict per metric, the data fingerprint in its head, and the
+    per-seed, per-sample values in ``metrics.json`` (the table can be recomputed from them)."""
+    from tasks.generalisation.seeds import seed_rows
+    from tasks.synthetic.fingerprint import data_fingerprint
+
+    out = tmp_path / "f"
+    m = _run(["flow", "train", "--model", "evflownet", "--seeds", "0,1"], work, out)
+    assert m["seeds"] == [0, 1] and (out / "seed0" / "metrics.json").exists() and (out / "seed1" / "metrics.json").exists()
+    fp = data_fingerprint(next(work.glob("flow_tiny_seed0_v*")))
+    head = (out / "table.md").read_text().splitlines()[0]
+    assert "training seeds 0,1" in head and f"data fingerprint {fp};" in head
+    assert all(r["verdict"] in ("better", "worse", "no detectable difference") for r in m["rows"] if r["verdict"] != "-")
+    again = seed_rows({int(k): v for k, v in m["per_seed"].items()}, draws=10000)
+    assert [r["95 % CI"] for r in again] == [r["95 % CI"] for r in m["rows"]]
+
+
 def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):
     """Recognition data (no sequences in the manifest): every sample file's bytes count, the
     files an experiment caches beside them do not."""

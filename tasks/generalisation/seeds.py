@@ -98,8 +98,11 @@ def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespac
         per_seed[s] = res
     rows = seed_rows(per_seed)
     text = table(rows)
+    # every seed's results carry the data fingerprint they were measured on (one value: same data)
+    prints = sorted({str(res.get("run_key", {}).get("data_fingerprint")) for r in per_seed.values() for res in r["results"].values()})
     head = (f"{name}: {args.model} on {args.dataset} ({args.preset}); training seeds {','.join(map(str, seeds))}, "
-            f"world seed {args.world_seed}; CI: paired bootstrap over seeds and test samples")
+            f"world seed {args.world_seed}" + ("" if prints == ["None"] else f"; data fingerprint {', '.join(prints)}")
+            + "; CI: paired bootstrap over seeds and test samples")
     base.mkdir(parents=True, exist_ok=True)
     common.write_json(base / "metrics.json", {"seeds": seeds, "rows": rows,
                                               "per_seed": {str(s): {"rows": r["rows"], "results": r["results"]} for s, r in per_seed.items()}})
