@@ -225,6 +225,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
 
     state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
     assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run
+    # the checkpoint names its data (a --data cache without a generator's fingerprint: its folder)
+    assert state["task_config"]["data"] == str(tmp_path / "cache")
 
 
 def test_deepi2p_references_and_the_prior_mark():

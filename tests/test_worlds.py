@@ -102,6 +102,12 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     assert stored["selected"]["lcd:gray"]["split"] == "val" and stored["selected"]["lcd:gray"]["epoch"] == 0
     assert "model selection on the validation split" in out and "test (validation)" not in out and "val (validation)" in out
     assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map
+    # every checkpoint names the world's data fingerprint (the one the summary line prints)
+    from tasks.engine import load_checkpoint
+
+    fp = config["data_fingerprint"]
+    assert fp and f"data fingerprint {fp}" in out
+    assert load_checkpoint(tmp_path / "run" / "gray.ckpt")["task_config"]["data_fingerprint"] == fp
 
 
 def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys, monkeypatch):

@@ -240,7 +240,11 @@ class RegistrationExperiment(Experiment):
             sel = self.selections[variant] = EpochSelection(ckpt.with_suffix(""), model, score, metric, higher, every, epochs, ckpt)
             on_epoch_end = sel if self.dist.main else None
         spec = TaskSpec({key: model}, {key: opt}, step, _Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
-                        config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof)}, on_epoch_end=on_epoch_end)
+                        # the data's fingerprint (or, for data without one, its folder): a checkpoint
+                        # trained on another world is refused, never resumed into this run's rows
+                        config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof),
+                                **({"data_fingerprint": self.fingerprint} if self.fingerprint else {"data": self.config["data"]})},
+                        on_epoch_end=on_epoch_end)
         return [Stage("train", spec, EngineConfig(epochs=epochs, batch=prof.batch, seed=seed, amp=self.args.amp), ckpt, desc=desc, bar=self.bar)]
 
     def select(self, variant: str, models: Dict[str, nn.Module]) -> None:
