@@ -402,7 +402,7 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     """``flow train --seeds 0,1``: one run per seed in ``seed<S>/``, the table with the spread,
     the paired interval and a verdict per metric, the data fingerprint in its head, and the
     per-seed, per-sample values in ``metrics.json`` (the table can be recomputed from them)."""
-    from tasks.generalisation.seeds import seed_rows
+    from tasks.generalisation.seeds import table_from_metrics
     from tasks.synthetic.fingerprint import data_fingerprint
 
     out = tmp_path / "f"
@@ -412,8 +412,7 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     head = (out / "table.md").read_text().splitlines()[0]
     assert "training seeds 0,1" in head and f"data fingerprint {fp};" in head
     assert all(r["verdict"] in ("better", "worse", "no detectable difference") for r in m["rows"] if r["verdict"] != "-")
-    again = seed_rows({int(k): v for k, v in m["per_seed"].items()}, draws=10000)
-    assert [r["95 % CI"] for r in again] == [r["95 % CI"] for r in m["rows"]]
+    assert table_from_metrics(out / "metrics.json") == (out / "table.md").read_text().split("\n\n", 1)[1].rstrip("\n")
 
 
 def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):

@@ -14,6 +14,7 @@ so the table can be recomputed.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Callable, Dict, List
 
@@ -79,6 +80,13 @@ def table(rows: List[Dict]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(f(r.get(c)) for c in cols) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def table_from_metrics(path: Path, draws: int = 10000) -> str:
+    """The table of one experiment's ``--seeds`` run, recomputed from its ``metrics.json`` (per
+    seed, per sample): the same bootstrap, so the same intervals and verdicts as printed."""
+    m = json.loads(Path(path).read_text())
+    return table(seed_rows({int(s): r for s, r in m["per_seed"].items()}, draws))
 
 
 def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespace, name: str) -> Dict:
