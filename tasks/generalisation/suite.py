@@ -146,7 +146,7 @@ def run_all(args: argparse.Namespace) -> Dict:
         which += ", pairs " + ",".join(pair_name(q) for q in pairs)
     written = dest / table_name(pairs, chosen)
     written.write_text(f"generalisation, {args.preset} preset, {which}, world seed {args.world_seed}, {time.perf_counter() - t0:.0f} s\n\n"
-                                   + table + "\n")
+                       + table + "\n")
     print(f"\n{'the chosen' if chosen else 'all'} generalisation experiments ({args.preset} preset, {which}, "
           f"{time.perf_counter() - t0:.0f} s):")
     print(table)
