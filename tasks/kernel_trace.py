@@ -48,17 +48,29 @@ _ALLOCATIONS = {"empty", "new_empty", "empty_like", "empty_strided", "new_empty_
 _OWN = (os.sep + "ep2t" + os.sep, os.sep + "adapters" + os.sep, os.sep + "tasks" + os.sep)
 
 
+# the source files the traced step runs: the layer and the adapters whole, and of tasks/ the
+# LCD row's model, its inputs and profile, the batch builder and the engine's seeding helpers
+# (not the experiment runner or the reports: editing those keeps the digest)
+STEP_SOURCES = ("ep2t", "adapters", "tasks/registration/lcd.py", "tasks/registration/inputs.py",
+                "tasks/registration/profile.py", "tasks/data/e2p.py", "tasks/engine.py")
+
+
 def code_digest() -> str:
-    """SHA-1 (12 hex digits) of the source files the traced step runs: ``ep2t/``, ``adapters/``,
-    ``tasks/registration/`` and the step's definition here. Two traces with the same digest ran the same
-    sequence of operations; another digest (a changed model) gives another sequence."""
+    """SHA-1 (12 hex digits) of :data:`STEP_SOURCES` and the step's definition here. Two traces
+    with the same digest ran the same sequence of operations; another digest (a changed model)
+    gives another sequence."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    files = []
+    for entry in STEP_SOURCES:
+        path = os.path.join(root, *entry.split("/"))
+        if os.path.isdir(path):
+            files += [f"{entry}/{n}" for n in sorted(os.listdir(path)) if n.endswith(".py")]
+        else:
+            files.append(entry)
     h = hashlib.sha1()
-    for sub in ("ep2t", "adapters", os.path.join("tasks", "registration")):
-        for name in sorted(os.listdir(os.path.join(root, sub))):
-            if name.endswith(".py"):
-                with open(os.path.join(root, sub, name), "rb") as f:
-                    h.update(f"{sub}/{name}\n".encode() + f.read())
+    for rel in files:
+        with open(os.path.join(root, *rel.split("/")), "rb") as f:
+            h.update(f"{rel}\n".encode() + f.read())
     import inspect
 
     for fn in (_inputs, trace_step):  # the step's definition here (not this module's docs)
