@@ -398,6 +398,67 @@ def test_results_and_checkpoints_from_other_data_are_never_reused(work, tmp_path
         _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], w2, out)
 
 
+def test_real_data_is_fingerprinted_by_the_bytes_of_the_files_read(work, tmp_path, capsys):
+    """Real data has no manifest: the fingerprint is the SHA-1 of the files the run reads (for
+    MVSEC the named sequences' data and ground-truth HDF5 and the calibration), named relative
+    to ``--data``. It survives a copy to another folder and ignores files the run does not read;
+    one changed byte of a ground-truth file changes it, and the checkpoint is then refused."""
+    import argparse
+
+    from tasks.generalisation.flow import mvsec_files
+    from tasks.synthetic.fingerprint import data_fingerprint
+
+    src = next(work.glob("flow_tiny_seed0_v*"))
+    real = tmp_path / "mvsec"
+    real.mkdir()
+    for f in src.iterdir():  # the MVSEC files only: no generator manifest
+        if f.name.endswith(".hdf5") or f.name.endswith(".yaml"):
+            shutil.copy(f, real / f.name)
+    seqs = dict(train_seqs="flow_train", val_seqs="flow_val", test_seqs="flow_test")
+    argv = ["flow", "train", "--model", "evflownet", "--no-ep2t", "--dataset", "mvsec", "--data", str(real),
+            "--train-seqs", "flow_train", "--val-seqs", "flow_val", "--test-seqs", "flow_test"]
+    m = _run(argv, work, tmp_path / "f")
+    files = mvsec_files(argparse.Namespace(data=real, **seqs))
+    assert [f.name for f in files] == [f"flow_{s}_{k}.hdf5" for s in ("train", "val", "test") for k in ("data", "gt")] + ["camchain-imucam-flow.yaml"]
+    fp = data_fingerprint(real, files)
+    assert fp and m["results"]["baseline"]["run_key"]["data_fingerprint"] == fp
+    assert f"data fingerprint {fp}" in capsys.readouterr().out
+    (real / "notes.txt").write_text("not read by the run")
+    assert data_fingerprint(real, files) == fp and data_fingerprint(real) != fp  # the whole folder counts the note
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(real, moved)
+    assert data_fingerprint(moved, mvsec_files(argparse.Namespace(data=moved, **seqs))) == fp
+    gt = real / "flow_test_gt.hdf5"
+    raw = bytearray(gt.read_bytes())
+    raw[len(raw) // 2] ^= 1
+    gt.write_bytes(bytes(raw))
+    after = data_fingerprint(real, files)
+    assert after != fp
+    with pytest.raises(SystemExit, match=f"another configuration \\(data_fingerprint: checkpoint '{fp}' vs now '{after}'\\)"):
+        _run(argv, work, tmp_path / "f")
+
+
+def test_files_fingerprint_names_paths_relative_to_the_root(tmp_path):
+    """Folders stand for the files under them, except hidden ones and the experiments' cached
+    ``ceiling_*.json``; a missing path is skipped; nothing found gives ``None``; the same bytes
+    under another name give another fingerprint."""
+    from tasks.synthetic.fingerprint import files_fingerprint
+
+    d = tmp_path / "data"
+    (d / "seq").mkdir(parents=True)
+    (d / "seq" / "events.txt").write_text("0.1 1 2 1\n")
+    (d / "seq" / "images.txt").write_text("0.0 images/frame_0.png\n")
+    fp = files_fingerprint(d, [d / "seq", d / "missing"])
+    assert fp and len(fp) == 12
+    (d / "seq" / ".DS_Store").write_bytes(b"x")
+    (d / "seq" / "ceiling_test_split0.json").write_text("{}")
+    assert files_fingerprint(d, [d / "seq"]) == fp
+    assert files_fingerprint(d, [d / "seq" / "events.txt", d / "seq" / "images.txt"]) == fp
+    (d / "seq" / "events.txt").rename(d / "seq" / "events2.txt")
+    assert files_fingerprint(d, [d / "seq"]) != fp
+    assert files_fingerprint(d, [d / "missing"]) is None
+
+
 def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, capsys):
     """``flow train --seeds 0,1``: one run per seed in ``seed<S>/``, the table with the spread,
     the paired interval and a verdict per metric, the data fingerprint in its head, and the

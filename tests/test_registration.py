@@ -225,8 +225,13 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
 
     state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
     assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run
-    # the checkpoint names its data (a --data cache without a generator's fingerprint: its folder)
-    assert state["task_config"]["data"] == str(tmp_path / "cache")
+    # the checkpoint names its data: a --data cache by the bytes of the split files read
+    from tasks.synthetic.fingerprint import files_fingerprint
+
+    cache = tmp_path / "cache"
+    read = [cache / f"{s}.h5" for s in ("train", "val", "test", "test_challenging") if (cache / f"{s}.h5").exists()]
+    assert state["task_config"]["data_fingerprint"] == files_fingerprint(cache, read) is not None
+    assert "data" not in state["task_config"]
 
 
 def test_deepi2p_references_and_the_prior_mark():

@@ -272,6 +272,14 @@ def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, Op
     return FlowWindows(train, cfg, True, args.seed), val_ds, FlowWindows(test, cfg, False, args.seed)
 
 
+def mvsec_files(args: argparse.Namespace) -> List[Path]:
+    """The MVSEC files a real-data run reads: every named sequence's ``_data`` and ``_gt`` HDF5
+    and the calibration the reader picks beside them (what its data fingerprint covers)."""
+    seqs = [s for part in (args.train_seqs, args.val_seqs, args.test_seqs) if part for s in part.split(",")]
+    files = [args.data / f"{s}_{kind}.hdf5" for s in dict.fromkeys(seqs) for kind in ("data", "gt")]
+    return files + sorted(Path(args.data).glob("camchain*.yaml"))[:1]
+
+
 class FlowExperiment(PairExperiment):
     """EV-FlowNet or E-cGAN, with and without EP2T: AEE and outliers per dt (the protocol of
     :class:`tasks.experiment.Experiment`; epoch chosen on the validation sequence's AEE)."""
@@ -287,6 +295,8 @@ class FlowExperiment(PairExperiment):
         self.train_ds, self.val_ds, self.test_ds = datasets(args, cfg)
         # the folder read: a generated world's (its manifest gives the fingerprint) or --data's
         self.data_root = args.data if args.data is not None else common.synthetic_root("flow", args.work, args.world_seed, tiny=args.preset == "tiny")
+        if args.dataset != "synthetic":
+            self.data_files = mvsec_files(args)
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)

@@ -329,6 +329,7 @@ class ReconstructionExperiment(PairExperiment):
             test_f = {"test": [args.data / s for s in args.test_seqs.split(",")]}
             val_f = [args.data / s for s in args.val_seqs.split(",")] if args.val_seqs else None
             self.data_root = args.data
+            self.data_files = sorted(set(train_f + test_f["test"] + (val_f or [])))  # the sequence folders read
         align = "centre" if args.model == "cgan" else "end"
         self.train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
         self.flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None

@@ -107,6 +107,9 @@ class PairExperiment(Experiment):
         self.out = Path(common.out_dir(args, self.name))
         self.t_start = time.perf_counter()
         self.data_root: Optional[Path] = None  # the folder the subclass reads (set in its __init__)
+        # real data: the files (or folders) read under data_root, which the fingerprint covers
+        # (None: all of data_root); generated data is identified by its manifest instead
+        self.data_files: Optional[List[Path]] = None
         self._fingerprint: Optional[str] = None
         self._fingerprint_read = False
 
@@ -142,7 +145,7 @@ class PairExperiment(Experiment):
         """The data's fingerprint (read once): part of every checkpoint's config and of the run
         key, so that nothing trained or measured on other data is resumed or shown."""
         if not self._fingerprint_read:
-            self._fingerprint = data_fingerprint(self.data_root) if self.data_root is not None else None
+            self._fingerprint = data_fingerprint(self.data_root, self.data_files) if self.data_root is not None else None
             self._fingerprint_read = True
         return self._fingerprint
 

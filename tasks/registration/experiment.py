@@ -37,7 +37,7 @@ from ..checkpoint import load_checkpoint
 from ..engine import Dist, EngineConfig, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
-from ..synthetic.fingerprint import data_fingerprint
+from ..synthetic.fingerprint import data_fingerprint, files_fingerprint
 from ..worlds import build_kwargs, describe_checks, prepare_world, split_checks
 from .deepi2p import DeepI2PModel, _collate_deepi2p, _deepi2p_step
 from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
@@ -114,7 +114,8 @@ class RegistrationExperiment(Experiment):
                   "windows it did not train on (build a validation split with python -m tasks e2p-build --split val=SEQ)")
         # the world (synthetic data) follows --seed; initialisation and sampling follow --train-seed
         self.tseed = args.seed if getattr(args, "train_seed", None) is None else args.train_seed
-        self.fingerprint = data_fingerprint(world.raw) if world else None
+        # a generated world: its events' digests; a --data cache: the bytes of the split files read
+        self.fingerprint = data_fingerprint(world.raw) if world else files_fingerprint(cache, [cache / f"{s}.h5" for s in splits])
         self.config = {"profile": dataclasses.asdict(prof), "representations": reps, "seed": args.seed, "train_seed": self.tseed, "data": str(cache),
                        "data_fingerprint": self.fingerprint, "world_attempt": world.attempt if world else None,
                        "world_checks": world.checks if world else split_checks(cache) if (cache / "manifest.json").exists() else None,
@@ -240,8 +241,8 @@ class RegistrationExperiment(Experiment):
             sel = self.selections[variant] = EpochSelection(ckpt.with_suffix(""), model, score, metric, higher, every, epochs, ckpt)
             on_epoch_end = sel if self.dist.main else None
         spec = TaskSpec({key: model}, {key: opt}, step, _Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
-                        # the data's fingerprint (or, for data without one, its folder): a checkpoint
-                        # trained on another world is refused, never resumed into this run's rows
+                        # the data's fingerprint (or, for a world from an older generator, its folder): a
+                        # checkpoint trained on other data is refused, never resumed into this run's rows
                         config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof),
                                 **({"data_fingerprint": self.fingerprint} if self.fingerprint else {"data": self.config["data"]})},
                         on_epoch_end=on_epoch_end)
