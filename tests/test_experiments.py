@@ -375,7 +375,7 @@ def test_results_and_checkpoints_from_other_data_are_never_reused(work, tmp_path
     data change (here one sequence's recorded events digest, as a regenerated or differently
     built world would), the stored baseline is not shown beside a new EP2T run, and its
     checkpoint is refused rather than resumed."""
-    from tasks.synthetic.fingerprint import data_fingerprint
+    from tasks.data.fingerprint import data_fingerprint
 
     src = next(work.glob("flow_tiny_seed0_v*"))
     w2 = tmp_path / "w"
@@ -406,7 +406,7 @@ def test_real_data_is_fingerprinted_by_the_bytes_of_the_files_read(work, tmp_pat
     import argparse
 
     from tasks.generalisation.flow import mvsec_files
-    from tasks.synthetic.fingerprint import data_fingerprint
+    from tasks.data.fingerprint import data_fingerprint
 
     src = next(work.glob("flow_tiny_seed0_v*"))
     real = tmp_path / "mvsec"
@@ -442,7 +442,7 @@ def test_files_fingerprint_names_paths_relative_to_the_root(tmp_path):
     """Folders stand for the files under them, except hidden ones and the experiments' cached
     ``ceiling_*.json``; a missing path is skipped; nothing found gives ``None``; the same bytes
     under another name give another fingerprint."""
-    from tasks.synthetic.fingerprint import files_fingerprint
+    from tasks.data.fingerprint import files_fingerprint
 
     d = tmp_path / "data"
     (d / "seq").mkdir(parents=True)
@@ -464,7 +464,7 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     the paired interval and a verdict per metric, the data fingerprint in its head, and the
     per-seed, per-sample values in ``metrics.json`` (the table can be recomputed from them)."""
     from tasks.generalisation.seeds import table_from_metrics
-    from tasks.synthetic.fingerprint import data_fingerprint
+    from tasks.data.fingerprint import data_fingerprint
 
     out = tmp_path / "f"
     m = _run(["flow", "train", "--model", "evflownet", "--seeds", "0,1"], work, out)
@@ -479,7 +479,7 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
 def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):
     """Recognition data (no sequences in the manifest): every sample file's bytes count, the
     files an experiment caches beside them do not."""
-    from tasks.synthetic.fingerprint import data_fingerprint
+    from tasks.data.fingerprint import data_fingerprint
 
     src = next(work.glob("recognition_tiny_seed0_v*"))
     root = tmp_path / src.name

@@ -226,7 +226,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
     assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run
     # the checkpoint names its data: a --data cache by the bytes of the split files read
-    from tasks.synthetic.fingerprint import files_fingerprint
+    from tasks.data.fingerprint import files_fingerprint
 
     cache = tmp_path / "cache"
     read = [cache / f"{s}.h5" for s in ("train", "val", "test", "test_challenging") if (cache / f"{s}.h5").exists()]

@@ -26,7 +26,7 @@ from ..best_epoch import BestEpoch
 from ..engine import Dist, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
-from ..synthetic.fingerprint import data_fingerprint
+from ..data.fingerprint import data_fingerprint
 from . import common
 
 __all__ = ["PairExperiment", "Training", "merge_results", "run_key", "run_experiment"]
@@ -52,7 +52,7 @@ def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[s
     """What a variant's results depend on besides the variant: a stored result is shown beside
     this run's only when its key is equal (see :func:`merge_results`). ``selection``: the epoch
     selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`);
-    ``fingerprint``: the data's (:func:`tasks.synthetic.fingerprint.data_fingerprint`; ``None``
+    ``fingerprint``: the data's (:func:`tasks.data.fingerprint.data_fingerprint`; ``None``
     for data without a generator's manifest, whose path then stands for them)."""
     key = {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
            "data_fingerprint": fingerprint,

@@ -39,7 +39,7 @@ the EP2T trained with LCD, frozen, instead of training a second one jointly.
 """
 from __future__ import annotations
 
-from ..synthetic.fingerprint import data_fingerprint
+from ..data.fingerprint import data_fingerprint
 from .deepi2p import CELL_GRID, DeepI2PModel
 from .experiment import RegistrationExperiment
 from .inputs import PointFeatureInput, RowInput, row_input

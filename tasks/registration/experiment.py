@@ -37,7 +37,7 @@ from ..checkpoint import load_checkpoint
 from ..engine import Dist, EngineConfig, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
-from ..synthetic.fingerprint import data_fingerprint, files_fingerprint
+from ..data.fingerprint import data_fingerprint, files_fingerprint
 from ..worlds import build_kwargs, describe_checks, prepare_world, split_checks
 from .deepi2p import DeepI2PModel, _collate_deepi2p, _deepi2p_step
 from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
