@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -110,8 +111,6 @@ class PairExperiment(Experiment):
         # real data: the files (or folders) read under data_root, which the fingerprint covers
         # (None: all of data_root); generated data is identified by its manifest instead
         self.data_files: Optional[List[Path]] = None
-        self._fingerprint: Optional[str] = None
-        self._fingerprint_read = False
 
     # --- what a subclass provides -----------------------------------------------------
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
@@ -141,17 +140,16 @@ class PairExperiment(Experiment):
     def has_validation(self) -> bool:
         return False
 
-    def data_fingerprint(self) -> Optional[str]:
-        """The data's fingerprint (read once): part of every checkpoint's config and of the run
-        key, so that nothing trained or measured on other data is resumed or shown."""
-        if not self._fingerprint_read:
-            self._fingerprint = data_fingerprint(self.data_root, self.data_files) if self.data_root is not None else None
-            self._fingerprint_read = True
-        return self._fingerprint
+    @functools.cached_property
+    def fingerprint(self) -> Optional[str]:
+        """The data's fingerprint (read once, after the subclass has set ``data_root``): part of
+        every checkpoint's config and of the run key, so that nothing trained or measured on
+        other data is resumed or shown."""
+        return data_fingerprint(self.data_root, self.data_files) if self.data_root is not None else None
 
     def key(self) -> Dict[str, Any]:
         """This run's :func:`run_key`."""
-        return run_key(self.name, self.args, self.cfg, self.selection_rule(), self.data_fingerprint())
+        return run_key(self.name, self.args, self.cfg, self.selection_rule(), self.fingerprint)
 
     def test(self, models: Dict[str, nn.Module]) -> Dict[str, Any]:
         raise NotImplementedError
@@ -188,7 +186,7 @@ class PairExperiment(Experiment):
             spec = TaskSpec({k: models[k] for k in tr.models}, {k: opts[k] for k in tr.models}, tr.step, tr.dataset, tr.collate,
                             {k: scheds[k] for k in tr.models if k in scheds},
                             config={"experiment": self.name, "model": a.model, "variant": "shared" if tr.shared else variant, "dataset": a.dataset,
-                                    "stage": tr.name, "seed": a.seed, "data_fingerprint": self.data_fingerprint(), "cfg": dataclasses.asdict(self.cfg),
+                                    "stage": tr.name, "seed": a.seed, "data_fingerprint": self.fingerprint, "cfg": dataclasses.asdict(self.cfg),
                                     **({"selection": rule} if rule else {})},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
@@ -251,7 +249,7 @@ class PairExperiment(Experiment):
         args, cfg, out = self.args, self.cfg, self.out
         table_rows = self.rows(results)
         label = getattr(cfg, "label", args.preset)
-        fp = self.data_fingerprint()
+        fp = self.fingerprint
         head = (f"{self.name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - self.t_start:.0f} s"
                 + (f"; data fingerprint {fp}" if fp else ""))
         common.write_json(out / "config.json", {"experiment": self.name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
