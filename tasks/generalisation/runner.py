@@ -53,8 +53,9 @@ def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[s
     """What a variant's results depend on besides the variant: a stored result is shown beside
     this run's only when its key is equal (see :func:`merge_results`). ``selection``: the epoch
     selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`);
-    ``fingerprint``: the data's (:func:`tasks.data.fingerprint.data_fingerprint`; ``None``
-    for data without a generator's manifest, whose path then stands for them)."""
+    ``fingerprint``: the data's (:func:`tasks.data.fingerprint.data_fingerprint`: generated
+    data by its manifest's event digests, real data by the bytes of the files read; ``None``
+    only for a world from a generator that recorded no digests, whose path then stands for it)."""
     key = {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
            "data_fingerprint": fingerprint,
            "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
