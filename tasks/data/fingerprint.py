@@ -32,7 +32,8 @@ SHOW_PROGRESS_BYTES = 256 << 20
 SIDECAR_PREFIXES = ("ceiling_",)
 
 # (resolved path, size, mtime_ns) -> SHA-1 digest: a file is read once per process even when
-# several experiments (training seeds, pairs) fingerprint the same data
+# several experiments (training seeds, pairs) fingerprint the same data. Within one process a
+# rewrite is seen through its new size or modification time; a new process reads every byte.
 _DIGESTS: Dict[Tuple[str, int, int], bytes] = {}
 
 
