@@ -37,7 +37,7 @@ from torch import nn
 from .checkpoint import CheckpointError, load_checkpoint, save_atomic  # re-exported: the engine's checkpoints
 from .progress import progress
 
-__all__ = ["EngineConfig", "TaskSpec", "StepContext", "Dist", "CheckpointError", "save_atomic", "load_checkpoint", "fit", "derive_seed"]
+__all__ = ["EngineConfig", "TaskSpec", "StepContext", "Dist", "CheckpointError", "save_atomic", "load_checkpoint", "fit", "derive_seed", "steps_per_epoch", "planned_steps"]
 
 
 def derive_seed(*parts: Any) -> int:
@@ -208,6 +208,18 @@ def _convert_sync_bn(module: nn.Module) -> nn.Module:
     return module
 
 
+def steps_per_epoch(n: int, cfg: EngineConfig) -> int:
+    """Optimiser steps in one epoch of ``n`` samples: whole global batches (the last partial one
+    is dropped), at most ``cfg.max_steps_per_epoch`` when it is set."""
+    steps = n // cfg.batch
+    return min(steps, cfg.max_steps_per_epoch) if cfg.max_steps_per_epoch else steps
+
+
+def planned_steps(n: int, cfg: EngineConfig) -> int:
+    """Optimiser steps of a whole :func:`fit` over ``n`` samples (every epoch, from the start)."""
+    return cfg.epochs * steps_per_epoch(n, cfg)
+
+
 def _batches(n: int, cfg: EngineConfig, dist: Dist, epoch: int) -> List[List[int]]:
     """This rank's index lists for every step of ``epoch`` (see the module docstring)."""
     from torch.utils.data.distributed import DistributedSampler
@@ -220,9 +232,7 @@ def _batches(n: int, cfg: EngineConfig, dist: Dist, epoch: int) -> List[List[int
     sampler = DistributedSampler(range(n), num_replicas=1, rank=0, shuffle=True, seed=cfg.seed, drop_last=True)
     sampler.set_epoch(epoch)
     order = list(sampler)
-    steps = n // cfg.batch
-    if cfg.max_steps_per_epoch:
-        steps = min(steps, cfg.max_steps_per_epoch)
+    steps = steps_per_epoch(n, cfg)
     return [order[s * cfg.batch : (s + 1) * cfg.batch][dist.rank :: dist.world] for s in range(steps)]
 
 

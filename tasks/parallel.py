@@ -1,10 +1,12 @@
-"""Variants of one experiment trained side by side, in processes of one torch thread each.
+"""Variants of one experiment trained side by side, in processes of a fixed torch thread count
+each (:attr:`tasks.experiment.Experiment.variant_threads`: one per registration row, ``--threads``
+per generalisation variant).
 
 Why: the models of the quick profiles are small (batch 8, 64x64 grids), so a second torch
 thread speeds a training step up by far less than 2x; two variants in two one-thread
 processes do almost twice the work of one variant on two threads (E2P registration on a
 2-core machine: two rows took 90 s side by side against 162 s one after the other).
-One thread per variant also makes training independent of the machine's core count: the
+A fixed thread count per variant also makes training independent of the core count: the
 same seed gives the same weights on a laptop and on a 64-core server (same CPU
 family and torch build), in any number of workers, in or out of process.
 

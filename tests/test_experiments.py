@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -474,6 +475,52 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     assert "training seeds 0,1" in head and f"data fingerprint {fp};" in head
     assert all(r["verdict"] in ("better", "worse", "no detectable difference") for r in m["rows"] if r["verdict"] != "-")
     assert table_from_metrics(out / "metrics.json") == (out / "table.md").read_text().split("\n\n", 1)[1].rstrip("\n")
+
+
+def test_pair_numbers_do_not_depend_on_the_callers_thread_count(work, tmp_path, capsys):
+    """Each variant trains on ``--threads`` torch threads (default 2) whatever the caller's count,
+    so a 1-thread process and a 3-thread one give the same per-frame errors; ``--threads 1`` is
+    another run key (its numbers may differ in the last bits) and is not merged beside them."""
+    from tasks.generalisation.common import VARIANT_THREADS
+
+    old = torch.get_num_threads()
+    runs = {}
+    try:
+        for n in (1, 3):
+            torch.set_num_threads(n)
+            runs[n] = _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], work, tmp_path / f"t{n}")
+            assert torch.get_num_threads() == n  # restored after the run
+    finally:
+        torch.set_num_threads(old)
+    a, b = (runs[n]["results"]["baseline"] for n in (1, 3))
+    assert a["torch_threads"] == b["torch_threads"] == VARIANT_THREADS
+    assert a["per_sample"] == b["per_sample"] and runs[1]["rows"] == runs[3]["rows"]
+    out = tmp_path / "t3"
+    one = _run(["flow", "train", "--model", "evflownet", "--ep2t", "--threads", "1"], work, out)
+    assert one["results"]["ep2t"]["torch_threads"] == 1 and one["results"]["ep2t"]["run_key"]["threads"] == 1
+    assert set(one["results"]) == {"ep2t"} and "threads: stored None vs now 1" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--threads 0: give a positive number"):
+        _run(["flow", "train", "--model", "evflownet", "--threads", "0"], work, tmp_path / "t0")
+
+
+def test_pair_variants_side_by_side_give_the_numbers_of_one_after_the_other(work, tmp_path, capsys):
+    """``--workers 2``: the two variants train at once in worker processes, with the per-frame
+    errors of the in-process run; BTEB's shared flow stage is trained once, by the baseline,
+    before + EP2T starts (it reads the checkpoint and trains no step of it)."""
+    opts = ["--threads", "1"]
+    one = _run(["flow", "train", "--model", "evflownet", *opts, "--workers", "1"], work, tmp_path / "w1")
+    two = _run(["flow", "train", "--model", "evflownet", *opts, "--workers", "2"], work, tmp_path / "w2")
+    for v in ("baseline", "ep2t"):
+        assert two["results"][v]["per_sample"] == one["results"][v]["per_sample"]
+        assert two["results"][v]["backbone_init_sha256"] == one["results"][v]["backbone_init_sha256"]
+    assert two["rows"] == one["rows"]
+    # one bar over both variants' steps, advanced by the workers to its end
+    assert re.search(r"flow evflownet: (\d+)/\1 step \(100%\)", capsys.readouterr().err)
+    b = _run(["reconstruction", "train", "--model", "bteb", *opts, "--workers", "2"], work, tmp_path / "b")
+    assert b["train"]["ep2t/flow"]["steps_this_run"] == 0 < b["train"]["baseline/flow"]["steps_this_run"]
+    assert b["train"]["ep2t/recon"]["steps_this_run"] > 0
+    with pytest.raises(SystemExit, match="--workers 0: give a positive number"):
+        _run(["flow", "train", "--model", "evflownet", "--workers", "0"], work, tmp_path / "w0")
 
 
 def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):

@@ -6,13 +6,17 @@ Command line (each experiment)::
 
     python -m tasks <flow|reconstruction|recognition> <train|eval> --model M [--ep2t | --no-ep2t]
         [--dataset synthetic|...] [--data PATH] [--preset cpu|tiny|paper] [--config FILE.json]
-        [--epochs E] [--batch B] [--seed S | --seeds 0,1,2] [--world-seed W] [--amp off|bf16|fp16] [--sync-bn] [--out DIR]
+        [--epochs E] [--batch B] [--seed S | --seeds 0,1,2] [--world-seed W] [--amp off|bf16|fp16] [--sync-bn] [--threads N] [--workers N] [--out DIR]
 
 Without ``--ep2t`` / ``--no-ep2t`` both variants (baseline, baseline + EP2T) are run and shown
 side by side. ``train`` trains (resuming from the checkpoint in the output folder if there is
 one) and then evaluates; ``eval`` evaluates the saved weights only. ``--seeds`` repeats the
 run per training seed and adds the spread, a paired confidence interval and a verdict per
 metric (:mod:`tasks.generalisation.seeds`); the synthetic data stay those of ``--world-seed``.
+On a CPU every variant trains on ``--threads`` torch threads (:data:`VARIANT_THREADS` by default),
+so its numbers do not depend on the machine's core count; with ``--workers 2`` (the default where
+the cores hold two variants at ``--threads`` each) the two variants train side by side, with the
+same numbers.
 """
 from __future__ import annotations
 
@@ -37,7 +41,25 @@ PRESETS = ("cpu", "tiny", "paper")
 # (``python -m tasks generalisation``) without a command line
 DEFAULTS: Dict[str, Any] = {"action": "train", "variant": "both", "data": None, "preset": "cpu", "config": None, "epochs": None,
                             "batch": None, "seed": 0, "seeds": None, "world_seed": 0, "amp": "off", "sync_bn": False, "device": "auto",
-                            "ckpt_every": 0, "out": None, "work": Path("runs/data")}
+                            "ckpt_every": 0, "out": None, "work": Path("runs/data"), "threads": None,
+                            "workers": None}
+
+# torch threads per variant on a CPU when ``--threads`` is not given. Training's last bits depend
+# on the thread count (a reduction split over more threads adds in another order), so a table
+# reproduces bit for bit only at the thread count it was made with, whatever the machine's core
+# count: 2 is the count of the 2-core machines every published generalisation table came from
+# (torch's default there), so on those machines the pin changes nothing.
+VARIANT_THREADS = 2
+
+
+def variant_threads(args: argparse.Namespace) -> int:
+    """The torch thread count each variant trains and is evaluated with on a CPU (``--threads``)."""
+    n = getattr(args, "threads", None)
+    if n is None:
+        return VARIANT_THREADS
+    if n < 1:
+        raise SystemExit(f"--threads {n}: give a positive number of torch threads (default {VARIANT_THREADS})")
+    return int(n)
 
 
 def options(models: Sequence[str], datasets: Sequence[str], extra: Dict[str, Any], **over: Any) -> argparse.Namespace:
@@ -72,6 +94,12 @@ def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets:
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default=D["amp"], help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.add_argument("--sync-bn", action="store_true", default=D["sync_bn"], help="SyncBatchNorm under torchrun (CUDA)")
     p.add_argument("--device", default=D["device"])
+    p.add_argument("--threads", type=int, default=D["threads"],
+                   help=f"torch threads per variant on a CPU (default {VARIANT_THREADS}, whatever the core count: training's "
+                        "last bits depend on it, so a table reproduces only at the same count; another count is part of the run key)")
+    p.add_argument("--workers", type=int, default=D["workers"],
+                   help="variants trained side by side in worker processes (default: as many as the cores hold at --threads "
+                        "each, at most 2; 1 on a GPU): the numbers are the same for any count")
     p.add_argument("--ckpt-every", type=int, default=D["ckpt_every"], help="also checkpoint every N steps (default: each epoch)")
     p.add_argument("--out", type=Path, default=D["out"], help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
     p.add_argument("--work", type=Path, default=D["work"], help="where synthetic data is generated and reused")

@@ -39,7 +39,7 @@ from ..engine import derive_seed
 from ..metrics import flow_metrics
 from ..viz import flow_figure
 from . import common
-from .runner import PairExperiment, Training, run_experiment
+from .runner import PairExperiment, Training, run_pair
 from .seeds import run_seeds
 
 MODELS = ("evflownet", "cgan")
@@ -336,7 +336,7 @@ class FlowExperiment(PairExperiment):
 
 def run(args: argparse.Namespace) -> Dict:
     """``python -m tasks flow ...`` with one training seed."""
-    return run_experiment(FlowExperiment(args))
+    return run_pair(FlowExperiment(args))
 
 
 def add_parser(sub) -> None:

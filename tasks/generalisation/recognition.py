@@ -31,7 +31,7 @@ from ..metrics import top1_correct
 from ..viz import confusion_figure
 from . import common
 from .recognition_ceiling import oracle_accuracy
-from .runner import PairExperiment, Training, run_experiment
+from .runner import PairExperiment, Training, run_pair
 from .seeds import run_seeds
 
 MODELS = ("est",)
@@ -224,7 +224,7 @@ class RecognitionExperiment(PairExperiment):
 
 def run(args: argparse.Namespace) -> Dict:
     """``python -m tasks recognition ...`` with one training seed."""
-    return run_experiment(RecognitionExperiment(args))
+    return run_pair(RecognitionExperiment(args))
 
 
 def _optimisers(models, cfg: RecogConfig):

@@ -41,7 +41,7 @@ from ..engine import derive_seed
 from ..metrics import affine_align, image_metrics
 from ..viz import recon_figure
 from . import common
-from .runner import PairExperiment, Training, run_experiment
+from .runner import PairExperiment, Training, run_pair
 from .seeds import run_seeds
 
 MODELS = ("cgan", "bteb")
@@ -345,6 +345,10 @@ class ReconstructionExperiment(PairExperiment):
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)
 
+    def shares_a_stage(self) -> bool:
+        """BTEB's flow network (no EP2T input) is trained once and read by both variants."""
+        return self.args.model == "bteb"
+
     def training(self, models: Dict[str, nn.Module]) -> List[Training]:
         if self.args.model != "bteb":
             return [Training("train", list(models), cgan_step, self.train_ds, collate)]
@@ -389,7 +393,7 @@ class ReconstructionExperiment(PairExperiment):
 
 def run(args: argparse.Namespace) -> Dict:
     """``python -m tasks reconstruction ...`` with one training seed."""
-    return run_experiment(ReconstructionExperiment(args))
+    return run_pair(ReconstructionExperiment(args))
 
 
 def add_parser(sub) -> None:

@@ -12,6 +12,7 @@ Output folder (``runs/<experiment>/<dataset>-<model>-<preset>/``)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
@@ -24,13 +25,15 @@ from torch import nn
 
 from .. import isa
 from ..best_epoch import BestEpoch
-from ..engine import Dist, TaskSpec
+from ..engine import Dist, TaskSpec, planned_steps
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
+from ..parallel import available_cores
+from ..progress import progress
 from ..data.fingerprint import data_fingerprint
 from . import common
 
-__all__ = ["PairExperiment", "Training", "merge_results", "run_key", "run_experiment"]
+__all__ = ["PairExperiment", "Training", "merge_results", "run_key", "run_pair", "pair_workers"]
 
 
 @dataclasses.dataclass
@@ -55,12 +58,16 @@ def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[s
     selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`);
     ``fingerprint``: the data's (:func:`tasks.data.fingerprint.data_fingerprint`: generated
     data by its manifest's event digests, real data by the bytes of the files read; ``None``
-    only for a world from a generator that recorded no digests, whose path then stands for it)."""
+    only for a world from a generator that recorded no digests, whose path then stands for it).
+    A ``--threads`` other than the default is part of it too (training's last bits depend on it)."""
     key = {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
            "data_fingerprint": fingerprint,
            "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
     if selection is not None:
         key["selection"] = selection
+    threads = common.variant_threads(args)
+    if threads != common.VARIANT_THREADS:  # only another count than the default (earlier keys stay equal)
+        key["threads"] = threads
     return key
 
 
@@ -84,6 +91,28 @@ def merge_results(stored: Dict[str, Dict], current: Dict[str, Dict], key: Dict[s
             diff = ", ".join(filter(None, [diff, "cfg " + "; ".join(cfg_diff)]))
         log(f"note: the stored '{v}' results are not shown ({diff}); rerun that variant with these options to compare")
     return merged
+
+
+def pair_workers(args: argparse.Namespace, n_variants: int, threads: int, device: torch.device, distributed: bool) -> int:
+    """How many variants train at once (``--workers``; default: as many as the cores hold at
+    ``threads`` torch threads each, at most ``n_variants``; 1 on a GPU or under ``torchrun``).
+    The numbers do not depend on it: every variant trains on ``threads`` threads either way."""
+    n = getattr(args, "workers", None)
+    if n is not None:
+        if n < 1:
+            raise SystemExit(f"--workers {n}: give a positive number of worker processes (1: in this process)")
+        return int(n)
+    if distributed or device.type != "cpu":
+        return 1
+    return max(1, min(available_cores() // threads, n_variants))
+
+
+def _worker_experiment(cls: type, args: argparse.Namespace, fingerprint: Optional[str]) -> "PairExperiment":
+    """``cls(args)`` in a worker process, with the parent's data fingerprint (real data is not
+    hashed again)."""
+    exp = cls(args)
+    exp.__dict__["fingerprint"] = fingerprint  # fills the cached_property
+    return exp
 
 
 class PairExperiment(Experiment):
@@ -112,6 +141,11 @@ class PairExperiment(Experiment):
         # real data: the files (or folders) read under data_root, which the fingerprint covers
         # (None: all of data_root); generated data is identified by its manifest instead
         self.data_files: Optional[List[Path]] = None
+        # torch threads per variant on a CPU (tasks.experiment.run pins them): the numbers do not
+        # depend on the machine's core count
+        self.variant_threads = common.variant_threads(args)
+        self.workers = pair_workers(args, len(common.variants(args)), self.variant_threads, self.dist.device, self.dist.distributed)
+        self.bar: Any = None  # one progress bar over both variants' steps when they train side by side
 
     # --- what a subclass provides -----------------------------------------------------
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
@@ -161,6 +195,57 @@ class PairExperiment(Experiment):
     def draw(self, vdir: Path, variant: str, result: Dict[str, Any]) -> None:
         """Figures into the variant's folder (default: none)."""
 
+    def shares_a_stage(self) -> bool:
+        """Whether a :class:`Training` stage is shared by both variants (trained once, by the
+        baseline, before + EP2T reads it; default: no)."""
+        return False
+
+    # --- variants side by side (tasks.parallel, --workers) ---------------------------------
+    def factory(self) -> Callable[[], "PairExperiment"]:
+        """This experiment re-created in a worker: its options without the command's callback,
+        this run's output folder and its data fingerprint."""
+        args = argparse.Namespace(**{k: v for k, v in vars(self.args).items() if not callable(v)})
+        args.out = self.out
+        return functools.partial(_worker_experiment, type(self), args, self.fingerprint)
+
+    def requires(self, variant: str) -> List[str]:
+        """+ EP2T waits for the baseline when they share a stage (two processes must not train it)."""
+        return ["baseline"] if variant == "ep2t" and self.shares_a_stage() else []
+
+    def cost(self, variant: str) -> float:
+        return 2.0 if variant == "ep2t" else 1.0  # an EP2T step costs more: start it first
+
+    def session(self):
+        """With several workers, one progress bar over both variants' planned steps (the
+        workers' stages advance it); in process, each stage shows its own."""
+        if self.workers <= 1 or len(self.variants()) < 2:
+            return super().session()
+        return self._one_bar()
+
+    @contextlib.contextmanager
+    def _one_bar(self):
+        total = sum(self._planned_steps(v) for v in self.variants())
+        with progress(total, f"{self.name} {self.args.model}", unit="step", disable=not self.dist.main) as self.bar:
+            yield self.bar
+
+    def _planned_steps(self, variant: str) -> int:
+        """Training steps of every stage of ``variant`` (a shared stage counted in both: the
+        second variant's resume advances the bar by its steps)."""
+        with torch.random.fork_rng(devices=[]):  # models built only to list the stages; the RNG is left as it was
+            plan = self.training(self.build(variant))
+        return sum(planned_steps(len(tr.dataset), self._engine_config(tr)) for tr in plan)
+
+    def _engine_config(self, tr: Training):
+        """The engine's options for one stage: the preset's, with the stage's own epochs."""
+        ecfg = common.engine_config(self.cfg, self.args)
+        return ecfg if tr.epochs is None else dataclasses.replace(ecfg, epochs=tr.epochs)
+
+    def progress_bar(self) -> Any:
+        return self.bar
+
+    def attach_progress(self, bar: Any) -> None:
+        self.bar = bar
+
     # --- the protocol -------------------------------------------------------------------
     def variants(self) -> List[str]:
         return common.variants(self.args)
@@ -180,18 +265,19 @@ class PairExperiment(Experiment):
         out = []
         for tr in plan:
             ckpt = (self.out if tr.shared else vdir) / (f"{tr.name}.ckpt" if len(plan) > 1 else "last.ckpt")
-            ecfg = common.engine_config(self.cfg, self.args)
-            if tr.epochs is not None:
-                ecfg = dataclasses.replace(ecfg, epochs=tr.epochs)
+            ecfg = self._engine_config(tr)
             a = self.args
             spec = TaskSpec({k: models[k] for k in tr.models}, {k: opts[k] for k in tr.models}, tr.step, tr.dataset, tr.collate,
                             {k: scheds[k] for k in tr.models if k in scheds},
                             config={"experiment": self.name, "model": a.model, "variant": "shared" if tr.shared else variant, "dataset": a.dataset,
                                     "stage": tr.name, "seed": a.seed, "data_fingerprint": self.fingerprint, "cfg": dataclasses.asdict(self.cfg),
-                                    **({"selection": rule} if rule else {})},
+                                    **({"selection": rule} if rule else {}),
+                                    # another thread count resumes to other bits than the default's
+                                    **({"threads": self.variant_threads} if self.variant_threads != common.VARIANT_THREADS else {})},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
-            out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl", shared=tr.shared))
+            out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl",
+                             bar=self.bar, shared=tr.shared))
         return out
 
     def _on_epoch_end(self, models: Dict[str, nn.Module], vdir: Path) -> Callable[[int], Dict[str, float]]:
@@ -244,7 +330,9 @@ class PairExperiment(Experiment):
     def report(self, runs: Dict[str, VariantRun]) -> Dict[str, Any]:
         results: Dict[str, Dict] = {}
         for v, r in runs.items():
-            results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest, cpu=isa.state())
+            results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest, cpu=isa.state(),
+                              torch_threads=self.variant_threads if self.dist.device.type == "cpu" and not self.dist.distributed
+                              else torch.get_num_threads())
             common.write_json(self.out / v / "metrics.json", results[v])
         train_info = {f"{v}/{st}": info for v, r in runs.items() for st, info in r.train.items()}
         args, cfg, out = self.args, self.cfg, self.out
@@ -262,3 +350,8 @@ class PairExperiment(Experiment):
         print(common.table3(table_rows))
         print(f"written: {out}/table.md, metrics.json; per variant: */metrics.json, */*.png, */last.ckpt")
         return {"rows": table_rows, "results": results, "out": str(out)}
+
+
+def run_pair(exp: PairExperiment) -> Dict[str, Any]:
+    """:func:`tasks.experiment.run` with the experiment's ``--workers`` (variants side by side)."""
+    return run_experiment(exp, exp.workers)

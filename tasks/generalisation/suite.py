@@ -120,8 +120,13 @@ def run_all(args: argparse.Namespace) -> Dict:
     for exp, model, dataset in pairs:
         t_pair = time.perf_counter()
         a = experiment_args(exp, model=model, dataset=dataset, preset=args.preset, seed=args.seed, seeds=args.seeds, work=Path(args.work),
-                            world_seed=args.world_seed, out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
+                            world_seed=args.world_seed, threads=getattr(args, "threads", None),
+                            workers=getattr(args, "workers", None),
+                            out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
         key = f"{exp}/{model}/{dataset}/{args.preset}/" + (f"seeds {args.seeds}" if args.seeds else f"seed {args.seed}") + f"/world {args.world_seed}"
+        threads = common.variant_threads(a)
+        if threads != common.VARIANT_THREADS:  # another thread count's wall time is not summed with the default's
+            key += f"/threads {threads}"
         print(f"\n=== {exp} {model} on {dataset} ===")
         try:
             with _sigterm_as_interrupt():
@@ -161,6 +166,10 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--seeds", default=None, help="several training seeds (0,1,2): spread, paired CI and verdict per metric")
     p.add_argument("--world-seed", type=int, default=0, help="the synthetic data's seed")
+    p.add_argument("--threads", type=int, default=None,
+                   help=f"torch threads per variant on a CPU (default {common.VARIANT_THREADS}, whatever the core count)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="variants side by side (default: as many as the cores hold at --threads each, at most 2)")
     p.add_argument("--pairs", default=None, help="a subset, comma-separated, in the suite's order: " + ",".join(pair_name(q) for q in PAIRS))
     p.add_argument("--out", default=None)
     p.add_argument("--work", type=Path, default=Path("runs/data"))
