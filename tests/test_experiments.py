@@ -439,6 +439,54 @@ def test_real_data_is_fingerprinted_by_the_bytes_of_the_files_read(work, tmp_pat
         _run(argv, work, tmp_path / "f")
 
 
+def _flip_a_byte(path: Path) -> None:
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 1
+    path.write_bytes(bytes(raw))
+
+
+def test_real_ecd_and_ncars_folders_are_fingerprinted_by_their_bytes(work, tmp_path, capsys):
+    """The other real-data readers end to end: ECD sequence folders (reconstruction) and an
+    N-Cars folder (recognition), copied without the generator's manifest. The run key holds
+    the fingerprint of the files read (ECD: the named sequences only; N-Cars: the whole folder)
+    and the summary line prints it; one flipped byte of a test file changes it and the
+    checkpoint trained on the old bytes is refused."""
+    from tasks.data.fingerprint import data_fingerprint
+
+    src = next(work.glob("recon_tiny_seed0_v*"))
+    ecd = tmp_path / "ecd"
+    ecd.mkdir()
+    for name in ("recon_seq1", "recon_seq3", "recon_seq6", "recon_seq2"):  # seq2 is not named below
+        shutil.copytree(src / name, ecd / name)
+    argv = ["reconstruction", "train", "--model", "cgan", "--no-ep2t", "--dataset", "ecd", "--data", str(ecd),
+            "--train-seqs", "recon_seq1", "--val-seqs", "recon_seq6", "--test-seqs", "recon_seq3"]
+    m = _run(argv, work, tmp_path / "r")
+    named = [ecd / n for n in ("recon_seq1", "recon_seq3", "recon_seq6")]
+    fp = data_fingerprint(ecd, named)
+    assert fp and m["results"]["baseline"]["run_key"]["data_fingerprint"] == fp
+    assert f"data fingerprint {fp}" in capsys.readouterr().out
+    _flip_a_byte(ecd / "recon_seq2" / "events.txt")  # a sequence the run does not read
+    assert data_fingerprint(ecd, named) == fp
+    _flip_a_byte(ecd / "recon_seq3" / "events.txt")
+    after = data_fingerprint(ecd, named)
+    assert after != fp
+    with pytest.raises(SystemExit, match=f"another configuration \\(data_fingerprint: checkpoint '{fp}' vs now '{after}'\\)"):
+        _run(argv, work, tmp_path / "r")
+
+    cars = tmp_path / "ncars"
+    shutil.copytree(next(work.glob("recognition_tiny_seed0_v*")) / "ncars", cars)
+    argv = ["recognition", "train", "--dataset", "ncars", "--no-ep2t", "--data", str(cars)]
+    m = _run(argv, work, tmp_path / "c")
+    fp = data_fingerprint(cars)
+    assert fp and m["results"]["baseline"]["run_key"]["data_fingerprint"] == fp
+    assert f"data fingerprint {fp}" in capsys.readouterr().out
+    _flip_a_byte(sorted((cars / "n-cars_test").rglob("*.dat"))[0])
+    after = data_fingerprint(cars)
+    assert after != fp
+    with pytest.raises(SystemExit, match=f"another configuration \\(data_fingerprint: checkpoint '{fp}' vs now '{after}'\\)"):
+        _run(argv, work, tmp_path / "c")
+
+
 def test_files_fingerprint_names_paths_relative_to_the_root(tmp_path):
     """Folders stand for the files under them, except hidden ones and the experiments' cached
     ``ceiling_*.json``; a missing path is skipped; nothing found gives ``None``; the same bytes
