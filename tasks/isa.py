@@ -9,6 +9,10 @@ different events: world 0's six E2P flights, generated from the same code and se
 same event counts but a different SHA-1 for every flight on an AVX-512 machine (data
 fingerprint ``9fe79b68c8cc``) than on AVX2 machines (``27002c059176``). Capping both
 libraries at AVX2 (:data:`PINNED_ENV`) on the AVX-512 machine reproduced ``27002c059176``.
+The caps matter for training on an AVX2 machine too: there MKL still picks its own code path,
+and unpinned, one product of EP2T's weight head came out in other bits (``MKL_CBWR`` alone
+restored them); pinned, an AVX2 and an AVX-512 machine train the registration rows bit for bit
+alike (``python -m tasks kernel-trace`` checks one training step).
 
 The caps are environment variables that the libraries read once, when they are loaded, so
 they must be set before ``numpy`` or ``torch`` is imported: :func:`pin_process` does it, and
@@ -17,7 +21,7 @@ pinned). A process that imported numpy or torch before ``tasks`` is not pinned;
 :func:`tasks.synthetic.cli.run_preset` then generates its data in a pinned child process.
 
 Set ``EP2T_NATIVE_CPU=1`` to keep the machine's own instruction set (faster kernels on some
-CPUs, data and training bits then match only machines of the same instruction set). Machines
+CPUs, data and training bits then match only machines of the same kind). Machines
 that are not x86-64 with AVX2 and FMA (ARM, old x86) cannot be pinned: their data may differ
 in the last bits from the published worlds, and the data fingerprint says so. This module
 imports neither numpy nor torch until :func:`state` is called.

@@ -1,8 +1,8 @@
 """``python -m tasks kernel-trace``: which torch operation gives other bits on this machine?
 
-A registration row trains bit for bit the same on one kind of machine, but two machines can
-end one seed with other weights even with the kernels pinned (``tasks.isa``). To find the
-operation responsible, this command runs one training step of a registration row (LCD at the
+A registration row trains bit for bit the same on one kind of machine; on two kinds it does
+only when the kernels are pinned (``tasks.isa``), and a library or torch build that picks its
+kernels by other rules can break that again. To find the operation responsible, this command runs one training step of a registration row (LCD at the
 quick profile: forward, LCD loss, backward, one Adam update) on inputs drawn from integers only
 (``numpy.random.default_rng``'s integers, scaled: no transcendental function, so they are the
 same bits everywhere) and records every ATen operation the step dispatches, with a SHA-1 of
@@ -18,10 +18,14 @@ machine. A row that reproduces across machines (``--rep estat``) is the control.
     python -m tasks kernel-trace --rep ep2t --compare tasks/reference/kernel-trace-ep2t.json.gz
 
 ``tasks/reference/`` holds the traces of the rows ``ep2t``, ``ep2t_wo_tr`` and ``estat`` from a
-2-core AMD EPYC with AVX-512, kernels pinned to AVX2, torch 2.14.1, one thread; their ``meta``
-records the machine and a digest of the source files the step runs (``code_digest``). On that
-machine the pinned and the native (``EP2T_NATIVE_CPU=1``) kernels first differ in the ``addmm``
-of EP2T's per-event weight head (``ep2t`` row) and in PatchNet's first convolution (``estat``).
+2-core AMD EPYC without AVX-512, kernels pinned to AVX2, torch 2.14.1, one thread; their ``meta``
+records the machine and a digest of the source files the step runs (``code_digest``). A 2-core
+AMD EPYC with AVX-512, pinned, gave the same bits in every operation of all three (the earlier
+references, in the project's history). Against the pinned traces, the native kernels
+(``EP2T_NATIVE_CPU=1``) first differ in the ``addmm`` of EP2T's per-event weight head (the ``ep2t``
+row on both machines, ``ep2t_wo_tr`` on the AVX2 one, where ``MKL_CBWR=AVX2`` alone restores every
+bit: MKL's own choice of code path), and on the AVX-512 machine in PatchNet's first convolution
+(``estat``, which is bit-identical natively on the AVX2 machine).
 
 The trace uses ``torch.utils._python_dispatch.TorchDispatchMode``, a private torch API that the
 operator-level tooling of torch itself is built on; it sees the backward pass's operations too.
