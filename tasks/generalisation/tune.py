@@ -121,10 +121,16 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
     exp = cls(common.options(mod.MODELS, mod.DATASETS, mod.EXTRA_DEFAULTS, **over))  # refuses an unknown KEY
     if not exp.has_validation():
         raise SystemExit(f"{args.experiment}: no validation split for these options; nothing to choose on")
+    from ..parallel import pinned_threads
+
+    # the thread count the experiment trains its variants with (--threads), so that a tuned run
+    # is the run the experiment would make
+    threads = exp.variant_threads if exp.dist.device.type == "cpu" and not exp.dist.distributed else None
     try:
-        models = exp.build(variant)
-        for st in exp.stages(variant, models):
-            _train_stage(st, exp.dist)
+        with pinned_threads(threads):
+            models = exp.build(variant)
+            for st in exp.stages(variant, models):
+                _train_stage(st, exp.dist)
     finally:
         exp.dist.close()
     return {variant: json.loads((out / variant / "best.json").read_text())}
