@@ -123,6 +123,13 @@ class Experiment:
     # torch threads per variant on a CPU (None: torch's default, and only in-process runs)
     variant_threads: Optional[int] = None
 
+    def thread_pin(self) -> Optional[int]:
+        """The torch thread count a variant runs with: :attr:`variant_threads` on a CPU outside
+        ``torchrun``, else ``None`` (torch's own count)."""
+        if self.dist.device.type == "cpu" and not self.dist.distributed:
+            return self.variant_threads
+        return None
+
     def factory(self) -> Optional[Callable[[], "Experiment"]]:
         """A picklable callable that re-creates this experiment in a worker process, on the
         data this one prepared (``None``: variants run in process only)."""
@@ -200,7 +207,7 @@ def run(exp: Experiment, workers: int = 1) -> Dict[str, Any]:
     ``workers > 1`` and an experiment that has a :meth:`Experiment.factory`, in a pool of
     worker processes; returns ``exp.report``'s value on rank 0 and ``{}`` on the other ranks."""
     dist = exp.dist
-    threads = exp.variant_threads if dist.device.type == "cpu" and not dist.distributed else None
+    threads = exp.thread_pin()
     try:
         if workers > 1 and not dist.distributed and exp.factory() is not None:
             from .parallel import run_parallel

@@ -45,12 +45,13 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def auto_workers(n_variants: int, device: torch.device, distributed: bool) -> int:
-    """The default pool size: one worker per core, at most one per variant, on a CPU; 1 (in
-    process) on a GPU (its variants share one device) or under ``torchrun``."""
+def auto_workers(n_variants: int, device: torch.device, distributed: bool, threads: int = 1) -> int:
+    """The default pool size: as many workers as the cores hold at ``threads`` torch threads
+    each, at most one per variant, on a CPU; 1 (in process) on a GPU (its variants share one
+    device) or under ``torchrun``."""
     if distributed or device.type != "cpu":
         return 1
-    return max(1, min(available_cores(), n_variants))
+    return max(1, min(available_cores() // threads, n_variants))
 
 
 @contextlib.contextmanager

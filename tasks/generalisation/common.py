@@ -62,6 +62,13 @@ def variant_threads(args: argparse.Namespace) -> int:
     return int(n)
 
 
+def threads_override(args: argparse.Namespace) -> Dict[str, int]:
+    """``{"threads": N}`` when ``--threads`` is not the default, else ``{}``: what the run key, the
+    checkpoints' config and the wall-time record add (their earlier values stay equal)."""
+    n = variant_threads(args)
+    return {} if n == VARIANT_THREADS else {"threads": n}
+
+
 def options(models: Sequence[str], datasets: Sequence[str], extra: Dict[str, Any], **over: Any) -> argparse.Namespace:
     """An experiment's options as its parser would give them: :data:`DEFAULTS`, the
     experiment's ``extra`` defaults, ``model`` / ``dataset`` defaulting to the first choice,

@@ -28,7 +28,7 @@ from ..best_epoch import BestEpoch
 from ..engine import Dist, TaskSpec, planned_steps
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
-from ..parallel import available_cores
+from ..parallel import auto_workers
 from ..progress import progress
 from ..data.fingerprint import data_fingerprint
 from . import common
@@ -65,9 +65,7 @@ def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[s
            "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
     if selection is not None:
         key["selection"] = selection
-    threads = common.variant_threads(args)
-    if threads != common.VARIANT_THREADS:  # only another count than the default (earlier keys stay equal)
-        key["threads"] = threads
+    key.update(common.threads_override(args))
     return key
 
 
@@ -102,9 +100,7 @@ def pair_workers(args: argparse.Namespace, n_variants: int, threads: int, device
         if n < 1:
             raise SystemExit(f"--workers {n}: give a positive number of worker processes (1: in this process)")
         return int(n)
-    if distributed or device.type != "cpu":
-        return 1
-    return max(1, min(available_cores() // threads, n_variants))
+    return auto_workers(n_variants, device, distributed, threads)
 
 
 def _worker_experiment(cls: type, args: argparse.Namespace, fingerprint: Optional[str]) -> "PairExperiment":
@@ -273,7 +269,7 @@ class PairExperiment(Experiment):
                                     "stage": tr.name, "seed": a.seed, "data_fingerprint": self.fingerprint, "cfg": dataclasses.asdict(self.cfg),
                                     **({"selection": rule} if rule else {}),
                                     # another thread count resumes to other bits than the default's
-                                    **({"threads": self.variant_threads} if self.variant_threads != common.VARIANT_THREADS else {})},
+                                    **common.threads_override(a)},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
             out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl",
@@ -331,8 +327,7 @@ class PairExperiment(Experiment):
         results: Dict[str, Dict] = {}
         for v, r in runs.items():
             results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest, cpu=isa.state(),
-                              torch_threads=self.variant_threads if self.dist.device.type == "cpu" and not self.dist.distributed
-                              else torch.get_num_threads())
+                              torch_threads=self.thread_pin() or torch.get_num_threads())
             common.write_json(self.out / v / "metrics.json", results[v])
         train_info = {f"{v}/{st}": info for v, r in runs.items() for st, info in r.train.items()}
         args, cfg, out = self.args, self.cfg, self.out

@@ -124,9 +124,9 @@ def run_all(args: argparse.Namespace) -> Dict:
                             workers=getattr(args, "workers", None),
                             out=Path(args.out) / exp / f"{dataset}-{model}" if args.out else None)
         key = f"{exp}/{model}/{dataset}/{args.preset}/" + (f"seeds {args.seeds}" if args.seeds else f"seed {args.seed}") + f"/world {args.world_seed}"
-        threads = common.variant_threads(a)
-        if threads != common.VARIANT_THREADS:  # another thread count's wall time is not summed with the default's
-            key += f"/threads {threads}"
+        over = common.threads_override(a)
+        if over:  # another thread count's wall time is not summed with the default's
+            key += f"/threads {over['threads']}"
         print(f"\n=== {exp} {model} on {dataset} ===")
         try:
             with _sigterm_as_interrupt():

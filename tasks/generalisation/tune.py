@@ -123,11 +123,10 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
         raise SystemExit(f"{args.experiment}: no validation split for these options; nothing to choose on")
     from ..parallel import pinned_threads
 
-    # the thread count the experiment trains its variants with (--threads), so that a tuned run
-    # is the run the experiment would make
-    threads = exp.variant_threads if exp.dist.device.type == "cpu" and not exp.dist.distributed else None
     try:
-        with pinned_threads(threads):
+        # the thread count the experiment trains its variants with (--threads), so that a tuned
+        # run is the run the experiment would make
+        with pinned_threads(exp.thread_pin()):
             models = exp.build(variant)
             for st in exp.stages(variant, models):
                 _train_stage(st, exp.dist)
