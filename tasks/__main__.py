@@ -48,6 +48,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_tune(sub)
     add_kernel_trace(sub)
     args = parser.parse_args(argv)
+    from .contention import decision
+
+    if decision():  # said once, before the work, so that a slow run's cause is on screen
+        print(decision(), file=sys.stderr)
     if args.command == "benchmark":
         from .benchmark import main as bench_main
 

@@ -23,7 +23,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 import torch
 from torch import nn
 
-from .. import isa
+from .. import contention, isa
 from ..best_epoch import BestEpoch
 from ..engine import Dist, TaskSpec, planned_steps
 from ..experiment import Experiment, Stage, VariantRun
@@ -327,7 +327,8 @@ class PairExperiment(Experiment):
         results: Dict[str, Dict] = {}
         for v, r in runs.items():
             results[v] = dict(r.result, train_wall_s=r.train_wall_s, backbone_init_sha256=r.init_digest, cpu=isa.state(),
-                              torch_threads=self.thread_pin() or torch.get_num_threads())
+                              torch_threads=self.thread_pin() or torch.get_num_threads(),
+                              omp_wait_policy=contention.wait_policy())  # wall times depend on it
             common.write_json(self.out / v / "metrics.json", results[v])
         train_info = {f"{v}/{st}": info for v, r in runs.items() for st, info in r.train.items()}
         args, cfg, out = self.args, self.cfg, self.out

@@ -30,7 +30,7 @@ from torch import nn
 
 from adapters.geometry import pose_errors
 
-from .. import isa
+from .. import contention, isa
 from ..data.e2p import E2PDataset, map_from_scans
 from ..data.mvsec import MVSECSequence
 from ..checkpoint import load_checkpoint
@@ -366,6 +366,8 @@ class RegistrationExperiment(Experiment):
                                                       # torch threads per row (training's last bits depend on it) and rows at a time
                                                       "torch_threads": self.variant_threads if self.dist.device.type == "cpu" else torch.get_num_threads(),
                                                       "workers": self.workers,
+                                                      # PASSIVE when other jobs kept the cores busy at start-up (wall_s then not comparable)
+                                                      "omp_wait_policy": contention.wait_policy(),
                                                       # the kernels' instruction set (bits match across machines when pinned)
                                                       "cpu": cpu}, indent=2))
         (out / "table.md").write_text(table + "\n")
