@@ -7,6 +7,7 @@
     python -m tasks.benchmark gpu            # on a CUDA machine: CUDA tests, EP2T at B=1/8, bf16 steps
     python -m tasks.benchmark worlds --seeds 0-9   # synthetic registration worlds: queries, oracle, floor, ceiling
     python -m tasks.benchmark speeds --seeds 0-9   # flow / reconstruction sequences: image speed per world, drawn vs timed
+    python -m tasks.benchmark contention     # two jobs on the same cores: libgomp's spin vs the short spin
 """
 from __future__ import annotations
 
@@ -85,6 +86,7 @@ def main(argv: List[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--repeats", type=int, default=7)
     p.set_defaults(fn=bench_tensorize)
+    from .bench_contention import add_parser as add_contention
     from .bench_ep2t import add_parser as add_ep2t
     from .bench_frustum import add_parser as add_frustum
     from .bench_gpu import add_parser as add_gpu
@@ -98,6 +100,7 @@ def main(argv: List[str] | None = None) -> int:
     add_gpu(sub)
     add_worlds(sub)
     add_speeds(sub)
+    add_contention(sub)
     args = parser.parse_args(argv)
     args.fn(args)
     return 0

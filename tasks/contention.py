@@ -1,20 +1,31 @@
-"""Busy cores at start-up: let OpenMP's idle threads sleep instead of spin.
+"""How OpenMP's idle threads wait: briefly spinning, then sleeping; at once asleep when the
+cores are already busy at start-up.
 
-Why: torch's CPU thread pool is OpenMP, whose waiting threads spin on a core for a while
-before they sleep. Two jobs that each run several threads on a machine with as many cores
-fight for them: on a 2-core machine two synthetic-data generators side by side (each renders
-on 2 torch threads) took 724 s, against 50 s for one alone, and with
-``OMP_WAIT_POLICY=PASSIVE`` (waiting threads sleep at once) the two took 91 s and wrote the
-same events. The setting only changes how threads wait, never what they compute, but it
-slows a job that has the cores to itself (one generator: 79 s against 69 s), so it is not
-set always: :func:`sleep_if_busy` sets it when, at start-up, other processes already keep
-the cores busy. OpenMP reads the variable once, when torch loads, so ``import tasks`` calls
-this before torch is imported. A job that starts first and is joined later keeps its
-policy; only the later one sees the busy cores. Setting ``OMP_WAIT_POLICY`` yourself
-(``ACTIVE`` or ``PASSIVE``) turns the check off.
+Why: torch's CPU thread pool on Linux is GNU OpenMP (libgomp), whose waiting threads spin on
+a core before they sleep: 300,000 spins, a few milliseconds, unless told otherwise. Two jobs
+that each run several threads on a machine with as many cores fight for them, each spinning
+on the core the other one needs: on a 2-core machine two synthetic-data generators side by
+side (each renders on 2 torch threads) took 724-843 s each, against about 50 s for one alone.
+Two measures, both changing only how threads wait, never what they compute:
 
-Linux only (the load is read from ``/proc/stat``); elsewhere nothing is changed. This module
-imports neither numpy nor torch.
+- :func:`spin_briefly` (always): ``GOMP_SPINCOUNT=1000``, the short spin libgomp itself uses
+  once a process has more threads than cores, so that a job started on idle cores yields to
+  one that joins it later;
+- :func:`sleep_if_busy` (when other processes already keep half a core or more busy at
+  start-up): ``OMP_WAIT_POLICY=PASSIVE``, no spinning at all.
+
+``python -m tasks.benchmark contention`` measures both (two e2p generators of 1 s flights on
+a 2-core AMD EPYC, family 23: one alone 55-72 s whichever the spin; side by side, the first
+with libgomp's own spin and the second PASSIVE, 146-180 s and 107-127 s; the first with 1000
+spins, 112-116 s and 96 s; the events identical in every run). OpenMP reads both variables once,
+when torch loads, so ``import tasks`` calls these before torch is imported. Setting
+``OMP_WAIT_POLICY`` yourself (even to an empty value: libgomp's own default) turns both off;
+setting ``GOMP_SPINCOUNT`` yourself keeps your spin count. Values this module set are marked
+(``EP2T_GOMP_SPINCOUNT``) so that a child process that inherits them can tell them from a user's.
+
+Linux only (the load is read from ``/proc/stat``); elsewhere the busy check changes nothing,
+and OpenMP runtimes other than libgomp ignore ``GOMP_SPINCOUNT``. This module imports neither
+numpy nor torch.
 """
 from __future__ import annotations
 
@@ -24,6 +35,12 @@ import time
 from typing import Optional, Tuple
 
 VARIABLE = "OMP_WAIT_POLICY"
+SPIN_VARIABLE = "GOMP_SPINCOUNT"
+# libgomp's spin count for a process with more threads than cores (ACTIVE policy): long enough
+# for back-to-back parallel regions, short enough to give a shared core away within microseconds
+SHORT_SPIN = "1000"
+# the value this module put in GOMP_SPINCOUNT (inherited by children along with it)
+_OURS = "EP2T_GOMP_SPINCOUNT"
 # other processes using this many cores' worth of CPU count as "busy": one more multi-threaded
 # job would then oversubscribe a small machine
 BUSY_CORES = 0.5
@@ -81,11 +98,32 @@ def sleep_if_busy(measure=others_cores, threshold: float = BUSY_CORES,
     if used is None or used < threshold:
         return None
     os.environ[VARIABLE] = "PASSIVE"
+    if SPIN_VARIABLE not in os.environ or _spin_is_ours():
+        # libgomp lets GOMP_SPINCOUNT override PASSIVE's zero spins: a short spin inherited
+        # from a parent that ran `import tasks` would otherwise survive here
+        os.environ[SPIN_VARIABLE] = os.environ[_OURS] = "0"
     _decision = (f"note: other processes keep {used:.1f} of {os.cpu_count()} cores busy; "
                  f"{VARIABLE}=PASSIVE set so that this job's threads sleep while they wait "
                  f"instead of spinning against the other job (results are unchanged; wall times "
                  f"are not comparable with a run alone; set {VARIABLE} yourself to skip this check)")
     return _decision
+
+
+def _spin_is_ours() -> bool:
+    """Whether ``GOMP_SPINCOUNT`` holds the value this module (here or in a parent) set."""
+    return SPIN_VARIABLE in os.environ and os.environ.get(_OURS) == os.environ[SPIN_VARIABLE]
+
+
+def spin_briefly(torch_loaded: Optional[bool] = None) -> Optional[str]:
+    """Set ``GOMP_SPINCOUNT`` to :data:`SHORT_SPIN` for this process and its children, unless
+    ``OMP_WAIT_POLICY`` is set (by the user or by :func:`sleep_if_busy`), the user set
+    ``GOMP_SPINCOUNT``, or torch is loaded already (too late). Returns the value set, or None."""
+    if torch_loaded is None:
+        torch_loaded = "torch" in sys.modules
+    if torch_loaded or VARIABLE in os.environ or (SPIN_VARIABLE in os.environ and not _spin_is_ours()):
+        return None
+    os.environ[SPIN_VARIABLE] = os.environ[_OURS] = SHORT_SPIN
+    return SHORT_SPIN
 
 
 def decision() -> Optional[str]:
@@ -94,6 +132,10 @@ def decision() -> Optional[str]:
 
 
 def wait_policy() -> str:
-    """OpenMP's wait policy this process runs with, as recorded beside wall times
-    (``"default"`` when nobody set it)."""
-    return os.environ.get(VARIABLE, "default")
+    """How this process's OpenMP threads wait, as recorded beside wall times: the policy
+    (``"default"`` when nobody set it), then the spin count when one is set, e.g.
+    ``"default, GOMP_SPINCOUNT=1000"`` or ``"PASSIVE, GOMP_SPINCOUNT=0"``."""
+    policy = os.environ.get(VARIABLE, "default")
+    if SPIN_VARIABLE in os.environ:
+        return f"{policy}, {SPIN_VARIABLE}={os.environ[SPIN_VARIABLE]}"
+    return policy
