@@ -4,8 +4,8 @@ short OpenMP spin (:mod:`tasks.contention`).
 Each job is the e2p generator (``python -m tasks synth --preset e2p``), a child process that
 renders on 2 torch threads. The runs, in this order:
 
-- alone, ``libgomp spin``: ``OMP_WAIT_POLICY=`` (empty), i.e. libgomp's own wait (300,000
-  spins), as before the short spin existed;
+- alone, ``libgomp spin``: ``GOMP_SPINCOUNT=300000``, libgomp's own wait when nothing is set,
+  as before the short spin existed;
 - alone, ``short spin``: the environment as ``import tasks`` leaves it on idle cores
   (``GOMP_SPINCOUNT=1000``);
 - (the two alone runs repeated ``--repeats`` times, interleaved, so that a slow spell of the
@@ -39,13 +39,22 @@ ROOT = Path(__file__).resolve().parents[1]
 _WAIT_VARS = (contention.VARIABLE, contention.SPIN_VARIABLE, contention._OURS)
 
 
-def job_env(policy: Optional[str]) -> Dict[str, str]:
+# libgomp's spin count when neither OMP_WAIT_POLICY nor GOMP_SPINCOUNT is set
+LIBGOMP_SPIN = "300000"
+
+
+def job_env(setting: Optional[str]) -> Dict[str, str]:
     """This process's environment without the wait variables this process inherited or set,
-    then ``OMP_WAIT_POLICY=policy`` when ``policy`` is not None (``""``: libgomp's own wait;
-    None: whatever the child's ``import tasks`` decides)."""
+    then one setting: ``"libgomp"`` (``GOMP_SPINCOUNT=300000``: libgomp's own wait, which
+    ``import tasks`` keeps as the user's), ``"PASSIVE"`` (``OMP_WAIT_POLICY=PASSIVE``) or None
+    (whatever the child's ``import tasks`` decides)."""
     env = {k: v for k, v in os.environ.items() if k not in _WAIT_VARS}
-    if policy is not None:
-        env[contention.VARIABLE] = policy
+    if setting == "libgomp":
+        env[contention.SPIN_VARIABLE] = LIBGOMP_SPIN
+    elif setting == "PASSIVE":
+        env[contention.VARIABLE] = "PASSIVE"
+    elif setting is not None:
+        raise ValueError(f"unknown wait setting {setting!r}: use 'libgomp', 'PASSIVE' or None")
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 
@@ -96,9 +105,9 @@ def bench_contention(args: argparse.Namespace) -> List[Dict[str, object]]:
                          "finish / back to back": "-"})
 
         for i in range(args.repeats):
-            run_alone("libgomp spin", "", i)
+            run_alone("libgomp spin", "libgomp", i)
             run_alone("short spin", None, i)
-        for label, (first_policy, second_policy), ref in (("before", ("", "PASSIVE"), "libgomp spin"),
+        for label, (first_policy, second_policy), ref in (("before", ("libgomp", "PASSIVE"), "libgomp spin"),
                                                           ("after", (None, None), "short spin")):
             out_a, out_b = tmp_dir / f"pair-{label}-a", tmp_dir / f"pair-{label}-b"
             proc_a, t_a = _start(out_a, first_policy, args.duration, args.tiny)

@@ -19,8 +19,9 @@ a 2-core AMD EPYC, family 23: one alone 55-72 s whichever the spin; side by side
 with libgomp's own spin and the second PASSIVE, 146-180 s and 107-127 s; the first with 1000
 spins, 112-116 s and 96 s; the events identical in every run). OpenMP reads both variables once,
 when torch loads, so ``import tasks`` calls these before torch is imported. Setting
-``OMP_WAIT_POLICY`` yourself (even to an empty value: libgomp's own default) turns both off;
-setting ``GOMP_SPINCOUNT`` yourself keeps your spin count. Values this module set are marked
+``OMP_WAIT_POLICY`` yourself turns both off (an empty value too, which libgomp reads as unset,
+with a warning); setting ``GOMP_SPINCOUNT`` yourself keeps your spin count
+(``GOMP_SPINCOUNT=300000`` is libgomp's own wait). Values this module set are marked
 (``EP2T_GOMP_SPINCOUNT``) so that a child process that inherits them can tell them from a user's.
 
 Linux only (the load is read from ``/proc/stat``); elsewhere the busy check changes nothing,

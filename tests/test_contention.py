@@ -140,8 +140,10 @@ def test_benchmark_helpers(monkeypatch, tmp_path):
     monkeypatch.setenv(contention._OURS, "1000")
     monkeypatch.setenv(contention.VARIABLE, "ACTIVE")
     assert not any(k in bc.job_env(None) for k in bc._WAIT_VARS)
-    env = bc.job_env("")
-    assert env[contention.VARIABLE] == "" and contention.SPIN_VARIABLE not in env
+    env = bc.job_env("libgomp")
+    assert env[contention.SPIN_VARIABLE] == "300000" and contention.VARIABLE not in env
+    with pytest.raises(ValueError, match="unknown wait setting"):
+        bc.job_env("ACTIVE")
     assert bc.job_env("PASSIVE")[contention.VARIABLE] == "PASSIVE"
     # a pair's finish is the later job's end, counted from the first start
     s = bc.pair_summary(first_s=100.0, second_s=90.0, stagger_s=5.0, alone_s=50.0)
