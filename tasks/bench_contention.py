@@ -59,11 +59,11 @@ def job_env(setting: Optional[str]) -> Dict[str, str]:
     return env
 
 
-def _start(out: Path, policy: Optional[str], duration: float, tiny: bool) -> Tuple[subprocess.Popen, float]:
+def _start(out: Path, setting: Optional[str], duration: float, tiny: bool) -> Tuple[subprocess.Popen, float]:
     cmd = [sys.executable, "-m", "tasks", "synth", "--preset", "e2p", "--out", str(out)]
     cmd += ["--tiny"] if tiny else ["--duration", str(duration)]
     log = open(out.with_suffix(".log"), "w")
-    proc = subprocess.Popen(cmd, env=job_env(policy), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(cmd, env=job_env(setting), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     log.close()
     return proc, time.perf_counter()
 
@@ -95,9 +95,9 @@ def bench_contention(args: argparse.Namespace) -> List[Dict[str, object]]:
     with tempfile.TemporaryDirectory(prefix="ep2t-contention-") as tmp:
         tmp_dir = Path(tmp)
 
-        def run_alone(label: str, policy: Optional[str], i: int) -> None:
+        def run_alone(label: str, setting: Optional[str], i: int) -> None:
             out = tmp_dir / f"alone-{label.replace(' ', '-')}-{i}"
-            proc, t0 = _start(out, policy, args.duration, args.tiny)
+            proc, t0 = _start(out, setting, args.duration, args.tiny)
             wall = _finish(proc, t0, out)
             alone[label].append(wall)
             digests.add(events_digest(out))
@@ -107,12 +107,12 @@ def bench_contention(args: argparse.Namespace) -> List[Dict[str, object]]:
         for i in range(args.repeats):
             run_alone("libgomp spin", "libgomp", i)
             run_alone("short spin", None, i)
-        for label, (first_policy, second_policy), ref in (("before", ("libgomp", "PASSIVE"), "libgomp spin"),
+        for label, (first_setting, second_setting), ref in (("before", ("libgomp", "PASSIVE"), "libgomp spin"),
                                                           ("after", (None, None), "short spin")):
             out_a, out_b = tmp_dir / f"pair-{label}-a", tmp_dir / f"pair-{label}-b"
-            proc_a, t_a = _start(out_a, first_policy, args.duration, args.tiny)
+            proc_a, t_a = _start(out_a, first_setting, args.duration, args.tiny)
             time.sleep(args.stagger)
-            proc_b, t_b = _start(out_b, second_policy, args.duration, args.tiny)
+            proc_b, t_b = _start(out_b, second_setting, args.duration, args.tiny)
             wall_b = _finish(proc_b, t_b, out_b)
             wall_a = _finish(proc_a, t_a, out_a)
             digests.update((events_digest(out_a), events_digest(out_b)))

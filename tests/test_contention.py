@@ -1,5 +1,5 @@
-"""Busy cores at start-up (tasks.contention): OpenMP's waiting threads are set to sleep only
-when other processes already use the cores, and never over the user's own setting."""
+"""How OpenMP's threads wait (tasks.contention): a short spin by default, asleep at once when
+other processes already use the cores at start-up, and never over the user's own setting."""
 from __future__ import annotations
 
 import os

@@ -366,7 +366,7 @@ class RegistrationExperiment(Experiment):
                                                       # torch threads per row (training's last bits depend on it) and rows at a time
                                                       "torch_threads": self.variant_threads if self.dist.device.type == "cpu" else torch.get_num_threads(),
                                                       "workers": self.workers,
-                                                      # PASSIVE when other jobs kept the cores busy at start-up (wall_s then not comparable)
+                                                      # how OpenMP threads waited: short spin, or PASSIVE when other jobs kept the cores busy (wall_s then not comparable)
                                                       "omp_wait_policy": contention.wait_policy(),
                                                       # the kernels' instruction set (bits match across machines when pinned)
                                                       "cpu": cpu}, indent=2))
