@@ -1,11 +1,15 @@
-"""``python -m tasks.benchmark synth``: event-simulator throughput at 346x260.
+"""``python -m tasks.benchmark synth``: renderer and event-simulator throughput at 346x260.
 
-Reports simulated seconds per wall second and events per wall second for the 'normal'
-and 'challenging' conditions of the E2P preset, and the renderer's cost per sample.
+First the renderer, reference against candidate in this process: the plain render (every
+ray against every box) and the culled one (each box against its projected rectangle's
+rays), interleaved over the poses of world 0's flights; it prints ms per pose, the ratio
+and whether every output is bit-identical. Then simulated seconds per wall second and events per wall
+second for the 'normal' and 'challenging' conditions of the E2P preset.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import time
 from typing import Dict, List
 
@@ -21,6 +25,7 @@ def bench_synth(args: argparse.Namespace) -> List[Dict[str, object]]:
     from .synthetic.world import Conditions, record_sequence
 
     cam = Pinhole()
+    render_ab(cam, args.poses)
     rows = []
     for name in ("normal", "challenging"):
         cond = Conditions.preset(name, args.seconds)
@@ -46,7 +51,43 @@ def bench_synth(args: argparse.Namespace) -> List[Dict[str, object]]:
     return rows
 
 
+def render_ab(cam, n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
+    """Plain against culled render: ms per pose (median of three passes over ``n_poses`` poses
+    per flight of world 0, both conditions; ``rounds`` rounds of plain then culled, so a
+    slow spell of the machine falls on both), the speed-up, and whether every output is
+    bit-identical to the plain render's."""
+    from .synthetic.cli import preset_scene, sequence_plan
+    from .synthetic.render import Renderer
+    from .synthetic.world import Conditions, flight_trajectory
+
+    views = []
+    for name, cond_name, path_seed in sequence_plan("e2p", 0):
+        cond = Conditions.preset(cond_name, 3.0)
+        scene = preset_scene("e2p", 0, hdr=cond.hdr)
+        traj = flight_trajectory(scene, cond, path_seed, base_seed=7)
+        views += [(scene, traj.pose(float(t))) for t in np.linspace(0, cond.duration, n_poses)]
+    scenes = {id(sc): sc for sc, _ in views}
+
+    def timed(cull: bool):
+        renderers = {k: Renderer(sc, cam, cull=cull) for k, sc in scenes.items()}
+        # timed passes keep no output (held outputs change what the heap does); an untimed
+        # pass then digests every output for the bit comparison
+        sec = median_time(lambda: [renderers[id(sc)].render(T) for sc, T in views], 3)
+        digests = [hashlib.sha1(b"".join(v.tobytes() for v in renderers[id(sc)].render(T).values())).hexdigest() for sc, T in views]
+        return sec / len(views), digests
+
+    rows = []
+    for r in range(rounds):
+        (plain, ref), (culled, digests) = timed(False), timed(True)
+        rows.append({"round": r + 1, "plain (reference) ms / pose": f"{plain * 1e3:.2f}", "culled ms / pose": f"{culled * 1e3:.2f}",
+                     "plain / culled": f"{plain / culled:.2f}", "bit-identical": "yes" if digests == ref else "NO"})
+    print(f"render A/B: {len(views)} poses of world 0's six flights, {cam.width}x{cam.height}, CPU")
+    print(format_table(rows, list(rows[0].keys())))
+    return rows
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("synth", help="event simulator throughput at 346x260")
     p.add_argument("--seconds", type=float, default=1.0)
+    p.add_argument("--poses", type=int, default=10, help="render A/B: poses per flight")
     p.set_defaults(fn=bench_synth)

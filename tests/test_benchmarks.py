@@ -44,3 +44,13 @@ def test_speeds_benchmark_prints_drawn_and_timed_spread(tmp_path):
     drawn = [q["drawn px/frame"] for q in rows]
     timed = [q["timed px/frame"] for q in rows]
     assert max(timed) / min(timed) < max(drawn) / min(drawn) and all(abs(t / rows[0]["target"] - 1) <= 0.15 for t in timed)
+
+
+def test_synth_benchmark_render_ab_compares_the_culled_render_with_the_plain_one(capsys):
+    """The render A/B of ``benchmark synth`` times both renders and finds their outputs equal."""
+    from tasks.bench_synth import render_ab
+    from tasks.synthetic.geometry import Pinhole
+
+    rows = render_ab(Pinhole(80, 60, 55.0, 55.0, 40.0, 30.0), n_poses=2, rounds=1)
+    assert len(rows) == 1 and rows[0]["bit-identical"] == "yes"
+    assert float(rows[0]["plain / culled"]) > 0 and "render A/B: 12 poses" in capsys.readouterr().out

@@ -261,7 +261,7 @@ def test_render_is_bit_identical_across_threads_and_memory_layout(scene, monkeyp
 
     seen = []
     intersect = Scene.intersect
-    monkeypatch.setattr(Scene, "intersect", lambda self, o, d: (seen.append(torch.get_num_threads()), intersect(self, o, d))[1])
+    monkeypatch.setattr(Scene, "intersect", lambda self, o, d, **kw: (seen.append(torch.get_num_threads()), intersect(self, o, d, **kw))[1])
     room = Scene.room(0)
     pose = flight_trajectory(room, Conditions.preset("normal", 3.0), 5, base_seed=7).pose(float(np.linspace(0, 3, 40)[36]))
     r = Renderer(room, Pinhole())
@@ -289,6 +289,72 @@ def test_render_is_bit_identical_across_threads_and_memory_layout(scene, monkeyp
     assert torch.equal(apply_linear(x, M), apply_linear(shifted, M))
     torch.testing.assert_close(apply_linear(x, M), x @ M.T)
     np.testing.assert_allclose(apply_linear(x.numpy().astype(np.float64), M.numpy().astype(np.float64)), x.numpy() @ M.numpy().T, rtol=1e-5, atol=1e-5)
+
+
+def _culling_poses(room):
+    """World poses that put boxes in every relation to the view: the flights' own (boxes in
+    view, beside, behind), and cameras beside each box looking past it (a box straddling the
+    image plane, one corner behind the camera)."""
+    from tasks.synthetic.world import Conditions, flight_trajectory
+
+    poses = []
+    for cond in ("normal", "challenging"):
+        traj = flight_trajectory(room, Conditions.preset(cond, 3.0), 4, base_seed=7)
+        poses += [traj.pose(float(t)) for t in np.linspace(0, 3, 6)]
+    for box in room.boxes:
+        c = (box.lo + box.hi) / 2
+        side = np.array([box.hi[0] + 0.15, c[1], box.hi[2] * 0.5 + 0.2])
+        poses.append(look_at(side, side + np.array([0.2, 1.0, -0.1])))  # the box's corner grazes the view
+        poses.append(look_at(side, c))  # the box fills the view from up close
+        poses.append(look_at(side, side + np.array([1.0, 0.0, 0.0])))  # the box behind the camera
+    return poses
+
+
+@pytest.mark.parametrize("camera", [Pinhole(), CAM], ids=["davis", "small"])
+def test_culled_render_equals_the_full_render_bit_for_bit(camera):
+    """Testing each box against the rays of its projected rectangle only is a speed-up: every
+    output (irradiance, depth, points) equals the reference render's, which tests every ray
+    against every box, to the bit; with emitters (the challenging room) too."""
+    for hdr in (False, True):
+        room = Scene.room(0, hdr=hdr)
+        full, culled = Renderer(room, camera, cull=False), Renderer(room, camera)
+        for T in _culling_poses(room):
+            a, b = full.render(T), culled.render(T)
+            for k in a:
+                assert a[k].tobytes() == b[k].tobytes(), k
+
+
+def test_culling_keeps_every_ray_that_hits_a_box():
+    """The culling's premise, checked box by box: every ray that hits a box (its first hit in a
+    room holding that box alone) is among the box's candidate pixels, and the candidates are
+    a small part of the image on the flights (so the culling does save work)."""
+    import dataclasses
+
+    room = Scene.room(0)
+    shares = []
+    for k, box in enumerate(room.boxes):
+        alone = dataclasses.replace(room, boxes=[box])
+        r = Renderer(alone, CAM, cull=False)
+        empty = Renderer(dataclasses.replace(room, boxes=[]), CAM)
+        for T in _culling_poses(room):
+            hits = np.flatnonzero(r.render(T)["depth"].reshape(-1) != empty.render(T)["depth"].reshape(-1))
+            cand = r._box_pixels(T)[0]
+            listed = np.ones(CAM.width * CAM.height, bool) if cand is None else np.isin(np.arange(CAM.width * CAM.height), cand.numpy())
+            assert listed[hits].all(), (k, len(hits), int((~listed[hits]).sum()))
+            shares.append(listed.mean())
+    assert np.median(shares) < 0.25
+
+
+def test_simulator_step_with_the_log_given_equals_the_step_without():
+    rng = np.random.default_rng(0)
+    a, b = EventSimulator(6, 8, SimulatorConfig(refractory=1e-3), seed=1), EventSimulator(6, 8, SimulatorConfig(refractory=1e-3), seed=1)
+    img = rng.uniform(0.1, 1, (6, 8))
+    a.reset(img, 0.0)
+    b.reset(img, 0.0)
+    for i in range(1, 5):
+        img = img * rng.uniform(0.5, 2.0, img.shape)
+        ea, eb = a.step(img, i * 0.01), b.step(img, i * 0.01, log_irradiance=b.log_intensity(img))
+        assert len(ea) and ea.tobytes() == eb.tobytes()
 
 
 def test_tiny_presets_run_deterministically(tmp_path):

@@ -77,14 +77,17 @@ class EventSimulator:
         self.t = float(t)
         self.last_t[:] = -np.inf
 
-    def step(self, irradiance: np.ndarray, t1: float) -> np.ndarray:
-        """Events in ``(t, t1]`` given the new sample; returns a structured array, time-sorted."""
+    def step(self, irradiance: np.ndarray, t1: float, log_irradiance: Optional[np.ndarray] = None) -> np.ndarray:
+        """Events in ``(t, t1]`` given the new sample; returns a structured array, time-sorted.
+
+        ``log_irradiance``: ``self.log_intensity(irradiance)`` when the caller has it already
+        (:func:`simulate` computes it to test the step), so it is not computed twice."""
         if self.L is None:
             raise RuntimeError("call reset() with the first sample before step()")
         if t1 <= self.t:
             raise ValueError(f"samples must advance in time: got t1={t1} after t={self.t}")
         cfg = self.cfg
-        L0, L1, t0 = self.L, self.log_intensity(irradiance), self.t
+        L0, L1, t0 = self.L, self.log_intensity(irradiance) if log_irradiance is None else log_irradiance, self.t
         dt = t1 - t0
         if cfg.leak_hz > 0:
             self.ref = self.ref - cfg.leak_hz * self.c_on * dt
@@ -164,12 +167,13 @@ def simulate(
     while t < t_end - 1e-12:
         t1 = min(t + dt, t_end)
         img = render(t1)
-        change = float(np.max(np.abs(sim.log_intensity(img) - sim.L)))
+        L1 = sim.log_intensity(img)
+        change = float(np.max(np.abs(L1 - sim.L)))
         if change > max_step and (t1 - t) > cfg.min_dt * 1.0001:
             dt = max((t1 - t) / 2, cfg.min_dt)
             rejected += 1
             continue
-        out.append(sim.step(img, t1))
+        out.append(sim.step(img, t1, log_irradiance=L1))
         if on_sample:
             on_sample(t1, img)
         accepted += 1

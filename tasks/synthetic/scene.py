@@ -9,7 +9,7 @@ on the walls are 100-1000x brighter than the walls, for high dynamic range.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -120,12 +120,19 @@ class Scene:
         return (0.45 + 0.06 * field + patch * self.stripe_contrast * (stripes - 0.5)).clamp(0.03, 1.0)
 
     # ------------------------------------------------------------------ ray casting
-    def intersect(self, origins: Tensor, dirs: Tensor) -> Dict[str, Tensor]:
+    def intersect(self, origins: Tensor, dirs: Tensor, candidates: Optional[Sequence[Optional[Tensor]]] = None) -> Dict[str, Tensor]:
         """First hit of rays (float32 ``[R, 3]`` each) with the room and boxes.
 
         Returns ``t`` (ray parameter, metres along unit rays), ``point`` ``[R, 3]``,
         ``normal`` ``[R, 3]`` (facing the ray), ``box_albedo`` ``[R]`` and ``radiance``
         ``[R]`` (emission, 0 where none).
+
+        ``candidates`` (optional, one entry per box in ``self.boxes``): int64 indices ``[M_k]``
+        of the rays that may hit box ``k`` (``None``: every ray). A culling hint only: the slab
+        test then runs on those rays alone, with the same operations on the same values, so
+        the result is bit-for-bit the one without it provided no ray outside ``candidates[k]``
+        hits box ``k`` (:meth:`tasks.synthetic.render.Renderer` lists the pixels of each box's
+        projected bounding rectangle, with a margin).
         """
         dev, dt = origins.device, dirs.dtype
         inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
@@ -136,15 +143,29 @@ class Scene:
         hi = torch.as_tensor(self.room_hi, dtype=dt, device=dev)
         t_hit, axis = torch.maximum((lo - o) * inv, (hi - o) * inv).min(dim=1)  # leaving the room
         albedo = torch.ones_like(t_hit)
-        for box in self.boxes:
-            a = (torch.as_tensor(box.lo, dtype=dt, device=dev) - o) * inv
-            b = (torch.as_tensor(box.hi, dtype=dt, device=dev) - o) * inv
+        if candidates is not None and len(candidates) != len(self.boxes):
+            raise ValueError(f"candidates has {len(candidates)} entries for {len(self.boxes)} boxes: give one per box (None: every ray)")
+        for k, box in enumerate(self.boxes):
+            idx = None if candidates is None else candidates[k]
+            if idx is not None and idx.numel() == 0:
+                continue  # no ray can reach this box
+            # the rays tested against this box: all, or the candidates (an exact subset: see above)
+            inv_k, o_k = (inv, o) if idx is None else (inv[idx], o if same else o[idx])
+            a = (torch.as_tensor(box.lo, dtype=dt, device=dev) - o_k) * inv_k
+            b = (torch.as_tensor(box.hi, dtype=dt, device=dev) - o_k) * inv_k
             tnear, ax = torch.minimum(a, b).max(dim=1)
             tout = torch.maximum(a, b).amin(dim=1)
-            hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_hit)
-            t_hit = torch.where(hit, tnear, t_hit)
-            axis = torch.where(hit, ax, axis)
-            albedo = torch.where(hit, box.albedo, albedo)
+            if idx is None:
+                hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_hit)
+                t_hit = torch.where(hit, tnear, t_hit)
+                axis = torch.where(hit, ax, axis)
+                albedo = torch.where(hit, box.albedo, albedo)
+            else:
+                t_k = t_hit[idx]
+                hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_k)
+                t_hit[idx] = torch.where(hit, tnear, t_k)
+                axis[idx] = torch.where(hit, ax, axis[idx])
+                albedo[idx] = torch.where(hit, box.albedo, albedo[idx])
         # the face normal faces the ray along the hit axis
         normal = torch.zeros_like(dirs).scatter_(1, axis[:, None], -torch.sign(dirs.gather(1, axis[:, None])))
         point = origins + dirs * t_hit[:, None]
