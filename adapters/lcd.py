@@ -51,12 +51,25 @@ class PatchNet(nn.Module):
         self.decoder = nn.Sequential(nn.ConvTranspose2d(dim, w[3], size // 16), nn.BatchNorm2d(w[3]), nn.ReLU(inplace=True),
                                      _up(w[3], w[2]), _up(w[2], w[1]), _up(w[1], w[0]), last)
 
+    def resize(self, grid: Tensor) -> Tensor:
+        """``grid`` ``[B, C, H, W]`` pooled to ``[B, C, size, size]`` (adaptive average pooling).
+
+        A contiguous grid already at that size is returned as it is: the pool's output would
+        equal it to the bit (each output pixel the mean of one input pixel, its gradient the
+        output's) and the CPU kernel costs about as much as PatchNet's first layer on a
+        77-channel EP2T grid. Any other grid (another size, or another memory layout, which
+        the pool's output keeps and a convolution's kernel, hence its last bits, depends on)
+        is pooled as before."""
+        if grid.shape[-2:] == (self.size, self.size) and grid.is_contiguous():
+            return grid
+        return F.adaptive_avg_pool2d(grid, self.size)
+
     def shared_parameters(self):
         """``(name, tensor)`` of the parameters whose shape does not depend on ``in_channels``."""
         return [(n, p) for n, p in self.named_parameters() if not n.startswith(("encoder.0.0.", "decoder.6."))]
 
     def forward(self, grid: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        x = F.adaptive_avg_pool2d(grid, self.size)
+        x = self.resize(grid)
         z = self.encoder(x)
         return F.normalize(z.flatten(1), dim=1), self.decoder(z), x
 

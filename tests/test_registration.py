@@ -92,6 +92,34 @@ def test_batch_all_triplet_equals_a_loop_over_pairs():
         triplet_loss(e, e, mining="semi")
 
 
+def test_patchnet_skips_the_pool_only_where_it_would_change_no_bit():
+    """A contiguous grid at PatchNet's size goes in as it is: the descriptor, reconstruction,
+    target and the gradient reaching the grid equal those through the adaptive pool to the bit.
+    Other sizes and non-contiguous grids are pooled."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    net = PatchNet(5, 16, size=32, width=8)
+    grid = torch.randn(2, 5, 32, 32)
+    assert net.resize(grid) is grid
+    assert net.resize(grid[..., :16]).shape == (2, 5, 32, 32)
+    cl = grid.contiguous(memory_format=torch.channels_last)
+    assert net.resize(cl) is not cl and net.resize(cl).stride() == F.adaptive_avg_pool2d(cl, 32).stride()
+    outs, grads = [], []
+    for pooled in (False, True):
+        g = grid.clone().requires_grad_()
+        if pooled:  # the reference: the pool PatchNet skips
+            net.resize = lambda x: F.adaptive_avg_pool2d(x, 32)
+        d, rec, tgt = net(g)
+        (d.sum() + rec.square().mean() + tgt.mean()).backward()
+        outs.append((d, rec, tgt))
+        grads.append(g.grad)
+    del net.resize
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+    assert torch.equal(grads[0], grads[1])
+
+
 def test_lcd_modules_and_losses():
     torch.manual_seed(0)
     grid = torch.randn(3, 13, 48, 40)
