@@ -32,7 +32,7 @@ def world_row(seed: int, prof, work: Path) -> Dict[str, object]:
 
     t0 = time.perf_counter()
     world = prepare_world(prof.name, seed, work, prof.seconds, build_kwargs(prof), prof.world_bounds)
-    items = {s: [ds[i] for i in range(len(ds))] for s, ds in ((s, E2PDataset(world.cache / f"{s}.h5")) for s in ["train", *world.checks])}
+    items = {s: ds.all_items() for s, ds in ((s, E2PDataset(world.cache / f"{s}.h5")) for s in ["train", *world.checks])}
     trained_on = training_subset(items["train"], prof)
     inside_fraction, pitches, calib = pose_stage_context(items["train"], trained_on, prof, items.get("val"))
     cal = calibrate_pose_stage(gt_labeller, calib, items["train"], prof, inside_fraction, pitches)

@@ -253,6 +253,18 @@ def test_e2p_build_cache_dataset_collate(tmp_path):
     ds = E2PDataset(path, standalone=True)
     assert len(ds) == len(samples)
     np.testing.assert_array_equal(ds[1]["events"], samples[1]["events"])
+    # the bulk read gives every item as indexing does: same keys, dtypes, shapes, values
+    for one, bulk in zip([ds[i] for i in range(len(ds))], ds.all_items(), strict=True):
+        assert one.keys() == bulk.keys()
+        for k in one:
+            if isinstance(one[k], np.ndarray):
+                assert one[k].dtype == bulk[k].dtype and one[k].tobytes() == bulk[k].tobytes() and one[k].shape == bulk[k].shape, k
+            else:
+                assert type(one[k]) is type(bulk[k]) and one[k] == bulk[k], k
+    path2 = write_cache(tmp_path / "cache" / "train.h5", train2)  # with DeepI2P's scene points
+    ds2 = E2PDataset(path2, standalone=True)
+    for one, bulk in zip([ds2[i] for i in range(len(ds2))], ds2.all_items(), strict=True):
+        assert one.keys() == bulk.keys() and all(np.array_equal(one[k], bulk[k]) for k in one)
     batch = collate_e2p([ds[0], ds[1]])
     assert isinstance(batch["events"], EventBatch) and batch["events"].batch_size == 2
     assert batch["frame"].shape == (2, 1, 32, 32) and batch["points"].shape == (2, 128, 3)

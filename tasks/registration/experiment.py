@@ -106,7 +106,7 @@ class RegistrationExperiment(Experiment):
         splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "val", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
         if "train" not in splits or "test" not in splits:
             raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
-        self.items = {s: [ds[i] for i in range(len(ds))] for s, ds in splits.items()}
+        self.items = {s: ds.all_items() for s, ds in splits.items()}
         self.test_splits = [s for s in self.items if s not in ("train", "val")]
         self.val = self.items.get("val")
         if not self.val and dist.main and not worker:
