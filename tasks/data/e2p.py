@@ -277,14 +277,7 @@ class E2PDataset(torch.utils.data.Dataset):
 
         if self._f is None:  # opened lazily, once per worker process
             self._f = h5py.File(self.path, "r")
-        f = self._f
-        a, b = f["event_offsets"][i], f["event_offsets"][i + 1]
-        item = {"events": f["events"][a:b], "frame": f["frame"][i], "points": f["points"][i], "T_cw": f["T_cw"][i],
-                "K": f["K"][i], "crop": f["crop"][i], "t": float(f["t"][i]), "seq": f["seq"][i].decode()}
-        if "scene_points" in f:
-            item["scene_points"], item["scene_prior"] = f["scene_points"][i], f["scene_prior"][i]
-        return item
-
+        return _item(self._f, i)
 
     def all_items(self) -> List[Dict]:
         """``[self[i] for i in range(len(self))]``, the same dicts with the same arrays, read
@@ -294,18 +287,23 @@ class E2PDataset(torch.utils.data.Dataset):
         import h5py
 
         with h5py.File(self.path, "r") as f:
-            offsets = f["event_offsets"][:]
-            events = f["events"][:]
-            cols = {k: f[k][:] for k in ("frame", "points", "T_cw", "K", "crop", "t", "seq", "scene_points", "scene_prior") if k in f}
-        out = []
-        for i in range(self._n):
-            item = {"events": events[offsets[i]:offsets[i + 1]], "frame": cols["frame"][i], "points": cols["points"][i],
-                    "T_cw": cols["T_cw"][i], "K": cols["K"][i], "crop": cols["crop"][i], "t": float(cols["t"][i]),
-                    "seq": cols["seq"][i].decode()}
-            if "scene_points" in cols:
-                item["scene_points"], item["scene_prior"] = cols["scene_points"][i], cols["scene_prior"][i]
-            out.append(item)
-        return out
+            cols = {k: f[k][:] for k in _COLUMNS if k in f}
+        return [_item(cols, i) for i in range(self._n)]
+
+
+# the datasets an item is read from (scene_points and scene_prior are optional: DeepI2P's)
+_COLUMNS = ("event_offsets", "events", "frame", "points", "T_cw", "K", "crop", "t", "seq", "scene_points", "scene_prior")
+
+
+def _item(src, i: int) -> Dict:
+    """Item ``i`` of a cache from ``src``: the open HDF5 file, or its datasets read whole
+    (name -> array); both index alike."""
+    a, b = src["event_offsets"][i], src["event_offsets"][i + 1]
+    item = {"events": src["events"][a:b], "frame": src["frame"][i], "points": src["points"][i], "T_cw": src["T_cw"][i],
+            "K": src["K"][i], "crop": src["crop"][i], "t": float(src["t"][i]), "seq": src["seq"][i].decode()}
+    if "scene_points" in src:
+        item["scene_points"], item["scene_prior"] = src["scene_points"][i], src["scene_prior"][i]
+    return item
 
 
 def e2p_events(events: Sequence[np.ndarray], size: Tuple[int, int]):

@@ -70,6 +70,7 @@ class Renderer:
         """
         T = np.asarray(T_wc, dtype=np.float64)
         cam, out = self.camera, []
+        none = torch.empty(0, dtype=torch.long, device=self.device)  # no candidate pixel
         for box in self.scene.boxes:
             corners = np.array([[x, y, z] for x in (box.lo[0], box.hi[0]) for y in (box.lo[1], box.hi[1])
                                 for z in (box.lo[2], box.hi[2])], dtype=np.float64)
@@ -81,7 +82,7 @@ class Renderer:
                     front.append((pc[i] + (near - z[i]) / (z[j] - z[i]) * (pc[j] - pc[i]))[None])
             pts = np.concatenate(front)
             if len(pts) == 0:  # wholly behind the camera
-                out.append(torch.empty(0, dtype=torch.long, device=self.device))
+                out.append(none)
                 continue
             uv = np.stack([cam.fx * pts[:, 0] / pts[:, 2] + cam.cx, cam.fy * pts[:, 1] / pts[:, 2] + cam.cy], 1)
             lo = np.floor(uv.min(0) - CULL_MARGIN_PX)
@@ -89,7 +90,7 @@ class Renderer:
             u0, v0 = int(max(lo[0], 0)), int(max(lo[1], 0))
             u1, v1 = int(min(hi[0], cam.width - 1)), int(min(hi[1], cam.height - 1))
             if u0 > u1 or v0 > v1:  # wholly outside the image
-                out.append(torch.empty(0, dtype=torch.long, device=self.device))
+                out.append(none)
                 continue
             rows = torch.arange(v0, v1 + 1, device=self.device)
             cols = torch.arange(u0, u1 + 1, device=self.device)

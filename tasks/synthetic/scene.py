@@ -155,17 +155,13 @@ class Scene:
             b = (torch.as_tensor(box.hi, dtype=dt, device=dev) - o_k) * inv_k
             tnear, ax = torch.minimum(a, b).max(dim=1)
             tout = torch.maximum(a, b).amin(dim=1)
+            t_k, axis_k, albedo_k = (t_hit, axis, albedo) if idx is None else (t_hit[idx], axis[idx], albedo[idx])
+            hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_k)
+            new = torch.where(hit, tnear, t_k), torch.where(hit, ax, axis_k), torch.where(hit, box.albedo, albedo_k)
             if idx is None:
-                hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_hit)
-                t_hit = torch.where(hit, tnear, t_hit)
-                axis = torch.where(hit, ax, axis)
-                albedo = torch.where(hit, box.albedo, albedo)
+                t_hit, axis, albedo = new
             else:
-                t_k = t_hit[idx]
-                hit = (tnear <= tout) & (tnear > 1e-4) & (tnear < t_k)
-                t_hit[idx] = torch.where(hit, tnear, t_k)
-                axis[idx] = torch.where(hit, ax, axis[idx])
-                albedo[idx] = torch.where(hit, box.albedo, albedo[idx])
+                t_hit[idx], axis[idx], albedo[idx] = new
         # the face normal faces the ray along the hit axis
         normal = torch.zeros_like(dirs).scatter_(1, axis[:, None], -torch.sign(dirs.gather(1, axis[:, None])))
         point = origins + dirs * t_hit[:, None]
