@@ -215,5 +215,11 @@ def run_parallel(exp, workers: int, run_variant: Callable[[Any, str], Any]) -> D
             p.join(timeout=10)
         todo.close()
         out.close()
-        todo.cancel_join_thread()
-        out.cancel_join_thread()
+        # Wait for this process's feeder thread of ``todo`` to end (it writes a few short names,
+        # so the pipe never fills and this cannot block). The thread holds two of the queue's
+        # named semaphores (its write lock and size count): left running past this function's
+        # return, it would free them itself, on a daemon thread, which an exiting interpreter
+        # can stop between unlinking a semaphore and telling the resource tracker; the tracker
+        # then warns of a "leaked semaphore" at shutdown (seen once at the end of a main job).
+        todo.join_thread()
+        out.join_thread()  # this process never puts on ``out``: no thread, returns at once

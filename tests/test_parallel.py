@@ -67,3 +67,34 @@ def test_workers_run_every_variant_in_order_after_what_it_requires(tmp_path):
 def test_a_failing_variant_stops_the_run_with_its_error(tmp_path):
     with pytest.raises(SystemExit, match="variant fail failed in a worker process(.|\n)*toy variant broke on purpose"):
         run(Toy(str(tmp_path), ("a", "fail", "b")), workers=2)
+
+
+
+def test_the_parent_s_queue_threads_have_ended_when_the_run_returns(tmp_path, monkeypatch):
+    """A queue feeder thread still running after the run would free the queue's named
+    semaphores on a daemon thread, which an exiting interpreter can stop half-way (the
+    resource tracker then warns of a leaked semaphore): every queue the run made in this
+    process has no live feeder thread when it returns. The feeder is made to linger 0.3 s
+    after its last write, so a run that does not wait for it fails here every time."""
+    import multiprocessing as mp
+    import multiprocessing.queues
+    import time
+
+    ctx = mp.get_context("spawn")
+    made, make, feed = [], type(ctx).Queue, multiprocessing.queues.Queue._feed
+
+    def recording_queue(self, *a, **k):
+        q = make(self, *a, **k)
+        made.append(q)
+        return q
+
+    def lingering_feed(*a, **k):
+        feed(*a, **k)
+        time.sleep(0.3)
+
+    monkeypatch.setattr(type(ctx), "Queue", recording_queue)
+    monkeypatch.setattr(multiprocessing.queues.Queue, "_feed", staticmethod(lingering_feed))
+    run(Toy(str(tmp_path)), workers=2)
+    assert len(made) == 2
+    assert made[0]._thread is not None  # the parent did feed the work queue
+    assert all(q._thread is None or not q._thread.is_alive() for q in made)
