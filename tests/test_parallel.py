@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import functools
+import multiprocessing as mp
+import multiprocessing.queues
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -69,17 +72,12 @@ def test_a_failing_variant_stops_the_run_with_its_error(tmp_path):
         run(Toy(str(tmp_path), ("a", "fail", "b")), workers=2)
 
 
-
 def test_the_parent_s_queue_threads_have_ended_when_the_run_returns(tmp_path, monkeypatch):
     """A queue feeder thread still running after the run would free the queue's named
     semaphores on a daemon thread, which an exiting interpreter can stop half-way (the
     resource tracker then warns of a leaked semaphore): every queue the run made in this
     process has no live feeder thread when it returns. The feeder is made to linger 0.3 s
     after its last write, so a run that does not wait for it fails here every time."""
-    import multiprocessing as mp
-    import multiprocessing.queues
-    import time
-
     ctx = mp.get_context("spawn")
     made, make, feed = [], type(ctx).Queue, multiprocessing.queues.Queue._feed
 
