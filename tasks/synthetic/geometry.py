@@ -18,11 +18,14 @@ def apply_linear(x, M):
     Why not ``@``: BLAS may pick kernels by thread count, load or memory alignment, and a
     last-bit difference in a rendered intensity moves a threshold crossing of the event
     simulator, so the same seed could give different events. Elementwise products and sums
-    are exact IEEE operations done in the same order every time.
+    are exact IEEE operations done in the same order every time. The sum accumulates in
+    place (the same additions, one array fewer per term: a render calls this for every ray).
+    Not ``addcmul``: its kernel fuses the multiply and the add (one rounding instead of two),
+    which moves last bits.
     """
     out = x[:, 0:1] * M[:, 0][None]
     for j in range(1, M.shape[1]):
-        out = out + x[:, j : j + 1] * M[:, j][None]
+        out += x[:, j : j + 1] * M[:, j][None]
     return out
 
 

@@ -113,7 +113,11 @@ class Scene:
         scenes are: most pixels see little texture, edges are where events come from.
         """
         w = self._waves.to(p.device)
-        waves = torch.sin(apply_linear(p, w) + self._phase.to(p.device)) * self._amp.to(p.device)
+        # in place, the same operations in the same order as sin(p w^T + phase) * amp: [R, 12]
+        # arrays are most of a render's memory traffic
+        waves = apply_linear(p, w)
+        waves += self._phase.to(p.device)
+        waves.sin_().mul_(self._amp.to(p.device))
         field = waves.sum(1)  # ~[-1, 1]
         patch = torch.sigmoid(10 * (waves[:, 4:8].sum(1) * 2 - self.patch_level))  # ~25% of the area
         stripes = 0.5 + 0.5 * torch.tanh(self.stripe_sharpness * torch.sin(p[:, 0] * 9.0 + p[:, 1] * 6.0 + p[:, 2] * 7.5 + 2 * field))
