@@ -23,7 +23,8 @@ process (``python -m tasks flow|reconstruction|recognition|registration|generali
 With ``workers > 1`` (:mod:`tasks.parallel`) the variants run side by side in spawned
 processes, each re-creating the experiment (:meth:`Experiment.factory`) and running
 :func:`run_variant`; a variant that reads another's trained weights names it in
-:meth:`Experiment.requires`. An experiment that sets :attr:`Experiment.variant_threads`
+:meth:`Experiment.requires`. Work the report needs from the data alone
+(:meth:`Experiment.side_jobs`) runs there too, on a worker with no variant to start. An experiment that sets :attr:`Experiment.variant_threads`
 trains every variant with that many torch threads on a CPU, in process or not, so that its
 numbers do not depend on the number of workers or cores.
 """
@@ -142,6 +143,24 @@ class Experiment:
     def cost(self, variant: str) -> float:
         """A relative estimate of ``variant``'s run time, to start the longest chains first."""
         return 1.0
+
+    def side_jobs(self) -> List[str]:
+        """Named work the report needs that trains nothing and reads no variant's weights (a
+        reference row computed from the data alone). Default: none. :meth:`report` reads each
+        with :meth:`side_result`; a worker pool runs them on a worker that has no variant
+        ready to start, in process they run when the report asks."""
+        return []
+
+    def run_side_job(self, name: str) -> Any:
+        """Compute side job ``name`` (a picklable value: a worker sends it to the parent)."""
+        raise KeyError(f"{self.name}: no side job {name!r}")
+
+    def side_result(self, name: str) -> Any:
+        """Side job ``name``'s value: the one a worker computed, else computed now."""
+        done = self.__dict__.setdefault("side_results", {})
+        if name not in done:
+            done[name] = self.run_side_job(name)
+        return done[name]
 
     def progress_bar(self) -> Any:
         """The outer progress bar inside :meth:`session` (``None``: none), which a worker's

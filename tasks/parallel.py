@@ -16,8 +16,12 @@ already prepared by the parent), then builds, trains, selects, evaluates and dra
 variants it is given, and sends back their :class:`tasks.experiment.VariantRun`. The
 parent keeps the progress bar (the workers send their steps), schedules the variants
 (a variant starts only when the variants it :meth:`~Experiment.requires` are done; among
-the ready ones, the longest remaining chain of :meth:`~Experiment.cost` first) and calls
-:meth:`Experiment.report` once, with the variants in :meth:`Experiment.variants` order.
+the ready ones, the longest remaining chain of :meth:`~Experiment.cost` first), hands a
+worker that has no variant ready to start one of the experiment's side jobs
+(:meth:`~Experiment.side_jobs`: work from the data alone, such as a reference row, which would
+otherwise run after the last variant, in the parent) and calls :meth:`Experiment.report`
+once, with the variants in :meth:`Experiment.variants` order and the side jobs' values in
+``exp.side_results``.
 
 A worker's error stops the run with its message and traceback; an interruption stops every
 worker (checkpoints are atomic: a rerun with the same ``--out`` resumes).
@@ -107,9 +111,10 @@ class _BarProxy:
 
 
 def _worker(factory: Callable[[], Any], run_variant: Callable[[Any, str], Any], todo, out, threads: Optional[int]) -> None:
-    """A worker's loop: re-create the experiment, then run each variant taken from ``todo``
-    (``None`` ends the loop) with ``run_variant(exp, variant)`` and put ``("done", variant,
-    VariantRun)`` or ``("error", variant, text)`` on ``out``."""
+    """A worker's loop: re-create the experiment, then run each job taken from ``todo``
+    (``None`` ends the loop): ``("variant", v)`` with ``run_variant(exp, v)``, putting
+    ``("done", v, VariantRun)`` on ``out``, or ``("side", name)`` with ``exp.run_side_job(name)``,
+    putting ``("side", name, value)``; a failure puts ``("error", what, text)``."""
     if threads is not None:
         torch.set_num_threads(threads)
     try:
@@ -120,17 +125,21 @@ def _worker(factory: Callable[[], Any], run_variant: Callable[[Any, str], Any], 
         return
     while True:
         try:
-            v = todo.get()
+            job = todo.get()
         except KeyboardInterrupt:
             return
-        if v is None:
+        if job is None:
             return
+        kind, name = job
         try:
-            out.put(("done", v, run_variant(exp, v)))
+            if kind == "variant":
+                out.put(("done", name, run_variant(exp, name)))
+            else:
+                out.put(("side", name, exp.run_side_job(name)))
         except KeyboardInterrupt:
             return
         except BaseException as e:  # noqa: BLE001
-            out.put(("error", v, _describe(e)))
+            out.put(("error", f"variant {name}" if kind == "variant" else f"side job {name}", _describe(e)))
             return
 
 
@@ -173,24 +182,32 @@ def run_parallel(exp, workers: int, run_variant: Callable[[Any, str], Any]) -> D
             p.start()
     runs: Dict[str, Any] = {}
     pending, running = list(variants), set()
+    sides: Dict[str, Any] = {}
+    side_pending, side_running = list(exp.side_jobs()), set()
     try:
         with exp.session():
             bar = exp.progress_bar()
-            while pending or running:
+            while pending or running or side_pending or side_running:
                 ready = [v for v in pending if all(r in runs for r in requires[v])]
-                while ready and len(running) < len(procs):
+                while ready and len(running) + len(side_running) < len(procs):
                     v = max(ready, key=lambda w: (prio[w], -variants.index(w)))
                     ready.remove(v)
                     pending.remove(v)
                     running.add(v)
-                    todo.put(v)
+                    todo.put(("variant", v))
+                # a worker still free has no variant to start: it takes a side job. That delays
+                # no variant: one becomes ready only when a worker finishes, and that worker is free
+                while side_pending and len(running) + len(side_running) < len(procs):
+                    j = side_pending.pop(0)
+                    side_running.add(j)
+                    todo.put(("side", j))
                 try:
                     kind, v, payload = out.get(timeout=2.0)
                 except queue.Empty:
                     dead = [p for p in procs if not p.is_alive()]
                     if dead:
                         raise SystemExit(f"{exp.name}: worker process {dead[0].name} died (exit code {dead[0].exitcode}) while "
-                                         f"running {sorted(running)}; rerun with the same --out to resume from its checkpoints")
+                                         f"running {sorted(running | side_running)}; rerun with the same --out to resume from its checkpoints")
                     continue
                 if kind == "progress":  # ("progress", steps, postfix or None)
                     if bar is not None and v:
@@ -199,13 +216,18 @@ def run_parallel(exp, workers: int, run_variant: Callable[[Any, str], Any]) -> D
                         bar.set_postfix(**payload)
                     continue
                 if kind == "error":
-                    raise SystemExit(f"{exp.name}: variant {v or '(worker start-up)'} failed in a worker process:\n{payload}")
+                    raise SystemExit(f"{exp.name}: {v or '(worker start-up)'} failed in a worker process:\n{payload}")
+                if kind == "side":
+                    sides[v] = payload
+                    side_running.discard(v)
+                    continue
                 runs[v] = payload
                 running.discard(v)
         for _ in procs:
             todo.put(None)
         for p in procs:
             p.join(timeout=30)
+        exp.side_results = sides
         return exp.report({v: runs[v] for v in variants})
     finally:
         for p in procs:

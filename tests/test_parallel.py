@@ -17,16 +17,25 @@ from tasks.experiment import Experiment, run
 
 class Toy(Experiment):
     """Three variants; ``c`` reads the file ``a`` writes, ``fail`` raises. Each records the
-    process and torch thread count it ran with."""
+    process and torch thread count it ran with, and when it started. ``sides``: side jobs
+    (``boom`` raises), each recording its process and when it started."""
 
     name = "toy"
     variant_threads = 1
 
-    def __init__(self, folder: str, names=("a", "b", "c")) -> None:
-        self.folder, self.names, self.dist = Path(folder), list(names), Dist("cpu")
+    def __init__(self, folder: str, names=("a", "b", "c"), sides=()) -> None:
+        self.folder, self.names, self.sides, self.dist = Path(folder), list(names), list(sides), Dist("cpu")
 
     def factory(self):
-        return functools.partial(Toy, str(self.folder), tuple(self.names))
+        return functools.partial(Toy, str(self.folder), tuple(self.names), tuple(self.sides))
+
+    def side_jobs(self):
+        return self.sides
+
+    def run_side_job(self, name):
+        if name == "boom":
+            raise RuntimeError("toy side job broke on purpose")
+        return {"pid": os.getpid(), "started": time.monotonic()}
 
     def variants(self):
         return self.names
@@ -44,15 +53,16 @@ class Toy(Experiment):
         return []
 
     def evaluate(self, variant, models):
+        started = time.monotonic()
         if variant == "fail":
             raise RuntimeError("toy variant broke on purpose")
         if variant == "c":
             assert (self.folder / "a.done").exists(), "c ran before a finished"
         (self.folder / f"{variant}.done").write_text("")
-        return {"pid": os.getpid(), "threads": torch.get_num_threads(), "_private": 1}
+        return {"pid": os.getpid(), "threads": torch.get_num_threads(), "started": started, "_private": 1}
 
     def report(self, runs):
-        return {v: r.result for v, r in runs.items()}
+        return {**{v: r.result for v, r in runs.items()}, **{j: self.side_result(j) for j in self.sides}}
 
 
 def test_workers_run_every_variant_in_order_after_what_it_requires(tmp_path):
@@ -96,3 +106,21 @@ def test_the_parent_s_queue_threads_have_ended_when_the_run_returns(tmp_path, mo
     assert len(made) == 2
     assert made[0]._thread is not None  # the parent did feed the work queue
     assert all(q._thread is None or not q._thread.is_alive() for q in made)
+
+
+def test_a_side_job_runs_on_a_worker_with_no_variant_to_start(tmp_path):
+    """Two workers, variants a, b and c (c waits for a): a and b start first; the side job
+    goes to the first worker left with no variant to start, and the report reads its value.
+    In process the report computes it when it asks."""
+    res = run(Toy(str(tmp_path), sides=("ref",)), workers=2)
+    assert list(res) == ["a", "b", "c", "ref"]
+    assert res["ref"]["pid"] != os.getpid() and res["ref"]["pid"] in {res[v]["pid"] for v in "abc"}
+    assert res["ref"]["started"] > max(res["a"]["started"], res["b"]["started"])  # no variant waited for it
+    (tmp_path / "in").mkdir()
+    inproc = run(Toy(str(tmp_path / "in"), sides=("ref",)), workers=1)
+    assert inproc["ref"]["pid"] == os.getpid()
+
+
+def test_a_failing_side_job_stops_the_run_with_its_error(tmp_path):
+    with pytest.raises(SystemExit, match="side job boom failed in a worker process(.|\n)*toy side job broke on purpose"):
+        run(Toy(str(tmp_path), sides=("boom",)), workers=2)

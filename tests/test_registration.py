@@ -491,8 +491,9 @@ def _without_timings(x):
 
 def test_rows_in_worker_processes_give_the_numbers_of_rows_in_process(tmp_path, capsys):
     """``--workers 2``: rows in two spawned one-thread processes, DeepI2P + EP2T waiting for
-    LCD's EP2T (read from that row's kept weights) gives exactly the per-query numbers of
-    ``--workers 1`` (every row in process, one thread), and the run records both settings."""
+    LCD's EP2T (read from that row's kept weights), and the GT-labels reference as a side job,
+    gives exactly the per-query numbers of ``--workers 1`` (every row in process, one thread),
+    and the run records both settings."""
     from tasks.data.cli import build
     from tasks.registration import run
     from tasks.synthetic.cli import run_preset
@@ -512,6 +513,8 @@ def test_rows_in_worker_processes_give_the_numbers_of_rows_in_process(tmp_path, 
     assert (tmp_path / "w2" / "ep2t.best.pt").exists()  # the LCD EP2T row kept a validation choice, which DeepI2P read
     for key in ("results", "results_deepi2p", "selected", "backbone_init_sha256"):
         assert _without_timings(stored[2][key]) == _without_timings(stored[1][key]), key
+    # the GT-labels row: a side job on a free worker with --workers 2, the report's own work with 1
+    assert "gt_labels" in stored[2]["results_deepi2p"]["test"]
     assert "EP2T (E2PNet), frozen from LCD" in capsys.readouterr().out
 
 

@@ -56,6 +56,10 @@ NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint thr
          " DeepI2P, mean RE only (its TE here is bound to the position prior): grayscale 7.922 deg, E-Statistic 6.748, EP2T 5.127")
 
 
+# the side job (tasks.experiment.Experiment.side_jobs) of the DeepI2P table's "GT frustum + cell labels" row
+GT_LABELS = "deepi2p:gt_labels"
+
+
 class RegistrationExperiment(Experiment):
     """LCD and DeepI2P rows on one world (see the module docstring). ``args``: the options of
     ``python -m tasks registration`` (``profile``, ``data`` or ``work``, ``out``, ``reps``,
@@ -158,6 +162,24 @@ class RegistrationExperiment(Experiment):
 
     def progress_bar(self):
         return self.bar
+
+    def side_jobs(self) -> List[str]:
+        """The pose stage on GT labels (the DeepI2P table's ceiling row) reads the data alone:
+        in a worker pool it runs on a worker that has no row to start, not after the last row."""
+        return [GT_LABELS] if self.d_reps and self._prior_splits() else []
+
+    def run_side_job(self, name: str) -> Dict[str, Dict[str, Any]]:
+        """``GT_LABELS``: per test split with a position prior, the pose stage's metrics on the
+        ground-truth labels, calibrated like a trained row's (on the validation windows)."""
+        if name != GT_LABELS:
+            return super().run_side_job(name)
+        inside_fraction, pitches, calib = self._pose_context()
+        cal = calibrate_pose_stage(gt_labeller, calib, self.items["train"], self.prof, inside_fraction, pitches)
+        return {s: eval_pose_stage(gt_labeller, self.items[s], self.prof, cal)[0] for s in self._prior_splits()}
+
+    def _prior_splits(self) -> List[str]:
+        """The test splits whose queries carry a position prior (DeepI2P's references need one)."""
+        return [s for s in self.test_splits if self.items[s] and "scene_prior" in self.items[s][0]]
 
     def attach_progress(self, bar) -> None:
         self.bar = bar
@@ -327,7 +349,7 @@ class RegistrationExperiment(Experiment):
                 projection_figure(self.out / name, item, T, self.world_maps[seq], f"{title} | {split} query {qi}: RE {re:.1f} deg, TE {te:.2f} m")
 
     def report(self, runs: Dict[str, VariantRun]) -> Dict[str, Any]:
-        args, prof = self.args, self.prof
+        args = self.args
         results: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         results_d: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         init_sha: Dict[str, Dict[str, Dict[str, str]]] = {"lcd": {}, "deepi2p": {}}  # initial shared parameters per row
@@ -338,9 +360,7 @@ class RegistrationExperiment(Experiment):
             selected[v] = r.result.get("selected")
             for split in self.test_splits:
                 (results if framework == "lcd" else results_d)[split][rep] = r.result[split]
-        if self.d_reps:
-            inside_fraction, pitches, calib = self._pose_context()
-            gt_cal = calibrate_pose_stage(gt_labeller, calib, self.items["train"], prof, inside_fraction, pitches)
+        gt_rows = self.side_result(GT_LABELS) if GT_LABELS in self.side_jobs() else {}
         for split in self.test_splits:
             refs = reference_metrics(self.items[split], self.g_pose, args.seed)
             if self.reps:
@@ -349,7 +369,7 @@ class RegistrationExperiment(Experiment):
                 if x is not None:  # a random pick among the normal-split queries
                     results[split]["random"]["xcond_success"] = x["xcond_random"]
             if self.d_reps and "prior" in refs:
-                results_d[split]["gt_labels"] = eval_pose_stage(gt_labeller, self.items[split], prof, gt_cal)[0]
+                results_d[split]["gt_labels"] = gt_rows[split]
                 results_d[split]["prior"] = refs["prior"]
                 results_d[split]["nearest_camera"] = refs["nearest_camera"]
         table = format_table(results, args.protocol == "official-top10-min") if self.reps else ""
