@@ -24,7 +24,9 @@ once, with the variants in :meth:`Experiment.variants` order and the side jobs' 
 ``exp.side_results``.
 
 A worker's error stops the run with its message and traceback; an interruption stops every
-worker (checkpoints are atomic: a rerun with the same ``--out`` resumes).
+worker (checkpoints are atomic: a rerun with the same ``--out`` resumes). A worker also ends
+as soon as its parent process does, however the parent ended (a ``kill`` or an out-of-memory
+kill runs none of the parent's clean-up): no orphan keeps training and holding a core.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue
+import threading
 import traceback
 from typing import Any, Callable, Dict, Iterator, List, Optional
 
@@ -110,11 +113,28 @@ class _BarProxy:
         pass
 
 
+def _exit_with_parent() -> None:
+    """End this process when its parent process ends: a daemon thread waits on the parent's
+    sentinel (readable once the parent has exited, whatever ended it) and exits at once. A
+    checkpoint being written is lost, never half-written: they are written atomically."""
+    parent = mp.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the parent process has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
 def _worker(factory: Callable[[], Any], run_variant: Callable[[Any, str], Any], todo, out, threads: Optional[int]) -> None:
     """A worker's loop: re-create the experiment, then run each job taken from ``todo``
     (``None`` ends the loop): ``("variant", v)`` with ``run_variant(exp, v)``, putting
     ``("done", v, VariantRun)`` on ``out``, or ``("side", name)`` with ``exp.run_side_job(name)``,
-    putting ``("side", name, value)``; a failure puts ``("error", what, text)``."""
+    putting ``("side", name, value)``; a failure puts ``("error", what, text)``. It ends with
+    its parent (:func:`_exit_with_parent`)."""
+    _exit_with_parent()
     if threads is not None:
         torch.set_num_threads(threads)
     try:

@@ -5,6 +5,9 @@ import functools
 import multiprocessing as mp
 import multiprocessing.queues
 import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -54,6 +57,11 @@ class Toy(Experiment):
 
     def evaluate(self, variant, models):
         started = time.monotonic()
+        if variant == "slow":  # stands for a long training run: says where it runs, then sleeps
+            tmp = self.folder / "slow.pid.tmp"
+            tmp.write_text(str(os.getpid()))
+            tmp.replace(self.folder / "slow.pid")  # the reader never sees a half-written file
+            time.sleep(120)
         if variant == "fail":
             raise RuntimeError("toy variant broke on purpose")
         if variant == "c":
@@ -124,3 +132,42 @@ def test_a_side_job_runs_on_a_worker_with_no_variant_to_start(tmp_path):
 def test_a_failing_side_job_stops_the_run_with_its_error(tmp_path):
     with pytest.raises(SystemExit, match="side job boom failed in a worker process(.|\n)*toy side job broke on purpose"):
         run(Toy(str(tmp_path), sides=("boom",)), workers=2)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (a zombie, ended but not yet reaped, does not)."""
+    stat = Path(f"/proc/{pid}/stat")
+    if stat.parent.parent.is_dir() and Path("/proc/self").exists():
+        try:
+            return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (FileNotFoundError, ProcessLookupError):
+            return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    """A parent killed outright (SIGKILL: none of its clean-up runs) leaves no worker behind:
+    each worker ends within seconds instead of training on, unseen, on a core."""
+    script = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import tasks\n"
+              f"from tasks.experiment import run\nfrom test_parallel import Toy\n"
+              f"run(Toy({str(tmp_path)!r}, ('slow', 'b')), workers=2)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    pid_file = tmp_path / "slow.pid"
+    try:
+        deadline = time.monotonic() + 120
+        while not pid_file.exists() and time.monotonic() < deadline and parent.poll() is None:
+            time.sleep(0.2)
+        assert pid_file.exists(), "the slow variant never started"
+        worker = int(pid_file.read_text())
+        assert worker != parent.pid and _alive(worker)
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    deadline = time.monotonic() + 20
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _alive(worker), "a worker outlived its killed parent"
