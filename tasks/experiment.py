@@ -24,9 +24,10 @@ With ``workers > 1`` (:mod:`tasks.parallel`) the variants run side by side in sp
 processes, each re-creating the experiment (:meth:`Experiment.factory`) and running
 :func:`run_variant`; a variant that reads another's trained weights names it in
 :meth:`Experiment.requires`. Work the report needs from the data alone
-(:meth:`Experiment.side_jobs`) runs there too, on a worker with no variant to start. An experiment that sets :attr:`Experiment.variant_threads`
-trains every variant with that many torch threads on a CPU, in process or not, so that its
-numbers do not depend on the number of workers or cores.
+(:meth:`Experiment.side_jobs`) runs there too, on a worker with no variant to start. An
+experiment that sets :attr:`Experiment.variant_threads` trains every variant with that many
+torch threads on a CPU, in process or not, so that its numbers do not depend on the number
+of workers or cores.
 """
 from __future__ import annotations
 

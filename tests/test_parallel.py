@@ -136,11 +136,10 @@ def test_a_failing_side_job_stops_the_run_with_its_error(tmp_path):
 
 def _alive(pid: int) -> bool:
     """Whether process ``pid`` still runs (a zombie, ended but not yet reaped, does not)."""
-    stat = Path(f"/proc/{pid}/stat")
-    if stat.parent.parent.is_dir() and Path("/proc/self").exists():
+    if Path("/proc/self").exists():  # Linux: the state field follows the parenthesised name
         try:
-            return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
-        except (FileNotFoundError, ProcessLookupError):
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
             return False
     try:
         os.kill(pid, 0)

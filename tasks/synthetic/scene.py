@@ -113,8 +113,8 @@ class Scene:
         scenes are: most pixels see little texture, edges are where events come from.
         """
         w = self._waves.to(p.device)
-        # in place, the same operations in the same order as sin(p w^T + phase) * amp: [R, 12]
-        # arrays are most of a render's memory traffic
+        # sin(p w^T + phase) * amp, in place (the same operations in the same order): the
+        # [R, 12] wave arrays are the largest a render makes
         waves = apply_linear(p, w)
         waves += self._phase.to(p.device)
         waves.sin_().mul_(self._amp.to(p.device))
