@@ -189,7 +189,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"],
                                                  "test": ["indoor_flying4"]}, fen=400, n_points=64, crop=32, scene_points=128)
     args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=str(tmp_path / "run"), work=str(tmp_path),
-                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False, amp="off", train_seed=3)
+                              reps="gray,estat,ep2t,ep2t_wo_tr,ep2t_nosta", epochs=1, protocol="official-top10-min", seed=0, ablation=False, amp="off", train_seed=3,
+                              frameworks="lcd,deepi2p")
     run(args)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["train_seed"] == 3  # the data seed stays 0
     out = capsys.readouterr().out
@@ -387,6 +388,7 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
     assert all(" +- " in v["success %"] for v in res["summary"]["variants"])
     out = capsys.readouterr().out
     assert "paired differences" in out and "95 % CI" in out
+    assert "DeepI2P (Table 1's second framework) was not run (--frameworks lcd" in out  # left out, and said so
     stored = json.loads((tmp_path / "s" / "metrics.json").read_text())
     q = len(stored["per_seed"]["0"]["results"]["test"]["ep2t"]["per_sample"]["success"])
     assert q == stored["per_seed"]["0"]["results"]["test"]["ep2t"]["queries"] > 0
@@ -542,9 +544,22 @@ def test_a_worker_writes_into_the_parents_default_output_folder(tmp_path, monkey
     args = argparse.Namespace(profile="quick", data=str(tmp_path / "cache"), out=None, work=str(tmp_path), reps="gray", epochs=1,
                               protocol="strict", seed=0, ablation=False, amp="off", train_seed=None, fn=lambda a: None)
     parent = RegistrationExperiment(args)
+    assert parent.variants() == ["lcd:gray"]  # no --frameworks: LCD alone, the default
     import time as _time
 
     monkeypatch.setattr(_time, "strftime", lambda fmt, *a: "a-later-second")
     worker = parent.factory()()
     assert worker.out == parent.out and (parent.out / "config.json").exists()
     assert not (tmp_path / "runs" / "registration" / "a-later-second").exists()
+
+
+def test_frameworks_default_and_bad_names():
+    """``--frameworks``: LCD alone by default (the main job's budget), both when asked, and a
+    misspelt name stops the command before any data is generated, naming the known ones."""
+    from tasks.registration.experiment import parse_frameworks
+
+    assert parse_frameworks(None) == ["lcd"] and parse_frameworks("") == ["lcd"]
+    assert parse_frameworks("lcd,deepi2p") == ["lcd", "deepi2p"] and parse_frameworks("deepi2p") == ["deepi2p"]
+    for bad in ("deepi2", "lcd,", "LCD"):
+        with pytest.raises(SystemExit, match="choose from lcd, deepi2p"):
+            parse_frameworks(bad)

@@ -20,7 +20,8 @@ The quick profile (the README's main job) runs end to end on a 2-core CPU:
 ``--protocol official-top10-min`` adds the authors' lenient figure (min RE and min TE taken
 independently over the top-10 retrieved poses), labelled as such.
 
-DeepI2P (``--frameworks``, default ``lcd,deepi2p``) is trained with the grid representations
+DeepI2P (``--frameworks lcd,deepi2p``; the default is LCD alone, to keep the main job within its
+budget on a 2-core CPU) is trained with the grid representations
 on the samples' scene points (map points near a position prior, inside and outside the
 frustum) and evaluated by the pose stage of ``adapters.deepi2p_solver.solve_pose``: an
 orientation search at the prior, then robust Levenberg-Marquardt in rotation and translation

@@ -44,7 +44,7 @@ from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
 from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
-from .profile import ABLATIONS, DEEPI2P_REPS, LABELS, REPRESENTATIONS, Profile, with_overrides
+from .profile import ABLATIONS, DEEPI2P_REPS, DEFAULT_FRAMEWORKS, FRAMEWORKS, LABELS, REPRESENTATIONS, Profile, with_overrides
 from .report import format_deepi2p_table, format_table, projection_figure
 
 NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
@@ -89,6 +89,8 @@ class RegistrationExperiment(Experiment):
         bad = [r for r in reps if r not in LABELS]
         if bad:
             raise SystemExit(f"unknown representations {bad}; choose from {sorted(LABELS)}")
+        # checked before any data is generated: a misspelt framework must not cost a world's generation
+        self.frameworks = frameworks = parse_frameworks(getattr(args, "frameworks", None))
         self.dist = dist = Dist()
         if dist.distributed and not args.out:
             raise SystemExit("under torchrun pass --out DIR (every process must use the same folder)")
@@ -128,7 +130,6 @@ class RegistrationExperiment(Experiment):
         if not worker:
             (out / "config.json").write_text(json.dumps(self.config, indent=2))
         self.train_items = training_subset(self.items["train"], prof)
-        frameworks = args.frameworks.split(",") if getattr(args, "frameworks", None) else ["lcd", "deepi2p"]
         self.d_reps = [r for r in reps if r in DEEPI2P_REPS] if "deepi2p" in frameworks and not ablation else []
         self.reps = reps if "lcd" in frameworks else []
         self.g_pose = np.stack([it["T_cw"] for it in self.items["train"]]).astype(np.float64)
@@ -377,6 +378,9 @@ class RegistrationExperiment(Experiment):
             frozen = any(r.get("ep2t", {}).get("ep2t_frozen", False) for r in results_d.values())
             table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=frozen)
         table += NOTES
+        if "deepi2p" not in self.frameworks and not getattr(args, "ablation", False):
+            table += (f"\n\nDeepI2P (Table 1's second framework) was not run (--frameworks {','.join(self.frameworks)}; the default is "
+                      f"{DEFAULT_FRAMEWORKS}): add --frameworks lcd,deepi2p for its table")
         wall = time.perf_counter() - self.t_start
         out, config, world = self.out, self.config, self.world
         cpu = isa.state()
@@ -400,6 +404,16 @@ class RegistrationExperiment(Experiment):
         print(table)
         print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
         return {"results": results, "results_deepi2p": results_d, "out": str(out)}
+
+
+def parse_frameworks(spec) -> List[str]:
+    """``--frameworks`` as a list: ``"lcd,deepi2p"`` -> ``["lcd", "deepi2p"]``; ``None`` or ``""``
+    gives :data:`DEFAULT_FRAMEWORKS`. An unknown or missing name stops the command, naming the known ones."""
+    names = [f.strip() for f in (spec or DEFAULT_FRAMEWORKS).split(",")]
+    bad = [f for f in names if f not in FRAMEWORKS]
+    if bad or not names:
+        raise SystemExit(f"--frameworks {spec!r}: unknown {bad}; choose from {', '.join(FRAMEWORKS)} (comma-separated)")
+    return names
 
 
 def split_sequences(cache: Path, splits: List[str]) -> Dict[str, Any]:

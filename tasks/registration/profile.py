@@ -15,6 +15,13 @@ ABLATIONS = ("ep2t", "ep2t_nosep", "ep2t_nosta", "ep2t_nolafp", "ep2t_none")
 ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nosta": {"use_sta": False},
                   "ep2t_nolafp": {"use_la_fp": False}, "ep2t_none": {"use_sta": False, "use_la_fp": False}}
 DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
+FRAMEWORKS = ("lcd", "deepi2p")
+# What `python -m tasks registration` trains unless --frameworks says otherwise: LCD's rows only.
+# DeepI2P's three rows roughly double the training (on a 2-core first-generation AMD EPYC the
+# main job took 22 minutes with them, over its 15-minute budget), and at the quick profile they
+# do not solve the camera position (their TE is the position prior's noise); `--frameworks
+# lcd,deepi2p` gives the whole of Table 1.
+DEFAULT_FRAMEWORKS = "lcd"
 LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
           "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",
           "ep2t_none": "EP2T w/o LA+STA+FP", "random": "(reference) random retrieval",

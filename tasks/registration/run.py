@@ -9,7 +9,7 @@ from typing import Dict
 from ..experiment import run as run_experiment
 from ..parallel import auto_workers
 from .experiment import RegistrationExperiment
-from .profile import REPRESENTATIONS
+from .profile import DEFAULT_FRAMEWORKS, REPRESENTATIONS
 from .seeds import run_seeds
 
 
@@ -43,7 +43,9 @@ def add_parser(sub) -> None:
     p.add_argument("--min-queries", type=int, default=None, help="refuse (and redraw) a synthetic world with fewer test queries per split (default 100)")
     p.add_argument("--min-oracle", type=float, default=None,
                    help="refuse (and redraw) a synthetic world whose retrieval oracle is below this share on a test split (default 0.5)")
-    p.add_argument("--frameworks", default="lcd,deepi2p", help="lcd (retrieval), deepi2p (classification + pose solve), or both")
+    p.add_argument("--frameworks", default=DEFAULT_FRAMEWORKS,
+                   help=f"lcd (retrieval), deepi2p (classification + pose solve), or both: lcd,deepi2p, the whole of Table 1 "
+                        f"(default: {DEFAULT_FRAMEWORKS}; DeepI2P's rows about double the training time)")
     p.add_argument("--workers", type=int, default=None,
                    help="rows trained side by side, each in a process of one torch thread (default: one per CPU core, at most "
                         "one per row; 1 on a GPU); the numbers do not depend on it")
