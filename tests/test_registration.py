@@ -224,6 +224,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     d = json.loads((tmp_path / "run" / "metrics.json").read_text())["results_deepi2p"]["test"]
     assert set(d) == {"gray", "estat", "ep2t", "prior", "nearest_camera", "gt_labels"}  # DeepI2P takes the grid representations
     assert "EP2T (E2PNet), frozen from LCD" in out  # the quick profile's DeepI2P reads LCD's EP2T: the label says so
+    assert "grayscale 7.922 deg" in out and "was not run" not in out  # the paper's DeepI2P figures beside its table
     for m in d.values():
         assert m["RE_mean"] >= 0 and m["TE_mean"] >= 0 and 0 <= m["success"] <= 1
     for rep in ("gray", "estat", "ep2t"):
@@ -389,6 +390,7 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
     out = capsys.readouterr().out
     assert "paired differences" in out and "95 % CI" in out
     assert "DeepI2P (Table 1's second framework) was not run (--frameworks lcd" in out  # left out, and said so
+    assert "EP2T 3.606 / 0.821" in out and "7.922" not in out  # the paper's LCD figures, not its DeepI2P ones
     stored = json.loads((tmp_path / "s" / "metrics.json").read_text())
     q = len(stored["per_seed"]["0"]["results"]["test"]["ep2t"]["per_sample"]["success"])
     assert q == stored["per_seed"]["0"]["results"]["test"]["ep2t"]["queries"] > 0
@@ -563,3 +565,14 @@ def test_frameworks_default_and_bad_names():
     for bad in ("deepi2", "lcd,", "LCD"):
         with pytest.raises(SystemExit, match="choose from lcd, deepi2p"):
             parse_frameworks(bad)
+
+
+def test_selection_line_names_the_criteria_of_the_frameworks_that_ran():
+    from tasks.registration.experiment import describe_selection
+
+    lcd = {"lcd:gray": {"epoch": 11, "metric": "success", "value": 0.586}}
+    line = describe_selection(lcd, ["indoor_flying5"], 70)
+    assert "(70 windows of indoor_flying5; LCD: retrieval success; epochs from 1): lcd:gray epoch 12 (success 0.586)" in line
+    both = dict(lcd, **{"deepi2p:gray": {"epoch": 14, "metric": "loss", "value": 3.36}})
+    assert "LCD: retrieval success; DeepI2P: loss;" in describe_selection(both, ["indoor_flying5"], 70)
+    assert describe_selection({"lcd:gray": None}, None, 0).startswith("model selection: none")

@@ -52,8 +52,9 @@ NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint thr
          " 2D->2D % (challenging split) = challenging queries whose nearest normal-split query in the 2D descriptor space is within"
          " the success thresholds: does the representation look the same under the challenging conditions (no point cloud involved;"
          " random row: a random normal-split query);"
-         " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE);"
-         " DeepI2P, mean RE only (its TE here is bound to the position prior): grayscale 7.922 deg, E-Statistic 6.748, EP2T 5.127")
+         " paper (real MVSEC-E2P, LCD): grayscale 6.335 deg / 1.347 m, E-Statistic 4.968 / 1.297, EP2T 3.606 / 0.821 (mean RE / TE)")
+# the paper's DeepI2P figures, shown only beside a DeepI2P table
+NOTES_DEEPI2P = "; DeepI2P, mean RE only (its TE here is bound to the position prior): grayscale 7.922 deg, E-Statistic 6.748, EP2T 5.127"
 
 
 # the side job (tasks.experiment.Experiment.side_jobs) of the DeepI2P table's "GT frustum + cell labels" row
@@ -377,7 +378,7 @@ class RegistrationExperiment(Experiment):
         if self.d_reps:
             frozen = any(r.get("ep2t", {}).get("ep2t_frozen", False) for r in results_d.values())
             table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=frozen)
-        table += NOTES
+        table += NOTES + (NOTES_DEEPI2P if self.d_reps else "")
         if "deepi2p" not in self.frameworks and not getattr(args, "ablation", False):
             table += (f"\n\nDeepI2P (Table 1's second framework) was not run (--frameworks {','.join(self.frameworks)}; the default is "
                       f"{DEFAULT_FRAMEWORKS}): add --frameworks lcd,deepi2p for its table")
@@ -429,7 +430,11 @@ def describe_selection(selected: Dict[str, Any], val_sequences, n_val: int) -> s
         return "model selection: none (no validation split): every row is its last epoch"
     rows = ", ".join(f"{v} epoch {r['epoch'] + 1} ({r['metric']} {r['value']:.3g})" for v, r in selected.items() if r)
     src = f"{n_val} windows of {', '.join(val_sequences)}" if val_sequences else f"{n_val} windows"
-    return f"model selection on the validation split ({src}; LCD: retrieval success, DeepI2P: loss; epochs from 1): {rows}"
+    # each framework's criterion, for the frameworks that ran (rows are "framework:representation")
+    criteria = {"lcd": "LCD: retrieval success", "deepi2p": "DeepI2P: loss"}
+    ran = {v.split(":")[0] for v in selected}
+    how = "; ".join(c for f, c in criteria.items() if f in ran)
+    return f"model selection on the validation split ({src}; {how}; epochs from 1): {rows}"
 
 
 def read_json_config(path: Path) -> Dict[str, Any]:
