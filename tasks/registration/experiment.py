@@ -409,10 +409,10 @@ class RegistrationExperiment(Experiment):
 
 def parse_frameworks(spec) -> List[str]:
     """``--frameworks`` as a list: ``"lcd,deepi2p"`` -> ``["lcd", "deepi2p"]``; ``None`` or ``""``
-    gives :data:`DEFAULT_FRAMEWORKS`. An unknown or missing name stops the command, naming the known ones."""
+    gives :data:`DEFAULT_FRAMEWORKS`. An unknown or empty name (``"lcd,"``) stops the command, naming the known ones."""
     names = [f.strip() for f in (spec or DEFAULT_FRAMEWORKS).split(",")]
     bad = [f for f in names if f not in FRAMEWORKS]
-    if bad or not names:
+    if bad:
         raise SystemExit(f"--frameworks {spec!r}: unknown {bad}; choose from {', '.join(FRAMEWORKS)} (comma-separated)")
     return names
 
