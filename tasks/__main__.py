@@ -1,6 +1,6 @@
 """``python -m tasks <command>``: the experiments and tools of the project.
 
-    python -m tasks registration                           # E2P registration benchmark (LCD + DeepI2P): the README's main job
+    python -m tasks registration                           # E2P registration benchmark (LCD rows): the README's main job
     python -m tasks flow train --model evflownet           # optical flow, baseline vs + EP2T
     python -m tasks reconstruction train --model cgan      # event-to-image reconstruction
     python -m tasks recognition train --dataset ncaltech101  # EST object recognition

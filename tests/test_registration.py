@@ -390,6 +390,8 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
     out = capsys.readouterr().out
     assert "paired differences" in out and "95 % CI" in out
     assert "DeepI2P (Table 1's second framework) was not run (--frameworks lcd" in out  # left out, and said so
+    assert "EP2T w/o TR (Table 1's point-based row: EP2T's point features, no tensorisation) was not run (--reps gray,estat,ep2t; " \
+           "the default is gray,estat,ep2t): add --reps all for it" in out
     assert "EP2T 3.606 / 0.821" in out and "7.922" not in out  # the paper's LCD figures, not its DeepI2P ones
     stored = json.loads((tmp_path / "s" / "metrics.json").read_text())
     q = len(stored["per_seed"]["0"]["results"]["test"]["ep2t"]["per_sample"]["success"])
@@ -565,6 +567,24 @@ def test_frameworks_default_and_bad_names():
     for bad in ("deepi2", "lcd,", "LCD"):
         with pytest.raises(SystemExit, match="choose from lcd, deepi2p"):
             parse_frameworks(bad)
+
+
+def test_reps_default_all_and_bad_names():
+    """``--reps``: Table 1's grid rows by default (the main job's budget), all four with
+    ``all``, every ablation with ``--ablation``; a misspelt, empty or repeated name stops the
+    command before any data is generated, naming the known rows."""
+    from tasks.registration.experiment import parse_reps
+    from tasks.registration.profile import ABLATIONS, REPRESENTATIONS
+
+    assert parse_reps(None) == ["gray", "estat", "ep2t"] == parse_reps("")
+    assert parse_reps("all") == list(REPRESENTATIONS) and "ep2t_wo_tr" in REPRESENTATIONS
+    assert parse_reps(None, ablation=True) == list(ABLATIONS) == parse_reps("all", ablation=True)
+    assert parse_reps("ep2t_wo_tr,gray") == ["ep2t_wo_tr", "gray"] and parse_reps("ep2t,ep2t_nosta") == ["ep2t", "ep2t_nosta"]
+    for bad in ("ep2t_wo_TR", "gray,", "random", "all,gray"):
+        with pytest.raises(SystemExit, match="choose from gray, estat, ep2t, ep2t_wo_tr, ep2t_nosep"):
+            parse_reps(bad)
+    with pytest.raises(SystemExit, match="named twice"):
+        parse_reps("gray,gray")
 
 
 def test_selection_line_names_the_criteria_of_the_frameworks_that_ran():

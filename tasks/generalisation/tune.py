@@ -153,6 +153,8 @@ def tune(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
+    from ..registration.profile import DEFAULT_REPS
+
     reg = mod is None
     if not reg:
         for name, choices in (("model", mod.MODELS), ("dataset", mod.DATASETS)):
@@ -161,7 +163,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
     key, values = parse_setting(args.set)
     seeds = parse_seeds(args.seeds)
     variant = "ep2t" if args.ep2t else "baseline"
-    what = (f"{args.frameworks} rows {args.reps or 'all'}" if reg else
+    what = (f"{args.frameworks} rows {args.reps or ','.join(DEFAULT_REPS)}" if reg else
             f"{args.model or mod.MODELS[0]}, {args.dataset or mod.DATASETS[0]}, {variant}, {args.preset} preset")
     root = Path(args.out or f"runs/tune/{args.experiment}-" + (args.frameworks if reg else f"{args.dataset or mod.DATASETS[0]}-{args.model or mod.MODELS[0]}")
                 + f"-{key}")
@@ -205,6 +207,8 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
 
 
 def add_parser(sub) -> None:
+    from ..registration.profile import DEFAULT_REPS
+
     p = sub.add_parser("tune", help="choose one preset setting on the validation split (no test split is read)")
     p.add_argument("experiment", choices=sorted(EXPERIMENTS) + ["registration", "scene-radius"],
                    help="scene-radius: DeepI2P's scene radius, from the validation windows' scene-point coverage (no training)")
@@ -212,7 +216,8 @@ def add_parser(sub) -> None:
     p.add_argument("--model", default=None)
     p.add_argument("--dataset", default=None)
     p.add_argument("--ep2t", action="store_true", help="tune the + EP2T variant (default: the baseline)")
-    p.add_argument("--reps", default=None, help="registration: the rows (representations) to train, e.g. gray,estat")
+    p.add_argument("--reps", default=None,
+                   help=f"registration: the rows (representations) to train, e.g. gray,estat, or all (default: {','.join(DEFAULT_REPS)})")
     p.add_argument("--frameworks", default="lcd", help="registration: lcd or deepi2p (one: their scores differ)")
     p.add_argument("--score", choices=("select", "auc", "pose"), default="select",
                    help="registration, DeepI2P: 'select' scores a run by the validation loss that chose its epoch; 'auc' by the "

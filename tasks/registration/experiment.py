@@ -44,7 +44,7 @@ from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
 from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
-from .profile import ABLATIONS, DEEPI2P_REPS, DEFAULT_FRAMEWORKS, FRAMEWORKS, LABELS, REPRESENTATIONS, Profile, with_overrides
+from .profile import ABLATIONS, DEEPI2P_REPS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, FRAMEWORKS, LABELS, REPRESENTATIONS, Profile, with_overrides
 from .report import format_deepi2p_table, format_table, projection_figure
 
 NOTES = ("\n\noracle % = queries for which some gallery pose meets the joint threshold (the ceiling of retrieval);"
@@ -86,10 +86,7 @@ class RegistrationExperiment(Experiment):
             prof.world_bounds = dataclasses.replace(prof.world_bounds, **bounds)
         self.prof = prof
         ablation = getattr(args, "ablation", False)
-        reps = args.reps.split(",") if args.reps else list(ABLATIONS if ablation else REPRESENTATIONS)
-        bad = [r for r in reps if r not in LABELS]
-        if bad:
-            raise SystemExit(f"unknown representations {bad}; choose from {sorted(LABELS)}")
+        reps = parse_reps(getattr(args, "reps", None), ablation)
         # checked before any data is generated: a misspelt framework must not cost a world's generation
         self.frameworks = frameworks = parse_frameworks(getattr(args, "frameworks", None))
         self.dist = dist = Dist()
@@ -379,6 +376,9 @@ class RegistrationExperiment(Experiment):
             frozen = any(r.get("ep2t", {}).get("ep2t_frozen", False) for r in results_d.values())
             table += "\n" + format_deepi2p_table(results_d, ep2t_frozen_from_lcd=frozen)
         table += NOTES + (NOTES_DEEPI2P if self.d_reps else "")
+        if self.reps and "ep2t_wo_tr" not in self.reps and not getattr(args, "ablation", False):
+            table += (f"\n\nEP2T w/o TR (Table 1's point-based row: EP2T's point features, no tensorisation) was not run "
+                      f"(--reps {','.join(self.reps)}; the default is {','.join(DEFAULT_REPS)}): add --reps all for it")
         if "deepi2p" not in self.frameworks and not getattr(args, "ablation", False):
             table += (f"\n\nDeepI2P (Table 1's second framework) was not run (--frameworks {','.join(self.frameworks)}; the default is "
                       f"{DEFAULT_FRAMEWORKS}): add --frameworks lcd,deepi2p for its table")
@@ -414,6 +414,25 @@ def parse_frameworks(spec) -> List[str]:
     bad = [f for f in names if f not in FRAMEWORKS]
     if bad:
         raise SystemExit(f"--frameworks {spec!r}: unknown {bad}; choose from {', '.join(FRAMEWORKS)} (comma-separated)")
+    return names
+
+
+def parse_reps(spec, ablation: bool = False) -> List[str]:
+    """``--reps`` as a list of LCD rows: ``None`` or ``""`` gives :data:`DEFAULT_REPS` (with
+    ``ablation``: every variant of :data:`ABLATIONS`); ``"all"`` every row of Table 1
+    (:data:`REPRESENTATIONS`; with ``ablation`` the same as the default). An unknown, empty
+    (``"gray,"``) or repeated name stops the command, naming the known ones."""
+    if not spec:
+        return list(ABLATIONS if ablation else DEFAULT_REPS)
+    if spec.strip() == "all":
+        return list(ABLATIONS if ablation else REPRESENTATIONS)
+    names = [r.strip() for r in spec.split(",")]
+    known = list(dict.fromkeys(REPRESENTATIONS + ABLATIONS))
+    bad = [r for r in names if r not in known]
+    if bad:
+        raise SystemExit(f"--reps {spec!r}: unknown {bad}; choose from {', '.join(known)} (comma-separated), or all")
+    if len(set(names)) < len(names):
+        raise SystemExit(f"--reps {spec!r}: a row is named twice")
     return names
 
 

@@ -9,7 +9,7 @@ from typing import Dict
 from ..experiment import run as run_experiment
 from ..parallel import auto_workers
 from .experiment import RegistrationExperiment
-from .profile import DEFAULT_FRAMEWORKS, REPRESENTATIONS
+from .profile import DEFAULT_FRAMEWORKS, DEFAULT_REPS, REPRESENTATIONS
 from .seeds import run_seeds
 
 
@@ -30,7 +30,10 @@ def add_parser(sub) -> None:
     p.add_argument("--data", default=None, help="an E2P cache folder (train.h5, test.h5[, test_challenging.h5]) instead of synthetic data")
     p.add_argument("--out", default=None)
     p.add_argument("--work", default="runs/registration", help="where synthetic data is generated and reused")
-    p.add_argument("--reps", default=None, help=f"comma-separated subset of {','.join(REPRESENTATIONS)}")
+    p.add_argument("--reps", default=None,
+                   help=f"LCD rows: a comma-separated subset of {','.join(REPRESENTATIONS)} (or of the ablations), or all: Table 1's "
+                        f"{len(REPRESENTATIONS)} rows (default: {','.join(DEFAULT_REPS)}; with --ablation every ablation; "
+                        "EP2T w/o TR costs as much as an EP2T row)")
     p.add_argument("--config", default=None, help="JSON file of profile overrides (fields of tasks.registration.Profile, as in config.json)")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--protocol", choices=["strict", "official-top10-min"], default="strict")
