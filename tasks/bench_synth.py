@@ -5,6 +5,12 @@ ray against every box) and the culled one (each box against its projected rectan
 rays), interleaved over the poses of world 0's flights; it prints ms per pose, the ratio
 and whether every output is bit-identical. Then simulated seconds per wall second and events per wall
 second for the 'normal' and 'challenging' conditions of the E2P preset.
+
+``--sequences S``: instead, world 0's whole E2P preset (six flights of ``S`` simulated
+seconds, the pilot, files and figures) written one sequence at a time in this process (the
+reference) and two at a time in worker processes (the default on 2 cores,
+:func:`tasks.synthetic.cli.run_sequences`), in ``--rounds`` interleaved rounds; it prints the
+wall times, their ratio and whether every flight's events have the same SHA-1.
 """
 from __future__ import annotations
 
@@ -19,6 +25,8 @@ from .timing import format_table, median_time
 
 
 def bench_synth(args: argparse.Namespace) -> List[Dict[str, object]]:
+    if args.sequences:
+        return sequences_ab(args.sequences, args.rounds)
     from .synthetic.geometry import Pinhole
     from .synthetic.render import Renderer
     from .synthetic.scene import Scene
@@ -86,8 +94,36 @@ def render_ab(cam, n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
     return rows
 
 
+def sequences_ab(seconds: float, rounds: int = 1, workers: int = 2) -> List[Dict[str, object]]:
+    """World 0's E2P preset written with one sequence at a time (in process) against
+    ``workers`` at a time, ``rounds`` rounds of (one, then ``workers``) into a temporary folder:
+    wall seconds each, the ratio, and whether the six flights' event SHA-1s are equal."""
+    import tempfile
+    from pathlib import Path
+
+    from .synthetic.cli import run_preset
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="ep2t-bench-sequences-") as tmp:
+        for r in range(rounds):
+            wall, sha = {}, {}
+            for w in (1, workers):
+                t0 = time.perf_counter()
+                info = run_preset("e2p", Path(tmp) / f"r{r}w{w}", seed=0, duration=seconds, workers=w)
+                wall[w] = time.perf_counter() - t0
+                sha[w] = {n: q["events_sha1"] for n, q in info["sequences"].items()}
+            rows.append({"round": r + 1, "one at a time (reference) s": f"{wall[1]:.1f}", f"{workers} at a time s": f"{wall[workers]:.1f}",
+                         "ratio": f"{wall[1] / wall[workers]:.2f}", "same events (SHA-1)": "yes" if sha[1] == sha[workers] else "NO"})
+    print(f"E2P preset A/B: world 0, six flights of {seconds:g} s, one sequence at a time against {workers}, CPU")
+    print(format_table(rows, list(rows[0].keys())))
+    return rows
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("synth", help="event simulator throughput at 346x260")
     p.add_argument("--seconds", type=float, default=1.0)
     p.add_argument("--poses", type=int, default=10, help="render A/B: poses per flight")
+    p.add_argument("--sequences", type=float, default=0.0,
+                   help="S > 0: instead, the E2P preset's sequences one at a time against two at a time (S simulated seconds per flight)")
+    p.add_argument("--rounds", type=int, default=1, help="--sequences: interleaved rounds")
     p.set_defaults(fn=bench_synth)

@@ -113,7 +113,7 @@ class _BarProxy:
         pass
 
 
-def _exit_with_parent() -> None:
+def exit_with_parent() -> None:
     """End this process when its parent process ends: a daemon thread waits on the parent's
     sentinel (readable once the parent has exited, whatever ended it) and exits at once. A
     checkpoint being written is lost, never half-written: they are written atomically."""
@@ -133,8 +133,8 @@ def _worker(factory: Callable[[], Any], run_variant: Callable[[Any, str], Any], 
     (``None`` ends the loop): ``("variant", v)`` with ``run_variant(exp, v)``, putting
     ``("done", v, VariantRun)`` on ``out``, or ``("side", name)`` with ``exp.run_side_job(name)``,
     putting ``("side", name, value)``; a failure puts ``("error", what, text)``. It ends with
-    its parent (:func:`_exit_with_parent`)."""
-    _exit_with_parent()
+    its parent (:func:`exit_with_parent`)."""
+    exit_with_parent()
     if threads is not None:
         torch.set_num_threads(threads)
     try:

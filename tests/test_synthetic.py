@@ -358,10 +358,13 @@ def test_simulator_step_with_the_log_given_equals_the_step_without():
 
 
 def test_tiny_presets_run_deterministically(tmp_path):
+    """Two runs of a preset write the same bits, one in process (a tiny preset's default) and one
+    recording two sequences at a time in worker processes (the full presets' default)."""
     from tasks.synthetic.cli import run_preset
 
     info = run_preset("e2p", tmp_path / "a", seed=1, tiny=True)
-    run_preset("e2p", tmp_path / "b", seed=1, tiny=True)
+    assert info == json.loads((tmp_path / "a" / "manifest.json").read_text())
+    run_preset("e2p", tmp_path / "b", seed=1, tiny=True, workers=2)
     assert set(info["sequences"]) == {"indoor_flying1", "indoor_flying2", "indoor_flying3", "indoor_flying4", "indoor_flying4_challenging",
                                       "indoor_flying5"}  # the fifth: validation
     with h5py.File(tmp_path / "a" / "indoor_flying1_data.hdf5") as fa, h5py.File(tmp_path / "b" / "indoor_flying1_data.hdf5") as fb:
@@ -380,6 +383,19 @@ def test_tiny_presets_run_deterministically(tmp_path):
     again = json.loads((tmp_path / "b" / "manifest.json").read_text())
     fps = {n: q["events_sha1"] for n, q in manifest["sequences"].items()}
     assert fps == {n: q["events_sha1"] for n, q in again["sequences"].items()} and len(set(fps.values())) == len(fps)
+    # the manifests agree in everything but wall times, sequence order included
+    def timeless(m):
+        return {k: ({n: {f: v for f, v in q.items() if f != "sim_wall_s"} for n, q in v.items()} if k == "sequences" else v)
+                for k, v in m.items() if k != "wall_s"}
+
+    assert timeless(manifest) == timeless(again) and list(manifest["sequences"]) == list(again["sequences"])
+    for name in ("indoor_flying4_challenging", "indoor_flying5"):  # frames, depth, flow and scans too
+        for part, keys in (("data", ("davis/left/image_raw", "velodyne/scans")), ("gt", ("davis/left/depth_image_raw", "davis/left/flow_dist"))):
+            with h5py.File(tmp_path / "a" / f"{name}_{part}.hdf5") as fa, h5py.File(tmp_path / "b" / f"{name}_{part}.hdf5") as fb:
+                for k in keys:
+                    np.testing.assert_array_equal(fa[k][:], fb[k][:])
+    assert (tmp_path / "a" / "vector" / "synthetic_room1.synced.gt.txt").read_bytes() == \
+        (tmp_path / "b" / "vector" / "synthetic_room1.synced.gt.txt").read_bytes()
     assert (tmp_path / "a" / "indoor_flying1.png").stat().st_size > 1000
     with h5py.File(tmp_path / "a" / "vector" / "synthetic_room1.synced.left_event.hdf5") as v:
         assert v["events/t"].dtype == np.int64 and set(np.unique(v["events/p"][:])) <= {0, 1}

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import multiprocessing as mp
 import os
 import subprocess
 import sys
@@ -38,7 +39,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from .. import isa
-from ..progress import progress
+from ..progress import PlainProgress, progress
 from ..viz import pyplot, save
 from .geometry import Pinhole
 from .render import render_threads
@@ -56,6 +57,9 @@ def _tiny_camera() -> Pinhole:
 
 
 def _bar(total: float, desc: str):
+    if mp.parent_process() is not None:
+        # in a worker of run_sequences: plain lines (two processes' tqdm bars would overwrite each other on a terminal)
+        return PlainProgress(round(total, 3), desc, unit="sim s", fmt="{:.2f}")
     return progress(round(total, 3), desc, unit="sim s", fmt="{:.2f}",
                     bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
 
@@ -123,7 +127,8 @@ def preset_scene(preset: str, seed: int, hdr: bool = False) -> Scene:
     return dataclasses.replace(Scene.room(seed, hdr=hdr), **texture)
 
 
-def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None, attempt: int = 0) -> Dict:
+def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None, attempt: int = 0,
+               workers: int = 0) -> Dict:
     """Generate ``preset`` into ``out``; returns the manifest.
 
     ``attempt`` (e2p only) redraws the flights' paths in the same room, deterministically:
@@ -134,17 +139,19 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     numpy's and torch's kernels pinned to one instruction set (:mod:`tasks.isa`): a caller
     that loaded numpy or torch before ``tasks`` (so is not pinned) gets its data from a
     pinned child process, ``python -m tasks synth``. ``manifest.json`` records under ``cpu``
-    what the generating process ran."""
+    what the generating process ran. ``workers``: sequences recorded at a time
+    (:func:`run_sequences`; 0: :func:`sequence_workers`); the files do not depend on it."""
     # cheap checks first: is_pinned() reads numpy's and torch's dispatch state
     if isa.pinnable() and not isa.opted_out() and not isa.in_pinned_child() and not isa.is_pinned():
-        return _run_in_pinned_child(preset, Path(out), seed, tiny, duration, attempt)
+        return _run_in_pinned_child(preset, Path(out), seed, tiny, duration, attempt, workers)
     with render_threads():
-        return _run_preset(preset, out, seed, tiny, duration, attempt)
+        return _run_preset(preset, out, seed, tiny, duration, attempt, workers)
 
 
-def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int) -> Dict:
+def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int) -> Dict:
     """:func:`run_preset` in a fresh interpreter whose numpy and torch load pinned; returns its manifest."""
-    cmd = [sys.executable, "-m", "tasks", "synth", "--preset", preset, "--out", str(out), "--seed", str(seed), "--attempt", str(attempt)]
+    cmd = [sys.executable, "-m", "tasks", "synth", "--preset", preset, "--out", str(out), "--seed", str(seed), "--attempt", str(attempt),
+           "--workers", str(workers)]
     cmd += ["--tiny"] if tiny else []
     cmd += ["--duration", repr(float(duration))] if duration is not None else []
     env = isa.child_env()
@@ -159,7 +166,78 @@ def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration
     return json.loads((out / "manifest.json").read_text())
 
 
-def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int) -> Dict:
+def sequence_job(job: Dict) -> Tuple[Dict, Optional[Dict]]:
+    """Record one sequence of a sequence preset and write its files, its figure included:
+    ``(its manifest entry, {"events", "poses", "pose_ts"} when job["keep"] else None)``.
+
+    ``job``: ``preset``, ``seed``, ``tiny``, ``duration``, ``sensor`` (the world's contrast,
+    or ``{}``), ``paths`` (the seed the paths are drawn from), ``name``, ``conditions``,
+    ``path_seed``, ``out``, ``keep``. A pure function of ``job``: the scene is rebuilt from
+    the seed and every random draw is seeded, so in process or in a worker it writes the same
+    bits (renders run at :data:`tasks.synthetic.render.RENDER_THREADS` threads either way)."""
+    with render_threads():
+        preset, out, dur = job["preset"], Path(job["out"]), job["duration"]
+        camera = _tiny_camera() if job["tiny"] else Pinhole()
+        cond = Conditions.preset(job["conditions"], dur)
+        if job["sensor"]:
+            cond = dataclasses.replace(cond, sim=dataclasses.replace(cond.sim, **job["sensor"]))
+        sc = preset_scene(preset, job["seed"], hdr=cond.hdr)
+        name, s, speed = job["name"], job["path_seed"], None
+        if preset == "e2p":
+            # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
+            rec = _record(sc, camera, cond, s, name, base_seed=job["paths"] * 10 + 7)
+        else:
+            # independent paths, each retimed to one image speed: train, validation and test
+            # (and every world) then differ in what they see, not in how fast it moves
+            traj, speed = speed_matched_trajectory(sc, camera, cond, s, ImageSpeed())
+            rec = _record(sc, camera, cond, s, name, trajectory=traj)
+        if preset == "recon":
+            write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
+        else:
+            write_mvsec(out, name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"],
+                        rec["depth"], rec["frame_ts"], rec["flow"], rec["flow_ts"], rec["scans"], rec["scan_ts"],
+                        camera, T_CAM_LIDAR)
+        sequence_figure(out / f"{name}.png", rec, camera, title=f"{preset}: {name} ({job['conditions']})")
+        seq_info = _seq_info(rec, cond)
+        if speed is not None:
+            seq_info["image_speed"] = speed
+            seq_info["gt_flow_px_per_frame"] = gt_flow_speed(rec["flow"])
+        kept = {k: rec[k] for k in ("events", "poses", "pose_ts")} if job["keep"] else None
+        return seq_info, kept
+
+
+def sequence_workers(n_sequences: int) -> int:
+    """The default number of sequences recorded at a time: two on any machine with at least two
+    cores (a sequence's renders keep about 1.6 of two cores busy, and the event simulation,
+    files and figure between them run on one, so a second sequence fills the gaps; more
+    would only share the same cores on a 2-core machine), one per
+    :data:`~tasks.synthetic.render.RENDER_THREADS` cores where there are more, at most one
+    per sequence."""
+    from ..parallel import available_cores
+
+    cores = available_cores()
+    return max(1, min(n_sequences, 1 if cores < 2 else max(2, cores // RENDER_THREADS)))
+
+
+def run_sequences(jobs: List[Dict], workers: int = 0) -> List[Tuple[Dict, Optional[Dict]]]:
+    """:func:`sequence_job` of every job, in order, ``workers`` at a time (0: :func:`sequence_workers`;
+    1: in this process). Workers are spawned processes that end with this one; they inherit
+    its environment, so their numpy and torch load with the same kernels (:mod:`tasks.isa`),
+    and each sequence is written to the same bits as in process."""
+    workers = workers or sequence_workers(len(jobs))
+    if workers <= 1 or len(jobs) <= 1:
+        return [sequence_job(j) for j in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ..parallel import exit_with_parent
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                             initializer=exit_with_parent) as pool:
+        return list(pool.map(sequence_job, jobs))
+
+
+def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int) -> Dict:
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} not in {PRESETS}")
     if attempt and preset != "e2p":
@@ -192,33 +270,13 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
             info["event_rate"] = {"pilot_log_variation_per_pixel_s": round(variation, 4), "contrast": round(c, 6),
                                   "law": f"{rate.reference_contrast} * (variation / {rate.reference_variation}) ** (1 / {rate.exponent})",
                                   "contrast_range": list(rate.contrast_range), "clipped": c != rate.unclipped(variation)}
-        first = None
-        for name, cond_name, s in names:
-            cond = Conditions.preset(cond_name, dur)
-            if sensor:
-                cond = dataclasses.replace(cond, sim=dataclasses.replace(cond.sim, **sensor))
-            sc = preset_scene(preset, seed, hdr=True) if cond.hdr else scene
-            speed = None
-            if preset == "e2p":
-                # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
-                rec = _record(sc, camera, cond, s, name, base_seed=paths * 10 + 7)
-            else:
-                # independent paths, each retimed to one image speed: train, validation and test
-                # (and every world) then differ in what they see, not in how fast it moves
-                traj, speed = speed_matched_trajectory(sc, camera, cond, s, ImageSpeed())
-                rec = _record(sc, camera, cond, s, name, trajectory=traj)
-            first = first or rec
-            if preset == "recon":
-                write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
-            else:
-                write_mvsec(out, name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"],
-                            rec["depth"], rec["frame_ts"], rec["flow"], rec["flow_ts"], rec["scans"], rec["scan_ts"],
-                            camera, T_CAM_LIDAR)
-            sequence_figure(out / f"{name}.png", rec, camera, title=f"{preset}: {name} ({cond_name})")
-            info["sequences"][name] = _seq_info(rec, cond)
-            if speed is not None:
-                info["sequences"][name]["image_speed"] = speed
-                info["sequences"][name]["gt_flow_px_per_frame"] = gt_flow_speed(rec["flow"])
+        jobs = [dict(preset=preset, seed=seed, tiny=tiny, duration=dur, sensor=sensor, paths=paths, name=name,
+                     conditions=cond_name, path_seed=s, out=str(out), keep=i == 0) for i, (name, cond_name, s) in enumerate(names)]
+        # a tiny preset (tests) records in process unless told otherwise: a worker's start-up costs more than its sequences
+        done = run_sequences(jobs, workers or (1 if tiny else 0))
+        for job, (seq_info, _) in zip(jobs, done):
+            info["sequences"][job["name"]] = seq_info
+        first = done[0][1]
         dense = scene.sample_surface(np.random.default_rng(seed), density=50 if tiny else 400)
         write_pcd(out / "dense_map.pcd", dense)
         info["dense_map_points"] = int(len(dense))
@@ -275,4 +333,7 @@ def add_parser(sub) -> None:
     p.add_argument("--tiny", action="store_true", help="a seconds-long miniature (for tests)")
     p.add_argument("--duration", type=float, default=None, help="seconds per sequence (default: the preset's)")
     p.add_argument("--attempt", type=int, default=0, help="e2p only: redraw the flights' paths in the same room (0: the seed's own)")
-    p.set_defaults(fn=lambda a: run_preset(a.preset, a.out, a.seed, a.tiny, a.duration, a.attempt))
+    p.add_argument("--workers", type=int, default=0,
+                   help="sequences recorded at a time, each in a process (default 0: two on 2 cores, one per two cores on more; "
+                        "1: one after the other, in this process); the files do not depend on it")
+    p.set_defaults(fn=lambda a: run_preset(a.preset, a.out, a.seed, a.tiny, a.duration, a.attempt, a.workers))
