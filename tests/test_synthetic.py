@@ -410,6 +410,17 @@ def test_tiny_presets_run_deterministically(tmp_path):
     assert (tmp_path / "recognition" / "recognition.png").stat().st_size > 1000
 
 
+def test_sequence_workers_by_core_count(monkeypatch):
+    """Two sequences at a time from 2 cores on (a sequence's renders leave gaps), one per two
+    cores beyond, never more than there are sequences; one on a single core."""
+    from tasks import parallel
+    from tasks.synthetic.cli import sequence_workers
+
+    for cores, n, expected in ((1, 6, 1), (2, 6, 2), (3, 6, 2), (8, 6, 4), (64, 6, 6), (2, 1, 1), (16, 3, 3)):
+        monkeypatch.setattr(parallel, "available_cores", lambda: cores)
+        assert sequence_workers(n) == expected, (cores, n)
+
+
 def test_pcd(tmp_path):
     pts = np.random.default_rng(0).random((10, 3)).astype(np.float32)
     write_pcd(tmp_path / "m.pcd", pts)

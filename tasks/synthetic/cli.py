@@ -42,7 +42,7 @@ from .. import isa
 from ..progress import PlainProgress, progress
 from ..viz import pyplot, save
 from .geometry import Pinhole
-from .render import render_threads
+from .render import RENDER_THREADS, render_threads
 from .scene import Scene
 from .sensors import T_CAM_LIDAR
 from .world import (Conditions, EventRate, ImageSpeed, flight_trajectory, log_variation, record_sequence, sequence_figure,
