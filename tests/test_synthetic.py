@@ -405,6 +405,12 @@ def test_tiny_presets_run_deterministically(tmp_path):
     for preset in ("recon", "recognition"):
         run_preset(preset, tmp_path / preset, seed=0, tiny=True)
     assert (tmp_path / "recon" / "recon_seq1" / "events.txt").exists()
+    # the ECD layout (independent, speed-matched paths) from two workers: the same files
+    recon = json.loads((tmp_path / "recon" / "manifest.json").read_text())
+    assert timeless(run_preset("recon", tmp_path / "recon2", seed=0, tiny=True, workers=2)) == timeless(recon)
+    for name in recon["sequences"]:
+        for f in ("events.txt", "images.txt", "groundtruth.txt"):
+            assert (tmp_path / "recon" / name / f).read_bytes() == (tmp_path / "recon2" / name / f).read_bytes(), (name, f)
     assert len(list((tmp_path / "recognition" / "ncaltech101" / "Caltech101").glob("*/*.bin"))) == 12
     assert len(list((tmp_path / "recognition" / "ncars").glob("n-cars_*/*/*.dat"))) == 10
     assert (tmp_path / "recognition" / "recognition.png").stat().st_size > 1000

@@ -3,12 +3,13 @@
 The quick profile (the README's main job) runs end to end on a 2-core CPU:
 
 1. synthetic E2P data (four short flights revisiting one base path in one room, train 1-3 /
-   test 4, plus a challenging version of 4), generated once, checked to be a fair benchmark
+   test 4, plus a challenging version of 4 and a validation flight), generated once, checked to be a fair benchmark
    (test queries, retrieval oracle: :mod:`tasks.worlds`, redrawn if not) and reused
    (``runs/registration/data_*``);
 2. E2P caches (FEN windows, crops, frames, frustum points) via ``tasks.data.e2p``;
-3. for each representation (grayscale frame, E-Statistic, EP2T, EP2T w/o TR) an LCD model
-   trained with its representation (EP2T's parameters train jointly);
+3. for each representation (grayscale frame, E-Statistic, EP2T; with ``--reps all`` also
+   EP2T w/o TR, left out of the default to keep the main job within its budget on 2 cores)
+   an LCD model trained with its representation (EP2T's parameters train jointly);
 4. retrieval evaluation: the gallery is point-cloud descriptors of the training
    trajectories' samples (their GT poses), queries are test event windows; the predicted
    pose is the top-1 gallery pose. Reported over all queries: mean/median
