@@ -148,7 +148,7 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
         return _run_preset(preset, out, seed, tiny, duration, attempt, workers)
 
 
-def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int) -> Dict:
+def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int = 0) -> Dict:
     """:func:`run_preset` in a fresh interpreter whose numpy and torch load pinned; returns its manifest."""
     cmd = [sys.executable, "-m", "tasks", "synth", "--preset", preset, "--out", str(out), "--seed", str(seed), "--attempt", str(attempt),
            "--workers", str(workers)]
@@ -237,7 +237,7 @@ def run_sequences(jobs: List[Dict], workers: int = 0) -> List[Tuple[Dict, Option
         return list(pool.map(sequence_job, jobs))
 
 
-def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int) -> Dict:
+def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int = 0) -> Dict:
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} not in {PRESETS}")
     if attempt and preset != "e2p":
