@@ -227,7 +227,6 @@ def run_sequences(jobs: List[Dict], workers: int = 0) -> List[Tuple[Dict, Option
     workers = workers or sequence_workers(len(jobs))
     if workers <= 1 or len(jobs) <= 1:
         return [sequence_job(j) for j in jobs]
-    import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     from ..parallel import exit_with_parent
