@@ -8,7 +8,8 @@ import pytest
 from ep2t import EventBatch
 from tasks.data.common import PoseTrack, parse_simple_yaml
 from tasks.data.e2p import (E2PDataset, build_samples, collate_e2p, frustum_mask, frustum_mask_naive,
-                            frustum_mask_projection, map_from_scans, write_cache)
+                            frustum_mask_projection, map_from_scans, voxel_downsample,
+                            voxel_downsample_reference, write_cache)
 from tasks.data.ecd import ECDSequence
 from tasks.data.mvsec import MVSECSequence
 from tasks.data.recognition import ncaltech101, ncars, read_ncaltech_bin, read_ncars_dat
@@ -338,3 +339,21 @@ def test_crop_window_matches_a_per_event_loop():
     assert got.dtype == np.float32 and got.shape == (len(rows), 4) and 0 < len(rows) < 500
     np.testing.assert_array_equal(got, np.array(rows, np.float32))
     assert crop_window(ev, t0, 400, 0, 10, 10).shape == (0, 4)
+
+
+def test_voxel_downsample_keeps_the_reference_points_in_order():
+    """The packed-key fast path keeps the first point of every cell, in input order, as the
+    row-wise reference does: negative coordinates, repeated cells, one cell, float32, a span
+    too wide to pack (the reference itself) and the empty case."""
+    rng = np.random.default_rng(0)
+    clouds = [rng.normal(0, 3, (20000, 3)),                              # negative and positive cells
+              np.repeat(rng.uniform(-1, 1, (300, 3)), 7, axis=0)[rng.permutation(2100)],  # many repeats, shuffled
+              np.full((50, 3), 0.01),                                    # one cell
+              rng.uniform(-2, 2, (5000, 3)).astype(np.float32),
+              np.array([[0.0, 0.0, 0.0], [1e17, -1e17, 1e17], [0.01, 0.0, 0.0]]),  # span over 2**62 cells
+              np.zeros((0, 3))]
+    for pts in clouds:
+        fast, ref = voxel_downsample(pts, 0.05), voxel_downsample_reference(pts, 0.05)
+        assert fast.dtype == pts.dtype and np.array_equal(fast, ref)
+    assert len(voxel_downsample(clouds[2], 0.05)) == 1
+    assert len(voxel_downsample(clouds[1], 0.05)) <= 300

@@ -433,6 +433,56 @@ def test_epoch_selection_keeps_the_best_validation_epoch_and_forgets_a_finished_
     assert EpochSelection(tmp_path / "row", model, lambda: 0.0, "success", True, 3, 10, tmp_path / "row.ckpt").chosen() is None
 
 
+def test_the_kept_epochs_gallery_descriptors_equal_a_recomputation(tmp_path):
+    """The test evaluation reuses the gallery descriptors that scoring the chosen epoch
+    computed (:meth:`EpochSelection.kept`): after loading the chosen weights, describing the
+    gallery again (the reference) gives the same bits. Only the chosen epoch's are held, and
+    a selection that did not score it (a resumed run) holds none."""
+    import functools
+
+    from tasks.data.cli import build
+    from tasks.data.e2p import E2PDataset
+    from tasks.registration import LCDModel, Profile
+    from tasks.registration.lcd import _collate, _Split, describe
+    from tasks.registration.selection import EpochSelection, lcd_val_success
+    from tasks.synthetic.cli import run_preset
+
+    run_preset("e2p", tmp_path / "raw", seed=0, tiny=True)
+    build(tmp_path / "raw", tmp_path / "cache", {"train": ["indoor_flying1", "indoor_flying2"], "val": ["indoor_flying5"]},
+          fen=400, n_points=64, crop=32, scene_points=128)
+    gallery = E2PDataset(tmp_path / "cache" / "train.h5").all_items()[:24]
+    val = E2PDataset(tmp_path / "cache" / "val.h5").all_items()[:8]
+    prof = Profile.get("quick")
+    torch.manual_seed(0)
+    model = LCDModel("ep2t", prof, 0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    memo = {}
+    score = functools.partial(lcd_val_success, model, val, gallery, prof, memo=memo)
+    sel = EpochSelection(tmp_path / "row", model, score, "success", True, 1, 4, tmp_path / "row.ckpt", memo=memo)
+    split, descs = _Split(gallery, prof, 0, True), {}
+    for epoch in range(4):
+        model.train()
+        b = _collate([split[i] for i in range(8 * (epoch % 3), 8 * (epoch % 3) + 8)], prof.grid)
+        d2, rec2, tgt2, d3, rec3 = model(b)
+        loss = lcd_loss(d2, d3, rec2, tgt2, rec3, b["points_n"])["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sel(epoch)
+        descs[epoch] = memo["gallery_3d"]
+    chosen = sel.chosen()["epoch"]
+    kept = sel.kept("gallery_3d")
+    assert kept is descs[chosen] and sel.kept("other") is None
+    assert not np.array_equal(descs[0], descs[3])  # the epochs' descriptors differ: the test can tell them apart
+    sel.load()  # the chosen weights, as the test evaluation loads them
+    ref, _ = describe(model, gallery, prof, "3d")
+    assert np.array_equal(kept, ref)
+    # a selection that did not score the chosen epoch (a resumed run: its checkpoint exists) holds nothing
+    (tmp_path / "row.ckpt").write_bytes(b"x")
+    again = EpochSelection(tmp_path / "row", model, score, "success", True, 1, 4, tmp_path / "row.ckpt", memo={})
+    assert again.chosen()["epoch"] == chosen and again.kept("gallery_3d") is None
+
+
 def test_validation_scoring_changes_no_training_draw(tmp_path):
     """The engine reseeds every step, so an ``on_epoch_end`` that draws random numbers (as
     scoring a model may) leaves the trained weights bit-identical."""

@@ -22,7 +22,7 @@ import functools
 import json
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -255,11 +255,12 @@ class RegistrationExperiment(Experiment):
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
         on_epoch_end = None
         if self.val:  # the epoch to evaluate, chosen on the validation split
+            memo = {} if framework == "lcd" else None  # the gallery's descriptors of the kept epoch (reused by _evaluate_lcd)
             if framework == "lcd":
-                score, metric, higher, every = functools.partial(lcd_val_success, model, self.val, self.items["train"], prof), "success", True, prof.val_every
+                score, metric, higher, every = functools.partial(lcd_val_success, model, self.val, self.items["train"], prof, memo=memo), "success", True, prof.val_every
             else:
                 score, metric, higher, every = functools.partial(deepi2p_val_loss, model, self.val, prof, collate), "loss", False, prof.deepi2p_val_every
-            sel = self.selections[variant] = EpochSelection(ckpt.with_suffix(""), model, score, metric, higher, every, epochs, ckpt)
+            sel = self.selections[variant] = EpochSelection(ckpt.with_suffix(""), model, score, metric, higher, every, epochs, ckpt, memo=memo)
             on_epoch_end = sel if self.dist.main else None
         spec = TaskSpec({key: model}, {key: opt}, step, _Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
                         # the data's fingerprint (or, for a world from an older generator, its folder): a
@@ -280,14 +281,19 @@ class RegistrationExperiment(Experiment):
         """Per test split: the row's metrics (with per-query values); ``_figures``: the queries
         to draw with their predicted poses."""
         framework, rep = variant.split(":")
-        res = self._evaluate_lcd(models["lcd"]) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
         sel = self.selections.get(variant)
+        res = self._evaluate_lcd(models["lcd"], sel) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
         res["selected"] = sel.chosen() if sel is not None else None
         return res
 
-    def _evaluate_lcd(self, model: LCDModel) -> Dict[str, Any]:
+    def _evaluate_lcd(self, model: LCDModel, sel: Optional[EpochSelection] = None) -> Dict[str, Any]:
+        """``sel``: the row's epoch selection; the gallery's descriptors computed when the chosen
+        epoch was scored are reused (the same weights: the same bits; about 7 s per row on a
+        2-core CPU at the quick profile), else they are computed here."""
         prof, res, figs, queries = self.prof, {}, {}, {}
-        g_desc, _ = describe(model, self.items["train"], prof, "3d")
+        g_desc = sel.kept("gallery_3d") if sel is not None else None
+        if g_desc is None:
+            g_desc, _ = describe(model, self.items["train"], prof, "3d")
         for split in self.test_splits:
             q_desc, t_q = describe(model, self.items[split], prof, "2d")
             q_pose = np.stack([it["T_cw"] for it in self.items[split]]).astype(np.float64)

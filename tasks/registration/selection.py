@@ -18,7 +18,7 @@ validation trains exactly the weights of a run without it.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -46,11 +46,14 @@ class EpochSelection:
     checkpoint ``ckpt`` yet) first forgets an earlier run's selection; a resumed one keeps it."""
 
     def __init__(self, stem: Path, model: nn.Module, score: Callable[[], float], metric: str, higher: bool,
-                 every: int, epochs: int, ckpt: Path) -> None:
+                 every: int, epochs: int, ckpt: Path, memo: Optional[Dict[str, Any]] = None) -> None:
         self.best = BestEpoch(Path(f"{stem}.best.pt"), Path(f"{stem}.best.json"), metric, higher, ties_to_later=True)
         self.weights, self.record = self.best.weights, self.best.record
         self.model, self.score, self.metric, self.higher = model, score, metric, higher
         self.every, self.epochs = max(int(every), 1), epochs
+        # ``memo``: a dict that ``score()`` fills with what it computed (lcd_val_success: the
+        # gallery's 3D descriptors); the fill of the kept epoch is held, see :meth:`kept`
+        self.memo, self._kept_memo = memo, None
         if not Path(ckpt).exists():
             self.best.forget()
 
@@ -60,14 +63,29 @@ class EpochSelection:
     def __call__(self, epoch: int) -> Dict[str, float]:
         if not self.due(epoch):
             return {}
+        if self.memo is not None:
+            self.memo.clear()  # only this scoring's values can be held for this epoch
         value = float(self.score())
-        self.best.offer(epoch, value, lambda: {k: v.detach().cpu() for k, v in self.model.state_dict().items()})
+        kept = self.best.offer(epoch, value, lambda: {k: v.detach().cpu() for k, v in self.model.state_dict().items()})
+        if kept and self.memo is not None:
+            self._kept_memo = {"epoch": int(epoch), **self.memo}
         self.model.train()
         return {f"val_{self.metric}": value}
 
     def chosen(self) -> Optional[Dict]:
         """The selection so far (``None`` before the first validation)."""
         return self.best.chosen()
+
+    def kept(self, key: str) -> Optional[Any]:
+        """``memo[key]`` as scoring the chosen epoch left it, or ``None`` when that epoch was not
+        scored by this object (a resumed run's choice from before the interruption) or left no
+        such value. The kept weights are the weights that were scored, so a value computed
+        from them alone (the gallery's descriptors) equals a recomputation after :meth:`load`,
+        to the bit (tested); the test evaluation reuses it instead of describing the gallery again."""
+        rec, m = self.chosen(), self._kept_memo
+        if rec is None or m is None or m["epoch"] != rec["epoch"]:
+            return None
+        return m.get(key)
 
     def load(self) -> Optional[Dict]:
         """Load the chosen weights into the model; returns the record (``None``: nothing chosen)."""
@@ -77,10 +95,15 @@ class EpochSelection:
         return rec
 
 
-def lcd_val_success(model: LCDModel, val: List[Dict], gallery: List[Dict], prof: Profile) -> float:
+def lcd_val_success(model: LCDModel, val: List[Dict], gallery: List[Dict], prof: Profile,
+                    memo: Optional[Dict[str, Any]] = None) -> float:
     """Share of validation windows whose top-1 training window (2D query descriptor against
-    the gallery's 3D descriptors) is within both success thresholds."""
+    the gallery's 3D descriptors) is within both success thresholds. ``memo``: receives the
+    gallery's descriptors ``[G, 256]`` under ``"gallery_3d"`` (the test evaluation's gallery
+    is the same training windows: :meth:`EpochSelection.kept`)."""
     g_desc, _ = describe(model, gallery, prof, "3d")
+    if memo is not None:
+        memo["gallery_3d"] = g_desc
     q_desc, _ = describe(model, val, prof, "2d")
     g_pose = np.stack([it["T_cw"] for it in gallery]).astype(np.float64)
     q_pose = np.stack([it["T_cw"] for it in val]).astype(np.float64)
