@@ -255,8 +255,9 @@ class RegistrationExperiment(Experiment):
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
         on_epoch_end = None
         if self.val:  # the epoch to evaluate, chosen on the validation split
-            memo = {} if framework == "lcd" else None  # the gallery's descriptors of the kept epoch (reused by _evaluate_lcd)
+            memo = None
             if framework == "lcd":
+                memo = {}  # the gallery's descriptors of the kept epoch (reused by _evaluate_lcd)
                 score, metric, higher, every = functools.partial(lcd_val_success, model, self.val, self.items["train"], prof, memo=memo), "success", True, prof.val_every
             else:
                 score, metric, higher, every = functools.partial(deepi2p_val_loss, model, self.val, prof, collate), "loss", False, prof.deepi2p_val_every
