@@ -49,6 +49,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_kernel_trace(sub)
     args = parser.parse_args(argv)
     from .contention import decision
+    from .malloc import keep_freed_memory
+
+    keep_freed_memory()  # freed blocks are reused, not faulted in afresh (tasks.malloc): the same results, faster
 
     if decision():  # said once, before the work, so that a slow run's cause is on screen
         print(decision(), file=sys.stderr)

@@ -1,10 +1,14 @@
 """``python -m tasks.benchmark synth``: renderer and event-simulator throughput at 346x260.
 
-First the renderer, reference against candidate in this process: the plain render (every
-ray against every box) and the culled one (each box against its projected rectangle's
-rays), interleaved over the poses of world 0's flights; it prints ms per pose, the ratio
-and whether every output is bit-identical. Then simulated seconds per wall second and events per wall
-second for the 'normal' and 'challenging' conditions of the E2P preset.
+First the renderer, reference against candidates in this process: the plain render (every
+ray against every box, plain arithmetic), the culled one (each box against its projected
+rectangle's rays) and the culled one with the fast exact arithmetic (the default),
+interleaved over the poses of world 0's flights; it prints ms per pose, the ratios and
+whether every output is bit-identical to the reference's. Then the same renders with glibc's
+default malloc settings against freed memory kept for reuse (:mod:`tasks.malloc`), each in a
+child process of its own: ms, page faults and system time per pose. Then simulated seconds
+per wall second and events per wall second for the 'normal' and 'challenging' conditions of
+the E2P preset.
 
 ``--sequences S``: instead, world 0's whole E2P preset (six flights of ``S`` simulated
 seconds, the pilot, files and figures) written one sequence at a time in this process (the
@@ -15,6 +19,7 @@ wall times, their ratio and whether every flight's events have the same SHA-1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import time
 from typing import Dict, List
@@ -33,7 +38,10 @@ def bench_synth(args: argparse.Namespace) -> List[Dict[str, object]]:
     from .synthetic.world import Conditions, record_sequence
 
     cam = Pinhole()
+    if args.render_child:
+        return render_child(cam, args.poses, args.render_child)
     render_ab(cam, args.poses)
+    malloc_ab(args.poses, args.rounds_malloc)
     rows = []
     for name in ("normal", "challenging"):
         cond = Conditions.preset(name, args.seconds)
@@ -60,12 +68,49 @@ def bench_synth(args: argparse.Namespace) -> List[Dict[str, object]]:
 
 
 def render_ab(cam, n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
-    """Plain against culled render: ms per pose (median of three passes over ``n_poses`` poses
-    per flight of world 0, both conditions; ``rounds`` rounds of plain then culled, so a
-    slow spell of the machine falls on both), the speed-up, and whether every output is
-    bit-identical to the plain render's."""
+    """The render's reference against its two speed-ups, in ``rounds`` interleaved rounds:
+
+    * plain: every ray against every box, with the plain arithmetic
+      (:func:`tasks.synthetic.geometry.reference_arithmetic`): the reference;
+    * culled: each box against its projected rectangle's rays, plain arithmetic;
+    * culled + fast arithmetic: also the short row sums as column additions
+      (:func:`~tasks.synthetic.geometry.column_sum`): the renderer's default.
+
+    ms per pose (median of three passes over ``n_poses`` poses per flight of world 0, both
+    conditions), the speed-ups over the reference, and whether every output is
+    bit-identical to the reference's."""
+    from .synthetic.geometry import reference_arithmetic
+    from .synthetic.render import RENDER_THREADS, Renderer
+
+    views = _world0_views(n_poses)
+    scenes = {id(sc): sc for sc, _ in views}
+
+    def timed(cull: bool, fast: bool):
+        renderers = {k: Renderer(sc, cam, cull=cull) for k, sc in scenes.items()}
+        with contextlib.nullcontext() if fast else reference_arithmetic():
+            # timed passes keep no output (held outputs change what the heap does); an untimed
+            # pass then digests every output for the bit comparison
+            sec = median_time(lambda: [renderers[id(sc)].render(T) for sc, T in views], 3)
+            digests = [hashlib.sha1(b"".join(v.tobytes() for v in renderers[id(sc)].render(T).values())).hexdigest() for sc, T in views]
+        return sec / len(views), digests
+
+    rows = []
+    for r in range(rounds):
+        (plain, ref), (culled, d_culled), (fast, d_fast) = timed(False, False), timed(True, False), timed(True, True)
+        rows.append({"round": r + 1, "plain (reference) ms / pose": f"{plain * 1e3:.2f}", "culled ms / pose": f"{culled * 1e3:.2f}",
+                     "culled + fast arithmetic ms / pose": f"{fast * 1e3:.2f}",
+                     "plain / culled": f"{plain / culled:.2f}", "plain / culled + fast": f"{plain / fast:.2f}",
+                     "culled / culled + fast": f"{culled / fast:.2f}",
+                     "bit-identical": "yes" if d_culled == ref and d_fast == ref else "NO"})
+    print(f"render A/B: {len(views)} poses of world 0's six flights, {cam.width}x{cam.height}, CPU, "
+          f"{RENDER_THREADS} torch threads in the renders")
+    print(format_table(rows, list(rows[0].keys())))
+    return rows
+
+
+def _world0_views(n_poses: int):
+    """``(scene, T_wc)`` at ``n_poses`` times of each of world 0's six flights (3 s each)."""
     from .synthetic.cli import preset_scene, sequence_plan
-    from .synthetic.render import Renderer
     from .synthetic.world import Conditions, flight_trajectory
 
     views = []
@@ -74,22 +119,69 @@ def render_ab(cam, n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
         scene = preset_scene("e2p", 0, hdr=cond.hdr)
         traj = flight_trajectory(scene, cond, path_seed, base_seed=7)
         views += [(scene, traj.pose(float(t))) for t in np.linspace(0, cond.duration, n_poses)]
-    scenes = {id(sc): sc for sc, _ in views}
+    return views
 
-    def timed(cull: bool):
-        renderers = {k: Renderer(sc, cam, cull=cull) for k, sc in scenes.items()}
-        # timed passes keep no output (held outputs change what the heap does); an untimed
-        # pass then digests every output for the bit comparison
-        sec = median_time(lambda: [renderers[id(sc)].render(T) for sc, T in views], 3)
-        digests = [hashlib.sha1(b"".join(v.tobytes() for v in renderers[id(sc)].render(T).values())).hexdigest() for sc, T in views]
-        return sec / len(views), digests
 
+def render_child(cam, n_poses: int, mode: str) -> Dict[str, object]:
+    """In a child process of :func:`malloc_ab`: with ``mode`` "kept", freed memory kept
+    (:func:`tasks.malloc.keep_freed_memory`), with "defaults" glibc's own settings; renders
+    the views once (warm-up), then times a second pass and prints one JSON line: ms, minor
+    page faults and system ms per pose, and a SHA-1 of every output."""
+    import json
+    import resource
+
+    from .malloc import keep_freed_memory
+    from .synthetic.render import Renderer
+
+    kept = keep_freed_memory() if mode == "kept" else False
+    views = _world0_views(n_poses)
+    renderers = {id(sc): Renderer(sc, cam) for sc, _ in views}
+    digest = hashlib.sha1()
+    for sc, T in views:  # warm-up, and the outputs' digest
+        digest.update(b"".join(v.tobytes() for v in renderers[id(sc)].render(T).values()))
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for sc, T in views:
+        renderers[id(sc)].render(T)
+    wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+    n = len(views)
+    out = {"mode": mode, "kept": kept, "ms": wall / n * 1e3, "faults": (r1.ru_minflt - r0.ru_minflt) / n,
+           "sys_ms": (r1.ru_stime - r0.ru_stime) / n * 1e3, "sha1": digest.hexdigest()}
+    print(json.dumps(out))
+    return out
+
+
+def malloc_ab(n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
+    """Renders with glibc's default malloc settings (the reference) against freed memory kept
+    for reuse (:mod:`tasks.malloc`, what the project's processes run with). The setting holds
+    for a whole process, so each side runs in a child process of its own
+    (:func:`render_child`), ``rounds`` rounds of (defaults, kept); it prints ms, page faults and
+    system time per pose, the ratio, and whether both rendered the same bits."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
     rows = []
     for r in range(rounds):
-        (plain, ref), (culled, digests) = timed(False), timed(True)
-        rows.append({"round": r + 1, "plain (reference) ms / pose": f"{plain * 1e3:.2f}", "culled ms / pose": f"{culled * 1e3:.2f}",
-                     "plain / culled": f"{plain / culled:.2f}", "bit-identical": "yes" if digests == ref else "NO"})
-    print(f"render A/B: {len(views)} poses of world 0's six flights, {cam.width}x{cam.height}, CPU")
+        res = {}
+        for mode in ("defaults", "kept"):
+            env = dict(os.environ, EP2T_MALLOC_DEFAULTS="1" if mode == "defaults" else "0")
+            env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+            done = subprocess.run([sys.executable, "-m", "tasks.benchmark", "synth", "--render-child", mode, "--poses", str(n_poses)],
+                                  env=env, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError(f"the {mode!r} render child failed (exit {done.returncode}):\n{done.stderr[-2000:]}")
+            res[mode] = json.loads(done.stdout.strip().splitlines()[-1])
+        d, k = res["defaults"], res["kept"]
+        rows.append({"round": r + 1, "glibc defaults (reference) ms / pose": f"{d['ms']:.2f}", "freed memory kept ms / pose": f"{k['ms']:.2f}",
+                     "ratio": f"{d['ms'] / k['ms']:.2f}", "page faults / pose": f"{d['faults']:.0f} -> {k['faults']:.0f}",
+                     "system ms / pose": f"{d['sys_ms']:.1f} -> {k['sys_ms']:.1f}",
+                     "bit-identical": "yes" if d["sha1"] == k["sha1"] else "NO"})
+        if not k["kept"]:
+            rows[-1]["bit-identical"] += " (not applied here: not glibc)"
+    print(f"malloc A/B: the same renders, each side in a child process, {rounds} rounds")
     print(format_table(rows, list(rows[0].keys())))
     return rows
 
@@ -126,4 +218,6 @@ def add_parser(sub) -> None:
     p.add_argument("--sequences", type=float, default=0.0,
                    help="S > 0: instead, the E2P preset's sequences one at a time against two at a time (S simulated seconds per flight)")
     p.add_argument("--rounds", type=int, default=1, help="--sequences: interleaved rounds")
+    p.add_argument("--rounds-malloc", type=int, default=2, help="malloc A/B: rounds of (glibc defaults, freed memory kept)")
+    p.add_argument("--render-child", choices=("defaults", "kept"), default=None, help=argparse.SUPPRESS)
     p.set_defaults(fn=bench_synth)

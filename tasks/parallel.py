@@ -135,6 +135,9 @@ def _worker(factory: Callable[[], Any], run_variant: Callable[[Any, str], Any], 
     putting ``("side", name, value)``; a failure puts ``("error", what, text)``. It ends with
     its parent (:func:`exit_with_parent`)."""
     exit_with_parent()
+    from .malloc import keep_freed_memory
+
+    keep_freed_memory()  # as in the parent (tasks.malloc)
     if threads is not None:
         torch.set_num_threads(threads)
     try:

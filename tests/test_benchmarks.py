@@ -1,6 +1,8 @@
 """The benchmark scripts stay runnable: the GPU script's CPU-checkable parts."""
 from __future__ import annotations
 
+import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -47,10 +49,39 @@ def test_speeds_benchmark_prints_drawn_and_timed_spread(tmp_path):
 
 
 def test_synth_benchmark_render_ab_compares_the_culled_render_with_the_plain_one(capsys):
-    """The render A/B of ``benchmark synth`` times both renders and finds their outputs equal."""
+    """The render A/B of ``benchmark synth`` times the reference and both speed-ups and finds
+    their outputs equal."""
     from tasks.bench_synth import render_ab
     from tasks.synthetic.geometry import Pinhole
 
     rows = render_ab(Pinhole(80, 60, 55.0, 55.0, 40.0, 30.0), n_poses=2, rounds=1)
     assert len(rows) == 1 and rows[0]["bit-identical"] == "yes"
-    assert float(rows[0]["plain / culled"]) > 0 and "render A/B: 12 poses" in capsys.readouterr().out
+    assert float(rows[0]["plain / culled"]) > 0 and float(rows[0]["plain / culled + fast"]) > 0
+    assert "render A/B: 12 poses" in capsys.readouterr().out
+
+
+GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc's malloc settings")
+def test_synth_benchmark_malloc_ab_renders_the_same_bits_with_fewer_page_faults(capsys):
+    """The malloc A/B runs each side in a child process: glibc's defaults and freed memory kept
+    render the same bits; kept, the timed renders fault in (almost) no fresh pages."""
+    from tasks.bench_synth import malloc_ab
+
+    rows = malloc_ab(n_poses=1, rounds=1)
+    assert len(rows) == 1 and rows[0]["bit-identical"] == "yes"
+    before, after = (float(x) for x in rows[0]["page faults / pose"].split(" -> "))
+    assert after < 0.1 * before and "malloc A/B" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc's malloc settings")
+def test_keep_freed_memory_is_applied_once_and_can_be_declined():
+    """``tasks.malloc.keep_freed_memory`` sets glibc's thresholds in the project's processes
+    (``python -m tasks`` calls it) and leaves them at glibc's defaults with
+    ``EP2T_MALLOC_DEFAULTS=1``."""
+    code = "from tasks.malloc import keep_freed_memory as k; print(k(), k())"
+    here = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ, EP2T_MALLOC_DEFAULTS="0"))
+    off = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ, EP2T_MALLOC_DEFAULTS="1"))
+    assert here.returncode == 0 and off.returncode == 0, here.stderr + off.stderr
+    assert here.stdout.split() == ["True", "True"] and off.stdout.split() == ["False", "False"]

@@ -291,6 +291,67 @@ def test_render_is_bit_identical_across_threads_and_memory_layout(scene, monkeyp
     np.testing.assert_allclose(apply_linear(x.numpy().astype(np.float64), M.numpy().astype(np.float64)), x.numpy() @ M.numpy().T, rtol=1e-5, atol=1e-5)
 
 
+def _mixed(shape, seed):
+    """float32 values of both signs over 12 decades, with zeros of both signs: any other order
+    of additions, or a product rounded otherwise, differs somewhere."""
+    g = np.random.default_rng(seed)
+    v = g.normal(size=shape) * 10.0 ** g.uniform(-6, 6, shape)
+    v[g.random(shape) < 0.05] = 0.0
+    v[g.random(shape) < 0.05] = -0.0
+    return torch.from_numpy(v.astype(np.float32))
+
+
+def test_column_sum_equals_torch_sum_to_the_bit():
+    """The renderer's short row sums (column additions) against ``x.sum(1)``, compared as
+    bytes (signs of zero included), and the switch that the renderer's reference uses."""
+    from tasks.synthetic import geometry
+    from tasks.synthetic.geometry import column_sum, reference_arithmetic
+
+    for k in (2, 3, 4):
+        x = _mixed((300_000, k), k)
+        x[:7] = -0.0  # rows of negative zeros: 0 + (-0) = +0 in the reduction
+        for xs in (x, _mixed((300_000, 12), k)[:, 4:4 + k], x[:0]):  # contiguous, a slice of a wider tensor, empty
+            assert column_sum(xs).numpy().tobytes() == xs.sum(1).numpy().tobytes(), k
+    wide = _mixed((100, 12), 0)
+    assert column_sum(wide).numpy().tobytes() == wide.sum(1).numpy().tobytes()
+    assert column_sum(x.double()).numpy().tobytes() == x.double().sum(1).numpy().tobytes()
+    sums = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch.Tensor, "sum", lambda self, *a, **kw: sums.append(1) or torch.sum(self, *a, **kw))
+        column_sum(x)
+        assert sums == [] and not geometry._REFERENCE[0]
+        with reference_arithmetic():
+            column_sum(x)
+        assert sums == [1] and not geometry._REFERENCE[0]
+
+
+def test_record_sequence_renders_each_view_once():
+    """The frame camera's centre sub-exposure and the depth map share one render (kept in a
+    small cache): the depth equals a fresh render's, and no pose is rendered twice (a cache of
+    one render, before, rendered 33 times here: 28 now)."""
+    from tasks.synthetic.world import Conditions, record_sequence
+
+    calls = []
+    render = Renderer.render
+
+    def counting(self, T_wc):
+        calls.append(np.asarray(T_wc).tobytes())
+        return render(self, T_wc)
+
+    room = Scene.room(3)
+    cond = Conditions.preset("normal", 0.12)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Renderer, "render", counting)
+        rec = record_sequence(room, CAM, cond, seed=1, lidar=False)
+    assert len(rec["frame_ts"]) >= 2 and rec["stats"]["rejected"] > 0
+    # the depth maps need no render of their own, nor does a rejected simulator sample's time
+    # when the sampler steps onto it again
+    assert len(set(calls)) == len(calls) < rec["stats"]["accepted"] + rec["stats"]["rejected"] + 1 + 4 * len(rec["frame_ts"])
+    fresh = Renderer(room, CAM)
+    for t, d in zip(rec["frame_ts"], rec["depth"]):
+        assert fresh.render(rec["trajectory"].pose(float(t)))["depth"].tobytes() == d.tobytes()
+
+
 def _culling_poses(room):
     """World poses that put boxes in every relation to the view: the flights' own (boxes in
     view, beside, behind), and cameras beside each box looking past it (a box straddling the
@@ -312,16 +373,28 @@ def _culling_poses(room):
 
 @pytest.mark.parametrize("camera", [Pinhole(), CAM], ids=["davis", "small"])
 def test_culled_render_equals_the_full_render_bit_for_bit(camera):
-    """Testing each box against the rays of its projected rectangle only is a speed-up: every
-    output (irradiance, depth, points) equals the reference render's, which tests every ray
-    against every box, to the bit; with emitters (the challenging room) too."""
+    """Testing each box against the rays of its projected rectangle only, and the fast exact
+    arithmetic, are speed-ups: every output (irradiance, depth, points) equals the reference
+    render's, which tests every ray against every box with the plain arithmetic, to the bit,
+    each speed-up alone and both; with emitters (the challenging room) too, and the LiDAR's
+    scans with either arithmetic."""
+    from tasks.synthetic.geometry import reference_arithmetic
+
     for hdr in (False, True):
         room = Scene.room(0, hdr=hdr)
         full, culled = Renderer(room, camera, cull=False), Renderer(room, camera)
+        lidar = Lidar(room, LidarConfig(), T_CAM_LIDAR, 0)
         for T in _culling_poses(room):
-            a, b = full.render(T), culled.render(T)
+            with reference_arithmetic():  # the reference: every ray, plain arithmetic
+                a = full.render(T)
+                lidar.rng = np.random.default_rng(0)
+                scan = lidar.scan(T)
+                c = culled.render(T)
+            b = culled.render(T)  # the default: culled, fast arithmetic
             for k in a:
-                assert a[k].tobytes() == b[k].tobytes(), k
+                assert a[k].tobytes() == b[k].tobytes() == c[k].tobytes(), k
+            lidar.rng = np.random.default_rng(0)
+            assert lidar.scan(T).tobytes() == scan.tobytes()
 
 
 def test_culling_keeps_every_ray_that_hits_a_box():

@@ -39,6 +39,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from .. import isa
+from ..malloc import keep_freed_memory
 from ..progress import PlainProgress, progress
 from ..viz import pyplot, save
 from .geometry import Pinhole
@@ -174,7 +175,10 @@ def sequence_job(job: Dict) -> Tuple[Dict, Optional[Dict]]:
     or ``{}``), ``paths`` (the seed the paths are drawn from), ``name``, ``conditions``,
     ``path_seed``, ``out``, ``keep``. A pure function of ``job``: the scene is rebuilt from
     the seed and every random draw is seeded, so in process or in a worker it writes the same
-    bits (renders run at :data:`tasks.synthetic.render.RENDER_THREADS` threads either way)."""
+    bits (renders run at :data:`tasks.synthetic.render.RENDER_THREADS` threads either way).
+    The process keeps freed memory for reuse (:func:`tasks.malloc.keep_freed_memory`: a
+    render's large temporaries are not faulted in afresh each time; the same bits)."""
+    keep_freed_memory()
     with render_threads():
         preset, out, dur = job["preset"], Path(job["out"]), job["duration"]
         camera = _tiny_camera() if job["tiny"] else Pinhole()

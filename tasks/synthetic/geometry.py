@@ -5,8 +5,9 @@ camera frame is x right, y down, z forward (OpenCV). ``T_cw = inv(T_wc)``.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from typing import Tuple
+from typing import Iterator, Tuple
 
 import numpy as np
 
@@ -26,6 +27,42 @@ def apply_linear(x, M):
     out = x[:, 0:1] * M[:, 0][None]
     for j in range(1, M.shape[1]):
         out += x[:, j : j + 1] * M[:, j][None]
+    return out
+
+
+# True inside reference_arithmetic(): column_sum takes its plain reference path
+_REFERENCE = [False]
+
+
+@contextlib.contextmanager
+def reference_arithmetic() -> Iterator[None]:
+    """Within the block, :func:`column_sum` computes its plain reference, ``x.sum(1)`` (the
+    renderer's tests and ``python -m tasks.benchmark synth`` compare both)."""
+    _REFERENCE[0], before = True, _REFERENCE[0]
+    try:
+        yield
+    finally:
+        _REFERENCE[0] = before
+
+
+def column_sum(x):
+    """``x.sum(1)`` of a torch ``[N, k]`` tensor with 2 to 4 columns, to the bit, as
+    explicit additions over whole columns.
+
+    torch's CPU reduction over a short last dimension adds a row's elements one after the
+    other onto a zero, ``((0 + x0) + x1) + x2``, one row at a time (2 to 4 columns; tested
+    against ``x.sum(1)`` on values of mixed signs and magnitudes, where any other order would
+    differ); the column additions do the same additions a whole column at a time (about 3x
+    faster for ``[89960, 3]``). Starting from ``x0`` instead of ``0 + x0`` differs only in
+    a sign of zero (``0 + (-0) = +0``): the sums differ only where every element is ``-0``,
+    which the final ``+ 0`` turns into ``+0`` (and leaves every other value as it is).
+    Other widths and devices, and :func:`reference_arithmetic`, use ``x.sum(1)`` itself."""
+    if _REFERENCE[0] or x.dim() != 2 or not 2 <= x.shape[1] <= 4 or x.device.type != "cpu":
+        return x.sum(1)
+    out = x[:, 0] + x[:, 1]
+    for j in range(2, x.shape[1]):
+        out += x[:, j]
+    out += 0.0
     return out
 
 

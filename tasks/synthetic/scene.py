@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .geometry import apply_linear
+from .geometry import apply_linear, column_sum
 
 
 @dataclasses.dataclass
@@ -119,7 +119,7 @@ class Scene:
         waves += self._phase.to(p.device)
         waves.sin_().mul_(self._amp.to(p.device))
         field = waves.sum(1)  # ~[-1, 1]
-        patch = torch.sigmoid(10 * (waves[:, 4:8].sum(1) * 2 - self.patch_level))  # ~25% of the area
+        patch = torch.sigmoid(10 * (column_sum(waves[:, 4:8]) * 2 - self.patch_level))  # ~25% of the area
         stripes = 0.5 + 0.5 * torch.tanh(self.stripe_sharpness * torch.sin(p[:, 0] * 9.0 + p[:, 1] * 6.0 + p[:, 2] * 7.5 + 2 * field))
         return (0.45 + 0.06 * field + patch * self.stripe_contrast * (stripes - 0.5)).clamp(0.03, 1.0)
 
@@ -140,8 +140,10 @@ class Scene:
         """
         dev, dt = origins.device, dirs.dtype
         inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
-        # one origin for every ray (a camera or LiDAR centre) keeps the slab terms small
-        same = bool((origins == origins[:1]).all()) if len(origins) else True
+        # one origin for every ray (a camera or LiDAR centre) keeps the slab terms small; an
+        # origin expanded over the rays (stride 0, as the renderer and the LiDAR pass it) is
+        # one by construction, which spares comparing every row
+        same = (origins.stride(0) == 0 or bool((origins == origins[:1]).all())) if len(origins) else True
         o = origins[:1] if same else origins
         lo = torch.as_tensor(self.room_lo, dtype=dt, device=dev)
         hi = torch.as_tensor(self.room_hi, dtype=dt, device=dev)
@@ -184,8 +186,8 @@ class Scene:
         """Scene radiance ``[R]`` at the hits (view-independent: Lambert + ambient + emission)."""
         light = torch.as_tensor(self.light, dtype=hit["point"].dtype, device=hit["point"].device)
         to_l = light - hit["point"]
-        dist2 = (to_l * to_l).sum(1).clamp_min(0.25)
-        lambert = ((to_l * hit["normal"]).sum(1) / dist2.sqrt()).clamp_min(0)
+        dist2 = column_sum(to_l * to_l).clamp_min(0.25)
+        lambert = (column_sum(to_l * hit["normal"]) / dist2.sqrt()).clamp_min(0)
         light_term = 0.35 + 0.65 * lambert * (4.0 / dist2).clamp(max=1.0)
         diffuse = self.albedo(hit["point"]) * hit["box_albedo"] * light_term
         return torch.where(hit["radiance"] > 0, hit["radiance"], diffuse)

@@ -323,12 +323,18 @@ def record_sequence(scene: Scene, camera: Pinhole, conditions: Conditions, seed:
     renderer = Renderer(scene, camera)
     scale = conditions.light_scale
     cache: Dict[float, Dict[str, np.ndarray]] = {}
+    keep = conditions.frames.n_sub // 2 + 1  # the centre sub-exposure and those after it
 
     def view(t: float) -> Dict[str, np.ndarray]:
-        # the frame camera's centre sub-exposure and the depth map share one render
+        # the frame camera's centre sub-exposure and the depth map share one render: the
+        # cache keeps the last `keep` renders, as the depth is asked for after the exposure's
+        # later sub-samples; it also serves a rejected simulator sample's time when the
+        # sampler's halved steps land on it again (a render is a pure function of the pose:
+        # a kept one is the same bits as a new one)
         t = float(np.clip(t, 0, conditions.duration))
         if t not in cache:
-            cache.clear()
+            if len(cache) >= keep:
+                del cache[next(iter(cache))]  # the oldest
             cache[t] = renderer.render(traj.pose(t))
         return cache[t]
 
