@@ -5,10 +5,10 @@ Why: the project's processes allocate and free large short-lived arrays at a hig
 and frees them when it returns; glibc serves such blocks with fresh ``mmap`` calls (above its
 mmap threshold) or hands the top of its heap back to the OS (above its trim threshold), so
 the next render touches new pages, each of which the kernel must fault in and zero: about
-2,000 page faults and 7 ms of system time per render of about 50 ms on a 2-core CPU. With
+2,000 page faults and 5-9 ms of system time per render of about 50 ms on a 2-core CPU. With
 the mmap threshold at its maximum (32 MiB on 64-bit glibc) and the trim threshold out of
-reach, freed blocks stay in the heap and the next render reuses them (about 10 faults per
-render; ``python -m tasks.benchmark synth`` prints both).
+reach, freed blocks stay in the heap and the next render reuses them (a few dozen faults per
+render at most; ``python -m tasks.benchmark synth`` prints both).
 
 Nothing computed changes: where a block lies changes no arithmetic (torch aligns every block
 to 64 bytes either way), so renders and training steps give the same bits. What changes is
