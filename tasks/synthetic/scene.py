@@ -119,7 +119,7 @@ class Scene:
         waves += self._phase.to(p.device)
         waves.sin_().mul_(self._amp.to(p.device))
         field = waves.sum(1)  # ~[-1, 1]
-        patch = torch.sigmoid(10 * (column_sum(waves[:, 4:8]) * 2 - self.patch_level))  # ~25% of the area
+        patch = torch.sigmoid(10 * (waves[:, 4:8].sum(1) * 2 - self.patch_level))  # ~25% of the area
         stripes = 0.5 + 0.5 * torch.tanh(self.stripe_sharpness * torch.sin(p[:, 0] * 9.0 + p[:, 1] * 6.0 + p[:, 2] * 7.5 + 2 * field))
         return (0.45 + 0.06 * field + patch * self.stripe_contrast * (stripes - 0.5)).clamp(0.03, 1.0)
 
