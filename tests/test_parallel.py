@@ -170,3 +170,37 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
     while _alive(worker) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not _alive(worker), "a worker outlived its killed parent"
+
+
+def _square_job(job):
+    """A pool job: sends ``job["n"]`` messages, then returns its square and its process id (or raises)."""
+    from tasks.pool import send_to_parent
+
+    if job.get("fail"):
+        raise ValueError(f"job {job['n']} broke on purpose")
+    for _ in range(job["n"]):
+        send_to_parent(("tick", job["n"]))
+    return job["n"] ** 2, os.getpid()
+
+
+def test_job_pool_returns_results_in_order_with_messages_in_and_out_of_process():
+    """tasks.pool: the same results, in the jobs' order, in process and on two workers; every
+    message a job sends reaches on_message in both; a job's error is raised with its message."""
+    from tasks.pool import job_pool, run_jobs
+
+    jobs = [{"n": n} for n in (5, 1, 4, 0, 3)]
+    got_local, got_pool = [], []
+    local = run_jobs(_square_job, jobs, None, got_local.append)
+    with job_pool(1) as none:
+        assert none is None  # one worker: in process
+    with job_pool(2) as pool:
+        pooled = run_jobs(_square_job, jobs, pool, got_pool.append)
+        assert [r for r, _ in pooled] == [r for r, _ in local] == [25, 1, 16, 0, 9]
+        assert {p for _, p in local} == {os.getpid()} and os.getpid() not in {p for _, p in pooled}
+        assert sorted(got_pool) == sorted(got_local) and len(got_local) == 13
+        # the pool is reused by a second stage, and an error names the job
+        with pytest.raises(ValueError, match="job 2 broke on purpose"):
+            run_jobs(_square_job, [{"n": 1}, {"n": 2, "fail": True}], pool)
+        assert [r for r, _ in run_jobs(_square_job, [{"n": 6}], pool)] == [36]
+    with pytest.raises(ValueError, match="job 7 broke on purpose"):
+        run_jobs(_square_job, [{"n": 7, "fail": True}])

@@ -432,12 +432,30 @@ def test_simulator_step_with_the_log_given_equals_the_step_without():
 
 def test_tiny_presets_run_deterministically(tmp_path):
     """Two runs of a preset write the same bits, one in process (a tiny preset's default) and one
-    recording two sequences at a time in worker processes (the full presets' default)."""
+    recording two sequences at a time in worker processes (the full presets' default). The E2P
+    caches built from them, in process and on the same two workers (one pool for both stages, as
+    ``tasks.worlds.prepare_world`` shares it), are the same bits too."""
+    from tasks.data.cli import build
+    from tasks.pool import job_pool
     from tasks.synthetic.cli import run_preset
+    from tasks.worlds import SPLITS
 
     info = run_preset("e2p", tmp_path / "a", seed=1, tiny=True)
     assert info == json.loads((tmp_path / "a" / "manifest.json").read_text())
-    run_preset("e2p", tmp_path / "b", seed=1, tiny=True, workers=2)
+    kw = dict(fen=300, n_points=64, crop=32, train_stride=150, strides={"test": 150}, refractory=2e-3, scene_points=16, seed=1)
+    rep_a = build(tmp_path / "a", tmp_path / "a_cache", SPLITS, **kw)
+    with job_pool(2) as pool:
+        run_preset("e2p", tmp_path / "b", seed=1, tiny=True, pool=pool)
+        rep_b = build(tmp_path / "b", tmp_path / "b_cache", SPLITS, pool=pool, **kw)
+    assert [r["samples"] for r in rep_a["splits"].values()] == [r["samples"] for r in rep_b["splits"].values()]
+    assert rep_a["refractory_kept"] == rep_b["refractory_kept"] and len(rep_a["refractory_kept"]) == 6
+    assert all(0 < v <= 1 for v in rep_a["refractory_kept"].values())
+    for split in SPLITS:
+        with h5py.File(tmp_path / "a_cache" / f"{split}.h5") as fa, h5py.File(tmp_path / "b_cache" / f"{split}.h5") as fb:
+            assert sorted(fa) == sorted(fb) and len(fa) > 3
+            for k in fa:
+                assert fa[k].dtype == fb[k].dtype and fa[k][()].tobytes() == fb[k][()].tobytes(), (split, k)
+            assert {k: v for k, v in fa.attrs.items() if k != "build_id"} == {k: v for k, v in fb.attrs.items() if k != "build_id"}
     assert set(info["sequences"]) == {"indoor_flying1", "indoor_flying2", "indoor_flying3", "indoor_flying4", "indoor_flying4_challenging",
                                       "indoor_flying5"}  # the fifth: validation
     with h5py.File(tmp_path / "a" / "indoor_flying1_data.hdf5") as fa, h5py.File(tmp_path / "b" / "indoor_flying1_data.hdf5") as fb:

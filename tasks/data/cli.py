@@ -14,7 +14,7 @@ import os
 import time
 import uuid
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -24,24 +24,97 @@ DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"
                   "test_challenging": ["indoor_flying4_challenging"]}
 
 
+def _windows(n_events: int, fen: int, stride: Optional[int], max_windows: int) -> int:
+    """Windows of ``fen`` events every ``stride`` events in ``n_events`` (an upper bound on a
+    sequence's samples: windows outside the pose time range are skipped)."""
+    n = n_events // fen * (fen // stride if stride else 1)
+    return min(n, max_windows) if max_windows else n
+
+
+def _too_short(name: str, n_events: int, fen: int, split: str) -> str:
+    return (f"{name}: {n_events} events, fewer than one {fen}-event window: split '{split}' would get no sample from it; "
+            "lower --fen or drop the sequence")
+
+
+def sequence_samples(job: Dict, seq_job: Dict) -> Tuple[List[Dict], Optional[float]]:
+    """The E2P samples of one sequence of a split job (:func:`split_cache`; ``seq_job``: its
+    ``file``, ``index`` (its position in the build) and :func:`build_samples`'s keywords under
+    ``kw``) and the share of events its refractory filter kept (``None`` without one). It
+    sends ``("windows", index, n)`` once its window count is known, then ``("window", 1)``
+    per sample (:func:`tasks.pool.send_to_parent`)."""
+    from ..pool import send_to_parent
+    from .e2p import build_samples, map_from_scans
+    from .filters import RefractoryFiltered
+    from .mvsec import MVSECSequence
+
+    seq = MVSECSequence(Path(seq_job["file"]))
+    kept = None
+    if job["refractory"] > 0:
+        seq = RefractoryFiltered(seq, job["refractory"])
+        kept = round(seq.kept_fraction, 4)
+    kw = seq_job["kw"]
+    if len(seq) < kw["fen"]:
+        raise ValueError(_too_short(str(getattr(seq, "data_path", seq.name)), len(seq), kw["fen"], job["split"]))
+    send_to_parent(("windows", seq_job["index"], _windows(len(seq), kw["fen"], kw["stride"], job["max_windows"])))
+    world = map_from_scans(seq, job["voxel"])
+    samples = build_samples(seq, world, max_windows=job["max_windows"] or None, progress=lambda n: send_to_parent(("window", n)), **kw)
+    return samples, kept
+
+
+def split_cache(job: Dict) -> Dict:
+    """Build one split (``job``: ``split``, ``sequences`` (per sequence: ``name`` and
+    :func:`sequence_samples`'s ``file``, ``index``, ``kw``), ``refractory``, ``voxel``,
+    ``max_windows``, ``out``, ``attrs``) and write its ``<split>.h5`` and figure; returns its
+    manifest entry, the share of events each sequence's filter kept (``refractory_kept``) and
+    its windows' poses (``T_cw``, float64 ``[n, 4, 4]``). A pure function of ``job``: each
+    sequence's crops and points draw from its own seed (``kw["seed"]``), so the split is the
+    same bits in process and in a worker, and only this summary travels back from a worker."""
+    from .e2p import sample_figure, write_cache
+
+    samples, kept = [], {}
+    for sj in job["sequences"]:
+        s, k = sequence_samples(job, sj)
+        samples += s
+        if k is not None:
+            kept[sj["name"]] = k
+    split, names = job["split"], [sj["name"] for sj in job["sequences"]]
+    if not samples:
+        raise ValueError(f"split '{split}' ({', '.join(names)}) yielded no window with map points "
+                         "in view; check the poses and the map, or the split's sequences")
+    out = Path(job["out"])
+    path = write_cache(out / f"{split}.h5", samples, job["attrs"])
+    pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})]
+    sample_figure(out / f"samples_{split}.png", pick, f"E2P {split}: events | frame | frustum points (GT pose)")
+    entry = {"file": str(path), "samples": len(samples), "sequences": names,
+             "mean_events_in_crop": round(float(sum(len(x["events"]) for x in samples) / len(samples))),
+             "mean_points_in_frustum": round(float(sum(x["n_in_frustum"] for x in samples) / len(samples)))}
+    return {"entry": entry, "refractory_kept": kept, "T_cw": np.stack([x["T_cw"] for x in samples]).astype(np.float64)}
+
+
 def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000, n_points: int = 4096, max_windows: int = 0,
           seed: int = 0, voxel: float = 0.05, crop: int = 256, train_stride: Optional[int] = None, scene_points: int = 1024,
-          strides: Optional[Dict[str, int]] = None, refractory: float = 0.0, scene_radius: float = 6.0) -> Dict:
+          strides: Optional[Dict[str, int]] = None, refractory: float = 0.0, scene_radius: float = 6.0, workers: int = 1,
+          pool=None) -> Dict:
     """Write ``<split>.h5`` E2P caches. Windows are ``fen`` events, disjoint unless the split has a
     stride: ``train_stride`` for "train", ``strides[split]`` for any (overlapping windows give a
     denser gallery, or more test queries). ``refractory`` > 0 (seconds) passes every stream
     through a per-pixel refractory filter first (:mod:`tasks.data.filters`). ``scene_points`` /
     ``scene_radius``: DeepI2P's map points per sample and their radius around the position
-    prior (see :func:`~tasks.data.e2p.build_samples`)."""
-    from .e2p import build_samples, map_from_scans, sample_figure, write_cache
-    from .filters import RefractoryFiltered
-    from .mvsec import MVSECSequence
+    prior (see :func:`~tasks.data.e2p.build_samples`).
+
+    The splits are built ``workers`` at a time (1: in this process; 0: one per core, at most
+    one per split), or on ``pool`` (a :class:`tasks.pool.JobPool`, e.g. the one that
+    generated the sequences): :func:`split_cache`, the same bits either way."""
+    from ..pool import job_pool, run_jobs
+    from .mvsec import event_count
 
     data, out = Path(data), Path(out)
     t0 = time.perf_counter()
     build_id = uuid.uuid4().hex
     report: Dict = {"build_id": build_id, "data": str(data), "fen": fen, "points": n_points, "refractory_s": refractory, "scene_radius_m": scene_radius, "splits": {}}
-    plans = []
+    stride_of = {"train": train_stride, **(strides or {})}
+    jobs: List[Dict] = []
+    estimate: List[int] = []  # windows per sequence before its filter (an upper bound, refined by its job)
     for split, names in splits.items():
         seqs = []
         for name in names:
@@ -50,46 +123,42 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
                 if split == "test_challenging" and splits is DEFAULT_SPLITS:
                     continue  # only the synthetic preset has it
                 raise FileNotFoundError(f"{f} not found: split '{split}' needs sequence '{name}'; check --data/--split")
-            seq = MVSECSequence(f)
-            if refractory > 0:
-                seq = RefractoryFiltered(seq, refractory)
-                report.setdefault("refractory_kept", {})[name] = round(seq.kept_fraction, 4)
-            seqs.append(seq)
+            n_events = event_count(f)
+            if n_events < fen:  # checked for every sequence before any is built (after its filter it can only be fewer)
+                raise ValueError(_too_short(str(f), n_events, fen, split))
+            kw = dict(fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval", seed=seed * 1000 + len(seqs),
+                      stride=stride_of.get(split), scene_points=scene_points, scene_radius=scene_radius)
+            seqs.append(dict(name=name, file=str(f), index=len(estimate), kw=kw))
+            estimate.append(_windows(n_events, fen, stride_of.get(split), max_windows))
         if seqs:
-            plans.append((split, seqs))
-    stride_of = {"train": train_stride, **(strides or {})}
-    total = 0
-    for split, seqs in plans:
-        for s in seqs:
-            n = len(s) // fen * (fen // stride_of[split] if stride_of.get(split) else 1)
-            total += min(n, max_windows) if max_windows else n
-    for split, seqs in plans:
-        for s in seqs:
-            if len(s) < fen:
-                raise ValueError(f"{getattr(s, 'data_path', s.name)}: {len(s)} events, fewer than one {fen}-event window: "
-                                 f"split '{split}' would get no sample from it; lower --fen or drop the sequence")
+            jobs.append(dict(split=split, sequences=seqs, refractory=refractory, voxel=voxel, max_windows=max_windows, out=str(out),
+                             attrs={"fen": fen, "points": n_points, "refractory_s": refractory,
+                                    "sequences": ",".join(sj["name"] for sj in seqs), "build_id": build_id}))
     _start_rebuild(out)
+    exact: Dict[int, int] = {}
+    with progress(sum(estimate), "E2P samples", unit="window") as bar:
+        def on_message(msg) -> None:
+            if msg[0] == "windows":
+                exact[msg[1]] = msg[2]
+                bar.total = sum(exact.get(i, e) for i, e in enumerate(estimate))
+            else:
+                bar.update(msg[1])
+
+        if workers == 0:
+            from ..parallel import available_cores
+
+            workers = available_cores()
+        if pool is None and workers > 1:
+            with job_pool(min(workers, len(jobs))) as own:
+                built = run_jobs(split_cache, jobs, own, on_message)
+        else:
+            built = run_jobs(split_cache, jobs, pool, on_message)
     poses: Dict[str, np.ndarray] = {}
-    with progress(total, "E2P samples", unit="window") as bar:
-        for split, seqs in plans:
-            samples = []
-            for k, s in enumerate(seqs):
-                world = map_from_scans(s, voxel)
-                samples += build_samples(s, world, fen=fen, crop=crop, n_points=n_points, mode="train" if split == "train" else "eval",
-                                         seed=seed * 1000 + k, max_windows=max_windows or None, progress=bar.update,
-                                         stride=stride_of.get(split), scene_points=scene_points, scene_radius=scene_radius)
-            if not samples:
-                raise ValueError(f"split '{split}' ({', '.join(x.name for x in seqs)}) yielded no window with map points "
-                                 "in view; check the poses and the map, or the split's sequences")
-            path = write_cache(out / f"{split}.h5", samples, {"fen": fen, "points": n_points, "refractory_s": refractory,
-                                                              "sequences": ",".join(x.name for x in seqs), "build_id": build_id})
-            pick = [samples[i] for i in sorted({0, len(samples) // 2, len(samples) - 1})] if samples else []
-            if pick:
-                sample_figure(out / f"samples_{split}.png", pick, f"E2P {split}: events | frame | frustum points (GT pose)")
-            poses[split] = np.stack([x["T_cw"] for x in samples]).astype(np.float64)
-            report["splits"][split] = {"file": str(path), "samples": len(samples), "sequences": [x.name for x in seqs],
-                                       "mean_events_in_crop": round(float(sum(len(x["events"]) for x in samples) / max(len(samples), 1))),
-                                       "mean_points_in_frustum": round(float(sum(x["n_in_frustum"] for x in samples) / max(len(samples), 1)))}
+    for job, res in zip(jobs, built):
+        if res["refractory_kept"]:
+            report.setdefault("refractory_kept", {}).update(res["refractory_kept"])
+        report["splits"][job["split"]] = res["entry"]
+        poses[job["split"]] = res["T_cw"]
     _check_world(report, poses)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     # the manifest last, atomically: its presence (and its build id) says the build finished
@@ -145,6 +214,9 @@ def add_parser(sub) -> None:
                    help="per-pixel refractory filter on every stream before windowing, in ms (0 = off; the synthetic benchmark uses 1)")
 
     p.add_argument("--scene-radius", type=float, default=6.0, help="DeepI2P scene points: the map within this many metres of the position prior")
+    p.add_argument("--workers", type=int, default=0,
+                   help="splits built at a time, in worker processes (0 = one per core, at most one per split; 1 = in this "
+                        "process); the caches are the same bits whatever the count")
 
     def run(a):
         splits = DEFAULT_SPLITS
@@ -155,6 +227,7 @@ def add_parser(sub) -> None:
                     raise SystemExit(f"--split {s!r}: expected NAME=seq1,seq2")
                 k, v = s.split("=", 1)
                 splits[k] = [x for x in v.split(",") if x]
-        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop, refractory=a.refractory_ms / 1e3, scene_radius=a.scene_radius)
+        build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop, refractory=a.refractory_ms / 1e3,
+              scene_radius=a.scene_radius, workers=a.workers)
 
     p.set_defaults(fn=run)

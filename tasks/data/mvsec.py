@@ -144,6 +144,14 @@ class MVSECSequence:
         return np.stack([px - xs, py - ys]).astype(np.float32)
 
 
+def event_count(data) -> int:
+    """The number of events in an MVSEC ``<seq>_data.hdf5`` file, read from its events
+    dataset's shape (no event is read, nothing is checked but the file and the key)."""
+    path = require_file(data, "MVSEC data file", "pass the <seq>_data.hdf5 path")
+    with open_h5(path, "MVSEC data file") as f:
+        return int(h5_dataset(f, EV, path).shape[0])
+
+
 def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     h, w = img.shape
     x = np.clip(x, 0, w - 1)

@@ -129,7 +129,7 @@ def preset_scene(preset: str, seed: int, hdr: bool = False) -> Scene:
 
 
 def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, duration: Optional[float] = None, attempt: int = 0,
-               workers: int = 0) -> Dict:
+               workers: int = 0, pool=None) -> Dict:
     """Generate ``preset`` into ``out``; returns the manifest.
 
     ``attempt`` (e2p only) redraws the flights' paths in the same room, deterministically:
@@ -141,12 +141,14 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     that loaded numpy or torch before ``tasks`` (so is not pinned) gets its data from a
     pinned child process, ``python -m tasks synth``. ``manifest.json`` records under ``cpu``
     what the generating process ran. ``workers``: sequences recorded at a time
-    (:func:`run_sequences`; 0: :func:`sequence_workers`); the files do not depend on it."""
+    (:func:`run_sequences`; 0: :func:`sequence_workers`), or ``pool``: a
+    :class:`tasks.pool.JobPool` to record them on (not used when the data come from a pinned
+    child); the files depend on neither."""
     # cheap checks first: is_pinned() reads numpy's and torch's dispatch state
     if isa.pinnable() and not isa.opted_out() and not isa.in_pinned_child() and not isa.is_pinned():
         return _run_in_pinned_child(preset, Path(out), seed, tiny, duration, attempt, workers)
     with render_threads():
-        return _run_preset(preset, out, seed, tiny, duration, attempt, workers)
+        return _run_preset(preset, out, seed, tiny, duration, attempt, workers, pool)
 
 
 def _run_in_pinned_child(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int = 0) -> Dict:
@@ -223,24 +225,23 @@ def sequence_workers(n_sequences: int) -> int:
     return max(1, min(n_sequences, 1 if cores < 2 else max(2, cores // RENDER_THREADS)))
 
 
-def run_sequences(jobs: List[Dict], workers: int = 0) -> List[Tuple[Dict, Optional[Dict]]]:
+def run_sequences(jobs: List[Dict], workers: int = 0, pool=None) -> List[Tuple[Dict, Optional[Dict]]]:
     """:func:`sequence_job` of every job, in order, ``workers`` at a time (0: :func:`sequence_workers`;
-    1: in this process). Workers are spawned processes that end with this one; they inherit
-    its environment, so their numpy and torch load with the same kernels (:mod:`tasks.isa`),
-    and each sequence is written to the same bits as in process."""
+    1: in this process), or on ``pool`` (a :class:`tasks.pool.JobPool` the caller reuses for
+    later work; ``workers`` is then ignored). Workers are spawned processes that end with this
+    one; they inherit its environment, so their numpy and torch load with the same kernels
+    (:mod:`tasks.isa`), and each sequence is written to the same bits as in process."""
+    from ..pool import job_pool, run_jobs
+
+    if pool is not None:
+        return run_jobs(sequence_job, jobs, pool)
     workers = workers or sequence_workers(len(jobs))
-    if workers <= 1 or len(jobs) <= 1:
-        return [sequence_job(j) for j in jobs]
-    from concurrent.futures import ProcessPoolExecutor
-
-    from ..parallel import exit_with_parent
-
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                             initializer=exit_with_parent) as pool:
-        return list(pool.map(sequence_job, jobs))
+    with job_pool(min(workers, len(jobs))) as own:
+        return run_jobs(sequence_job, jobs, own)
 
 
-def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int = 0) -> Dict:
+def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optional[float], attempt: int, workers: int = 0,
+                pool=None) -> Dict:
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} not in {PRESETS}")
     if attempt and preset != "e2p":
@@ -276,7 +277,7 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
         jobs = [dict(preset=preset, seed=seed, tiny=tiny, duration=dur, sensor=sensor, paths=paths, name=name,
                      conditions=cond_name, path_seed=s, out=str(out), keep=i == 0) for i, (name, cond_name, s) in enumerate(names)]
         # a tiny preset (tests) records in process unless told otherwise: a worker's start-up costs more than its sequences
-        done = run_sequences(jobs, workers or (1 if tiny else 0))
+        done = run_sequences(jobs, workers or (1 if tiny else 0), pool)
         for job, (seq_info, _) in zip(jobs, done):
             info["sequences"][job["name"]] = seq_info
         first = done[0][1]
