@@ -15,6 +15,13 @@ seconds, the pilot, files and figures) written one sequence at a time in this pr
 reference) and two at a time in worker processes (the default on 2 cores,
 :func:`tasks.synthetic.cli.run_sequences`), in ``--rounds`` interleaved rounds; it prints the
 wall times, their ratio and whether every flight's events have the same SHA-1.
+
+``--build S``: instead, the E2P caches of world 0 (flights of ``S`` simulated seconds, generated
+first on a two-worker pool; ``--raw DIR`` reuses a generated world) built in this process, one
+split after another (the reference), against on the same pool, warm, two splits at a time (as
+the main job builds them after the flights, :func:`tasks.data.cli.build` with ``pool``), in
+``--rounds`` interleaved rounds; it prints the wall times, their ratio and whether the caches
+are the same bits (a SHA-1 of every split file's datasets and attributes but its build id).
 """
 from __future__ import annotations
 
@@ -32,6 +39,8 @@ from .timing import format_table, median_time
 def bench_synth(args: argparse.Namespace) -> List[Dict[str, object]]:
     if args.sequences:
         return sequences_ab(args.sequences, args.rounds)
+    if args.build or args.raw:
+        return build_ab(args.raw, args.build or 3.0, args.rounds)
     from .synthetic.geometry import Pinhole
     from .synthetic.render import Renderer
     from .synthetic.scene import Scene
@@ -211,13 +220,89 @@ def sequences_ab(seconds: float, rounds: int = 1, workers: int = 2) -> List[Dict
     return rows
 
 
+def cache_sha1(folder) -> str:
+    """SHA-1 of an E2P cache folder's split files (``tasks.data.cli.build``): every dataset's
+    name, dtype, shape and bytes and every attribute but the build id, split by split."""
+    from pathlib import Path
+
+    import h5py
+
+    h = hashlib.sha1()
+    for f in sorted(Path(folder).glob("*.h5")):
+        with h5py.File(f, "r") as g:
+            h.update(f.name.encode())
+            for k in sorted(g):
+                a = g[k][()]
+                h.update(f"{k}:{a.dtype}:{a.shape}".encode())
+                h.update(np.ascontiguousarray(a).tobytes())
+            for k in sorted(g.attrs):
+                if k != "build_id":
+                    h.update(f"{k}={g.attrs[k]!r}".encode())
+    return h.hexdigest()
+
+
+def build_ab(raw=None, seconds: float = 3.0, rounds: int = 1, workers: int = 2, build_kw=None) -> List[Dict[str, object]]:
+    """The E2P caches of the world in ``raw`` (None: world 0's E2P preset with flights of
+    ``seconds``, generated first on the pool) built in process against on a warm pool of
+    ``workers``, ``rounds`` rounds of (in process, on the pool), into a temporary folder:
+    wall seconds each, the ratio and whether the caches' :func:`cache_sha1` agree.
+    ``build_kw``: :func:`tasks.data.cli.build`'s settings (default: the quick registration
+    profile's, :func:`tasks.worlds.build_kwargs`)."""
+    import tempfile
+    from pathlib import Path
+
+    from .data.cli import build
+    from .pool import job_pool
+    from .registration.profile import Profile
+    from .synthetic.cli import run_preset
+    from .worlds import SPLITS, build_kwargs
+
+    kw = build_kw if build_kw is not None else build_kwargs(Profile.get("quick"))
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="ep2t-bench-build-") as tmp, job_pool(workers) as pool:
+        label = f"world 0 (flights of {seconds:g} s)" if raw is None else str(raw)
+        if raw is None:
+            raw = Path(tmp) / "raw"
+            run_preset("e2p", raw, seed=0, duration=seconds, pool=pool)  # also warms the pool's workers
+        else:
+            from .pool import run_jobs
+
+            run_jobs(_warm, list(range(workers)), pool)  # the workers' imports, as after the flights
+        for r in range(rounds):
+            wall, sha = {}, {}
+            for side, p in (("in process", None), ("pool", pool)):
+                out = Path(tmp) / f"cache_r{r}_{side.replace(' ', '_')}"
+                t0 = time.perf_counter()
+                build(Path(raw), out, SPLITS, seed=0, pool=p, **kw)
+                wall[side] = time.perf_counter() - t0
+                sha[side] = cache_sha1(out)
+            rows.append({"round": r + 1, "in process, one split after another (reference) s": f"{wall['in process']:.1f}",
+                         f"warm pool of {workers}, splits side by side s": f"{wall['pool']:.1f}",
+                         "ratio": f"{wall['in process'] / wall['pool']:.2f}",
+                         "same caches (SHA-1)": "yes" if sha["in process"] == sha["pool"] else "NO"})
+    print(f"E2P build A/B: {label}, in process against a warm pool of {workers}, CPU")
+    print(format_table(rows, list(rows[0].keys())))
+    return rows
+
+
+def _warm(_) -> int:
+    """A pool job that loads what a flight worker has loaded (the E2P build's modules)."""
+    from .data import cli, e2p  # noqa: F401
+    from .synthetic import cli as synth_cli  # noqa: F401
+
+    return 0
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("synth", help="event simulator throughput at 346x260")
     p.add_argument("--seconds", type=float, default=1.0)
     p.add_argument("--poses", type=int, default=10, help="render A/B: poses per flight")
     p.add_argument("--sequences", type=float, default=0.0,
                    help="S > 0: instead, the E2P preset's sequences one at a time against two at a time (S simulated seconds per flight)")
-    p.add_argument("--rounds", type=int, default=1, help="--sequences: interleaved rounds")
+    p.add_argument("--rounds", type=int, default=1, help="--sequences, --build: interleaved rounds")
+    p.add_argument("--build", type=float, default=0.0,
+                   help="S > 0: instead, world 0's E2P caches (flights of S simulated seconds) built in process against on a warm pool of two")
+    p.add_argument("--raw", default=None, help="--build: the generated world to build from (a folder of python -m tasks synth --preset e2p)")
     p.add_argument("--rounds-malloc", type=int, default=2, help="malloc A/B: rounds of (glibc defaults, freed memory kept)")
     p.add_argument("--render-child", choices=("defaults", "kept"), default=None, help=argparse.SUPPRESS)
     p.set_defaults(fn=bench_synth)

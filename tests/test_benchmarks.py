@@ -85,3 +85,21 @@ def test_keep_freed_memory_is_applied_once_and_can_be_declined():
     off = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ, EP2T_MALLOC_DEFAULTS="1"))
     assert here.returncode == 0 and off.returncode == 0, here.stderr + off.stderr
     assert here.stdout.split() == ["True", "True"] and off.stdout.split() == ["False", "False"]
+
+
+def test_synth_benchmark_build_ab_builds_the_same_caches_in_process_and_on_a_pool(tmp_path, capsys):
+    """``benchmark synth --build``: a tiny world's E2P caches built in process and on a warm
+    two-worker pool; both timed, the same SHA-1 (a real comparison: another seed differs)."""
+    from tasks.bench_synth import build_ab, cache_sha1
+    from tasks.data.cli import build
+    from tasks.synthetic.cli import run_preset
+    from tasks.worlds import SPLITS
+
+    run_preset("e2p", tmp_path / "raw", seed=2, tiny=True)
+    kw = dict(fen=300, n_points=32, crop=32, train_stride=150, refractory=1e-3, scene_points=8)
+    rows = build_ab(tmp_path / "raw", rounds=1, build_kw=kw)
+    assert len(rows) == 1 and rows[0]["same caches (SHA-1)"] == "yes" and float(rows[0]["ratio"]) > 0
+    assert "E2P build A/B" in capsys.readouterr().out
+    build(tmp_path / "raw", tmp_path / "a", SPLITS, seed=0, **kw)
+    build(tmp_path / "raw", tmp_path / "b", SPLITS, seed=1, **kw)  # other crops and points
+    assert cache_sha1(tmp_path / "a") != cache_sha1(tmp_path / "b") and len(cache_sha1(tmp_path / "a")) == 40
