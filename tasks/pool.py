@@ -46,11 +46,12 @@ def send_to_parent(message: Any) -> None:
 
 # the workers' environment: numpy's BLAS (OpenBLAS) on one thread each. N one-thread workers
 # fill N cores; a BLAS pool in each would spin against the other workers (the E2P build of
-# world 0 on two workers took 75 s of CPU time for 47 s of work with two BLAS threads each,
-# and 26 s of wall time against 39 s with one). It reads the variable when numpy loads, so it
-# is set in this process's environment while the pool lives (workers are spawned on demand);
-# a variable the user set is kept. The results do not depend on it (products are split by
-# rows, never along the summed dimension; the E2P caches are tested to be the same bits).
+# world 0 on two workers with two BLAS threads each took 75 s of CPU time, against 47 s in
+# one process, and 39 s of wall time against 26 s with one BLAS thread per worker). numpy
+# reads the variable when it loads, so it is set in this process's environment while the pool
+# lives (workers are spawned on demand); a variable the user set is kept. The results do not
+# depend on it (products are split by rows, never along the summed dimension; the E2P caches
+# are tested to be the same bits).
 _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1"}
 
 
