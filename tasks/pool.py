@@ -70,7 +70,10 @@ class JobPool:
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], on_message: Optional[Callable[[Any], None]] = None) -> List[Any]:
         """``[fn(j) for j in jobs]``, the jobs spread over the workers. Messages the jobs send
         go to ``on_message`` (in this process) while they run. A job's exception is raised
-        here, with the worker's traceback attached (``__cause__``)."""
+        here, with the worker's traceback attached (``__cause__``), as soon as it is known: the
+        jobs not started are cancelled, those running finish in the background (the pool
+        waits for them when it shuts down), and their messages may reach a later call's
+        ``on_message``."""
         futures = [self._executor.submit(fn, j) for j in jobs]
         pending = set(futures)
         while pending:
