@@ -60,7 +60,6 @@ class JobPool:
 
     def __init__(self, workers: int) -> None:
         ctx = mp.get_context("spawn")  # no fork: torch's thread pools do not survive one
-        self.workers = workers
         self._env = {k: v for k, v in _WORKER_ENV.items() if k not in os.environ}
         os.environ.update(self._env)
         self._channel = ctx.Queue()

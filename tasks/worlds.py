@@ -13,7 +13,6 @@ Folders: ``<work>/data_<profile>_seed<s>_v6[_redraw<k>]/{raw, cache_v10}``.
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 from pathlib import Path
@@ -85,46 +84,38 @@ def prepare_world(name: str, seed: int, work: Path, seconds: float, build_kw: Di
     ``generate=False``: then only existing attempts are read, e.g. by the other ranks of a
     distributed run). ``bounds=None`` accepts attempt 0 as it is. Raises ``SystemExit`` when
     ``max_attempts`` attempts are all refused, naming each one's problems."""
-    with contextlib.ExitStack() as stack:
-        return _prepare_world(name, seed, work, seconds, build_kw, bounds, max_attempts, tiny, generate, log, stack)
-
-
-def _prepare_world(name, seed, work, seconds, build_kw, bounds, max_attempts, tiny, generate, log, stack) -> World:
     from .data.cli import build
     from .pool import job_pool
     from .synthetic.cli import run_preset, sequence_workers
 
-    pool = []  # made when first needed, then shared by the flights and the E2P build (its workers start once)
-
-    def shared_pool():
-        if not pool:
-            # a tiny world (tests) is generated and built in process: a worker's start-up costs more than its sequences
-            pool.append(None if tiny else stack.enter_context(job_pool(sequence_workers(sum(len(v) for v in SPLITS.values())))))
-        return pool[0]
-
-    refused = []
-    for attempt in range(max_attempts):
-        root = Path(work) / (f"data_{name}_seed{seed}_{WORLD_VERSION}" + (f"_redraw{attempt}" if attempt else ""))
-        raw, cache = root / "raw", root / CACHE_NAME
-        if not (raw / "manifest.json").exists():
-            if not generate:
-                raise SystemExit(f"{raw}: world not generated (run on the main process first)")
-            log(f"generating synthetic E2P data, world seed {seed}" + (f" (redraw {attempt})" if attempt else "")
-                + f" ({seconds:g} s per trajectory) in {raw} ...")
-            run_preset("e2p", raw, seed=seed, duration=seconds, tiny=tiny, attempt=attempt, pool=shared_pool())
-        if not (cache / "manifest.json").exists():
-            if not generate:
-                raise SystemExit(f"{cache}: cache not built (run on the main process first)")
-            build(raw, cache, SPLITS, seed=seed, pool=shared_pool(), **build_kw)
-        checks = split_checks(cache)
-        problems = world_problems(checks, bounds) if bounds is not None else []
-        if not problems:
-            return World(root, raw, cache, attempt, checks)
-        refused.append(f"attempt {attempt}: " + "; ".join(problems))
-        if attempt + 1 < max_attempts:
-            log(f"world seed {seed}, attempt {attempt} refused ({'; '.join(problems)}): redrawing its paths as attempt {attempt + 1}")
-    raise SystemExit(f"world seed {seed}: every one of {max_attempts} attempts misses the bounds {bounds}:\n  " + "\n  ".join(refused)
-                     + "\nuse another --seed")
+    # one pool for the flights and the E2P build (its workers start once, on first use; none
+    # when the world exists). A tiny world (tests) is made in process: a worker's start-up
+    # costs more than its sequences
+    workers = 1 if tiny or not generate else sequence_workers(sum(len(v) for v in SPLITS.values()))
+    with job_pool(workers) as pool:
+        refused = []
+        for attempt in range(max_attempts):
+            root = Path(work) / (f"data_{name}_seed{seed}_{WORLD_VERSION}" + (f"_redraw{attempt}" if attempt else ""))
+            raw, cache = root / "raw", root / CACHE_NAME
+            if not (raw / "manifest.json").exists():
+                if not generate:
+                    raise SystemExit(f"{raw}: world not generated (run on the main process first)")
+                log(f"generating synthetic E2P data, world seed {seed}" + (f" (redraw {attempt})" if attempt else "")
+                    + f" ({seconds:g} s per trajectory) in {raw} ...")
+                run_preset("e2p", raw, seed=seed, duration=seconds, tiny=tiny, attempt=attempt, pool=pool)
+            if not (cache / "manifest.json").exists():
+                if not generate:
+                    raise SystemExit(f"{cache}: cache not built (run on the main process first)")
+                build(raw, cache, SPLITS, seed=seed, pool=pool, **build_kw)
+            checks = split_checks(cache)
+            problems = world_problems(checks, bounds) if bounds is not None else []
+            if not problems:
+                return World(root, raw, cache, attempt, checks)
+            refused.append(f"attempt {attempt}: " + "; ".join(problems))
+            if attempt + 1 < max_attempts:
+                log(f"world seed {seed}, attempt {attempt} refused ({'; '.join(problems)}): redrawing its paths as attempt {attempt + 1}")
+        raise SystemExit(f"world seed {seed}: every one of {max_attempts} attempts misses the bounds {bounds}:\n  " + "\n  ".join(refused)
+                         + "\nuse another --seed")
 
 
 def describe_checks(checks: Dict[str, Dict[str, float]]) -> str:

@@ -105,6 +105,7 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
     The splits are built ``workers`` at a time (1: in this process; 0: one per core, at most
     one per split), or on ``pool`` (a :class:`tasks.pool.JobPool`, e.g. the one that
     generated the sequences): :func:`split_cache`, the same bits either way."""
+    from ..parallel import available_cores
     from ..pool import job_pool, run_jobs
     from .mvsec import event_count
 
@@ -144,15 +145,11 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
             else:
                 bar.update(msg[1])
 
-        if workers == 0:
-            from ..parallel import available_cores
-
-            workers = available_cores()
-        if pool is None and workers > 1:
-            with job_pool(min(workers, len(jobs))) as own:
-                built = run_jobs(split_cache, jobs, own, on_message)
-        else:
+        if pool is not None:
             built = run_jobs(split_cache, jobs, pool, on_message)
+        else:
+            with job_pool(min(workers or available_cores(), len(jobs))) as own:
+                built = run_jobs(split_cache, jobs, own, on_message)
     poses: Dict[str, np.ndarray] = {}
     for job, res in zip(jobs, built):
         if res["refractory_kept"]:
