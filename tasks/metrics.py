@@ -57,15 +57,30 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the ROC curve of ``scores [N]`` for bool ``labels [N]`` (Mann-Whitney U, ties
     counted half): 0.5 = no ranking ability, 1 = every inside point scored above every outside
     one. Unlike accuracy it is not fooled by the ~90 % of points outside the frustum. NaN
-    when one class is absent."""
-    from scipy.stats import rankdata  # scipy: the one function that needs it
-
+    when one class is absent or a score is NaN."""
     labels = np.asarray(labels, bool)
     n1, n0 = int(labels.sum()), int((~labels).sum())
-    if n1 == 0 or n0 == 0:
+    if n1 == 0 or n0 == 0 or np.isnan(scores).any():
         return float("nan")
-    r = rankdata(scores)
+    r = average_ranks(scores)
     return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """float64 ranks ``[N]`` of ``x [N]`` from 1, ties given the mean of the ranks they span
+    (``scipy.stats.rankdata``'s default, to the bit: every rank is an integer or a half).
+
+    numpy only, so that the registration job needs no scipy (`pip install -e '.[registration]'`)."""
+    x = np.asarray(x).ravel()
+    order = np.argsort(x, kind="mergesort")
+    s = x[order]
+    first = np.r_[True, s[1:] != s[:-1]] if len(s) else np.zeros(0, bool)  # a new value starts a tie group
+    starts = np.flatnonzero(first)
+    ends = np.r_[starts[1:], len(s)]  # one past each group's last position
+    mean_rank = (starts + 1 + ends) / 2.0  # the mean of the 1-based ranks starts + 1 ... ends
+    ranks = np.empty(len(s), np.float64)
+    ranks[order] = np.repeat(mean_rank, ends - starts)
+    return ranks
 
 
 def pose_success(re: np.ndarray, te: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG) -> np.ndarray:

@@ -340,6 +340,22 @@ def test_roc_auc():
     assert roc_auc(np.array([0.9, 0.8, 0.2, 0.1]), y) == 0.0
     assert roc_auc(np.full(4, 0.3), y) == 0.5  # ties count half: a constant score ranks nothing
     assert np.isnan(roc_auc(np.ones(3), np.zeros(3, bool)))
+    assert np.isnan(roc_auc(np.array([0.1, np.nan, 0.8, 0.9]), y))  # a NaN score ranks nothing
+
+
+def test_average_ranks_equal_scipys_rankdata_to_the_bit():
+    """The numpy ranks behind roc_auc (the registration job needs no scipy) against the
+    reference, scipy.stats.rankdata: ties, many ties, no tie, one element, none."""
+    from scipy.stats import rankdata
+
+    from tasks.metrics import average_ranks
+
+    rng = np.random.default_rng(0)
+    cases = [rng.integers(0, 5, 200).astype(np.float32), rng.random(300), rng.integers(0, 2, 50), np.array([0.3]),
+             np.zeros(0), np.full(7, 2.5), np.array([3.0, -1.0, 3.0, 0.0, -1.0, 3.0])]
+    for x in cases:
+        assert np.array_equal(average_ranks(x), rankdata(x)), x
+        assert average_ranks(x).dtype == np.float64
 
 
 def test_deepi2p_reuses_a_frozen_lcd_ep2t():

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 from ..synthetic.recognition import SHAPES, shape_sdf
 
@@ -36,6 +35,10 @@ BLUR = 1.5  # px (at half resolution): about the saccade amplitude (3 px full re
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur, zero outside the image."""
+    # imported here: the command line loads this module for its options, and the
+    # registration job's install (.[registration]) has no scipy
+    from scipy.ndimage import gaussian_filter
+
     return gaussian_filter(img, sigma, mode="constant")
 
 
