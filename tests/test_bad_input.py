@@ -225,6 +225,9 @@ def test_ecd_text_files_are_checked(tmp_path):
         (d / "events.txt").write_text(f"0.1 1 2 {pol}\n0.2 3 4 0\n")
         with pytest.raises(ValueError, match=r"polarity values .* are not 0/1"):
             ECDSequence(d)
+    (d / "events.txt").write_text("0.2 1 2 1\n0.1 3 4 0\n")
+    with pytest.raises(ValueError, match=r"timestamps decrease at line 2; ECD events must be in time order"):
+        ECDSequence(d)
 
 
 def test_damaged_pose_matrices(tmp_path):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -28,7 +28,7 @@ EVENTS = [r"outside \[0, ", r"NaN or inf", r"polarity", r"not sorted", r"expecte
 READERS = [r"not a readable HDF5 file", r"missing key", r"malformed", r"columns?, expected", r"truncated", r"not sorted",
            r"non-finite", r"cannot be read", r"header", r"event size", r"PCD", r"expected float64", r"expected integer",
            r"shape", r"ms_to_idx", r"quaternion", r"pose \d+", r"polarity values", r"not a \.dat file", r"no poses",
-           r"not found"]
+           r"not found", r"timestamps decrease"]
 
 
 def _documented(err: Exception, patterns) -> None:
@@ -144,6 +144,7 @@ _cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32).map(r
 
 @settings(max_examples=80, deadline=None)
 @given(st.lists(st.lists(_cell, min_size=0, max_size=6), max_size=12))
+@example(rows=[["0.0", "0.0", "0.0", "0.0"], ["-1.0", "0.0", "0.0", "0.0"]])  # time going back: found by a CI run
 def test_ecd_reader_fuzz_text(tmp_path_factory, rows):
     """events.txt with random numbers/garbage per cell: a sequence or a documented error."""
     from tasks.data.ecd import ECDSequence
