@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -20,8 +21,8 @@ IMPORT_NAMES = {"scikit-image": "skimage"}
 
 def _extras():
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
-    name = lambda req: req.split(">")[0].split("=")[0].split("<")[0].split("[")[0].strip()  # noqa: E731
-    return {extra: {name(r) for r in reqs} for extra, reqs in deps.items()}
+    # a requirement's distribution name: what precedes its version or extras ("h5py>=3.7" -> "h5py")
+    return {extra: {re.match(r"[A-Za-z0-9_.-]+", r).group() for r in reqs} for extra, reqs in deps.items()}
 
 
 def test_the_research_install_holds_the_registration_jobs_packages():
