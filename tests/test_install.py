@@ -1,5 +1,6 @@
 """The packages each install of the README asks for: the main job's (`.[registration]`) is
-enough for `python -m tasks registration`, and the full research install includes it."""
+enough for `python -m tasks registration`, the full research install includes it, and both
+install the releases pinned in ``constraints.txt``, which the library's own ranges admit."""
 from __future__ import annotations
 
 import json
@@ -23,6 +24,34 @@ def _extras():
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     # a requirement's distribution name: what precedes its version or extras ("h5py>=3.7" -> "h5py")
     return {extra: {re.match(r"[A-Za-z0-9_.-]+", r).group() for r in reqs} for extra, reqs in deps.items()}
+
+
+def _pins():
+    """``constraints.txt`` as ``{distribution: version}`` (every line ``name==version``)."""
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            name, sep, version = line.partition("==")
+            assert sep and version, f"constraints.txt: {line!r} is not an exact pin (name==version)"
+            pins[name.strip()] = version.strip()
+    return pins
+
+
+def test_the_pins_lie_in_the_librarys_ranges_and_both_commands_use_them():
+    from packaging.requirements import Requirement
+
+    pins = _pins()
+    assert {"torch", "numpy"} <= set(pins)
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = [Requirement(r) for r in project["dependencies"] + [r for rs in project["optional-dependencies"].values() for r in rs]]
+    for r in reqs:
+        if r.name in pins:  # a pin outside a range would make the README's installs unsatisfiable
+            assert r.specifier.contains(pins[r.name]), f"constraints.txt pins {r.name}=={pins[r.name]}, outside {r}"
+    readme = (ROOT / "README.md").read_text()
+    commands = [line for line in readme.splitlines() if line.startswith("python3 -m venv .venv")]
+    assert len(commands) == 2 and all("-c constraints.txt" in c for c in commands), commands
+    assert commands[1] in (ROOT / ".ci" / "run").read_text()  # CI runs the test command verbatim
 
 
 def test_the_research_install_holds_the_registration_jobs_packages():
