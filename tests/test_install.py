@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement  # installed with pytest
 
 tomllib = pytest.importorskip("tomllib")  # Python 3.11+
 
@@ -20,10 +20,14 @@ ROOT = Path(__file__).resolve().parents[1]
 IMPORT_NAMES = {"scikit-image": "skimage"}
 
 
+def _project():
+    """``pyproject.toml``'s ``[project]`` table."""
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+
+
 def _extras():
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
-    # a requirement's distribution name: what precedes its version or extras ("h5py>=3.7" -> "h5py")
-    return {extra: {re.match(r"[A-Za-z0-9_.-]+", r).group() for r in reqs} for extra, reqs in deps.items()}
+    """Per extra: its requirements' distribution names (``"h5py>=3.7"`` -> ``"h5py"``)."""
+    return {extra: {Requirement(r).name for r in reqs} for extra, reqs in _project()["optional-dependencies"].items()}
 
 
 def _pins():
@@ -39,11 +43,9 @@ def _pins():
 
 
 def test_the_pins_lie_in_the_librarys_ranges_and_both_commands_use_them():
-    from packaging.requirements import Requirement
-
     pins = _pins()
     assert {"torch", "numpy"} <= set(pins)
-    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    project = _project()
     reqs = [Requirement(r) for r in project["dependencies"] + [r for rs in project["optional-dependencies"].values() for r in rs]]
     for r in reqs:
         if r.name in pins:  # a pin outside a range would make the README's installs unsatisfiable
