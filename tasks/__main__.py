@@ -11,6 +11,7 @@
     python -m tasks e2p-build --data data/e2p --out data/e2p_cache   # E2P caches
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
     python -m tasks kernel-trace --out trace.json          # per-operation SHA-1s of one training step (machine A/B)
+    python -m tasks power runs/registration/DIR            # seeds / test samples needed for the paper's effects
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from .generalisation.tune import add_parser as add_tune
     from .demo import add_parser as add_demo
     from .kernel_trace import add_parser as add_kernel_trace
+    from .power import add_parser as add_power
     from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth
 
@@ -47,6 +49,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_generalisation(sub)
     add_tune(sub)
     add_kernel_trace(sub)
+    add_power(sub)
     args = parser.parse_args(argv)
     from .contention import decision
     from .malloc import keep_freed_memory

@@ -521,7 +521,11 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     fp = data_fingerprint(next(work.glob("flow_tiny_seed0_v*")))
     head = (out / "table.md").read_text().splitlines()[0]
     assert "training seeds 0,1" in head and f"data fingerprint {fp};" in head
-    assert all(r["verdict"] in ("better", "worse", "no detectable difference") for r in m["rows"] if r["verdict"] != "-")
+    from tasks.stats import VERDICTS
+
+    assert all(r["verdict"] in VERDICTS for r in m["rows"] if r["verdict"] != "-")
+    aee = next(r for r in m["rows"] if r["metric"].startswith("AEE") and r["experiment"] == "flow dt=1")
+    assert aee["role"] == "primary (Holm)" and aee["paper"] == "-3.3 %"  # EV-FlowNet, Table 3: 0.478 -> 0.462
     assert table_from_metrics(out / "metrics.json") == (out / "table.md").read_text().split("\n\n", 1)[1].rstrip("\n")
 
 

@@ -401,7 +401,12 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
         assert json.loads((tmp_path / "s" / f"seed{s}" / "config.json").read_text())["train_seed"] == s
     pairs = res["summary"]["pairs"]
     assert {(p["B"], p["A"]) for p in pairs} == {("EP2T (E2PNet)", "E-Statistic"), ("EP2T (E2PNet)", "Grayscale image")}
-    assert all(p["verdict"] in ("better", "worse", "no detectable difference") for p in pairs)
+    from tasks.stats import VERDICTS
+
+    assert all(p["verdict"] in VERDICTS for p in pairs)
+    re_estat = next(p for p in pairs if p["A"] == "E-Statistic" and p["metric"] == "RE (deg)")
+    assert re_estat["paper"] == "-27.4 %" and re_estat["role"] == "primary (Holm)"  # Table 1, LCD: 4.968 -> 3.606
+    assert next(p for p in pairs if p["metric"] == "success %")["role"] == "exploratory (unadjusted)"
     assert all(" +- " in v["success %"] for v in res["summary"]["variants"])
     out = capsys.readouterr().out
     assert "paired differences" in out and "95 % CI" in out
@@ -541,7 +546,7 @@ def test_seed_table_keeps_the_deepi2p_marks_and_recomputes_from_metrics(tmp_path
 
     per_seed = {s: {"results": {}, "results_deepi2p": {"test": {"gray": row(0.2, False), "ep2t": row(0.7 if s else 0.2, True),
                                                                "prior": {"TE_median": 0.65}}}} for s in (0, 1)}
-    summary = summary_rows(per_seed, draws=500)
+    summary = summary_rows(per_seed)
     v = {r["representation"]: r for r in summary["variants"]}
     assert "EP2T (E2PNet), frozen from LCD" in v and v["EP2T (E2PNet), frozen from LCD"]["TE (m)"].endswith("(= prior in 1 of 2 seeds)")
     assert "prior" not in v["Grayscale image"]["TE (m)"]
@@ -549,7 +554,7 @@ def test_seed_table_keeps_the_deepi2p_marks_and_recomputes_from_metrics(tmp_path
     assert te["B"] == "EP2T (E2PNet), frozen from LCD" and "= prior in 1 / 0 of 2 seeds" in te["metric"]
     (tmp_path / "metrics.json").write_text(json.dumps({"seeds": [0, 1], "world_seed": 3, "wall_s": 5.0, **summary,
                                                        "per_seed": {str(s): r for s, r in per_seed.items()}}))
-    assert table_from_metrics(tmp_path / "metrics.json", draws=500) == summary_text(summary, [0, 1], 3, 5.0)
+    assert table_from_metrics(tmp_path / "metrics.json") == summary_text(summary, [0, 1], 3, 5.0)
 
 
 def _without_timings(x):

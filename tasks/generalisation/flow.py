@@ -323,11 +323,10 @@ class FlowExperiment(PairExperiment):
         any_res = next(iter(results.values()))
         for dt in (k for k in any_res if k.startswith("dt")):
             for metric, key, ref in (("AEE (px)", "AEE", "zero_flow_AEE"), ("outliers % (EE > 3 px)", "outlier_pct", "zero_flow_outlier_pct")):
-                # key / higher / block: the per-frame values behind the row, lower is better, and
-                # consecutive frames are resampled in blocks of 8 (they are correlated)
+                # key / higher: the per-frame values behind the row, and lower is better
                 rows.append({"experiment": f"flow dt={dt[2:]}", "dataset": args.dataset, "model": args.model, "metric": metric,
                              "reference": any_res[dt][ref], **{v: r[dt][key] for v, r in results.items()},
-                             "key": f"{dt}/{key}", "higher": False, "block": 8})
+                             "key": f"{dt}/{key}", "higher": False})
         return rows
 
     def draw(self, out: Path, variant: str, res: Dict) -> None:

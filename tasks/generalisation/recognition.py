@@ -219,7 +219,7 @@ class RecognitionExperiment(PairExperiment):
                  "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f} / ceiling "
                               + (f"{r0['ceiling_oracle']:.3f} (shape oracle)" if r0.get("ceiling_oracle") is not None else "not measured"),
                  **{v: r["test"]["accuracy"] for v, r in results.items()},
-                 "key": "test/accuracy", "higher": True, "block": 1}]
+                 "key": "test/accuracy", "higher": True}]
 
 
 def run(args: argparse.Namespace) -> Dict:

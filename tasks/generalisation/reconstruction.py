@@ -381,7 +381,7 @@ class ReconstructionExperiment(PairExperiment):
                 label = f"{metric} (affine-fitted)" if args.model == "bteb" else metric  # see ALIGNMENT
                 rows.append({"experiment": f"reconstruction {split}", "dataset": args.dataset, "model": args.model, "metric": label,
                              "reference": any_res[split][ref], **{v: r[split][key] for v, r in results.items()},
-                             "key": f"{split}/{key}", "higher": key == "SSIM", "block": 8})  # per-frame values; frames are correlated
+                             "key": f"{split}/{key}", "higher": key == "SSIM"})  # per-frame values
         return rows
 
     def draw(self, out: Path, variant: str, res: Dict) -> None:

@@ -5,9 +5,12 @@ Each training seed is a complete run (``--train-seed S``, the world of ``--seed`
 ``<out>/seed<S>/``. Per framework (LCD, DeepI2P), split and representation: mean +- sd over
 seeds of success, mean RE and mean TE. Per pair of representations (EP2T against
 E-Statistic, grayscale and EP2T w/o TR; with ``--ablation`` every variant against full
-EP2T): the difference of the means on the same test queries, its 95 % interval by the paired
-bootstrap over seeds and queries (:func:`tasks.stats.compare`; consecutive, half-overlapping
-windows resampled in blocks of 8) and the verdict. ``<out>/metrics.json`` keeps every seed's
+EP2T): the difference of the means on the same test queries, its 95 % interval over seeds and
+queries (:func:`tasks.stats.compare`; consecutive, half-overlapping windows are correlated, and
+the interval's block is read from the differences), the minimum detectable effect, the paper's
+effect for the same pair (:mod:`tasks.paper_effects`) and the verdict. RE and TE, the paper's
+metrics, are primary: their p-values are Holm-adjusted together over every framework, split and
+pair of the run; success is exploratory (unadjusted). ``<out>/metrics.json`` keeps every seed's
 per-query values; :func:`table_from_metrics` recomputes the table from it.
 
 DeepI2P rows keep the single-seed table's marks: a TE whose position the pose stage did not
@@ -20,16 +23,16 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Callable, Dict, List
+from typing import Callable, Dict, Iterator, List
 
 import numpy as np
 
-from ..stats import compare, mean_sd, parse_seeds
+from ..paper_effects import REGISTRATION_PRIMARY, registration_effect
+from ..stats import adjust, compare, mean_sd, parse_seeds
 from .profile import LABELS
 
 PAIRS = [("ep2t", "estat"), ("ep2t", "gray"), ("ep2t", "ep2t_wo_tr")]  # (B, A): is B different from A?
 METRICS = [("success", "success %", True, 100.0), ("RE", "RE (deg)", False, 1.0), ("TE", "TE (m)", False, 1.0)]
-BLOCK = 8
 
 
 def pairs(reps: List[str], ablation: bool) -> List[tuple]:
@@ -62,33 +65,56 @@ def _unsolved_seeds(per_seed: Dict[int, Dict], key: str, split: str, rep: str) -
     return n
 
 
-def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False, draws: int = 10000) -> Dict[str, List[Dict]]:
-    """``{"variants": [...], "pairs": [...]}``: per-row spread and per-pair comparisons."""
+def pair_values(per_seed: Dict[int, Dict], ablation: bool = False) -> Iterator[Dict]:
+    """Every comparison of a ``--seeds`` run, in table order: ``framework``, ``split``, the
+    representations ``b`` and ``a``, ``metric``, its table ``label``, ``higher`` (is better),
+    ``a_values`` / ``b_values`` ``[seeds, queries]``, the paper's relative effect ``paper`` and
+    ``primary`` (one of the paper's metrics)."""
     first = per_seed[min(per_seed)]
-    variants, compared = [], []
     n = len(per_seed)
     for key, framework in (("results", "LCD"), ("results_deepi2p", "DeepI2P")):
         for split, per_rep in first.get(key, {}).items():
             reps = [r for r, m in per_rep.items() if "per_sample" in m]
             unsolved = {r: _unsolved_seeds(per_seed, key, split, r) for r in reps}
+            for b, a in pairs(reps, ablation):
+                for metric, label, higher, scale in METRICS:
+                    if metric == "TE" and (unsolved[a] or unsolved[b]):
+                        label = f"{label}, = prior in {unsolved[b]} / {unsolved[a]} of {n} seeds (B / A)"
+                    yield {"framework": framework, "split": split, "b": b, "a": a, "B": _label(per_seed, key, split, b),
+                           "A": _label(per_seed, key, split, a), "metric": metric, "label": label, "higher": higher,
+                           "a_values": scale * _values(per_seed, key, split, a, metric),
+                           "b_values": scale * _values(per_seed, key, split, b, metric),
+                           "paper": registration_effect(framework, b, a, metric), "primary": metric in REGISTRATION_PRIMARY}
+
+
+def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False) -> Dict[str, List[Dict]]:
+    """``{"variants": [...], "pairs": [...]}``: per-row spread and per-pair comparisons (the
+    comparisons' p-value, detectable effect and paper's effect relative to A, block and role)."""
+    first = per_seed[min(per_seed)]
+    variants, compared, comparisons = [], [], []
+    n = len(per_seed)
+    for key, framework in (("results", "LCD"), ("results_deepi2p", "DeepI2P")):
+        for split, per_rep in first.get(key, {}).items():
+            reps = [r for r, m in per_rep.items() if "per_sample" in m]
             for rep in reps:
+                unsolved = _unsolved_seeds(per_seed, key, split, rep)
                 row = {"framework": framework, "split": split, "representation": _label(per_seed, key, split, rep)}
                 for metric, label, _, scale in METRICS:
                     m = mean_sd(scale * _values(per_seed, key, split, rep, metric))
                     row[label] = f"{m['mean']:.3g}" + ("" if np.isnan(m["sd"]) else f" +- {m['sd']:.2g}")
-                    if metric == "TE" and unsolved[rep]:
-                        row[label] += f" (= prior in {unsolved[rep]} of {n} seeds)"
+                    if metric == "TE" and unsolved:
+                        row[label] += f" (= prior in {unsolved} of {n} seeds)"
                 variants.append(row)
-            for b, a in pairs(reps, ablation):
-                for metric, label, higher, scale in METRICS:
-                    c = compare(scale * _values(per_seed, key, split, a, metric), scale * _values(per_seed, key, split, b, metric),
-                                higher_is_better=higher, draws=draws, block=BLOCK)
-                    if metric == "TE" and (unsolved[a] or unsolved[b]):
-                        label = f"{label}, = prior in {unsolved[b]} / {unsolved[a]} of {n} seeds (B / A)"
-                    compared.append({"framework": framework, "split": split, "B": _label(per_seed, key, split, b),
-                                     "A": _label(per_seed, key, split, a), "metric": label,
-                                     "A mean": f"{c.a['mean']:.3g}", "B mean": f"{c.b['mean']:.3g}", "B - A": f"{c.diff:+.3g}",
-                                     "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]", "verdict": c.verdict})
+    for pv in pair_values(per_seed, ablation):
+        comparisons.append(compare(pv["a_values"], pv["b_values"], higher_is_better=pv["higher"], paper=pv["paper"],
+                                   primary=pv["primary"]))
+        compared.append({"framework": pv["framework"], "split": pv["split"], "B": pv["B"], "A": pv["A"], "metric": pv["label"]})
+    adjust(comparisons)  # the primary comparisons of the run, one family
+    for row, c in zip(compared, comparisons):
+        row.update({"A mean": f"{c.a['mean']:.3g}", "B mean": f"{c.b['mean']:.3g}", "B - A": f"{c.diff:+.3g}",
+                    "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]", "p": f"{c.p_adjusted if c.primary else c.p:.2g}",
+                    "detectable (80 %)": c.detectable_text(), "paper": c.paper_text(), "block": c.block,
+                    "role": c.role(), "verdict": c.verdict})
     return {"variants": variants, "pairs": compared}
 
 
@@ -101,16 +127,19 @@ def _markdown(rows: List[Dict]) -> str:
 
 def summary_text(summary: Dict[str, List[Dict]], seeds: List[int], world_seed: int, wall: float) -> str:
     head = (f"E2P registration over training seeds {','.join(map(str, seeds))} on world seed {world_seed}"
-            f" ({wall:.0f} s); CI: paired bootstrap over seeds and test queries (blocks of {BLOCK} windows)")
+            f" ({wall:.0f} s); 95 % CI over seeds and test queries (tasks.stats: Banerjee's interval, block of correlated"
+            " windows read from the data); p: Holm-adjusted over the primary comparisons (RE, TE), unadjusted for the"
+            " exploratory ones; detectable: the difference found with 80 % power (relative to A); paper: the paper's"
+            " effect relative to A")
     return (head + "\n\nper row, mean +- sd over seeds\n" + _markdown(summary["variants"])
             + "\n\npaired differences (B - A on the same queries)\n" + _markdown(summary["pairs"]))
 
 
-def table_from_metrics(path: Path, draws: int = 10000) -> str:
+def table_from_metrics(path: Path) -> str:
     """The table of a ``--seeds`` run, recomputed from its ``metrics.json`` (per seed, per query)."""
     m = json.loads(Path(path).read_text())
     per_seed = {int(s): r for s, r in m["per_seed"].items()}
-    return summary_text(summary_rows(per_seed, m.get("ablation", False), draws), m["seeds"], m["world_seed"], m.get("wall_s", float("nan")))
+    return summary_text(summary_rows(per_seed, m.get("ablation", False)), m["seeds"], m["world_seed"], m.get("wall_s", float("nan")))
 
 
 def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespace) -> Dict:
