@@ -21,6 +21,7 @@ Example (a torchvision ResNet whose native input is a 2-channel count image)::
 """
 from __future__ import annotations
 
+import copy
 from typing import Any, Optional
 
 import torch
@@ -34,26 +35,58 @@ __all__ = ["inject", "InjectedNetwork", "widen_input_conv", "find_input_conv"]
 def widen_input_conv(conv: nn.Conv2d, extra: int) -> nn.Conv2d:
     """A copy of ``conv`` with ``extra`` more input channels appended; their weights are zero.
 
-    ``conv``: ``nn.Conv2d(C_in -> C_out)``; returns ``nn.Conv2d(C_in + extra -> C_out)`` on the
-    same device and dtype, whose output on ``cat(x, anything)`` equals ``conv(x)``.
+    ``conv``: an ``nn.Conv2d(C_in -> C_out)`` or a subclass (its class, attributes and own
+    ``forward`` are kept: the module is copied and only its weight widened); returns the same
+    kind of module with ``C_in + extra`` inputs, on the same device and dtype, whose output on
+    ``cat(x, anything)`` equals ``conv(x)``. A subclass whose output the zero channels change
+    (weight standardisation over the input channels, say) is refused with its name: checked on
+    a probe input from a private generator, so no global random number is drawn.
     """
     if not isinstance(conv, nn.Conv2d):
         raise TypeError(f"input_conv must name an nn.Conv2d, got {type(conv).__name__}")
+    if getattr(conv, "ep2t_extra_channels", 0):
+        raise ValueError(f"this {type(conv).__name__} was already widened for EP2T ({conv.ep2t_extra_channels} channels): "
+                         "inject EP2T into a fresh backbone, or replace the EP2T of the InjectedNetwork")
     if conv.groups != 1:
         raise ValueError("widening a grouped input convolution is not supported; name an ungrouped conv as input_conv")
     if extra < 0:
         raise ValueError(f"extra must be >= 0, got {extra}")
-    # built without initialisation: every value is set below, and no random number is drawn,
-    # so whatever is built after the injection is the same with and without EP2T
-    new = nn.utils.skip_init(nn.Conv2d, conv.in_channels + extra, conv.out_channels, conv.kernel_size, conv.stride,
-                             conv.padding, conv.dilation, 1, conv.bias is not None, conv.padding_mode,
-                             device=conv.weight.device, dtype=conv.weight.dtype)
+    # copied, not rebuilt: a subclass keeps its forward and attributes, and no random number is
+    # drawn, so whatever is built after the injection is the same with and without EP2T
+    weight = conv.weight
+    conv.weight = None  # the copy takes every attribute but the weight, which is replaced below
+    try:
+        new = copy.deepcopy(conv)
+    finally:
+        conv.weight = weight
+    wide = torch.zeros(weight.shape[0], weight.shape[1] + extra, *weight.shape[2:], device=weight.device, dtype=weight.dtype)
     with torch.no_grad():
-        new.weight.zero_()
-        new.weight[:, : conv.in_channels].copy_(conv.weight)
-        if conv.bias is not None:
-            new.bias.copy_(conv.bias)
+        wide[:, : conv.in_channels].copy_(weight)
+    new.weight = nn.Parameter(wide, requires_grad=weight.requires_grad)
+    new.in_channels = conv.in_channels + extra
+    new.ep2t_extra_channels = extra
+    if type(conv) is not nn.Conv2d:
+        _check_widened(conv, new, extra)
     return new
+
+
+def _check_widened(conv: nn.Conv2d, new: nn.Conv2d, extra: int) -> None:
+    """Refuse a widened subclass whose output on ``cat(x, e)`` is not ``conv(x)``."""
+    g = torch.Generator(device=conv.weight.device).manual_seed(0)
+    size = [max(8, 2 * int(k) * int(d)) for k, d in zip(conv.kernel_size, conv.dilation)]
+    x = torch.randn(2, conv.in_channels, *size, generator=g, device=conv.weight.device, dtype=conv.weight.dtype)
+    e = torch.randn(2, extra, *size, generator=g, device=conv.weight.device, dtype=conv.weight.dtype)
+    was = conv.training, new.training
+    conv.eval(), new.eval()
+    try:
+        with torch.no_grad():
+            same = torch.allclose(new(torch.cat([x, e], 1)), conv(x), rtol=1e-4, atol=1e-5)
+    finally:
+        conv.train(was[0]), new.train(was[1])
+    if not same:
+        raise TypeError(f"{type(conv).__module__}.{type(conv).__name__} changes its output when zero input channels are added "
+                        "(its forward transforms the weight, e.g. weight standardisation): inject cannot keep the backbone's "
+                        "function; name a plain nn.Conv2d as input_conv or replace this one before injecting")
 
 
 def find_input_conv(backbone: nn.Module, input_conv: Optional[str] = None) -> str:
@@ -99,6 +132,8 @@ class InjectedNetwork(nn.Module):
 
     def __init__(self, backbone: nn.Module, ep2t: Optional[nn.Module], input_conv: Optional[str] = None) -> None:
         super().__init__()
+        if isinstance(backbone, InjectedNetwork):
+            raise ValueError("backbone is already an InjectedNetwork: inject EP2T once (its ep2t attribute can be replaced)")
         self.backbone, self.ep2t = backbone, ep2t
         self.input_conv = find_input_conv(backbone, input_conv)
         if ep2t is not None:

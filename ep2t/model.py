@@ -32,6 +32,8 @@ Choices where the paper and the published code differ or are silent:
 from __future__ import annotations
 
 import dataclasses
+import functools
+import numbers
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -47,11 +49,19 @@ from .tensorize import EStatistic, feature_image, normalized_time
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
 
 TENSORIZERS = ("feature", "stack", "voxel", "count", "time")
+def _check_ints(name: str, value, length: Optional[int], form: str) -> None:
+    """Refuse a config field that is not a tuple of positive ints (of ``length``, if given)."""
+    ok = isinstance(value, (tuple, list)) and len(value) > 0 and (length is None or len(value) == length)
+    ok = ok and all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v > 0 for v in value)
+    if not ok:
+        raise ValueError(f"EP2TConfig.{name} must be {'' if length is None else f'{length} '}positive ints {form}, got {value!r}")
+
+
 # config fields stored by earlier versions and never read: dropped on load
 _DROPPED_FIELDS = ("height", "width")
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class EP2TConfig:
     """Configuration of :class:`EP2T`; the defaults are the paper's sizes (see each field
     for where a default is the published code's choice or ours).
@@ -120,11 +130,25 @@ class EP2TConfig:
     knn_chunk: int = 2048
 
     def __post_init__(self) -> None:
-        self.centres = tuple(int(c) for c in self.centres)
-        self.branch_weights = tuple(tuple(float(w) for w in p) for p in self.branch_weights)
-        self.tensorizers = tuple(self.tensorizers)
-        self.la_channels = tuple(self.la_channels)
-        self.fp_channels = tuple(self.fp_channels)
+        # frozen: a field changed after construction would not change the built model, but
+        # save() would store it; the normalised values are set once, here
+        put = functools.partial(object.__setattr__, self)
+        _check_ints("centres", self.centres, 3, "(nx, ny, nt), e.g. (30, 30, 5),")
+        _check_ints("la_channels", self.la_channels, None, "(the LA MLP's widths, e.g. (16, 32, 64))")
+        _check_ints("fp_channels", self.fp_channels, None, "(the FP MLP's widths, e.g. (64, 64, 64))")
+        for name in ("k", "head_hidden", "feature_dim", "frames", "bins", "qk_ratio", "attention_chunk", "knn_chunk"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"EP2TConfig.{name} must be a positive int, got {v!r}")
+        if self.centre_margin is not None and (not isinstance(self.centre_margin, (tuple, list)) or len(self.centre_margin) != 3):
+            raise ValueError(f"EP2TConfig.centre_margin must be None or three floats (x, y, t), got {self.centre_margin!r}")
+        put("centres", tuple(int(c) for c in self.centres))
+        put("branch_weights", tuple(tuple(float(w) for w in p) for p in self.branch_weights))
+        put("tensorizers", tuple(self.tensorizers))
+        put("la_channels", tuple(int(c) for c in self.la_channels))
+        put("fp_channels", tuple(int(c) for c in self.fp_channels))
+        if self.centre_margin is not None:
+            put("centre_margin", tuple(float(m) for m in self.centre_margin))
         if len(self.branch_weights) != 3 or any(len(p) != 2 or min(p) <= 0 for p in self.branch_weights):
             raise ValueError(f"branch_weights must be three positive (w_space, w_time) pairs, got {self.branch_weights}")
         for name in ("radius_space", "radius_time"):
@@ -132,7 +156,7 @@ class EP2TConfig:
             if v is not None:
                 if len(v) != 3:
                     raise ValueError(f"{name} must have one value per branch (3), got {v}")
-                setattr(self, name, tuple(float(x) for x in v))
+                put(name, tuple(float(x) for x in v))
         bad = [t for t in self.tensorizers if t not in TENSORIZERS]
         if bad or not self.tensorizers:
             raise ValueError(f"tensorizers {bad or '()'} not in {TENSORIZERS}")
@@ -144,7 +168,7 @@ class EP2TConfig:
             raise ValueError(f"stacking={self.stacking!r} must be 'time' or 'count'")
         if not self.learned and "feature" in self.tensorizers:
             # nothing is learned: the ablation "w/o LA+STA+FP" is plain E-Statistic
-            self.tensorizers = tuple(t for t in self.tensorizers if t != "feature")
+            put("tensorizers", tuple(t for t in self.tensorizers if t != "feature"))
 
     @property
     def num_centres(self) -> int:

@@ -12,6 +12,7 @@
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
     python -m tasks kernel-trace --out trace.json          # per-operation SHA-1s of one training step (machine A/B)
     python -m tasks power runs/registration/DIR            # seeds / test samples needed for the paper's effects
+    python -m tasks evidence table                         # docs/evidence.md from results/evidence/*.json.gz
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from .demo import add_parser as add_demo
     from .kernel_trace import add_parser as add_kernel_trace
     from .power import add_parser as add_power
+    from .evidence import add_parser as add_evidence
     from .registration import add_parser as add_registration
     from .synthetic.cli import add_parser as add_synth
 
@@ -50,6 +52,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_tune(sub)
     add_kernel_trace(sub)
     add_power(sub)
+    add_evidence(sub)
     args = parser.parse_args(argv)
     from .contention import decision
     from .malloc import keep_freed_memory

@@ -177,3 +177,55 @@ def test_contrast_loss_dequantisation_removes_the_pixel_lattice_bias():
 
     assert not decreasing_to_truth(raw)  # jagged: the lattice favours some wrong flows
     assert decreasing_to_truth(jit) and min(jit, key=jit.get) == 2.0
+
+
+class _SamePadConv(torch.nn.Conv2d):
+    """A Conv2d subclass with its own forward: TensorFlow-style "same" padding."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.note = "kept"
+
+    def forward(self, x):
+        kh, kw = self.kernel_size
+        x = torch.nn.functional.pad(x, [(kw - 1) // 2, kw // 2, (kh - 1) // 2, kh // 2])
+        return torch.nn.functional.conv2d(x, self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
+
+
+class _StdConv(torch.nn.Conv2d):
+    """Weight standardisation over each filter's inputs: zero input channels change it."""
+
+    def forward(self, x):
+        w = self.weight
+        w = (w - w.mean((1, 2, 3), keepdim=True)) / (w.std((1, 2, 3), keepdim=True) + 1e-5)
+        return torch.nn.functional.conv2d(x, w, self.bias, self.stride, self.padding, self.dilation, self.groups)
+
+
+def test_inject_keeps_a_conv_subclass_and_its_output():
+    import ep2t
+
+    net = torch.nn.Sequential(_SamePadConv(2, 4, 4, stride=2), torch.nn.ReLU())
+    x = torch.randn(2, 2, 16, 16)
+    before = net(x)
+    layer = _small_ep2t()
+    state = torch.random.get_rng_state()
+    model = ep2t.inject(net, layer)
+    assert torch.equal(torch.random.get_rng_state(), state)  # no global random number drawn
+    conv = model.backbone[0]
+    assert type(conv) is _SamePadConv and conv.note == "kept" and conv.in_channels == 2 + model.ep2t.out_channels
+    e = torch.randn(2, model.ep2t.out_channels, 16, 16)
+    torch.testing.assert_close(model.backbone(torch.cat([x, e], 1)), before, rtol=0, atol=0)
+
+
+def test_inject_refuses_a_subclass_it_cannot_widen_and_a_second_injection():
+    import ep2t
+
+    with pytest.raises(TypeError, match="_StdConv changes its output"):
+        ep2t.inject(torch.nn.Sequential(_StdConv(2, 4, 3)), _small_ep2t())
+    net = torch.nn.Sequential(torch.nn.Conv2d(2, 4, 3))
+    model = ep2t.inject(net, _small_ep2t())
+    with pytest.raises(ValueError, match="already an InjectedNetwork"):
+        ep2t.inject(model, _small_ep2t())
+    with pytest.raises(ValueError, match="already widened"):
+        ep2t.inject(net, _small_ep2t())  # the same backbone again: its conv would grow twice
+    assert net[0].in_channels == 2 + model.ep2t.out_channels

@@ -219,3 +219,22 @@ def test_unit_mistakes_warn():
         EventBatch.from_array(arr, 4, 4, time_unit="us")
         EventBatch.from_tonic(secs, (4, 4, 2), time_unit="s")
         EventBatch.from_tonic(ev, (4, 4, 2))
+
+
+def test_the_config_is_frozen_and_names_bad_shapes():
+    """A field changed after construction would not change the built model but would be saved:
+    the config refuses the change; a malformed field names itself and the expected form."""
+    import dataclasses
+
+    import numpy as np
+
+    cfg = ep2t.EP2TConfig(centres=(4, 4, 2), k=8)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.k = 32
+    assert dataclasses.replace(cfg, k=4).k == 4 and cfg.k == 8  # a changed copy is the way
+    assert ep2t.EP2TConfig(centres=(np.int64(4), 4, 2)).centres == (4, 4, 2)
+    for bad, match in ((dict(centres=(8, 8)), r"centres must be 3 positive ints \(nx, ny, nt\)"),
+                       (dict(k=0), "k must be a positive int"), (dict(la_channels=()), "la_channels must be positive ints"),
+                       (dict(centre_margin=(0.1,)), "centre_margin must be None or three floats")):
+        with pytest.raises(ValueError, match=match):
+            ep2t.EP2TConfig(**bad)

@@ -1,0 +1,185 @@
+"""The evidence runs' per-sample values, kept in the repository, and the evidence table made
+from them.
+
+``python -m tasks evidence add DIR --name NAME --command "..."`` keeps what a finished
+``--seeds`` run (registration, or one generalisation experiment) needs to recompute its table:
+every seed's per-sample values and the few per-row fields the table reads, with the command,
+the commit, the data fingerprint, the machine and the CPU kernels, as
+``results/evidence/NAME.json.gz``. ``python -m tasks evidence table`` recomputes every kept
+run's comparisons with :mod:`tasks.stats` (the same functions the runs print with) and writes
+``docs/evidence.md``; ``--check`` only says whether the committed file is current.
+"""
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import platform
+import subprocess
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results" / "evidence"
+DOC = ROOT / "docs" / "evidence.md"
+# per-row fields the registration and generalisation tables read besides the per-sample values
+_KEEP = ("per_sample", "TE_median", "ep2t_frozen", "train_wall_s", "queries")
+
+
+def _find(x, key: str, kind: type = str):
+    """The first value of ``key`` (of type ``kind``) anywhere in the nested ``x``."""
+    if isinstance(x, dict):
+        if key in x and isinstance(x[key], kind):
+            return x[key]
+        for v in x.values():
+            found = _find(v, key, kind)
+            if found:
+                return found
+    if isinstance(x, list):
+        for v in x:
+            found = _find(v, key, kind)
+            if found:
+                return found
+    return None
+
+
+def _slim(results: Dict) -> Dict:
+    """``{split or variant: {row: kept fields}}`` or ``{variant: kept fields}``."""
+    out = {}
+    for k, v in results.items():
+        if not isinstance(v, dict):
+            continue
+        if "per_sample" in v or any(f in v for f in _KEEP[1:]):
+            out[k] = {f: v[f] for f in _KEEP if f in v}
+        else:
+            out[k] = _slim(v)
+    return out
+
+
+def _machine() -> str:
+    cpu = ""
+    try:
+        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")), "")
+    except OSError:
+        pass
+    return f"{platform.machine()}, {cpu or platform.processor() or 'unknown CPU'}"
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def keep(run_dir: Path, name: str, command: str, world_seed: Optional[int] = None) -> Path:
+    """Write ``results/evidence/<name>.json.gz`` from the ``--seeds`` run in ``run_dir``."""
+    if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
+        raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
+    m = json.loads((Path(run_dir) / "metrics.json").read_text())
+    if len(m.get("seeds", [])) < 2:
+        raise SystemExit(f"{run_dir}: not a --seeds run of two or more seeds")
+    registration = "world_seed" in m
+    per_seed = {}
+    for s, r in m["per_seed"].items():
+        if registration:
+            per_seed[s] = {k: _slim(r.get(k, {})) for k in ("results", "results_deepi2p")}
+        else:
+            per_seed[s] = {"rows": [{k: v for k, v in row.items() if not k.startswith("_")} for row in r["rows"]],
+                           "results": _slim(r["results"])}
+    from . import isa
+
+    cpu = _find(m, "cpu", dict)  # the run's own kernels, as it recorded them
+    record = {"name": name, "kind": "registration" if registration else "generalisation", "command": command, "commit": _commit(),
+              "data_fingerprint": _find(m, "data_fingerprint") or "unknown", "machine": _machine(), "kernels": isa.describe(cpu) if cpu else "unknown",
+              "world_seed": m.get("world_seed", world_seed), "seeds": m["seeds"], "ablation": m.get("ablation", False),
+              "wall_s": m.get("wall_s"), "per_seed": per_seed}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    dest = RESULTS / f"{name}.json.gz"
+    tmp = dest.with_suffix(".partial")
+    with gzip.GzipFile(tmp, "wb", mtime=0) as f:  # mtime 0: the same bytes for the same content
+        f.write(json.dumps(record, sort_keys=True).encode())
+    tmp.replace(dest)
+    return dest
+
+
+def load(path: Path) -> Dict:
+    with gzip.open(path, "rt") as f:
+        return json.load(f)
+
+
+def comparisons(rec: Dict) -> Iterator[Dict]:
+    """One kept run's comparisons, as its own ``--seeds`` table computes them."""
+    per_seed = {int(s): r for s, r in rec["per_seed"].items()}
+    if rec["kind"] == "registration":
+        from .registration.seeds import summary_rows
+
+        for p in summary_rows(per_seed, rec.get("ablation", False))["pairs"]:
+            yield {"comparison": f"registration, {p['framework']}, {p['split']}: {p['B']} vs {p['A']}", "metric": p["metric"],
+                   "A": p["A mean"], "B": p["B mean"], "difference [95 % CI]": f"{p['B - A']} {p['95 % CI']}", "p": p["p"],
+                   "detectable (80 %)": p["detectable (80 %)"], "paper": p["paper"], "block": p["block"], "role": p["role"],
+                   "verdict": p["verdict"]}
+    else:
+        from .generalisation.seeds import seed_rows
+
+        for r in seed_rows(per_seed):
+            if r["verdict"] == "-":
+                continue
+            yield {"comparison": f"{r['experiment']}, {r['model']} ({r['dataset']}): + EP2T vs baseline", "metric": r["metric"],
+                   "A": r["baseline"], "B": r["ep2t"], "difference [95 % CI]": f"{r['difference']} {r['95 % CI']}", "p": r["p"],
+                   "detectable (80 %)": r["detectable"], "paper": r["paper"], "block": r["block"], "role": r["role"],
+                   "verdict": r["verdict"]}
+
+
+def document(paths: Optional[List[Path]] = None) -> str:
+    """``docs/evidence.md``: every kept run's comparisons, recomputed from its per-sample values."""
+    paths = sorted(RESULTS.glob("*.json.gz")) if paths is None else paths
+    out = ["# The evidence, recomputed from the kept per-sample values", "",
+           "Generated by `python -m tasks evidence table` from `results/evidence/*.json.gz`; do not edit.",
+           "Each comparison: B - A on the same test samples over training seeds, its 95 % interval (Banerjee's, over seeds",
+           "and test samples, the block of correlated samples read from the data), p (Holm-adjusted over the experiment's",
+           "primary metrics, the paper's own; unadjusted for exploratory ones), the effect the run detects with 80 % power",
+           "(relative to A), the paper's effect for the same comparison (relative to A) and the verdict.", ""]
+    for path in paths:
+        rec = load(path)
+        rows = list(comparisons(rec))
+        out += [f"## {rec['name']}", "",
+                f"- command: `{rec['command']}`", f"- commit {rec['commit']}, world seed {rec['world_seed']}, training seeds "
+                f"{','.join(map(str, rec['seeds']))}, data fingerprint `{rec['data_fingerprint']}`",
+                f"- machine: {rec['machine']}; kernels: {rec['kernels']}", ""]
+        cols = list(rows[0]) if rows else []
+        out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        out += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
+        out.append("")
+    return "\n".join(out)
+
+
+def run(args: argparse.Namespace) -> None:
+    if args.action == "add":
+        dest = keep(Path(args.dir), args.name, args.command)
+        print(f"written: {dest} ({dest.stat().st_size / 1024:.0f} kB)")
+        return
+    text = document()
+    if args.check:
+        if not DOC.exists() or DOC.read_text() != text:
+            raise SystemExit(f"{DOC} is not current: run python -m tasks evidence table")
+        print(f"{DOC} is current")
+        return
+    DOC.parent.mkdir(parents=True, exist_ok=True)
+    DOC.write_text(text)
+    print(text)
+    print(f"written: {DOC}")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("evidence", help="keep a --seeds run's per-sample values in results/evidence; write docs/evidence.md from them")
+    act = p.add_subparsers(dest="action", required=True)
+    a = act.add_parser("add", help="keep a finished --seeds run's per-sample values")
+    a.add_argument("dir", help="the run's --out folder (with metrics.json)")
+    a.add_argument("--name", required=True, help="the result file's name, e.g. registration-w12")
+    a.add_argument("--command", required=True, help="the command that made the run (recorded with it)")
+    t = act.add_parser("table", help="recompute every kept run's comparisons into docs/evidence.md")
+    t.add_argument("--check", action="store_true", help="only say whether docs/evidence.md is current")
+    p.set_defaults(fn=run)

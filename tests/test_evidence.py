@@ -1,0 +1,62 @@
+"""The kept evidence runs (results/evidence) and docs/evidence.md, generated from them."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tasks import evidence
+
+
+def _registration_run(d, seeds=2, queries=40):
+    rng = np.random.default_rng(0)
+    per_seed = {}
+    for s in range(seeds):
+        res = {}
+        for rep in ("gray", "estat", "ep2t"):
+            re = rng.gamma(2.0, 2.0, queries)
+            res[rep] = {"per_sample": {"RE": re.tolist(), "TE": (0.1 * re).tolist(), "success": (re < 4).astype(float).tolist()},
+                        "TE_median": float(np.median(0.1 * re)), "RE_mean": float(re.mean()), "ms_per_query": 3.0}
+        per_seed[str(s)] = {"results": {"test": res}, "results_deepi2p": {}}
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "metrics.json").write_text(json.dumps({"seeds": list(range(seeds)), "world_seed": 5, "wall_s": 100.0,
+                                                "config": {"data_fingerprint": "abc123def456"},
+                                                "cpu": {"torch_cpu_capability": "AVX2", "pinned": True}, "per_seed": per_seed}))
+
+
+def test_a_kept_run_recomputes_its_table(tmp_path, monkeypatch):
+    from tasks.registration.seeds import table_from_metrics
+
+    monkeypatch.setattr(evidence, "RESULTS", tmp_path / "results")
+    _registration_run(tmp_path / "run")
+    path = evidence.keep(tmp_path / "run", "registration-w5", "python -m tasks registration --world-seed 5 --seeds 0,1")
+    again = evidence.keep(tmp_path / "run", "registration-w5", "python -m tasks registration --world-seed 5 --seeds 0,1")
+    assert path.read_bytes() == again.read_bytes()  # the same bytes for the same content
+    rec = evidence.load(path)
+    assert rec["data_fingerprint"] == "abc123def456" and rec["kernels"] == "CPU kernels AVX2 (pinned)" and rec["world_seed"] == 5
+    assert "RE_mean" not in rec["per_seed"]["0"]["results"]["test"]["ep2t"]  # only what the table reads is kept
+    rows = list(evidence.comparisons(rec))
+    assert {r["comparison"] for r in rows} == {"registration, LCD, test: EP2T (E2PNet) vs E-Statistic",
+                                              "registration, LCD, test: EP2T (E2PNet) vs Grayscale image"}
+    # the kept values give the run's own table
+    table = table_from_metrics(tmp_path / "run" / "metrics.json")
+    for r in rows:
+        assert r["difference [95 % CI]"].split(" ", 1)[1] in table
+    doc = evidence.document([path])
+    assert "## registration-w5" in doc and "abc123def456" in doc and "primary (Holm)" in doc
+
+
+def test_keep_refuses_one_seed_and_odd_names(tmp_path, monkeypatch):
+    monkeypatch.setattr(evidence, "RESULTS", tmp_path / "results")
+    _registration_run(tmp_path / "one", seeds=1)
+    with pytest.raises(SystemExit, match="two or more seeds"):
+        evidence.keep(tmp_path / "one", "x", "cmd")
+    _registration_run(tmp_path / "two")
+    with pytest.raises(SystemExit, match="letters, digits"):
+        evidence.keep(tmp_path / "two", "../escape", "cmd")
+
+
+def test_the_committed_evidence_document_is_current():
+    """docs/evidence.md is what ``python -m tasks evidence table`` writes from results/evidence."""
+    assert evidence.DOC.read_text() == evidence.document()
