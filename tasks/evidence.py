@@ -74,14 +74,14 @@ def _commit() -> str:
         return "unknown"
 
 
-def keep(run_dir: Path, name: str, command: str, world_seed: Optional[int] = None) -> Path:
+def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, world_seed: Optional[int] = None) -> Path:
     """Write ``results/evidence/<name>.json.gz`` from the ``--seeds`` run in ``run_dir``."""
     if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
     m = json.loads((Path(run_dir) / "metrics.json").read_text())
     if len(m.get("seeds", [])) < 2:
         raise SystemExit(f"{run_dir}: not a --seeds run of two or more seeds")
-    registration = "world_seed" in m
+    registration = not any("rows" in r for r in m["per_seed"].values())  # generalisation seeds carry their table rows
     per_seed = {}
     for s, r in m["per_seed"].items():
         if registration:
@@ -91,9 +91,12 @@ def keep(run_dir: Path, name: str, command: str, world_seed: Optional[int] = Non
                            "results": _slim(r["results"])}
     from . import isa
 
-    cpu = _find(m, "cpu", dict)  # the run's own kernels, as it recorded them
-    record = {"name": name, "kind": "registration" if registration else "generalisation", "command": command, "commit": _commit(),
-              "data_fingerprint": _find(m, "data_fingerprint") or "unknown", "machine": _machine(), "kernels": isa.describe(cpu) if cpu else "unknown",
+    # the run's own fingerprint and kernels, as it recorded them (in the seeds' folders for a registration run)
+    sources = [m] + [json.loads(f.read_text()) for f in sorted(Path(run_dir).glob("seed*/metrics.json"))]
+    fingerprint = next((f for f in (_find(x, "data_fingerprint") for x in sources) if f), "unknown")
+    cpu = next((c for c in (_find(x, "cpu", dict) for x in sources) if c), None)
+    record = {"name": name, "kind": "registration" if registration else "generalisation", "command": command, "commit": commit or _commit(),
+              "data_fingerprint": fingerprint, "machine": _machine(), "kernels": isa.describe(cpu) if cpu else "unknown",
               "world_seed": m.get("world_seed", world_seed), "seeds": m["seeds"], "ablation": m.get("ablation", False),
               "wall_s": m.get("wall_s"), "per_seed": per_seed}
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -158,7 +161,7 @@ def document(paths: Optional[List[Path]] = None) -> str:
 
 def run(args: argparse.Namespace) -> None:
     if args.action == "add":
-        dest = keep(Path(args.dir), args.name, args.command)
+        dest = keep(Path(args.dir), args.name, args.command, args.commit, args.world_seed)
         print(f"written: {dest} ({dest.stat().st_size / 1024:.0f} kB)")
         return
     text = document()
@@ -180,6 +183,8 @@ def add_parser(sub) -> None:
     a.add_argument("dir", help="the run's --out folder (with metrics.json)")
     a.add_argument("--name", required=True, help="the result file's name, e.g. registration-w12")
     a.add_argument("--command", required=True, help="the command that made the run (recorded with it)")
+    a.add_argument("--commit", default=None, help="the commit whose code made the run (default: the checkout's HEAD)")
+    a.add_argument("--world-seed", type=int, default=None, help="the run's world seed where its metrics.json does not record it")
     t = act.add_parser("table", help="recompute every kept run's comparisons into docs/evidence.md")
     t.add_argument("--check", action="store_true", help="only say whether docs/evidence.md is current")
     p.set_defaults(fn=run)

@@ -34,12 +34,16 @@ seed spread dominates. The t quantile at ``S - 1`` degrees of freedom is what ke
 coverage at 2-10 seeds; with one seed the interval covers test-sample variation only, and
 :func:`compare` says so.
 
-**Correlated samples.** The long-run variance is a flat-top lag window over the sample
-autocovariances (weight 1 up to lag ``block - 1``, falling linearly to 0 at ``2 * block - 1``,
-corrected for the bias of a centred autocovariance); ``block`` is by default read from the
-data (:func:`block_length`: the first lag whose autocorrelation falls below 0.1, within
-``[1, samples / 4]``). It plays the part of the block length of a moving-block bootstrap,
-computed in closed form, so the interval is deterministic and cheap.
+**Correlated samples.** The long-run variance is estimated by overlapping batch means: the
+means of every run of ``block`` consecutive samples, their spread scaled to ``n * var(mean)``,
+on ``n / block - 1`` degrees of freedom. It is the closed form of a moving-block
+bootstrap with blocks of ``block``, so the interval is deterministic and cheap. ``block`` is by
+default read from the data (:func:`block_length`): four times the first lag whose
+autocorrelation falls below 0.1 (batches not much longer than that underestimate the variance),
+at most a quarter of the test set; 1 for independent samples. A block at that cap means the
+test samples' correlation outlasts a quarter of the test set (a drift along one sequence):
+the interval then rests on about four independent stretches, and the table's block column
+shows it.
 
 **Verdicts.** :func:`verdict` reads the (Holm-adjusted, for primary metrics) p-value and, where
 the paper reports the effect of the same comparison, compares the interval and the minimum
@@ -179,9 +183,10 @@ def _autocovariance(x: np.ndarray, max_lag: int) -> np.ndarray:
 
 
 def block_length(x, threshold: float = 0.1) -> int:
-    """The correlation length of consecutive samples ``x [samples]`` (or ``[seeds, samples]``:
-    the per-sample means over seeds): the first lag whose sample autocorrelation falls below
-    ``threshold``, within ``[1, samples / 4]``; 1 for independent samples."""
+    """The batch length for correlated consecutive samples ``x [samples]`` (or ``[seeds,
+    samples]``: the per-sample means over seeds): four times the first lag whose sample
+    autocorrelation falls below ``threshold``, at most a quarter of the samples; 1 for
+    independent samples (the first lag already below it)."""
     x = np.asarray(x, np.float64)
     if x.ndim == 2:
         x = x.mean(0)
@@ -191,31 +196,32 @@ def block_length(x, threshold: float = 0.1) -> int:
     if gam[0] == 0:
         return 1
     below = np.flatnonzero(gam[1:] / gam[0] < threshold)
-    return int(below[0]) + 1 if below.size else cap
-
-
-def _window(block: int) -> np.ndarray:
-    """The flat-top lag window ``w[0..2 * block - 2]``: 1 up to lag ``block - 1``, then linear."""
-    k = np.arange(2 * block - 1)
-    return np.clip((2 * block - 1 - k) / block, 0.0, 1.0)
+    lag = int(below[0]) + 1 if below.size else cap
+    return 1 if lag == 1 else min(4 * lag, cap)
 
 
 def long_run_variance(x, block: int) -> float:
-    """``n * var(mean(x))`` for ``x [samples]`` (or ``[rows, samples]``: the rows' lag windows
-    averaged) whose correlation dies out within ``block`` lags; never below zero."""
+    """``n * var(mean(x))`` for ``x [samples]`` (or ``[rows, samples]``, averaged over the rows)
+    by overlapping batch means of ``block`` consecutive samples (with the finite-sample
+    normalisation ``n * block / ((n - block) * (n - block + 1))``); ``block`` 1 is the sample
+    variance."""
     x = np.atleast_2d(np.asarray(x, np.float64))
     n = x.shape[1]
-    w = _window(block)[: n]
-    gam = _autocovariance(x, len(w) - 1)
-    raw = gam[0] + 2 * float(w[1:] @ gam[1:])
-    spent = (w[0] + 2 * w[1:].sum()) / n  # a centred autocovariance is low by about lambda / n at every lag
-    return max(raw, 0.0) / max(1.0 - spent, 0.25)
+    if block <= 1 or n < 2:
+        return float(np.mean(x.var(1, ddof=1))) if n > 1 else 0.0
+    csum = np.concatenate([np.zeros((x.shape[0], 1)), np.cumsum(x, 1)], 1)
+    means = (csum[:, block:] - csum[:, :-block]) / block  # every window of `block` consecutive samples
+    dev = means - x.mean(1, keepdims=True)
+    return float(np.mean((dev ** 2).sum(1))) * n * block / ((n - block) * (n - block + 1))
 
 
 def _window_df(n: int, block: int) -> float:
-    """The degrees of freedom of a lag-window variance estimate from ``n`` samples."""
-    w = _window(block)[: n]
-    return max(1.0, n / (w[0] ** 2 + 2 * float(w[1:] @ w[1:])) - 1.0)
+    """The degrees of freedom of the overlapping-batch-means variance from ``n`` samples: the
+    number of non-overlapping batches less one (overlapping batches hold somewhat more; the
+    lower count keeps the interval's coverage where the batch mean underestimates)."""
+    if block <= 1:
+        return max(1.0, n - 1.0)
+    return max(1.0, n / block - 1.0)
 
 
 def _half_width(var_seed_part: float, var_sample_part: float, df_seed: float, df_sample: float, q: float) -> float:

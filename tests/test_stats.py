@@ -142,17 +142,20 @@ def test_comparison_row_names_power_paper_block_and_role():
 def test_block_length_follows_the_autocorrelation():
     rng = np.random.default_rng(2)
     assert block_length(rng.normal(size=3000)) == 1
-    assert 9 <= block_length(_ar1(rng, (4000,), 0.8)) <= 13  # 0.8 ** k < 0.1 from k = 11
-    assert block_length(np.cumsum(rng.normal(size=40))) <= 10  # capped at samples / 4
+    assert 36 <= block_length(_ar1(rng, (4000,), 0.8)) <= 52  # 4 x the first lag below 0.1 (0.8 ** k < 0.1 from k = 11)
+    assert block_length(np.cumsum(rng.normal(size=40))) == 10  # a drift: capped at samples / 4
     assert block_length(np.ones(20)) == 1
 
 
 def test_long_run_variance_of_ar1():
-    """AR(1) with unit variance and phi 0.8: n var(mean) -> (1 + phi) / (1 - phi) = 9."""
+    """AR(1) with unit variance and phi 0.8: n var(mean) -> (1 + phi) / (1 - phi) = 9 (batch
+    means of 44 samples come within about 10 % of it); block 1 is the sample variance."""
     rng = np.random.default_rng(3)
     x = _ar1(rng, (40, 2000), 0.8)
     est = np.mean([long_run_variance(row, block_length(row)) for row in x])
     assert est == pytest.approx(9.0, rel=0.15)
+    x = rng.normal(size=50)
+    assert long_run_variance(x, 1) == pytest.approx(x.var(ddof=1))
 
 
 def test_design_carries_the_parts_to_more_seeds_and_samples():

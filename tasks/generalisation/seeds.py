@@ -132,7 +132,7 @@ def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespac
             " the primary metrics, unadjusted for the exploratory ones; detectable: found with 80 % power; the paper's"
             " effect and the detectable one relative to the baseline")
     base.mkdir(parents=True, exist_ok=True)
-    common.write_json(base / "metrics.json", {"seeds": seeds, "rows": rows,
+    common.write_json(base / "metrics.json", {"seeds": seeds, "world_seed": args.world_seed, "rows": rows,
                                               "per_seed": {str(s): {"rows": r["rows"], "results": r["results"]} for s, r in per_seed.items()}})
     (base / "table.md").write_text(head + "\n\n" + text + "\n")
     print("\n" + head)
