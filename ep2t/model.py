@@ -498,7 +498,10 @@ class EP2T(nn.Module):
         mask = batch.mask
         b, n, _ = pts.shape
         if n == 0:  # no event rows at all: nothing to aggregate (empty samples give zero grids)
-            return pts.new_zeros(b, 0, cfg.feature_dim), pts.new_zeros(b, 0)
+            # tied to the parameters with weight zero, so that a batch of empty samples trains:
+            # backward() gives zero gradients instead of "does not require grad"
+            tie = sum((q.reshape(-1)[:1].sum() for q in self.parameters() if q.requires_grad), pts.new_zeros(())) * 0
+            return pts.new_zeros(b, 0, cfg.feature_dim) + tie.to(pts.dtype), pts.new_zeros(b, 0) + tie.to(pts.dtype)
         if cfg.use_la_fp:
             centres = self.grid.coords(pts.device, pts.dtype)
             f_s, f_t, f_st = (la(pts, pol, mask, centres, impl) for la in self.la)

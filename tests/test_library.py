@@ -238,3 +238,46 @@ def test_the_config_is_frozen_and_names_bad_shapes():
                        (dict(centre_margin=(0.1,)), "centre_margin must be None or three floats")):
         with pytest.raises(ValueError, match=match):
             ep2t.EP2TConfig(**bad)
+
+
+def test_event_collate_takes_any_tuple_dicts_transform_outputs_and_sensor_size():
+    from ep2t.transforms import ToEventBatch
+
+    evs = [tonic_sample(np.random.default_rng(i), 10 + i, 4, 6) for i in range(3)]
+    want = EventBatch.from_tonic(evs, (6, 4, 2))
+    collate = EventCollate(sensor_size=(6, 4, 2))  # tonic's (W, H, P)
+    batch, label, meta = collate([(e, i, {"name": f"s{i}"}) for i, e in enumerate(evs)])
+    assert torch.equal(batch.events, want.events) and label.tolist() == [0, 1, 2] and meta["name"] == ["s0", "s1", "s2"]
+    out = collate([{"events": e, "label": i} for i, e in enumerate(evs)])
+    assert torch.equal(out["events"].events, want.events) and out["label"].tolist() == [0, 1, 2]
+    to_batch = ToEventBatch((6, 4, 2), max_events=32)
+    got, label = collate([(to_batch(e), i) for i, e in enumerate(evs)])  # a tonic transform's outputs
+    assert torch.equal(got.events, want.events) and torch.equal(got.mask, want.mask)
+    (single,) = collate([(e,) for e in evs[:1]])
+    assert single.batch_size == 1
+    with pytest.raises(ValueError, match="at 4x6; expected one sample at 5x6"):
+        EventCollate(5, 6)([to_batch(evs[0])])
+    with pytest.raises(ValueError, match="either height and width or sensor_size"):
+        EventCollate(4, 6, sensor_size=(6, 4, 2))
+    with pytest.raises(ValueError, match="same number of targets"):
+        collate([(evs[0], 1), (evs[1], 1, 2)])
+
+
+def test_event_collate_warns_on_float_seconds_in_microsecond_units_like_from_tonic():
+    ev = tonic_sample(np.random.default_rng(0), 20, 4, 4)
+    secs = np.stack([ev["x"], ev["y"], np.linspace(0.0, 0.05, 20), ev["p"]], 1)  # [N, 4], t in float seconds
+    with pytest.warns(UserWarning, match="if they are seconds pass time_unit='s'"):
+        EventCollate(4, 4)([secs])  # the default unit is tonic's microseconds
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        EventCollate(4, 4, time_unit="s")([secs])
+
+
+def test_ep2t_trains_on_a_batch_of_empty_samples():
+    """No event at all in the batch: a zero grid, and backward() gives zero gradients (no error)."""
+    model = ep2t.EP2T(ep2t.EP2TConfig(centres=(3, 3, 2), k=4))
+    empty = EventBatch(torch.zeros(2, 0, 4), torch.zeros(2, 0, dtype=torch.bool), 16, 16)
+    out = model(empty)
+    assert out.shape == (2, model.out_channels, 16, 16) and float(out.abs().sum()) == 0
+    out.sum().backward()
+    assert all(p.grad is not None and not p.grad.any() for p in model.parameters())
