@@ -278,6 +278,6 @@ def test_ep2t_trains_on_a_batch_of_empty_samples():
     model = ep2t.EP2T(ep2t.EP2TConfig(centres=(3, 3, 2), k=4))
     empty = EventBatch(torch.zeros(2, 0, 4), torch.zeros(2, 0, dtype=torch.bool), 16, 16)
     out = model(empty)
-    assert out.shape == (2, model.out_channels, 16, 16) and float(out.abs().sum()) == 0
+    assert out.shape == (2, model.out_channels, 16, 16) and not out.detach().any()
     out.sum().backward()
     assert all(p.grad is not None and not p.grad.any() for p in model.parameters())
