@@ -170,6 +170,29 @@ class EP2TConfig:
             # nothing is learned: the ablation "w/o LA+STA+FP" is plain E-Statistic
             put("tensorizers", tuple(t for t in self.tensorizers if t != "feature"))
 
+    @classmethod
+    def paper(cls, **overrides) -> "EP2TConfig":
+        """The paper's sizes (the default): 30x30x5 centres, K = 64; trained on 8192 events per
+        window. ``overrides`` replace fields (``EP2TConfig.paper(fp_k=None)``)."""
+        return cls(**overrides)
+
+    @classmethod
+    def fast(cls, **overrides) -> "EP2TConfig":
+        """A CPU-friendly size: 10x10x3 centres, K = 16; meant for about 2048 events per window
+        (sample them: ``ep2t.transforms.SampleEvents(2048)``). ``overrides`` replace fields.
+
+        Cost against :meth:`paper` on 2 CPU threads, B = 1, 256x256 (``python -m tasks.benchmark
+        ep2t [--train]`` with ``--centres 10 10 3 --k 16 --points 2048`` for this preset):
+
+        ===========================  =============  ==================  ======================
+        preset                       inference      train step          peak memory, train
+        ===========================  =============  ==================  ======================
+        ``paper()``, 8192 events     about 0.6-2 s  about 1.5-5.5 s     about +0.5 GB
+        ``fast()``, 2048 events      about 0.2 s    about 0.4 s         about +0.2 GB
+        ===========================  =============  ==================  ======================
+        """
+        return cls(**{"centres": (10, 10, 3), "k": 16, **overrides})
+
     @property
     def num_centres(self) -> int:
         nx, ny, nt = self.centres

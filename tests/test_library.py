@@ -281,3 +281,11 @@ def test_ep2t_trains_on_a_batch_of_empty_samples():
     assert out.shape == (2, model.out_channels, 16, 16) and not out.detach().any()
     out.sum().backward()
     assert all(p.grad is not None and not p.grad.any() for p in model.parameters())
+
+
+def test_named_presets():
+    paper, fast = ep2t.EP2TConfig.paper(), ep2t.EP2TConfig.fast()
+    assert paper == ep2t.EP2TConfig() and paper.centres == (30, 30, 5) and paper.k == 64  # the default is the paper's
+    assert fast.centres == (10, 10, 3) and fast.k == 16
+    assert ep2t.EP2TConfig.fast(k=8).k == 8 and ep2t.EP2TConfig.paper(fp_k=None).fp_k is None
+    assert ep2t.EP2T(fast).out_channels == ep2t.EP2T(ep2t.EP2TConfig.fast()).out_channels
