@@ -21,7 +21,7 @@ from .tensorize import (
     voxel_grid,
 )
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = [
     "EP2T",

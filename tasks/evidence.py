@@ -7,7 +7,8 @@ every seed's per-sample values and the few per-row fields the table reads, with 
 the commit, the data fingerprint, the machine and the CPU kernels, as
 ``results/evidence/NAME.json.gz``. ``python -m tasks evidence table`` recomputes every kept
 run's comparisons with :mod:`tasks.stats` (the same functions the runs print with) and writes
-``docs/evidence.md``; ``--check`` only says whether the committed file is current.
+``docs/evidence.md`` and the README's "results at a glance" (the primary comparisons);
+``--check`` only says whether both are current.
 """
 from __future__ import annotations
 
@@ -22,6 +23,8 @@ from typing import Dict, Iterator, List, Optional
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "evidence"
 DOC = ROOT / "docs" / "evidence.md"
+README = ROOT / "README.md"
+_MARKS = ("<!-- results:start -->", "<!-- results:end -->")
 # per-row fields the registration and generalisation tables read besides the per-sample values
 _KEEP = ("per_sample", "TE_median", "ep2t_frozen", "train_wall_s", "queries")
 
@@ -159,21 +162,44 @@ def document(paths: Optional[List[Path]] = None) -> str:
     return "\n".join(out)
 
 
+def glance(paths: Optional[List[Path]] = None) -> str:
+    """The README's "results at a glance": every kept run's primary comparisons against the
+    paper's headline alternative (E-Statistic in registration, the baseline elsewhere), one line each."""
+    paths = sorted(RESULTS.glob("*.json.gz")) if paths is None else paths
+    lines = ["| run | comparison | metric | B - A [95 % CI] | detectable (80 %) | paper | verdict |", "|" + "---|" * 7]
+    for path in paths:
+        rec = load(path)
+        for r in comparisons(rec):
+            headline = rec["kind"] != "registration" or r["comparison"].endswith("vs E-Statistic")
+            if r["role"].startswith("primary") and headline:
+                lines.append(f"| {rec['name']} | {r['comparison']} | {r['metric']} | {r['difference [95 % CI]']} |"
+                             f" {r['detectable (80 %)']} | {r['paper']} | {r['verdict']} |")
+    return "\n".join(lines) if len(lines) > 2 else "(no kept run yet)"
+
+
+def readme_text(readme: str) -> str:
+    """``readme`` with its results block replaced by :func:`glance`."""
+    start, end = readme.index(_MARKS[0]), readme.index(_MARKS[1])
+    return readme[: start + len(_MARKS[0])] + "\n" + glance() + "\n" + readme[end:]
+
+
 def run(args: argparse.Namespace) -> None:
     if args.action == "add":
         dest = keep(Path(args.dir), args.name, args.command, args.commit, args.world_seed)
         print(f"written: {dest} ({dest.stat().st_size / 1024:.0f} kB)")
         return
-    text = document()
+    text, readme = document(), readme_text(README.read_text())
     if args.check:
-        if not DOC.exists() or DOC.read_text() != text:
-            raise SystemExit(f"{DOC} is not current: run python -m tasks evidence table")
-        print(f"{DOC} is current")
+        stale = [str(p) for p, want in ((DOC, text), (README, readme)) if not p.exists() or p.read_text() != want]
+        if stale:
+            raise SystemExit(f"not current: {', '.join(stale)}; run python -m tasks evidence table")
+        print(f"{DOC} and {README}'s results are current")
         return
     DOC.parent.mkdir(parents=True, exist_ok=True)
     DOC.write_text(text)
+    README.write_text(readme)
     print(text)
-    print(f"written: {DOC}")
+    print(f"written: {DOC}, {README} (results at a glance)")
 
 
 def add_parser(sub) -> None:

@@ -57,6 +57,9 @@ def test_keep_refuses_one_seed_and_odd_names(tmp_path, monkeypatch):
         evidence.keep(tmp_path / "two", "../escape", "cmd")
 
 
-def test_the_committed_evidence_document_is_current():
-    """docs/evidence.md is what ``python -m tasks evidence table`` writes from results/evidence."""
+def test_the_committed_evidence_documents_are_current():
+    """docs/evidence.md and the README's results are what ``python -m tasks evidence table``
+    writes from results/evidence."""
     assert evidence.DOC.read_text() == evidence.document()
+    assert evidence.README.read_text() == evidence.readme_text(evidence.README.read_text())
+    assert "| registration-lcd-w12 |" in evidence.glance()
