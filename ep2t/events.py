@@ -21,6 +21,7 @@ the constructors that take Python lists of samples.
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 from typing import Any, List, Mapping, Optional, Sequence, Tuple, Union
 
@@ -43,6 +44,9 @@ _TIME_SCALE = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _POLARITY_MODES = ("auto", "01", "pm1", "bool")
 # share of distinct neighbouring stamps that may merge in the float32 cast (see _relative_time)
 _MAX_MERGED = 0.05
+# coarsest float32 input step accepted (seconds): float32 seconds are exact to it up to 8192 s,
+# float32 microseconds up to about 8.6e9 us
+_FLOAT32_INPUT_STEP = 1e-3
 
 
 # --------------------------------------------------------------------------------------
@@ -126,12 +130,23 @@ def _relative_time(t: Tensor, t0: Optional[float], time_unit: str, where: str, s
     if t.dtype in (torch.float16, torch.bfloat16):
         raise ValueError(f"{where}: timestamps are {t.dtype}, which resolves only 8-11 bits (0.5 s steps at 1000 s); "
                          "pass float64 seconds or int64 ticks")
+    if t0 is not None and not math.isfinite(float(t0)):
+        raise ValueError(f"{where}: t0={t0!r} is not a finite window start; pass the window's first stamp (or None)")
     wide = t.to(torch.float64) if t.is_floating_point() else t.to(torch.int64)
     if wide.is_floating_point() and not torch.isfinite(wide).all():
         raise ValueError(f"{where}: timestamps contain NaN or inf; drop those events first")
     if wide.numel() == 0:
         return wide.to(torch.float32)
     lo, hi = wide.min(), wide.max()
+    if t.dtype == torch.float32 and wide.numel() > 1:
+        # float32 input resolves absolute stamps coarsely before any subtraction: at 1.7e9 s its
+        # step is 128 s, so a 50 ms window arrives as one repeated value that no later check sees
+        top = max(abs(float(lo)), abs(float(hi)))
+        step = float(np.spacing(np.float32(top))) * scale
+        if step > _FLOAT32_INPUT_STEP:
+            raise ValueError(f"{where}: float32 timestamps near {top:g} {time_unit} resolve only {step:g} s steps, so events "
+                             f"closer than that already share a stamp; pass the stamps as float64 or int64 ticks "
+                             "(or relative to the window start)")
     if wide.is_floating_point():
         start = float(lo) if t0 is None else float(t0)
         rel = (wide - start) * scale

@@ -385,7 +385,6 @@ class Comparison:
     paper_relative: Optional[float] = None
     primary: bool = False
     higher_is_better: bool = True
-    parts: Dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def paper_absolute(self) -> Optional[float]:
@@ -435,8 +434,7 @@ def compare(a, b, higher_is_better: bool = True, block: Optional[int] = None, le
     auto = "one training seed: the interval covers test-sample variation only" if iv["seeds"] == 1 else ""
     c = Comparison(mean_sd(a), mean_sd(b), iv["diff"], iv["lo"], iv["hi"], level, "", note if note is not None else auto,
                    se=iv["se"], p=iv["p"], block=iv["block"], detectable=detectable_effect(iv, 1 - level),
-                   paper_relative=paper, primary=primary, higher_is_better=higher_is_better,
-                   parts={k: iv[k] for k in ("var_seed", "lambda_c", "lambda_e", "seeds", "samples", "df_sample", "block")})
+                   paper_relative=paper, primary=primary, higher_is_better=higher_is_better)
     c.decide()
     return c
 

@@ -238,3 +238,20 @@ def test_downsample_sum_pools_the_count_image(rng):
     assert b.downsample(1) is b
     with pytest.raises(ValueError, match="positive int"):
         b.downsample(0)
+
+
+def test_float32_absolute_stamps_and_a_non_finite_t0_are_refused():
+    """float32 stamps of 1.7e9 s arrive as one repeated value (float32's step there is 128 s):
+    refused before they collapse to t = 0; a NaN or infinite window start is refused too."""
+    n = 50
+    t = 1.7e9 + np.sort(np.random.default_rng(0).random(n)) * 0.05
+    ev = np.stack([np.zeros(n), np.zeros(n), t, np.ones(n)], 1)
+    with pytest.raises(ValueError, match="float32 timestamps near 1.7e\\+09 s resolve only 128 s steps"):
+        EventBatch.from_array(ev.astype(np.float32), 4, 4)
+    assert float(EventBatch.from_array(ev, 4, 4).t.max()) == pytest.approx(t[-1] - t[0], abs=1e-6)  # float64 is fine
+    rel = ev.copy()
+    rel[:, 2] -= t[0]
+    assert float(EventBatch.from_array(rel.astype(np.float32), 4, 4).t.max()) > 0  # relative float32 seconds are fine
+    for bad in (float("nan"), float("-inf")):
+        with pytest.raises(ValueError, match="not a finite window start"):
+            EventBatch.from_array(ev, 4, 4, t0=bad)
