@@ -21,7 +21,8 @@ import sys
 from typing import List, Optional
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of every ``python -m tasks`` command (parsing only: no work)."""
     parser = argparse.ArgumentParser(prog="python -m tasks", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -53,7 +54,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     add_kernel_trace(sub)
     add_power(sub)
     add_evidence(sub)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
     from .contention import decision
     from .malloc import keep_freed_memory
 

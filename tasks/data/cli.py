@@ -18,6 +18,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from ..argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
 from ..progress import progress
 
 DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
@@ -201,17 +202,17 @@ def add_parser(sub) -> None:
     p.add_argument("--data", type=Path, required=True, help="folder of <seq>_data.hdf5 / <seq>_gt.hdf5 / camchain*.yaml")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--split", action="append", default=None, help="NAME=seq1,seq2 (repeatable)")
-    p.add_argument("--fen", type=int, default=20000)
-    p.add_argument("--points", type=int, default=4096)
-    p.add_argument("--crop", type=int, default=256)
-    p.add_argument("--max-windows", type=int, default=0, help="per sequence, evenly spread (0 = all)")
-    p.add_argument("--voxel", type=float, default=0.05, help="map voxel size in metres")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--refractory-ms", type=float, default=0.0,
+    p.add_argument("--fen", type=positive_int, default=20000)
+    p.add_argument("--points", type=positive_int, default=4096)
+    p.add_argument("--crop", type=positive_int, default=256)
+    p.add_argument("--max-windows", type=nonnegative_int, default=0, help="per sequence, evenly spread (0 = all)")
+    p.add_argument("--voxel", type=positive_float, default=0.05, help="map voxel size in metres")
+    p.add_argument("--seed", type=nonnegative_int, default=0)
+    p.add_argument("--refractory-ms", type=nonnegative_float, default=0.0,
                    help="per-pixel refractory filter on every stream before windowing, in ms (0 = off; the synthetic benchmark uses 1)")
 
-    p.add_argument("--scene-radius", type=float, default=6.0, help="DeepI2P scene points: the map within this many metres of the position prior")
-    p.add_argument("--workers", type=int, default=0,
+    p.add_argument("--scene-radius", type=positive_float, default=6.0, help="DeepI2P scene points: the map within this many metres of the position prior")
+    p.add_argument("--workers", type=nonnegative_int, default=0,
                    help="splits built at a time, in worker processes (0 = one per core, at most one per split; 1 = in this "
                         "process); the caches are the same bits whatever the count")
 

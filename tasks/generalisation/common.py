@@ -33,6 +33,8 @@ import torch
 
 from adapters.seeding import init_digest, seeded
 
+from ..argtypes import nonnegative_int, positive_int
+
 PRESETS = ("cpu", "tiny", "paper")
 
 
@@ -93,21 +95,21 @@ def add_common_args(p: argparse.ArgumentParser, models: Sequence[str], datasets:
     p.add_argument("--preset", choices=PRESETS, default=D["preset"],
                    help="cpu: minutes on 2 cores (labelled in outputs); tiny: tests; paper: the paper's sizes (GPU)")
     p.add_argument("--config", type=Path, default=D["config"], help="JSON file of preset overrides (keys as in config.json)")
-    p.add_argument("--epochs", type=int, default=D["epochs"])
-    p.add_argument("--batch", type=int, default=D["batch"], help="global batch (split over torchrun processes)")
-    p.add_argument("--seed", type=int, default=D["seed"], help="training seed (initialisation, data order, augmentation)")
+    p.add_argument("--epochs", type=positive_int, default=D["epochs"])
+    p.add_argument("--batch", type=positive_int, default=D["batch"], help="global batch (split over torchrun processes)")
+    p.add_argument("--seed", type=nonnegative_int, default=D["seed"], help="training seed (initialisation, data order, augmentation)")
     p.add_argument("--seeds", default=D["seeds"], help="several training seeds (0,1,2 or 0-2): mean +- sd, paired CI and verdict per metric")
-    p.add_argument("--world-seed", type=int, default=D["world_seed"], help="the synthetic data's seed (fixed across training seeds)")
+    p.add_argument("--world-seed", type=nonnegative_int, default=D["world_seed"], help="the synthetic data's seed (fixed across training seeds)")
     p.add_argument("--amp", choices=["off", "bf16", "fp16"], default=D["amp"], help="autocast (bf16 on CPU, fp16/bf16 on CUDA)")
     p.add_argument("--sync-bn", action="store_true", default=D["sync_bn"], help="SyncBatchNorm under torchrun (CUDA)")
     p.add_argument("--device", default=D["device"])
-    p.add_argument("--threads", type=int, default=D["threads"],
+    p.add_argument("--threads", type=positive_int, default=D["threads"],
                    help=f"torch threads per variant on a CPU (default {VARIANT_THREADS}, whatever the core count: training's "
                         "last bits depend on it, so a table reproduces only at the same count; another count is part of the run key)")
-    p.add_argument("--workers", type=int, default=D["workers"],
+    p.add_argument("--workers", type=positive_int, default=D["workers"],
                    help="variants trained side by side in worker processes (default: as many as the cores hold at --threads "
                         "each, at most 2; 1 on a GPU): the numbers are the same for any count")
-    p.add_argument("--ckpt-every", type=int, default=D["ckpt_every"], help="also checkpoint every N steps (default: each epoch)")
+    p.add_argument("--ckpt-every", type=nonnegative_int, default=D["ckpt_every"], help="also checkpoint every N steps (default: each epoch)")
     p.add_argument("--out", type=Path, default=D["out"], help="output folder (default runs/<experiment>/<dataset>-<model>-<preset>)")
     p.add_argument("--work", type=Path, default=D["work"], help="where synthetic data is generated and reused")
 

@@ -38,6 +38,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from ..argtypes import nonnegative_int, positive_float
 from .. import isa
 from ..malloc import keep_freed_memory
 from ..progress import PlainProgress, progress
@@ -333,11 +334,11 @@ def add_parser(sub) -> None:
     p = sub.add_parser("synth", help="generate synthetic data in the real dataset layouts")
     p.add_argument("--preset", choices=PRESETS, default="e2p")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--tiny", action="store_true", help="a seconds-long miniature (for tests)")
-    p.add_argument("--duration", type=float, default=None, help="seconds per sequence (default: the preset's)")
-    p.add_argument("--attempt", type=int, default=0, help="e2p only: redraw the flights' paths in the same room (0: the seed's own)")
-    p.add_argument("--workers", type=int, default=0,
+    p.add_argument("--duration", type=positive_float, default=None, help="seconds per sequence (default: the preset's)")
+    p.add_argument("--attempt", type=nonnegative_int, default=0, help="e2p only: redraw the flights' paths in the same room (0: the seed's own)")
+    p.add_argument("--workers", type=nonnegative_int, default=0,
                    help="sequences recorded at a time, each in a process (default 0: two on 2 cores, one per two cores on more; "
                         "1: one after the other, in this process); the files do not depend on it")
     p.set_defaults(fn=lambda a: run_preset(a.preset, a.out, a.seed, a.tiny, a.duration, a.attempt, a.workers))

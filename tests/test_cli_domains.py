@@ -1,0 +1,40 @@
+"""Numeric flags have domains checked when the command line is parsed: one line, before any work."""
+from __future__ import annotations
+
+import pytest
+
+from tasks.__main__ import build_parser
+
+CASES = [
+    (["registration", "--epochs", "-1"], "--epochs: -1 is below 1"),
+    (["registration", "--epochs", "0"], "--epochs: 0 is below 1"),
+    (["registration", "--workers", "0"], "--workers: 0 is below 1"),
+    (["registration", "--min-oracle", "2"], "--min-oracle: 2 is outside [0, 1]"),
+    (["registration", "--world-seed", "-5"], "--seed/--world-seed: -5 is negative"),
+    (["flow", "train", "--batch", "0"], "--batch: 0 is below 1"),
+    (["flow", "train", "--batch", "a"], "--batch: 'a' is not an integer"),
+    (["reconstruction", "train", "--ckpt-every", "-1"], "--ckpt-every: -1 is negative"),
+    (["recognition", "train", "--world-seed", "-1"], "--world-seed: -1 is negative"),
+    (["synth", "--preset", "e2p", "--out", "x", "--duration", "0"], "--duration: 0 is not above 0"),
+    (["e2p-build", "--data", "d", "--out", "o", "--fen", "0"], "--fen: 0 is below 1"),
+    (["e2p-build", "--data", "d", "--out", "o", "--crop", "0"], "--crop: 0 is below 1"),
+    (["e2p-build", "--data", "d", "--out", "o", "--voxel", "-1"], "--voxel: -1 is not above 0"),
+    (["e2p-build", "--data", "d", "--out", "o", "--points", "0"], "--points: 0 is below 1"),
+    (["e2p-build", "--data", "d", "--out", "o", "--refractory-ms", "-1"], "--refractory-ms: -1 is negative"),
+    (["e2p-build", "--data", "d", "--out", "o", "--workers", "-1"], "--workers: -1 is negative"),
+    (["e2p-build", "--data", "d", "--out", "o", "--voxel", "nan"], "--voxel: 'nan' is not finite"),
+]
+
+
+@pytest.mark.parametrize("argv,message", CASES, ids=[" ".join(c[0]) for c in CASES])
+def test_a_bad_value_stops_the_parser(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_good_values_parse():
+    args = build_parser().parse_args(["registration", "--epochs", "3", "--min-oracle", "0.5", "--world-seed", "0"])
+    assert (args.epochs, args.min_oracle, args.seed) == (3, 0.5, 0)
