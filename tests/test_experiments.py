@@ -551,8 +551,9 @@ def test_pair_numbers_do_not_depend_on_the_callers_thread_count(work, tmp_path, 
     one = _run(["flow", "train", "--model", "evflownet", "--ep2t", "--threads", "1"], work, out)
     assert one["results"]["ep2t"]["torch_threads"] == 1 and one["results"]["ep2t"]["run_key"]["threads"] == 1
     assert set(one["results"]) == {"ep2t"} and "threads: stored None vs now 1" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="--threads 0: give a positive number"):
+    with pytest.raises(SystemExit):  # refused when parsed, before any work
         _run(["flow", "train", "--model", "evflownet", "--threads", "0"], work, tmp_path / "t0")
+    assert "--threads: 0 is below 1" in capsys.readouterr().err
 
 
 def test_pair_variants_side_by_side_give_the_numbers_of_one_after_the_other(work, tmp_path, capsys):
@@ -571,8 +572,10 @@ def test_pair_variants_side_by_side_give_the_numbers_of_one_after_the_other(work
     b = _run(["reconstruction", "train", "--model", "bteb", *opts, "--workers", "2"], work, tmp_path / "b")
     assert b["train"]["ep2t/flow"]["steps_this_run"] == 0 < b["train"]["baseline/flow"]["steps_this_run"]
     assert b["train"]["ep2t/recon"]["steps_this_run"] > 0
-    with pytest.raises(SystemExit, match="--workers 0: give a positive number"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # refused when parsed, before any work
         _run(["flow", "train", "--model", "evflownet", "--workers", "0"], work, tmp_path / "w0")
+    assert "--workers: 0 is below 1" in capsys.readouterr().err
 
 
 def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):
