@@ -39,6 +39,7 @@ from typing import Any, Callable, ContextManager, Dict, List, Optional
 
 from torch import nn
 
+from . import outlock
 from .checkpoint import CheckpointError, load_checkpoint
 from .engine import Dist, EngineConfig, TaskSpec, fit
 from .parallel import pinned_threads
@@ -228,6 +229,8 @@ def run(exp: Experiment, workers: int = 1) -> Dict[str, Any]:
     worker processes; returns ``exp.report``'s value on rank 0 and ``{}`` on the other ranks."""
     dist = exp.dist
     threads = exp.thread_pin()
+    if dist.main and getattr(exp, "out", None) is not None:
+        outlock.hold(exp.out, f"python -m tasks {exp.name}")  # one run per output folder
     try:
         if workers > 1 and not dist.distributed and exp.factory() is not None:
             from .parallel import run_parallel
@@ -245,3 +248,5 @@ def run(exp: Experiment, workers: int = 1) -> Dict[str, Any]:
         raise SystemExit(str(e)) from None
     finally:
         dist.close()
+        if getattr(exp, "out", None) is not None:
+            outlock.release(exp.out)  # the folder is free for the next run (resume, eval)

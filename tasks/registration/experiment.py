@@ -30,7 +30,7 @@ from torch import nn
 
 from adapters.geometry import pose_errors
 
-from .. import contention, isa
+from .. import contention, isa, outlock
 from ..data.e2p import E2PDataset, map_from_scans
 from ..data.mvsec import MVSECSequence
 from ..checkpoint import load_checkpoint
@@ -94,6 +94,8 @@ class RegistrationExperiment(Experiment):
             raise SystemExit("under torchrun pass --out DIR (every process must use the same folder)")
         self.out = out = Path(args.out) if args.out else Path("runs/registration") / time.strftime("%Y%m%d-%H%M%S")
         out.mkdir(parents=True, exist_ok=True)
+        if dist.main and not worker:  # claimed before the world is generated: a second run stops at once
+            outlock.hold(out, "python -m tasks registration")
         self.t_start = time.perf_counter()
         self.world = world = None
         if args.data:
