@@ -34,6 +34,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import numbers
+import os
+import zipfile
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -49,6 +51,20 @@ from .tensorize import EStatistic, feature_image, normalized_time
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
 
 TENSORIZERS = ("feature", "stack", "voxel", "count", "time")
+def _check_crc(path) -> None:
+    """Refuse a saved file whose zip members fail their CRC-32 (``torch.load`` does not check
+    them: a flipped byte inside a weight would load as a changed tensor)."""
+    if not isinstance(path, (str, os.PathLike)) or not os.path.isfile(path) or not zipfile.is_zipfile(path):
+        return  # a missing or non-zip file gets torch.load's own error below
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise ValueError(f"{path}: the EP2T file is truncated or corrupt ({e}); save it again with EP2T.save") from None
+    if bad is not None:
+        raise ValueError(f"{path}: the EP2T file is corrupt (CRC mismatch in {bad!r}); save it again with EP2T.save")
+
+
 def _check_ints(name: str, value, length: Optional[int], form: str) -> None:
     """Refuse a config field that is not a tuple of positive ints (of ``length``, if given)."""
     ok = isinstance(value, (tuple, list)) and len(value) > 0 and (length is None or len(value) == length)
@@ -568,6 +584,7 @@ class EP2T(nn.Module):
         Raises ``FileNotFoundError`` or ``ValueError`` (unreadable file, no config, weights
         that do not fit the config).
         """
+        _check_crc(path)
         try:
             blob = torch.load(path, map_location=map_location, weights_only=True)
         except FileNotFoundError:

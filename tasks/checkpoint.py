@@ -41,6 +41,20 @@ def verify_zip(path: Path) -> None:
                               "or restore a copy")
 
 
+def load_weights(path: Path) -> Any:
+    """A weights file written by :func:`save_atomic` (a best epoch's state dicts), its CRC-32s
+    checked first: a flipped byte is :class:`CheckpointError`, never a silently changed tensor."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: weights file missing; rerun the training that writes it")
+    verify_zip(path)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a whole zip whose content torch cannot read
+        raise CheckpointError(f"{path}: weights file unreadable ({type(e).__name__}: {str(e)[:120]}); "
+                              "delete it and rerun the training that writes it") from None
+
+
 def load_checkpoint(path: Path) -> Dict[str, Any]:
     """Load a checkpoint written by :func:`save_atomic`; a damaged file raises :class:`CheckpointError`."""
     path = Path(path)

@@ -25,6 +25,7 @@ from torch import nn
 
 from .. import contention, isa
 from ..best_epoch import BestEpoch
+from ..checkpoint import load_weights
 from ..engine import Dist, TaskSpec, planned_steps
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
@@ -303,7 +304,7 @@ class PairExperiment(Experiment):
     def select(self, variant: str, models: Dict[str, nn.Module]) -> None:
         best = self._best(self.out / variant)
         if best.chosen() is not None:
-            state = torch.load(best.weights, map_location="cpu", weights_only=True)
+            state = load_weights(best.weights)
             for k, sd in state.items():
                 models[k].load_state_dict(sd)
 

@@ -33,7 +33,7 @@ from adapters.geometry import pose_errors
 from .. import contention, isa, outlock
 from ..data.e2p import E2PDataset, map_from_scans
 from ..data.mvsec import MVSECSequence
-from ..checkpoint import load_checkpoint
+from ..checkpoint import load_checkpoint, load_weights
 from ..engine import Dist, EngineConfig, TaskSpec
 from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
@@ -191,7 +191,7 @@ class RegistrationExperiment(Experiment):
         model = LCDModel("ep2t", self.prof, self.tseed)
         best = self.out / "ep2t.best.pt"
         if self.val and best.exists():
-            model.load_state_dict(torch.load(best, map_location="cpu", weights_only=True))
+            model.load_state_dict(load_weights(best))
         else:
             model.load_state_dict(load_checkpoint(self.out / "ep2t.ckpt")["models"]["lcd"])
         return model.eval().ep2t

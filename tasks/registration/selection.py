@@ -27,6 +27,7 @@ from torch import nn
 from adapters.deepi2p import deepi2p_loss
 
 from ..best_epoch import BestEpoch
+from ..checkpoint import load_weights
 from ..engine import _to_device
 from ..metrics import roc_auc
 from .lcd import LCDModel, _Split, describe
@@ -91,7 +92,7 @@ class EpochSelection:
         """Load the chosen weights into the model; returns the record (``None``: nothing chosen)."""
         rec = self.chosen()
         if rec is not None:
-            self.model.load_state_dict(torch.load(self.weights, map_location="cpu", weights_only=True))
+            self.model.load_state_dict(load_weights(self.weights))
         return rec
 
 
