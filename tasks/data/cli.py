@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 import uuid
 from pathlib import Path
@@ -197,6 +198,45 @@ def _start_rebuild(out: Path) -> None:
                 f.unlink(missing_ok=True)
 
 
+_PLAIN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def parse_splits(items: List[str]) -> Dict[str, List[str]]:
+    """``["NAME=seq1,seq2", ...]`` -> ``{NAME: [seq1, seq2]}``; a split name becomes a file
+    name in ``--out``, so it must be a plain name, and every split must name a sequence."""
+    splits: Dict[str, List[str]] = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--split {item!r}: expected NAME=seq1,seq2")
+        name, seqs = item.split("=", 1)
+        if not _PLAIN.fullmatch(name) or ".." in name:
+            raise SystemExit(f"--split {item!r}: the split name {name!r} must be a plain file name (letters, digits, '_', '.', "
+                             "'-'; not starting with '.' or '-')")
+        splits[name] = [x for x in seqs.split(",") if x]
+        if not splits[name]:
+            raise SystemExit(f"--split {item!r}: names no sequence; expected NAME=seq1,seq2")
+    return splits
+
+
+def check_out(data: Path, out: Path) -> None:
+    """``--out`` must be a folder of its own: not the dataset, not inside it (the build would
+    rewrite the dataset's files), not holding it."""
+    d, o = Path(data).resolve(), Path(out).resolve()
+    if o == d or d in o.parents or o in d.parents:
+        raise SystemExit(f"--out {out} and --data {data} overlap: the caches must go to a folder outside the dataset "
+                         "(e.g. a sibling folder)")
+    manifest = Path(out) / "manifest.json"
+    if manifest.exists():
+        try:
+            old = json.loads(manifest.read_text())
+            ours = isinstance(old, dict) and "build_id" in old and "splits" in old  # what build() writes
+        except (OSError, ValueError):
+            ours = False
+        if not ours:
+            raise SystemExit(f"{manifest}: not a manifest that e2p-build wrote; it will not rewrite a file it did not "
+                             "create: pass another --out")
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("e2p-build", help="build E2P caches (FEN windows, crops, frames, frustum map points)")
     p.add_argument("--data", type=Path, required=True, help="folder of <seq>_data.hdf5 / <seq>_gt.hdf5 / camchain*.yaml")
@@ -217,14 +257,8 @@ def add_parser(sub) -> None:
                         "process); the caches are the same bits whatever the count")
 
     def run(a):
-        splits = DEFAULT_SPLITS
-        if a.split:
-            splits = {}
-            for s in a.split:
-                if "=" not in s:
-                    raise SystemExit(f"--split {s!r}: expected NAME=seq1,seq2")
-                k, v = s.split("=", 1)
-                splits[k] = [x for x in v.split(",") if x]
+        splits = parse_splits(a.split) if a.split else DEFAULT_SPLITS
+        check_out(a.data, a.out)
         build(a.data, a.out, splits, a.fen, a.points, a.max_windows, a.seed, a.voxel, a.crop, refractory=a.refractory_ms / 1e3,
               scene_radius=a.scene_radius, workers=a.workers)
 
