@@ -70,7 +70,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         from .benchmark import main as bench_main
 
         return bench_main(args.rest)
-    args.fn(args)
+    from .checkpoint import CheckpointError
+
+    try:
+        args.fn(args)
+    except CheckpointError as e:  # a damaged state file: its message says which and how to recover
+        raise SystemExit(str(e)) from None
     return 0
 
 

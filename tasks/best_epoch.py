@@ -19,7 +19,7 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional
 
-from .checkpoint import save_atomic
+from .checkpoint import read_json, save_atomic
 
 __all__ = ["BestEpoch"]
 
@@ -82,4 +82,4 @@ class BestEpoch:
         """The kept record (``None`` before the first validation, or when either file is missing)."""
         if not (self.record.exists() and self.weights.exists()):
             return None
-        return json.loads(self.record.read_text())
+        return read_json(self.record, "best-epoch record")

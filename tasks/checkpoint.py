@@ -3,7 +3,10 @@ half of one), checked on load (a truncated file or a flipped byte is a clear err
 half-loaded model). Used by :mod:`tasks.engine` and by the experiments' best-epoch files."""
 from __future__ import annotations
 
+import errno
+import json
 import os
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Any, Dict
@@ -16,15 +19,47 @@ class CheckpointError(RuntimeError):
 
 
 def save_atomic(obj: Any, path: Path) -> None:
-    """``torch.save`` to ``path.partial``, fsync, rename: a crash never leaves half a file."""
+    """``torch.save`` to ``path.partial``, fsync, rename: a crash never leaves half a file; a
+    failed write (a full disk) removes the partial file and says why (:func:`write_failed`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+    except (OSError, RuntimeError) as e:  # torch reports a short write as RuntimeError ("unexpected pos ...")
+        raise write_failed(path, tmp, e) from None
     os.replace(tmp, path)
+
+
+def write_failed(path: Path, tmp: Path, err: BaseException) -> OSError:
+    """The error for a write of ``path`` (through ``tmp``) that failed with ``err``: ``tmp``
+    removed, the previous ``path`` untouched, and a full disk named as such."""
+    tmp.unlink(missing_ok=True)
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        free = -1
+    full = (isinstance(err, OSError) and err.errno == errno.ENOSPC) or 0 <= free < 64 * 2 ** 20
+    if full:
+        return OSError(errno.ENOSPC, f"{path}: no space left on the device ({max(free, 0) / 2 ** 20:.0f} MiB free); the "
+                                     "previous file is intact and the partial one removed: free some space, then rerun "
+                                     "(training resumes from the last checkpoint)")
+    return OSError(getattr(err, "errno", None) or errno.EIO, f"{path}: writing failed ({type(err).__name__}: "
+                                                             f"{str(err)[:200]}); the previous file is intact")
+
+
+def read_json(path: Path, what: str = "state file") -> Any:
+    """A JSON file the runs write (best epoch, metrics, manifests); a corrupt one names itself
+    and how to recover instead of a bare ``JSONDecodeError``."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path}: this {what} is corrupt ({type(e).__name__}: {str(e)[:100]}); delete it (and the "
+                              "files written with it) to recompute it, or restore a copy") from None
 
 
 def verify_zip(path: Path) -> None:

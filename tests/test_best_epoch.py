@@ -60,3 +60,43 @@ def test_a_tie_is_broken_by_the_lower_second_score(tmp_path):
     plain = BestEpoch(tmp_path / "p.pt", tmp_path / "p.json", "accuracy", higher=True, ties_to_later=False)
     with pytest.raises(ValueError, match="tie_metric"):
         plain.offer(0, 1.0, lambda: {"w": torch.zeros(1)}, tie=0.5)
+
+
+def test_a_full_disk_says_so_and_leaves_no_partial_file(tmp_path, monkeypatch):
+    """A short write (torch reports it as RuntimeError "unexpected pos ...") on a full disk: an
+    OSError naming the file and the free space, the partial file removed, the old file intact."""
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    import torch
+
+    from tasks.checkpoint import save_atomic
+
+    path = tmp_path / "last.ckpt"
+    save_atomic({"a": torch.zeros(3)}, path)
+    before = path.read_bytes()
+
+    def short_write(obj, f):
+        f.write(b"half a file")
+        raise RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 3137536 vs 3137428")
+
+    monkeypatch.setattr(torch, "save", short_write)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: namedtuple("u", "total used free")(10 ** 9, 10 ** 9, 1024))
+    with pytest.raises(OSError, match="no space left on the device") as e:
+        save_atomic({"a": torch.ones(3)}, path)
+    assert e.value.errno == errno.ENOSPC
+    assert path.read_bytes() == before and not (tmp_path / "last.ckpt.partial").exists()
+
+
+def test_a_corrupt_best_epoch_record_names_itself(tmp_path):
+    import torch
+
+    from tasks.best_epoch import BestEpoch
+    from tasks.checkpoint import CheckpointError
+
+    best = BestEpoch(tmp_path / "best.pt", tmp_path / "best.json", "acc", True, ties_to_later=False)
+    best.offer(0, 0.5, lambda: {"w": torch.zeros(1)})
+    (tmp_path / "best.json").write_text('{"metric": "acc", "val')
+    with pytest.raises(CheckpointError, match="best.json: this best-epoch record is corrupt .*delete it"):
+        best.chosen()

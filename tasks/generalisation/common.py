@@ -34,6 +34,7 @@ import torch
 from adapters.seeding import init_digest, seeded
 
 from ..argtypes import nonnegative_int, positive_int
+from ..checkpoint import write_failed
 
 PRESETS = ("cpu", "tiny", "paper")
 
@@ -207,9 +208,13 @@ def out_dir(args: argparse.Namespace, experiment: str) -> Path:
 
 
 def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as JSON, atomically (a full disk says so and leaves no partial file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, default=str))
+    except OSError as e:
+        raise write_failed(path, tmp, e) from None
     os.replace(tmp, path)
 
 

@@ -25,7 +25,7 @@ from torch import nn
 
 from .. import contention, isa
 from ..best_epoch import BestEpoch
-from ..checkpoint import load_weights
+from ..checkpoint import load_weights, read_json
 from ..engine import Dist, TaskSpec, planned_steps
 from ..experiment import Experiment, Stage, VariantRun
 from ..experiment import run as run_experiment
@@ -339,7 +339,7 @@ class PairExperiment(Experiment):
         head = (f"{self.name}: {args.model} on {args.dataset} ({label}); seed {args.seed}; {time.perf_counter() - self.t_start:.0f} s"
                 + (f"; data fingerprint {fp}" if fp else ""))
         common.write_json(out / "config.json", {"experiment": self.name, "args": vars(args), "cfg": dataclasses.asdict(cfg)})
-        prev = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+        prev = read_json(out / "metrics.json", "metrics file") if (out / "metrics.json").exists() else {}
         merged = merge_results(prev.get("results", {}), results, self.key())
         common.write_json(out / "metrics.json", {"results": merged, "rows": self.rows(merged), "train": train_info, "label": label})
         (out / "table.md").write_text(head + "\n\n" + common.table3(self.rows(merged)) + "\n")

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 from typing import Dict, Iterator, List
 
+from ..checkpoint import read_json
 from . import common, flow, recognition, reconstruction, seeds
 from .seeds import run_seeds
 
@@ -94,7 +95,7 @@ class WallLog:
 
     def __init__(self, dest: Path) -> None:
         self.path = Path(dest) / "wall.json"
-        self.parts: Dict[str, List[Dict]] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.parts: Dict[str, List[Dict]] = read_json(self.path, "wall-time log") if self.path.exists() else {}
 
     def add(self, key: str, seconds: float, finished: bool) -> None:
         self.parts.setdefault(key, []).append({"s": round(seconds, 1), "finished": finished})
