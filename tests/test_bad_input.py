@@ -3,6 +3,8 @@ or the documented result, never silent garbage or a crash deep inside numpy, tor
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -283,3 +285,103 @@ def test_ep2t_load_requires_the_whole_config(tmp_path):
     # version 0.1 stored height/width (never read): dropped, the model loads
     torch.save(dict(blob, config=dict(blob["config"], height=256, width=256)), tmp_path / "v01.pt")
     assert EP2T.load(tmp_path / "v01.pt").config == m.config
+
+
+def test_frame_stamps_that_cannot_pair_frames_with_events_are_refused(tmp_path):
+    """ECD images.txt in microseconds, reversed or outside the events; MVSEC reversed stamps,
+    fewer stamps than frames, or frames of another size than the calibration's."""
+    from tasks.data.ecd import ECDSequence
+    from tasks.data.mvsec import MVSECSequence
+
+    d = _ecd(tmp_path)
+    (d / "images.txt").write_text("100000 images/frame_00000000.png\n150000 images/frame_00000001.png\n")
+    with pytest.raises(ValueError, match="the frame stamps look like microseconds"):
+        ECDSequence(d).frames()
+    (d / "images.txt").write_text("0.2 images/frame_00000000.png\n0.1 images/frame_00000001.png\n")
+    with pytest.raises(ValueError, match="frame stamps are not increasing at frame 1"):
+        ECDSequence(d).frames()
+    (d / "images.txt").write_text("50 images/frame_00000000.png\n")
+    with pytest.raises(ValueError, match="belong to another recording"):
+        ECDSequence(d).frames()
+    files = _mvsec(tmp_path / "m")
+
+    def frames():
+        seq = MVSECSequence(files["data"])
+        try:
+            return len(seq.frames()[1])
+        finally:
+            seq._f.close()  # the file must be closed before the next damage is written
+
+    assert frames() == 2
+    with h5py.File(files["data"], "r+") as f:
+        ts = f["davis/left/image_raw_ts"][:]
+        f["davis/left/image_raw_ts"][...] = ts[::-1]
+    with pytest.raises(ValueError, match="image_raw_ts: frame stamps are not increasing"):
+        frames()
+    with h5py.File(files["data"], "r+") as f:
+        del f["davis/left/image_raw_ts"]
+        f.create_dataset("davis/left/image_raw_ts", data=ts[:1])
+    with pytest.raises(ValueError, match="2 frames but 1 frame stamps"):
+        frames()
+    with h5py.File(files["data"], "r+") as f:
+        del f["davis/left/image_raw_ts"], f["davis/left/image_raw"]
+        f.create_dataset("davis/left/image_raw_ts", data=ts)
+        f.create_dataset("davis/left/image_raw", data=np.zeros((2, 5, 8), np.uint8))
+    with pytest.raises(ValueError, match="frames are 8x5 but the calibration says 8x6"):
+        frames()
+
+
+def test_polarity_and_calibration_values_are_checked(tmp_path):
+    from tasks.data.mvsec import MVSECSequence, read_kalibr
+    from tasks.data.vector import VECtorSequence
+
+    files = _mvsec(tmp_path / "m")
+    with h5py.File(files["data"], "r+") as f:
+        ev = f["davis/left/events"][:]
+        ev[3, 3] = 2.0
+        f["davis/left/events"][...] = ev
+    seq = MVSECSequence(files["data"])
+    with pytest.raises(ValueError, match=r"polarity values \[2.0\] are not the format's \[-1.0, 1.0\]"):
+        seq.events()
+    seq._f.close()
+    calib = next(Path(files["data"]).parent.glob("camchain*.yaml"))
+    text = calib.read_text()
+    for bad, match in ((re.sub(r"intrinsics: \[[^\]]*\]", "intrinsics: [0.0, 5.0, 4.0, 3.0]", text), "fx, fy > 0"),
+                       (re.sub(r"intrinsics: \[[^\]]*\]", "intrinsics: [5.0, 5.0, 4.0]", text), "expected \\[fx, fy, cx, cy\\]")):
+        calib.write_text(bad)
+        with pytest.raises(ValueError, match=match):
+            read_kalibr(calib)
+    vec = _vector(tmp_path / "v")
+    with h5py.File(vec["events"], "r+") as f:
+        p = f["events/p"][:]
+        p[5] = 7
+        f["events/p"][...] = p
+    with pytest.raises(ValueError, match=r"polarity values \[7.0\] are not the format's \[0, 1\]"):
+        VECtorSequence(vec["events"]).events()
+
+
+def test_ncaltech_files_that_are_no_recording_and_empty_class_folders(tmp_path):
+    from tasks.data.recognition import ncaltech101, read_ncaltech_bin
+
+    rng = np.random.default_rng(0)
+    noise = tmp_path / "noise.bin"
+    noise.write_bytes(rng.integers(0, 256, 5 * 400, dtype=np.uint8).tobytes())
+    with pytest.raises(ValueError, match="outside N-Caltech101's 240x180 pixels"):
+        read_ncaltech_bin(noise)
+    text = tmp_path / "text.bin"
+    text.write_bytes(("0.125 17 42 1\n" * 100).encode()[: 5 * 250])
+    with pytest.raises(ValueError, match="timestamps step back|outside N-Caltech101"):
+        read_ncaltech_bin(text)
+    from tasks.synthetic.writers import write_ncaltech_bin  # the project's writer of real .bin files
+
+    root = tmp_path / "Caltech101"
+    for c in ("airplanes", "faces"):
+        (root / c).mkdir(parents=True)
+        for i in range(3):
+            write_ncaltech_bin(root / c / f"image_{i:04d}.bin", rng.integers(0, 240, 50), rng.integers(0, 180, 50),
+                               np.sort(rng.integers(0, 300_000, 50)), rng.integers(0, 2, 50))
+    assert len(read_ncaltech_bin(root / "faces" / "image_0000.bin")) == 50  # a real recording passes
+    assert len(ncaltech101(root, "train").classes) == 2
+    (root / "empty_class").mkdir()
+    with pytest.raises(ValueError, match=r"class folders without .bin files: \['empty_class'\]"):
+        ncaltech101(root, "train")

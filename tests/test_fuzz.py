@@ -28,7 +28,8 @@ EVENTS = [r"outside \[0, ", r"NaN or inf", r"polarity", r"not sorted", r"expecte
 READERS = [r"not a readable HDF5 file", r"missing key", r"malformed", r"columns?, expected", r"truncated", r"not sorted",
            r"non-finite", r"cannot be read", r"header", r"event size", r"PCD", r"expected float64", r"expected integer",
            r"shape", r"ms_to_idx", r"quaternion", r"pose \d+", r"polarity values", r"not a \.dat file", r"no poses",
-           r"not found", r"timestamps decrease"]
+           r"not found", r"timestamps decrease", r"not an N-Caltech101 .bin recording", r"frame stamps", r"intrinsics",
+           r"calibration says"]
 
 
 def _documented(err: Exception, patterns) -> None:

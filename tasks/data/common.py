@@ -181,3 +181,44 @@ def _value(v: str):
         return float(v)
     except ValueError:
         return v.strip("'\"")
+
+
+# a likely unit slip between frame stamps and event times: the factor that brings the stamps
+# into the events' range, and what it says
+_UNIT_HINTS = ((1e-6, "the frame stamps look like microseconds (the events are in seconds)"),
+               (1e-3, "the frame stamps look like milliseconds (the events are in seconds)"),
+               (1e-9, "the frame stamps look like nanoseconds (the events are in seconds)"),
+               (1e6, "the frame stamps look like seconds (the events are in microseconds)"))
+
+
+def check_frame_stamps(ts: np.ndarray, events_lo: float, events_hi: float, where: str, frames: Optional[int] = None) -> None:
+    """Refuse frame stamps that cannot pair frames with event windows: not 1-D finite numbers,
+    not strictly increasing, a count other than the frames', or none inside the events' time
+    range ``[events_lo, events_hi]`` (with the likely unit slip named)."""
+    ts = np.asarray(ts)
+    if ts.ndim != 1 or not np.issubdtype(ts.dtype, np.number) or not np.isfinite(ts).all():
+        raise ValueError(f"{where}: frame stamps must be finite numbers, one per frame")
+    if frames is not None and frames != len(ts):
+        raise ValueError(f"{where}: {frames} frames but {len(ts)} frame stamps; the file is truncated or mis-assembled")
+    if len(ts) == 0:
+        raise ValueError(f"{where}: no frames")
+    back = np.flatnonzero(np.diff(ts) <= 0)
+    if back.size:
+        i = int(back[0])
+        raise ValueError(f"{where}: frame stamps are not increasing at frame {i + 1} ({ts[i]!r} then {ts[i + 1]!r}); "
+                         "sort the frames by time (a reversed or shuffled stamp list pairs frames with the wrong events)")
+    inside = (ts >= events_lo) & (ts <= events_hi)
+    if not inside.any():
+        hint = next((h for f, h in _UNIT_HINTS if ((ts * f >= events_lo) & (ts * f <= events_hi)).any()),
+                    "the frames belong to another recording")
+        raise ValueError(f"{where}: none of the {len(ts)} frame stamps ({ts[0]:g} .. {ts[-1]:g}) lies within the events' "
+                         f"time range ({events_lo:g} .. {events_hi:g}); {hint}")
+
+
+def check_polarity(p: np.ndarray, allowed: tuple, where: str) -> None:
+    """Refuse polarity values outside ``allowed`` (the format's own encoding)."""
+    bad = ~np.isin(p, allowed)
+    if bad.any():
+        vals = sorted({float(v) for v in np.asarray(p)[bad][:1000]})[:6]
+        raise ValueError(f"{where}: polarity values {vals} are not the format's {list(allowed)}; the file is damaged or "
+                         "in another encoding: convert it")

@@ -9,7 +9,7 @@ import numpy as np
 
 from adapters.geometry import quat_to_rot
 
-from .common import PoseTrack, loadtxt_quiet, require_file
+from .common import PoseTrack, check_frame_stamps, loadtxt_quiet, require_file
 
 
 class ECDSequence:
@@ -69,7 +69,10 @@ class ECDSequence:
             except ValueError as e:
                 raise ValueError(f"{path}: line {n} {line.strip()!r} ({e}); expected 'timestamp images/frame_XXXXXXXX.png'") from None
             files.append(self.folder / r[1])
-        return files, np.array(ts)
+        ts = np.array(ts)
+        if len(self._t):
+            check_frame_stamps(ts, float(self._t[0]), float(self._t[-1]), str(path))
+        return files, ts
 
     @staticmethod
     def load_frame(path) -> np.ndarray:

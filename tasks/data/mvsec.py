@@ -10,7 +10,8 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from .common import PoseTrack, check_sorted_column, h5_dataset, h5_searchsorted, open_h5, parse_simple_yaml, require_file
+from .common import (PoseTrack, check_frame_stamps, check_polarity, check_sorted_column, h5_dataset, h5_searchsorted, open_h5,
+                     parse_simple_yaml, require_file)
 
 EV = "davis/left/events"
 
@@ -64,8 +65,10 @@ class MVSECSequence:
         return float(self._ev[len(self) - 1, 2]) if len(self) else 0.0
 
     def events(self, start: int = 0, stop: Optional[int] = None) -> np.ndarray:
-        """float64 ``[n, 4]`` (x, y, t s, p in {-1, +1}) rows ``start:stop``."""
-        return self._ev[start:stop]
+        """float64 ``[n, 4]`` (x, y, t s, p in {-1, +1}) rows ``start:stop`` (polarity checked)."""
+        ev = self._ev[start:stop]
+        check_polarity(ev[:, 3], (-1.0, 1.0), f"{self.data_path}:{EV} rows {start}..{stop}")
+        return ev
 
     def index_at(self, t: float, side: str = "left") -> int:
         return h5_searchsorted(self._ev, t, col=2, side=side)
@@ -80,8 +83,19 @@ class MVSECSequence:
 
     # ------------------------------------------------------------------ frames, scans
     def frames(self) -> Tuple[np.ndarray, np.ndarray]:
-        """uint8 ``[F, H, W]`` (lazy HDF5 dataset) and float64 ``[F]`` timestamps."""
-        return h5_dataset(self._f, "davis/left/image_raw", self.data_path), h5_dataset(self._f, "davis/left/image_raw_ts", self.data_path)[:]
+        """uint8 ``[F, H, W]`` (lazy HDF5 dataset) and float64 ``[F]`` timestamps (checked: one
+        per frame, increasing, within the events' time; frames of the calibration's size)."""
+        imgs = h5_dataset(self._f, "davis/left/image_raw", self.data_path)
+        ts = h5_dataset(self._f, "davis/left/image_raw_ts", self.data_path)[:]
+        where = f"{self.data_path}:davis/left/image_raw_ts"
+        if imgs.ndim != 3:
+            raise ValueError(f"{self.data_path}: 'davis/left/image_raw' has shape {imgs.shape}, expected [frames, H, W]")
+        check_frame_stamps(ts, self.t_start, self.t_end, where, frames=int(imgs.shape[0]))
+        res = self.calib.get("resolution") if self.calib else None
+        if res and res != (0, 0) and tuple(res) != (int(imgs.shape[2]), int(imgs.shape[1])):
+            raise ValueError(f"{self.data_path}: frames are {imgs.shape[2]}x{imgs.shape[1]} but the calibration says "
+                             f"{res[0]}x{res[1]} (W x H); pass the camchain of this sequence")
+        return imgs, ts
 
     def scans(self) -> Tuple[object, np.ndarray]:
         """LiDAR scans (lazy ``[S, maxpts, 4]``, NaN-padded) and ``[S]`` timestamps."""
@@ -170,9 +184,17 @@ def read_kalibr(path) -> Dict:
     if "cam0" not in y or "intrinsics" not in y["cam0"]:
         raise KeyError(f"{p}: missing key 'cam0.intrinsics'")
     c = y["cam0"]
-    fx, fy, cx, cy = [float(v) for v in c["intrinsics"]]
+    intr = c["intrinsics"]
+    if not isinstance(intr, (list, tuple)) or len(intr) != 4:
+        raise ValueError(f"{p}: cam0.intrinsics is {intr!r}; expected [fx, fy, cx, cy]")
+    fx, fy, cx, cy = [float(v) for v in intr]
+    if not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
+        raise ValueError(f"{p}: cam0.intrinsics {[fx, fy, cx, cy]} need finite values and fx, fy > 0")
     out = {"K": np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), "resolution": tuple(int(v) for v in c.get("resolution", (0, 0))),
            "distortion": np.array(c.get("distortion_coeffs", []), dtype=np.float64), "distortion_model": c.get("distortion_model", "")}
     if "T_cam_lidar" in c:
-        out["T_cam_lidar"] = np.array(c["T_cam_lidar"], dtype=np.float64)
+        T = np.array(c["T_cam_lidar"], dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"{p}: cam0.T_cam_lidar has shape {T.shape}; expected a finite 4x4 matrix")
+        out["T_cam_lidar"] = T
     return out

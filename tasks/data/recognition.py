@@ -37,9 +37,30 @@ def read_ncaltech_bin(path) -> np.ndarray:
     over = y == 240
     ts = ts + np.cumsum(over) * (2**13)
     keep = ~over
+    _check_atis(p, x[keep], y[keep], ts[keep])
     out = np.empty(int(keep.sum()), EVENT_DTYPE)
     out["x"], out["y"], out["t"], out["p"] = x[keep], y[keep], ts[keep], (r[keep, 2] >> 7)
     return out
+
+
+# N-Caltech101's recordings fit 240 x 180 pixels; its stamps rise (overflow markers included)
+_NCALTECH_SIZE = (240, 180)
+_MAX_BACKWARD = 0.01  # share of stamps that may step back before a file is not a recording
+
+
+def _check_atis(p: Path, x: np.ndarray, y: np.ndarray, t: np.ndarray) -> None:
+    """Refuse bytes that parse as events but are no N-Caltech101 recording (random data, text):
+    coordinates outside its sensor, or stamps that do not rise."""
+    if not len(x):
+        return
+    w, h = _NCALTECH_SIZE
+    if int(x.max()) >= w or int(y.max()) >= h:
+        raise ValueError(f"{p}: events at x up to {int(x.max())}, y up to {int(y.max())} lie outside N-Caltech101's "
+                         f"{w}x{h} pixels; not an N-Caltech101 .bin recording (re-copy it)")
+    back = float(np.mean(np.diff(t) < 0)) if len(t) > 1 else 0.0
+    if back > _MAX_BACKWARD:
+        raise ValueError(f"{p}: {100 * back:.0f} % of the timestamps step back; not an N-Caltech101 .bin recording "
+                         "(re-copy it)")
 
 
 def read_ncars_dat(path) -> np.ndarray:
@@ -108,9 +129,13 @@ def ncaltech101(root, split: str = "train", seed: int = 0, transform=None) -> Ev
         root = root / "Caltech101"
     if not root.is_dir():
         raise FileNotFoundError(f"N-Caltech101 folder not found: {root} (expected one sub-folder per class of .bin files)")
-    classes = sorted(d.name for d in root.iterdir() if d.is_dir())
+    classes = sorted(d.name for d in root.iterdir() if d.is_dir() and not d.name.startswith("."))
     if not classes:
         raise FileNotFoundError(f"{root}: no class folders of .bin files")
+    empty = [c for c in classes if not any((root / c).glob("*.bin"))]
+    if empty:
+        raise ValueError(f"{root}: class folders without .bin files: {empty[:5]}; an empty class would count as one with "
+                         "no samples: remove the folders or restore their files")
     which = {"train": 0, "val": 1, "test": 2}
     if split not in which:
         raise ValueError(f"split={split!r} must be train, val or test")

@@ -9,7 +9,7 @@ import numpy as np
 
 from adapters.geometry import invert, quat_to_rot
 
-from .common import PoseTrack, check_sorted_column, h5_dataset, loadtxt_quiet, open_h5, parse_simple_yaml, require_file
+from .common import PoseTrack, check_polarity, check_sorted_column, h5_dataset, loadtxt_quiet, open_h5, parse_simple_yaml, require_file
 
 
 class VECtorSequence:
@@ -69,7 +69,9 @@ class VECtorSequence:
         out = np.empty((b - a, 4))
         out[:, 0], out[:, 1] = f["events/x"][a:b], f["events/y"][a:b]
         out[:, 2] = (self.t_offset + t) * 1e-6
-        out[:, 3] = np.where(f["events/p"][a:b] > 0, 1.0, -1.0)
+        pol = f["events/p"][a:b]
+        check_polarity(pol, (0, 1), f"{self.events_path}:events/p rows {a}..{b}")
+        out[:, 3] = np.where(pol > 0, 1.0, -1.0)
         return out
 
     def events(self, start: int = 0, stop: Optional[int] = None) -> np.ndarray:
