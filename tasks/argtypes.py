@@ -1,9 +1,11 @@
 """Argument types with domains for the command lines: a bad value stops the parser (one line,
-before any work), naming the flag's expected domain."""
+before any work), naming the flag's expected domain; :func:`check_override` does the same for
+the fields of a ``--config`` file."""
 from __future__ import annotations
 
 import argparse
 import math
+from typing import Any
 
 
 def _number(text: str, kind: type, domain: str):
@@ -54,3 +56,24 @@ def fraction(text: str) -> float:
     if not 0 <= v <= 1:
         raise argparse.ArgumentTypeError(f"{v:g} is outside [0, 1] (expected a share)")
     return v
+
+
+def check_override(where: str, default: Any, value: Any, annotation: str = "") -> None:
+    """A config override must have its field's type; a field whose preset value is a positive
+    count or size (epochs, batch, crop, input size, ...) takes only positive integers. A field
+    declared loosely (``annotation`` naming object, Any, Optional or Union) is left to its
+    dataclass's own checks."""
+    if any(w in str(annotation) for w in ("object", "Any", "Optional", "Union", "None", "|")):
+        return
+    def kind(x):
+        return "bool" if isinstance(x, bool) else "int" if isinstance(x, int) else "number" if isinstance(x, float) else \
+            "str" if isinstance(x, str) else "list" if isinstance(x, (list, tuple)) else type(x).__name__
+
+    want, got = kind(default), kind(value)
+    if default is None or want == got or (want == "number" and got == "int"):
+        if want == "int" and default > 0 and value < 1:
+            raise SystemExit(f"{where} is {value}; expected a positive integer (the preset has {default})")
+        if want == "number" and not math.isfinite(value):
+            raise SystemExit(f"{where} is {value}; expected a finite number")
+        return
+    raise SystemExit(f"{where} is {value!r} ({got}); expected {'an' if want == 'int' else 'a'} {want} like the preset's {default!r}")

@@ -38,3 +38,27 @@ def test_a_bad_value_stops_the_parser(argv, message, capsys):
 def test_good_values_parse():
     args = build_parser().parse_args(["registration", "--epochs", "3", "--min-oracle", "0.5", "--world-seed", "0"])
     assert (args.epochs, args.min_oracle, args.seed) == (3, 0.5, 0)
+
+
+def test_config_overrides_keep_their_fields_types_and_domains():
+    import dataclasses
+
+    from tasks.argtypes import check_override
+
+    @dataclasses.dataclass
+    class Cfg:
+        batch: int = 8
+        max_steps: int = 0
+        lr: float = 1e-3
+        name: str = "x"
+        sizes: tuple = (1, 2)
+
+    cfg = Cfg()
+    for k, v in (("batch", 4), ("max_steps", 0), ("lr", 1), ("lr", 0.5), ("name", "y"), ("sizes", [3])):
+        check_override(k, getattr(cfg, k), v)
+    for k, v, match in (("batch", 0, "expected a positive integer"), ("batch", "a", r"'a' \(str\); expected an int"),
+                        ("batch", True, r"True \(bool\); expected an int"), ("batch", 2.5, r"2.5 \(number\); expected an int"),
+                        ("lr", "fast", "expected a number"), ("sizes", 3, "expected a list"),
+                        ("lr", float("nan"), "expected a finite number")):
+        with pytest.raises(SystemExit, match=match):
+            check_override(k, getattr(cfg, k), v)

@@ -33,7 +33,7 @@ import torch
 
 from adapters.seeding import init_digest, seeded
 
-from ..argtypes import nonnegative_int, positive_int
+from ..argtypes import check_override, nonnegative_int, positive_int
 from ..checkpoint import write_failed
 
 PRESETS = ("cpu", "tiny", "paper")
@@ -129,6 +129,9 @@ def resolve_config(preset_cfg: Any, args: argparse.Namespace) -> Any:
         bad = sorted(set(over) - known)
         if bad:
             raise SystemExit(f"--config {args.config}: unknown keys {bad}; known: {sorted(known)}")
+        types = {f.name: f.type for f in dataclasses.fields(cfg)}
+        for k, v in over.items():
+            check_override(f"--config {args.config}: {k!r}", getattr(cfg, k), v, types[k])
         cfg = dataclasses.replace(cfg, **{k: (tuple(v) if isinstance(v, list) else v) for k, v in over.items()})
     if args.epochs is not None:
         cfg = dataclasses.replace(cfg, epochs=args.epochs)

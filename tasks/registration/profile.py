@@ -6,8 +6,8 @@ import dataclasses
 
 from adapters.deepi2p import FUSIONS, POINT_FEATURES
 
+from ..argtypes import check_override
 from ..worlds import WorldBounds
-
 
 REPRESENTATIONS = ("gray", "estat", "ep2t", "ep2t_wo_tr")
 # Table 2: EP2T with parts switched off (LCD); "w/o all" is E-Statistic by construction
@@ -145,6 +145,9 @@ def with_overrides(prof: Profile, over: dict, source: str = "--config") -> Profi
     bad = sorted(set(over) - known)
     if bad:
         raise SystemExit(f"{source}: unknown keys {bad}; known: {sorted(known)} (world bounds: --min-queries, --min-oracle)")
+    types = {f.name: f.type for f in dataclasses.fields(prof)}
+    for k, v in over.items():
+        check_override(f"{source}: {k!r}", getattr(prof, k), v, types[k])
     try:
         return dataclasses.replace(prof, **{k: tuple(v) if isinstance(v, list) else v for k, v in over.items()})
     except ValueError as e:
