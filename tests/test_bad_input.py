@@ -385,3 +385,26 @@ def test_ncaltech_files_that_are_no_recording_and_empty_class_folders(tmp_path):
     (root / "empty_class").mkdir()
     with pytest.raises(ValueError, match=r"class folders without .bin files: \['empty_class'\]"):
         ncaltech101(root, "train")
+
+
+def test_reconstruction_windows_that_miss_the_events_stop_before_training(tmp_path):
+    """Frames that mostly lie after the events (stamps from another clock or a cut event file):
+    most windows would be empty; the dataset refuses instead of training on nothing."""
+    from PIL import Image
+
+    from tasks.data.windows import check_window_counts
+    from tasks.generalisation.reconstruction import ReconConfig, ReconWindows
+
+    d = _ecd(tmp_path)
+    (d / "images").mkdir()
+    stamps = [0.12, 0.15, 0.5, 0.9, 1.3, 1.7]
+    for i in range(len(stamps)):
+        Image.fromarray(np.zeros((8, 8), np.uint8)).save(d / "images" / f"frame_{i:08d}.png")
+    ev = "\n".join(f"{t:.4f} 1 1 {i % 2}" for i, t in enumerate(np.linspace(0.1, 0.2, 40)))
+    (d / "events.txt").write_text(ev + "\n")
+    (d / "images.txt").write_text("".join(f"{t} images/frame_{i:08d}.png\n" for i, t in enumerate(stamps)))
+    with pytest.raises(ValueError, match=r"of \d event windows are empty; the frame stamps do not meet the events"):
+        ReconWindows([d], ReconConfig(crop=8), train=True, seed=0, align="end")
+    check_window_counts([3, 0, 5, 0], "x")  # half empty is tolerated
+    with pytest.raises(ValueError, match="3 of 4 event windows are empty"):
+        check_window_counts([3, 0, 0, 0], "x")

@@ -17,3 +17,17 @@ def crop_window(ev: np.ndarray, t0: float, x0: int, y0: int, width: int, height:
     if not len(e):
         return np.zeros((0, 4), np.float32)
     return np.stack([e[:, 0] - x0, e[:, 1] - y0, e[:, 2] - t0, e[:, 3]], 1).astype(np.float32)
+
+
+# the share of event windows that may be empty before a dataset is refused as unable to train
+MAX_EMPTY_SHARE = 0.5
+
+
+def check_window_counts(counts, where: str) -> None:
+    """Refuse a dataset whose event windows are mostly empty (``counts``: events per window):
+    frames whose stamps miss the events train on nothing and evaluate as if they had."""
+    counts = np.asarray(counts)
+    empty = int((counts == 0).sum())
+    if len(counts) and empty > MAX_EMPTY_SHARE * len(counts):
+        raise ValueError(f"{where}: {empty} of {len(counts)} event windows are empty; the frame stamps do not meet the "
+                         "events (check their unit and order against the events', or the sequence's files)")

@@ -34,7 +34,7 @@ from torch import nn
 
 from adapters.seeding import seeded
 
-from ..data.windows import crop_window
+from ..data.windows import check_window_counts, crop_window
 from ..engine import derive_seed
 from ..metrics import flow_metrics
 from ..viz import flow_figure
@@ -113,6 +113,10 @@ class FlowWindows(torch.utils.data.Dataset):
                         self.items.append((s, i, dt))
         if not self.items:
             raise ValueError(f"no frame pairs with GT flow in {[str(p) for p in paths]}")
+        for s, seq in enumerate(self.seqs):  # before any training: windows that miss the events cannot train
+            ts = self.frames[s][1]
+            counts = [seq.index_at(float(ts[i + dt])) - seq.index_at(float(ts[i])) for q, i, dt in self.items if q == s]
+            check_window_counts(counts, str(seq.data_path))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch

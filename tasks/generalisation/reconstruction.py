@@ -36,7 +36,7 @@ from torch import nn
 
 from adapters.seeding import seeded
 
-from ..data.windows import crop_window
+from ..data.windows import check_window_counts, crop_window
 from ..engine import derive_seed
 from ..metrics import affine_align, image_metrics
 from ..viz import recon_figure
@@ -122,6 +122,9 @@ class ReconWindows(torch.utils.data.Dataset):
             self.items += [(s, k) for k in ks[: len(ks) - unroll + 1 : stride]]
         if not self.items:
             raise ValueError(f"no windows in {[str(f) for f in folders]}")
+        for s, seq in enumerate(self.seqs):  # before any training: windows that miss the events cannot train
+            counts = [len(seq.events_between(*self.window(q, k))) for q, k in self.items if q == s]
+            check_window_counts(counts, str(seq.folder))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
