@@ -194,6 +194,13 @@ def _relative_time(t: Tensor, t0: Optional[float], time_unit: str, where: str, s
     return out
 
 
+def _check_size(height: Any, width: Any) -> None:
+    """Refuse a sensor size that is not two positive ints (a bool is not a size)."""
+    for name, v in (("height", height), ("width", width)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v <= 0:
+            raise ValueError(f"{name} must be a positive int (pixels), got {v!r}")
+
+
 def _prepare_sample(
     x: ArrayLike,
     y: ArrayLike,
@@ -209,6 +216,7 @@ def _prepare_sample(
     structured: bool = False,
 ) -> Tensor:
     """Columns of one sample -> validated float32 ``[n, 4]`` (x, y, t, p), time-sorted."""
+    _check_size(height, width)
     if time_unit not in _TIME_SCALE:
         raise ValueError(f"time_unit={time_unit!r} is not one of {sorted(_TIME_SCALE)}")
     cols = [_to_tensor(c, f"{where} column {n}") for c, n in zip((x, y, t, p), "xytp")]
@@ -548,8 +556,7 @@ class EventBatch:
                     f"a sample has {n} events > max_events={max_events}; use ep2t.events.sample_events to subsample"
                 )
             n = max_events
-        if not (isinstance(height, (int, np.integer)) and isinstance(width, (int, np.integer)) and height > 0 and width > 0):
-            raise ValueError(f"height and width must be positive ints, got {height!r}, {width!r}")
+        _check_size(height, width)
         dev = samples[0].device if len(samples) else torch.device("cpu")
         if len(samples) == 1 and lens[0] == n:  # nothing to pad: no copy
             out = samples[0].to(torch.float32).unsqueeze(0)
@@ -722,11 +729,10 @@ def fen_windows(t: ArrayLike, num_events: int, stride: Optional[int] = None, dro
         stride: events between window starts (default ``num_events``: no overlap).
         drop_last: drop a final window shorter than ``num_events``.
     """
-    if num_events <= 0:
-        raise ValueError(f"num_events must be positive, got {num_events}")
     stride = num_events if stride is None else stride
-    if stride <= 0:
-        raise ValueError(f"stride must be positive, got {stride}")
+    for name, v in (("num_events", num_events), ("stride", stride)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v <= 0:
+            raise ValueError(f"{name} must be a positive int (events), got {v!r}")
     ts = _sorted_times(t)
     e = len(ts)
     last = e - num_events if drop_last else e - 1

@@ -73,6 +73,10 @@ def _check_ints(name: str, value, length: Optional[int], form: str) -> None:
         raise ValueError(f"EP2TConfig.{name} must be {'' if length is None else f'{length} '}positive ints {form}, got {value!r}")
 
 
+# the largest neighbourhood accepted: far beyond any published setting, small enough that a typo
+# (k=10**9) is an error rather than an allocation of many gigabytes
+_MAX_K = 4096
+
 # config fields stored by earlier versions and never read: dropped on load
 _DROPPED_FIELDS = ("height", "width")
 
@@ -178,6 +182,9 @@ class EP2TConfig:
             raise ValueError(f"tensorizers {bad or '()'} not in {TENSORIZERS}")
         if self.impl not in ("fast", "dense"):
             raise ValueError(f"impl={self.impl!r} must be 'fast' or 'dense'")
+        if self.k > _MAX_K:
+            raise ValueError(f"k={self.k} exceeds {_MAX_K}: LA would hold B x centres x k neighbour indices "
+                             f"({self.num_centres} centres); the paper uses 64")
         if self.k < 1 or (self.fp_k is not None and not 1 <= self.fp_k <= self.num_centres):
             raise ValueError(f"k={self.k} must be >= 1 and fp_k={self.fp_k} in [1, {self.num_centres}] or None")
         if self.stacking not in ("time", "count"):

@@ -255,3 +255,16 @@ def test_float32_absolute_stamps_and_a_non_finite_t0_are_refused():
     for bad in (float("nan"), float("-inf")):
         with pytest.raises(ValueError, match="not a finite window start"):
             EventBatch.from_array(ev, 4, 4, t0=bad)
+
+
+def test_sizes_and_window_lengths_are_whole_positive_numbers():
+    with pytest.raises(ValueError, match="height must be a positive int"):
+        EventBatch.from_samples([np.zeros((2, 4))], height=True, width=4)  # True is not a height of 1
+    with pytest.raises(ValueError, match="width must be a positive int"):
+        EventBatch.from_array(np.zeros((2, 4)), 4, 4.0)
+    with pytest.raises(ValueError, match="num_events must be a positive int"):
+        fen_windows(np.arange(10.0), 2.5)
+    with pytest.raises(ValueError, match="stride must be a positive int"):
+        fen_windows(np.arange(10.0), 2, stride=0)
+    with pytest.raises(ValueError, match="k=1000000000 exceeds 4096"):
+        ep2t.EP2TConfig(k=10 ** 9)
