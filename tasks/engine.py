@@ -188,6 +188,19 @@ def _write_log(log: Path, history: List[Dict[str, float]]) -> None:
     os.replace(tmp, log)
 
 
+def check_task_config(state: Dict[str, Any], config: Dict[str, Any], ckpt: Path, action: str = "resume") -> None:
+    """Refuse a checkpoint written for another task configuration (experiment, seed, data
+    fingerprint, preset ...), naming each field that differs."""
+    now_cfg = json.loads(json.dumps(config))
+    if state.get("task_config") != now_cfg:
+        old_cfg = state.get("task_config") or {}
+        differ = ", ".join(f"{k}: checkpoint {old_cfg.get(k)!r} vs now {now_cfg.get(k)!r}"
+                           for k in sorted(set(old_cfg) | set(now_cfg), key=str) if old_cfg.get(k) != now_cfg.get(k))
+        raise CheckpointError(f"{ckpt}: written for another configuration ({differ}); cannot {action} it: use the run's "
+                              f"own options, a new --out, or delete it\n  checkpoint: {state.get('task_config')}\n"
+                              f"  now:        {config}")
+
+
 def _numerics(cfg: "EngineConfig", dist: "Dist", models: Dict[str, nn.Module]) -> Dict[str, Any]:
     """The engine options that change the numbers a run computes; a resume must match them."""
     return {"amp": cfg.amp, "batch": cfg.batch, "seed": cfg.seed, "world_size": dist.world,
@@ -276,13 +289,7 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
     start_epoch, start_step, resumed = 0, 0, None
     if ckpt is not None and Path(ckpt).exists():
         state = load_checkpoint(Path(ckpt))
-        now_cfg = json.loads(json.dumps(spec.config))
-        if state.get("task_config") != now_cfg:
-            old_cfg = state.get("task_config") or {}
-            differ = ", ".join(f"{k}: checkpoint {old_cfg.get(k)!r} vs now {now_cfg.get(k)!r}"
-                               for k in sorted(set(old_cfg) | set(now_cfg), key=str) if old_cfg.get(k) != now_cfg.get(k))
-            raise CheckpointError(f"{ckpt}: written for another configuration ({differ}); use a new --out or delete it\n"
-                                  f"  checkpoint: {state.get('task_config')}\n  now:        {spec.config}")
+        check_task_config(state, spec.config, Path(ckpt))
         now = json.loads(json.dumps(_numerics(cfg, dist, raw)))
         if state.get("numerics") != now:
             diff = {k: (state.get("numerics", {}).get(k), v) for k, v in now.items() if state.get("numerics", {}).get(k) != v}

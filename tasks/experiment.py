@@ -41,7 +41,7 @@ from torch import nn
 
 from . import outlock
 from .checkpoint import CheckpointError, load_checkpoint
-from .engine import Dist, EngineConfig, TaskSpec, fit
+from .engine import Dist, EngineConfig, TaskSpec, check_task_config, fit
 from .parallel import pinned_threads
 
 __all__ = ["Experiment", "Stage", "VariantRun", "run", "run_variant"]
@@ -178,6 +178,7 @@ def _load_stage(st: Stage) -> None:
     if not st.ckpt.exists():
         raise SystemExit(f"{st.ckpt}: no checkpoint; run the experiment with 'train' and the same options first")
     state = load_checkpoint(st.ckpt)
+    check_task_config(state, st.spec.config, st.ckpt, "evaluate")  # another seed's or data's weights are not these
     if state["epoch"] < st.engine.epochs:
         print(f"note: {st.ckpt} is from epoch {state['epoch']} of {st.engine.epochs} (training was interrupted)")
     for k, m in st.spec.models.items():

@@ -637,3 +637,13 @@ def test_tune_chooses_on_validation_and_never_reads_the_test_split(work, tmp_pat
         tasks_main(["tune", "flow", "--set", "dt_wieght=true,false", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])
     with pytest.raises(SystemExit, match="at least two values"):
         tasks_main(["tune", "flow", "--set", "dt_weight=true", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])
+
+
+def test_eval_refuses_weights_of_another_seed(work, tmp_path, capsys):
+    """``eval --seed 7`` on a seed-0 run would evaluate seed 0's weights and record seed 7: refused,
+    naming the field that differs."""
+    out = tmp_path / "e"
+    _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], work, out)
+    with pytest.raises(SystemExit, match=r"written for another configuration \(seed: checkpoint 0 vs now 7\); cannot evaluate"):
+        _run(["flow", "eval", "--model", "evflownet", "--no-ep2t", "--seed", "7"], work, out)
+    _run(["flow", "eval", "--model", "evflownet", "--no-ep2t"], work, out)  # its own seed evaluates
