@@ -79,5 +79,22 @@ def main(argv: Optional[List[str]] = None) -> int:
     return 0
 
 
+def cli(argv: Optional[List[str]] = None) -> int:
+    """The shell's entry point: :func:`main`, with a bad input's error (``ValueError``,
+    ``FileNotFoundError``, ``KeyError``) printed as one line, without the traceback, unless
+    ``--debug`` is given (anywhere on the command line)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    try:
+        return main(argv)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        if debug:
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"python -m tasks: error: {msg} (--debug shows where)", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

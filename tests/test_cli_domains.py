@@ -62,3 +62,19 @@ def test_config_overrides_keep_their_fields_types_and_domains():
                         ("lr", float("nan"), "expected a finite number")):
         with pytest.raises(SystemExit, match=match):
             check_override(k, getattr(cfg, k), v)
+
+
+def test_a_bad_input_is_one_line_unless_debug(tmp_path, capsys):
+    from tasks.__main__ import cli
+
+    bad = tmp_path / "cfg.json"
+    bad.write_text('{"crop": 64, "max_steps": 1}')  # a crop larger than the tiny preset's frames: found after loading
+    argv = ["flow", "train", "--preset", "tiny", "--no-ep2t", "--config", str(bad), "--work", str(tmp_path / "w"),
+            "--out", str(tmp_path / "o")]
+    assert cli(argv) == 2
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("python -m tasks: error: crop 64 is larger than") and last.endswith("(--debug shows where)")
+    assert "Traceback" not in err
+    with pytest.raises(ValueError, match="larger than"):
+        cli(argv + ["--debug"])
