@@ -1,17 +1,26 @@
-"""Shared helpers and hypothesis settings for the test suite."""
+"""Helpers shared by the library's tests (tests/ep2t: torch, numpy and pytest only) and the
+research code's (tests/research, which add their own conftest)."""
 from __future__ import annotations
 
-# ``tasks`` first: it pins numpy's and torch's kernels to one instruction set before they load
-# (tasks.isa), so the tests generate the same synthetic data as ``python -m tasks`` does
-import tasks  # noqa: F401
+# the research code first, where it is present: ``tasks`` pins numpy's and torch's kernels to one
+# instruction set before they load (tasks.isa), so the tests generate the same synthetic data as
+# ``python -m tasks`` does; the library's tests need none of it
+try:
+    import tasks  # noqa: F401
+except ImportError:
+    pass
 
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, settings
 
-settings.register_profile("ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile("ci")
+try:  # hypothesis is in the test extra; the library's own tests skip their property tests without it
+    from hypothesis import HealthCheck, settings
+except ImportError:
+    pass
+else:
+    settings.register_profile("ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    settings.load_profile("ci")
 
 
 def random_sample(rng: np.random.Generator, n: int, height: int, width: int, t_span: float = 0.05) -> np.ndarray:
@@ -44,12 +53,14 @@ def _seed_torch():
     torch.manual_seed(0)
 
 
-@pytest.fixture(scope="session")
-def work(tmp_path_factory):
-    """Tiny synthetic data of the flow, recon and recognition presets (real file layouts), generated once."""
-    from tasks.generalisation.common import synthetic_root
+def flip_a_weight_byte(path) -> None:
+    """Flip one byte inside the largest stored tensor of a torch.save zip, leaving the archive whole."""
+    import zipfile
+    from pathlib import Path
 
-    w = tmp_path_factory.mktemp("gen_data")
-    for preset in ("flow", "recon", "recognition"):
-        synthetic_root(preset, w, 0, tiny=True)
-    return w
+    with zipfile.ZipFile(path) as z:
+        info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+        offset = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    raw = bytearray(Path(path).read_bytes())
+    raw[offset + info.file_size // 2] ^= 0xFF
+    Path(path).write_bytes(bytes(raw))

@@ -17,9 +17,9 @@ from torch.utils.data import DataLoader
 
 import ep2t
 from ep2t import EP2T, EP2TConfig, EStatistic, EventBatch, EventCollate, count_image
-from tests.conftest import random_sample, tonic_sample
+from tests.conftest import flip_a_weight_byte, random_sample, tonic_sample
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _clean_env():
@@ -291,31 +291,11 @@ def test_named_presets():
     assert ep2t.EP2T(fast).out_channels == ep2t.EP2T(ep2t.EP2TConfig.fast()).out_channels
 
 
-def _flip_a_weight_byte(path):
-    """Flip one byte inside the largest stored tensor of a torch.save zip, leaving the archive whole."""
-    import zipfile
-
-    with zipfile.ZipFile(path) as z:
-        info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
-        offset = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
-    raw = bytearray(Path(path).read_bytes())
-    raw[offset + info.file_size // 2] ^= 0xFF
-    Path(path).write_bytes(bytes(raw))
-
-
 def test_a_flipped_byte_in_saved_weights_is_refused(tmp_path):
-    from tasks.checkpoint import CheckpointError, load_weights, save_atomic
-
     model = ep2t.EP2T(ep2t.EP2TConfig(centres=(3, 3, 2), k=4))
     path = tmp_path / "ep2t.pt"
     model.save(path)
     assert ep2t.EP2T.load(path).config == model.config
-    _flip_a_weight_byte(path)
+    flip_a_weight_byte(path)
     with pytest.raises(ValueError, match="CRC mismatch"):
         ep2t.EP2T.load(path)
-    best = tmp_path / "best.pt"
-    save_atomic({"net": model.state_dict()}, best)
-    assert set(load_weights(best)) == {"net"}
-    _flip_a_weight_byte(best)
-    with pytest.raises(CheckpointError, match="CRC mismatch"):
-        load_weights(best)

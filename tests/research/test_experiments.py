@@ -21,7 +21,7 @@ import torch
 from tasks.__main__ import main as tasks_main
 from tasks.engine import CheckpointError, load_checkpoint
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _run(argv, work, out):

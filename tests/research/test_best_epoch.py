@@ -100,3 +100,17 @@ def test_a_corrupt_best_epoch_record_names_itself(tmp_path):
     (tmp_path / "best.json").write_text('{"metric": "acc", "val')
     with pytest.raises(CheckpointError, match="best.json: this best-epoch record is corrupt .*delete it"):
         best.chosen()
+
+
+def test_a_flipped_byte_in_best_epoch_weights_is_refused(tmp_path):
+    import torch
+
+    from tasks.checkpoint import CheckpointError, load_weights, save_atomic
+    from tests.conftest import flip_a_weight_byte
+
+    best = tmp_path / "best.pt"
+    save_atomic({"net": {"w": torch.arange(4096, dtype=torch.float32)}}, best)
+    assert set(load_weights(best)) == {"net"}
+    flip_a_weight_byte(best)
+    with pytest.raises(CheckpointError, match="CRC mismatch"):
+        load_weights(best)

@@ -9,7 +9,7 @@ import torch
 
 import ep2t
 
-EXAMPLES = sorted((Path(__file__).parent.parent / "examples").glob("*.py"))
+EXAMPLES = sorted((Path(__file__).parents[2] / "examples").glob("*.py"))
 QUICK = [p for p in EXAMPLES if p.name != "run_on_real_data.py"]
 
 
@@ -21,7 +21,7 @@ def test_example_runs(path, capsys):
 
 def test_real_data_example(capsys, work):
     """The real-data example on tiny files in the real layouts (it generates them itself)."""
-    mod = runpy.run_path(str(Path(__file__).parent.parent / "examples" / "run_on_real_data.py"))
+    mod = runpy.run_path(str(Path(__file__).parents[2] / "examples" / "run_on_real_data.py"))
     mod["main"](["--work", str(work)])
     out = capsys.readouterr().out
     assert "every experiment ran on files in the real dataset layouts" in out

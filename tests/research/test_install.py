@@ -15,7 +15,7 @@ from packaging.requirements import Requirement  # installed with pytest
 
 tomllib = pytest.importorskip("tomllib")  # Python 3.11+
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 # distribution name -> the top-level module it installs, where they differ
 IMPORT_NAMES = {"scikit-image": "skimage"}
 

@@ -10,7 +10,7 @@ import pytest
 
 from tasks import outlock
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _holder(folder: Path) -> subprocess.Popen:

@@ -12,7 +12,7 @@ import pytest
 
 from tasks import contention
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 linux = pytest.mark.skipif(not Path("/proc/stat").exists(), reason="the load is read from /proc/stat (Linux)")
 SPIN = "import time\nend = time.time() + 30\nwhile time.time() < end: pass\n"
 

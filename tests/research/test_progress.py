@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tasks.progress import PlainProgress, progress
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_plain_progress_lines():

@@ -12,7 +12,7 @@ import pytest
 
 from tasks import isa
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 needs_pin = pytest.mark.skipif(not isa.pinnable(), reason="not an x86-64 machine with AVX2 and FMA: nothing can be pinned")
 
 
