@@ -8,7 +8,7 @@ renders on 2 torch threads. The runs, in this order:
   as before the short spin existed;
 - alone, ``short spin``: the environment as ``import tasks`` leaves it on idle cores
   (``GOMP_SPINCOUNT=1000``);
-- (the two alone runs repeated ``--repeats`` times, interleaved, so that a slow spell of the
+- (the two alone runs repeated ``--repeats`` times, interleaved, so that a slow period of the
   host hits both);
 - side by side, ``before``: the first job with libgomp's spin, the second started ``--stagger``
   seconds later with ``OMP_WAIT_POLICY=PASSIVE`` (what the busy check gives it);

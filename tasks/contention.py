@@ -4,9 +4,7 @@ cores are already busy at start-up.
 Why: torch's CPU thread pool on Linux is GNU OpenMP (libgomp), whose waiting threads spin on
 a core before they sleep: 300,000 spins, a few milliseconds, unless told otherwise. Two jobs
 that each run several threads on a machine with as many cores fight for them, each spinning
-on the core the other one needs: on a 2-core machine two synthetic-data generators side by
-side (each renders on 2 torch threads) took 724-843 s each, against about 50 s for one alone.
-Two measures, both changing only how threads wait, never what they compute:
+on the core the other one needs, and both slow down many times over. Two measures, both changing only how threads wait, never what they compute:
 
 - :func:`spin_briefly` (always): ``GOMP_SPINCOUNT=1000``, the short spin libgomp itself uses
   once a process has more threads than cores, so that a job started on idle cores yields to
@@ -14,10 +12,8 @@ Two measures, both changing only how threads wait, never what they compute:
 - :func:`sleep_if_busy` (when other processes already keep half a core or more busy at
   start-up): ``OMP_WAIT_POLICY=PASSIVE``, no spinning at all.
 
-``python -m tasks.benchmark contention`` measures both (two e2p generators of 1 s flights on
-a 2-core AMD EPYC, family 23: one alone 55-72 s whichever the spin; side by side, the first
-with libgomp's own spin and the second PASSIVE, 146-180 s and 107-127 s; the first with 1000
-spins, 112-116 s and 96 s; the events identical in every run). OpenMP reads both variables once,
+``python -m tasks.benchmark contention`` measures both (two synthetic-data generators alone and
+side by side, with and without each measure; the events are identical in every run). OpenMP reads both variables once,
 when torch loads, so ``import tasks`` calls these before torch is imported. Setting
 ``OMP_WAIT_POLICY`` yourself turns both off (an empty value too, which libgomp reads as unset,
 with a warning); setting ``GOMP_SPINCOUNT`` yourself keeps your spin count

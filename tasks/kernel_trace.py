@@ -17,15 +17,10 @@ machine. A row that reproduces across machines (``--rep estat``) is the control.
     python -m tasks kernel-trace --rep ep2t --compare other-machine/trace-ep2t.json
     python -m tasks kernel-trace --rep ep2t --compare tasks/reference/kernel-trace-ep2t.json.gz
 
-``tasks/reference/`` holds the traces of the rows ``ep2t``, ``ep2t_wo_tr`` and ``estat`` from a
-2-core AMD EPYC without AVX-512, kernels pinned to AVX2, torch 2.14.1, one thread; their ``meta``
-records the machine and a digest of the source files the step runs (``code_digest``). A 2-core
-AMD EPYC with AVX-512, pinned, gave the same bits in every operation of all three (the earlier
-references, in the project's history). Against the pinned traces, the native kernels
-(``EP2T_NATIVE_CPU=1``) first differ in the ``addmm`` of EP2T's per-event weight head (the ``ep2t``
-row on both machines, ``ep2t_wo_tr`` on the AVX2 one, where ``MKL_CBWR=AVX2`` alone restores every
-bit: MKL's own choice of code path), and on the AVX-512 machine in PatchNet's first convolution
-(``estat``, which is bit-identical natively on the AVX2 machine).
+``tasks/reference/`` holds the traces of the rows ``ep2t``, ``ep2t_wo_tr`` and ``estat``, kernels
+pinned to AVX2, torch 2.14.1, one thread; their ``meta`` records the machine and a digest of the
+source files the step runs (``code_digest``). What the comparisons between machines and kernel
+sets found is in ``docs/reproducibility.md``.
 
 The trace uses ``torch.utils._python_dispatch.TorchDispatchMode``, a private torch API that the
 operator-level tooling of torch itself is built on; it sees the backward pass's operations too.

@@ -4,8 +4,7 @@ per generalisation variant).
 
 Why: the models of the quick profiles are small (batch 8, 64x64 grids), so a second torch
 thread speeds a training step up by far less than 2x; two variants in two one-thread
-processes do almost twice the work of one variant on two threads (E2P registration on a
-2-core machine: two rows took 90 s side by side against 162 s one after the other).
+processes do almost twice the work of one variant on two threads.
 A fixed thread count per variant also makes training independent of the core count: the
 same seed gives the same weights on a laptop and on a 64-core server (same CPU
 family and torch build), in any number of workers, in or out of process.

@@ -45,9 +45,7 @@ def send_to_parent(message: Any) -> None:
 
 
 # the workers' environment: numpy's BLAS (OpenBLAS) on one thread each. N one-thread workers
-# fill N cores; a BLAS pool in each would spin against the other workers (the E2P build of
-# world 0 on two workers with two BLAS threads each took 75 s of CPU time, against 47 s in
-# one process, and 39 s of wall time against 26 s with one BLAS thread per worker). numpy
+# fill N cores; a BLAS pool in each would spin against the other workers. numpy
 # reads the variable when it loads, so it is set in this process's environment while the pool
 # lives (workers are spawned on demand); a variable the user set is kept. The results do not
 # depend on it (products are split by rows, never along the summed dimension; the E2P caches

@@ -98,9 +98,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point (the first) per ``voxel``-sized cell of ``points`` ``[N, 3]``, in input order.
 
     The three cell indices are packed into one int64 (mixed radix over their ranges): a 1-D
-    ``np.unique`` is about 10x faster than the row-wise ``axis=0`` one on a sequence's scans
-    (0.09 against 1.0 s for 432,000 points) and, the packing being one-to-one, it keeps the same
-    first point of every cell (:func:`voxel_downsample_reference`; tested). Ranges too wide to
+    ``np.unique`` is much faster than the row-wise ``axis=0`` one and, the packing being
+    one-to-one, it keeps the same first point of every cell (:func:`voxel_downsample_reference`; tested). Ranges too wide to
     pack take the reference."""
     if len(points) == 0 or voxel <= 0:
         return points

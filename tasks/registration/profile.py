@@ -17,16 +17,14 @@ ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nos
 DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
 FRAMEWORKS = ("lcd", "deepi2p")
 # What `python -m tasks registration` trains unless --frameworks says otherwise: LCD's rows only.
-# DeepI2P's three rows roughly double the training (on a 2-core first-generation AMD EPYC the
-# main job took 22 minutes with them, over its 15-minute budget), and at the quick profile they
-# do not solve the camera position (their TE is the position prior's noise); `--frameworks
+# DeepI2P's three rows roughly double the training (over the main job's budget on 2 cores), and
+# at the quick profile they do not solve the camera position (their TE is the position prior's noise); `--frameworks
 # lcd,deepi2p` gives the whole of Table 1.
 DEFAULT_FRAMEWORKS = "lcd"
 # LCD's rows unless --reps says otherwise: Table 1's grid rows. "EP2T w/o TR" (EP2T's point
 # features without the tensorisation, the point-based row) is added with --reps all: it costs
-# as much as an EP2T row, and on 2 cores the fourth row is what took the main job over its
-# 15-minute budget on the slowest machine measured (a first-generation AMD EPYC: 16.7 minutes
-# with it); without it every other row's figures are the same to the bit (rows are independent).
+# as much as an EP2T row, which takes the main job over its budget on slow 2-core machines;
+# without it every other row's figures are the same to the bit (rows are independent).
 DEFAULT_REPS = ("gray", "estat", "ep2t")
 LABELS = {"gray": "Grayscale image", "estat": "E-Statistic", "ep2t": "EP2T (E2PNet)", "ep2t_wo_tr": "EP2T w/o TR",
           "ep2t_nosep": "EP2T w/o S-T separation in STA", "ep2t_nosta": "EP2T w/o STA", "ep2t_nolafp": "EP2T w/o LA+FP",

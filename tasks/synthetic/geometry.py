@@ -52,9 +52,8 @@ def column_sum(x):
     torch's CPU reduction over a short last dimension adds a row's elements one after the
     other onto a zero, ``((0 + x0) + x1) + x2``, one row at a time (2 to 4 columns; tested
     against ``x.sum(1)`` on values of mixed signs and magnitudes, where any other order would
-    differ); the column additions do the same additions a whole column at a time (about 3.7x
-    faster for a contiguous ``[89960, 3]`` on a 2-core CPU, 0.3 against 1.1 ms; no faster for
-    a strided slice of a wider tensor). Starting from ``x0`` instead of ``0 + x0`` differs only in
+    differ); the column additions do the same additions a whole column at a time (faster for
+    a contiguous tensor; no faster for a strided slice of a wider tensor). Starting from ``x0`` instead of ``0 + x0`` differs only in
     a sign of zero (``0 + (-0) = +0``): the sums differ only where every element is ``-0``,
     which the final ``+ 0`` turns into ``+0`` (and leaves every other value as it is).
     Other widths and devices, and :func:`reference_arithmetic`, use ``x.sum(1)`` itself."""
