@@ -18,7 +18,8 @@ import numpy as np
 from torch import Tensor
 from torch.utils.data import default_collate
 
-from .events import EventBatch, _fields, _is_structured, _prepare_sample, _split_columns
+from .convert import fields, is_structured, prepare_sample, split_columns
+from .events import EventBatch
 
 __all__ = ["EventCollate"]
 
@@ -80,10 +81,10 @@ class EventCollate:
                 raise ValueError(f"{where}: an EventBatch of {ev.batch_size} sample(s) at {ev.height}x{ev.width}; expected one "
                                  f"sample at {self.height}x{self.width} (height x width)")
             return ev.unbind()[0]
-        structured = _is_structured(ev)
-        cols = _fields(ev, where) if structured or isinstance(ev, Mapping) else _split_columns(ev, self.columns, where)
+        structured = is_structured(ev)
+        cols = fields(ev, where) if structured or isinstance(ev, Mapping) else split_columns(ev, self.columns, where)
         # the unit check of from_tonic for every layout: float stamps in "us" that span under 1 are seconds
-        return _prepare_sample(*cols, self.height, self.width, self.time_unit, None, self.polarity, self.sort, where,
+        return prepare_sample(*cols, self.height, self.width, self.time_unit, None, self.polarity, self.sort, where,
                                structured=True)
 
     def _kind(self, sample: Any) -> str:
