@@ -25,11 +25,11 @@ from .timing import format_table
 def speed_rows(seed: int, preset: str, tiny: bool = False, duration: float = 5.0) -> List[Dict[str, object]]:
     """One row per sequence of ``preset`` in world ``seed``: the drawn and the timed path's
     pilot image speed (px per frame interval, at normal speed) and the target."""
-    from .synthetic.cli import _tiny_camera, preset_scene, sequence_plan
+    from .synthetic.cli import tiny_camera, preset_scene, sequence_plan
     from .synthetic.geometry import Pinhole
     from .synthetic.world import Conditions, ImageSpeed, flight_trajectory, recording_speed, speed_matched_trajectory
 
-    camera = _tiny_camera() if tiny else Pinhole()
+    camera = tiny_camera() if tiny else Pinhole()
     spec = ImageSpeed()
     rows = []
     for name, cond_name, path_seed in sequence_plan(preset, seed):

@@ -35,14 +35,14 @@ def run_demo(out: Path, seconds: float = DEFAULT_SECONDS, seed: int = 0) -> None
     from .synthetic.sensors import T_CAM_LIDAR
     from .synthetic.world import Conditions, sequence_figure
     from .synthetic.writers import write_mvsec
-    from .synthetic.cli import _record
+    from .synthetic.cli import record_sequence_of
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cam = Pinhole()
     cond = Conditions.preset("normal", seconds)
     t0 = time.perf_counter()
-    rec = _record(Scene.room(seed), cam, cond, seed + 1, "simulating")
+    rec = record_sequence_of(Scene.room(seed), cam, cond, seed + 1, "simulating")
     files = write_mvsec(out, "demo_flying", rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"],
                         rec["depth"], rec["frame_ts"], rec["flow"], rec["flow_ts"], rec["scans"], rec["scan_ts"], cam, T_CAM_LIDAR)
     sequence_figure(out / "demo_flying.png", rec, cam, title="synthetic sequence")

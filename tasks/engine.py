@@ -259,13 +259,13 @@ def _broadcast_buffers(models: Dict[str, nn.Module], dist: Dist) -> None:
             torch.distributed.broadcast(b, 0)
 
 
-def _to_device(x: Any, device: torch.device) -> Any:
+def to_device(x: Any, device: torch.device) -> Any:
     if hasattr(x, "to") and callable(x.to):
         return x.to(device)
     if isinstance(x, dict):
-        return {k: _to_device(v, device) for k, v in x.items()}
+        return {k: to_device(v, device) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return type(x)(_to_device(v, device) for v in x)
+        return type(x)(to_device(v, device) for v in x)
     return x
 
 
@@ -360,7 +360,7 @@ def fit(spec: TaskSpec, cfg: EngineConfig, ckpt: Optional[Path], dist: Optional[
                 step = first + i
                 ctx.epoch, ctx.step = epoch, step
                 torch.manual_seed(derive_seed(cfg.seed, epoch, step, dist.rank, "step"))
-                metrics = spec.train_step(ctx, _to_device(batch, device))
+                metrics = spec.train_step(ctx, to_device(batch, device))
                 for k, v in metrics.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
                 n_done += 1

@@ -185,7 +185,7 @@ def _load_stage(st: Stage) -> None:
         m.load_state_dict(state["models"][k])
 
 
-def _train_stage(st: Stage, dist: Dist) -> Dict[str, Any]:
+def train_stage(st: Stage, dist: Dist) -> Dict[str, Any]:
     if dist.main:
         st.ckpt.parent.mkdir(parents=True, exist_ok=True)
         if st.log is not None:
@@ -210,7 +210,7 @@ def run_variant(exp: Experiment, v: str) -> Optional[VariantRun]:
     train: Dict[str, Dict] = {}
     for st in exp.stages(v, models):
         if exp.action == "train":
-            train[st.name] = _train_stage(st, dist)
+            train[st.name] = train_stage(st, dist)
         else:
             _load_stage(st)
     wall = time.perf_counter() - t0

@@ -26,7 +26,7 @@ from typing import Any, Dict, List
 
 import numpy as np
 
-from ..experiment import _train_stage
+from ..experiment import train_stage
 from ..stats import parse_seeds
 from . import common, flow, recognition, reconstruction
 
@@ -75,7 +75,7 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
     row's validation selection record."""
     from ..parallel import pinned_threads
     from ..registration import RegistrationExperiment
-    from ..registration.deepi2p import _collate_deepi2p
+    from ..registration.deepi2p import collate_deepi2p
     from ..registration.selection import deepi2p_val_auc
 
     frameworks = args.frameworks.split(",")
@@ -96,13 +96,13 @@ def _train_registration(args: argparse.Namespace, out: Path, override: Path, see
             for v in exp.variants():
                 models = exp.build(v)
                 for st in exp.stages(v, models):
-                    _train_stage(st, exp.dist)
+                    train_stage(st, exp.dist)
                 exp.select(v, models)  # a frozen LCD EP2T read by a later DeepI2P row is the chosen one
                 rec = exp.selections[v].chosen()
                 # the chosen epoch, rescored by a measure the loss's weights do not enter
                 if args.score == "auc":
                     model = models["deepi2p"]
-                    rec = {**rec, "metric": "frustum_auc", "value": deepi2p_val_auc(model, exp.val, exp.prof, _collate_deepi2p(exp.prof)),
+                    rec = {**rec, "metric": "frustum_auc", "value": deepi2p_val_auc(model, exp.val, exp.prof, collate_deepi2p(exp.prof)),
                            "selected_by": rec["metric"]}
                 elif args.score == "pose":  # what the table reports: the poses solved from the labels
                     m = exp.deepi2p_val_pose(models["deepi2p"])
@@ -129,7 +129,7 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
         with pinned_threads(exp.thread_pin()):
             models = exp.build(variant)
             for st in exp.stages(variant, models):
-                _train_stage(st, exp.dist)
+                train_stage(st, exp.dist)
     finally:
         exp.dist.close()
     return {variant: json.loads((out / variant / "best.json").read_text())}

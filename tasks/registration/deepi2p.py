@@ -15,7 +15,7 @@ from adapters.seeding import init_digest, seeded
 from ep2t import EP2T
 
 from .inputs import row_input
-from .lcd import _collate
+from .lcd import collate_lcd
 from .profile import DEEPI2P_REPS, Profile
 
 
@@ -77,29 +77,29 @@ def _scene_labels(b: Dict, items: List[Dict], prof: Profile) -> None:
                          "rebuild it with python -m tasks e2p-build, or use --frameworks lcd")
     pts = np.stack([it["scene_points"] for it in items]).astype(np.float64)
     prior = np.stack([it["scene_prior"] for it in items]).astype(np.float64)
-    labels = [_scene_labels_of(it) for it in items]
+    labels = [scene_labels_of(it) for it in items]
     b["scene_n"] = torch.from_numpy(((pts - prior[:, None]) / prof.scene_radius).astype(np.float32))
     b["inside"] = torch.from_numpy(np.stack([l[0] for l in labels]))
     b["cell"] = torch.from_numpy(np.stack([np.maximum(l[1], 0) for l in labels]).astype(np.int64))
 
 
-def _scene_labels_of(it: Dict):
+def scene_labels_of(it: Dict):
     """GT ``(inside [P], cell [P])`` of one sample's scene points."""
 
     crop = it["frame"].shape[0]
     return cell_labels(it["scene_points"].astype(np.float64), it["T_cw"].astype(np.float64), it["K"].astype(np.float64), crop, crop, CELL_GRID)
 
 
-def _collate_deepi2p(prof: Profile):
+def collate_deepi2p(prof: Profile):
     def fn(items: List[Dict]) -> Dict:
-        b = _collate(items, prof.grid)
+        b = collate_lcd(items, prof.grid)
         _scene_labels(b, items, prof)
         return b
 
     return fn
 
 
-def _deepi2p_step(ctx, b, alpha: Optional[float] = 0.5) -> Dict[str, float]:
+def deepi2p_step(ctx, b, alpha: Optional[float] = 0.5) -> Dict[str, float]:
     """One training step; ``alpha``: the focal weight of the inside class (``None``: balanced)."""
     with ctx.autocast():
         fr, cells = ctx.models["deepi2p"](b)

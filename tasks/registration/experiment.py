@@ -39,9 +39,9 @@ from ..experiment import Experiment, Stage, VariantRun
 from ..progress import progress
 from ..data.fingerprint import data_fingerprint, files_fingerprint
 from ..worlds import build_kwargs, describe_checks, prepare_world, split_checks
-from .deepi2p import DeepI2PModel, _collate_deepi2p, _deepi2p_step
+from .deepi2p import DeepI2PModel, collate_deepi2p, deepi2p_step
 from .selection import EpochSelection, deepi2p_val_loss, lcd_val_success
-from .lcd import LCDModel, _collate, _lcd_step, _Split, describe
+from .lcd import LCDModel, collate_lcd, lcd_step, Split, describe
 from .metrics import cross_condition_match, reference_metrics, retrieval_metrics
 from .pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from .profile import ABLATIONS, DEEPI2P_REPS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, FRAMEWORKS, LABELS, REPRESENTATIONS, Profile, with_overrides
@@ -242,7 +242,7 @@ class RegistrationExperiment(Experiment):
             # cosine decay over the epochs: the last epochs move the model little, so the evaluated
             # model does not depend on where in a noisy trajectory training happened to stop
             scheds = {"lcd": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))}
-            step, collate = functools.partial(_lcd_step, same_place=prof.same_place, mining=prof.mining), functools.partial(_collate, grid=prof.grid)
+            step, collate = functools.partial(lcd_step, same_place=prof.same_place, mining=prof.mining), functools.partial(collate_lcd, grid=prof.grid)
             epochs, ckpt, tag, desc = prof.epochs, self.out / f"{rep}.ckpt", "registration", f"registration {rep}"
         else:
             opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
@@ -253,7 +253,7 @@ class RegistrationExperiment(Experiment):
             scheds = {"deepi2p": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.deepi2p_epochs, 1))} if prof.deepi2p_schedule == "cosine" else {}
             # prof.deepi2p_fusion, deepi2p_point_features, deepi2p_alpha: see the README's "Settings
             # chosen on validation" (tune registration --frameworks deepi2p --score auc)
-            step, collate = functools.partial(_deepi2p_step, alpha=prof.focal_alpha), _collate_deepi2p(prof)
+            step, collate = functools.partial(deepi2p_step, alpha=prof.focal_alpha), collate_deepi2p(prof)
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
         on_epoch_end = None
         if self.val:  # the epoch to evaluate, chosen on the validation split
@@ -265,7 +265,7 @@ class RegistrationExperiment(Experiment):
                 score, metric, higher, every = functools.partial(deepi2p_val_loss, model, self.val, prof, collate), "loss", False, prof.deepi2p_val_every
             sel = self.selections[variant] = EpochSelection(ckpt.with_suffix(""), model, score, metric, higher, every, epochs, ckpt, memo=memo)
             on_epoch_end = sel if self.dist.main else None
-        spec = TaskSpec({key: model}, {key: opt}, step, _Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
+        spec = TaskSpec({key: model}, {key: opt}, step, Split(self.train_items, prof, seed, True), collate, schedulers=scheds,
                         # the data's fingerprint (or, for a world from an older generator, its folder): a
                         # checkpoint trained on other data is refused, never resumed into this run's rows
                         config={"experiment": tag, "rep": rep, "seed": seed, "profile": dataclasses.asdict(prof),

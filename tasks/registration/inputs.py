@@ -10,7 +10,7 @@ call as for the baselines (``Injected(row_input, backbone, ep2t)``). The one row
 "EP2T w/o TR" (EP2T's point features pooled into a descriptor, no tensorisation), reads its
 input through :class:`PointFeatureInput`.
 
-E2P batch keys read (``tasks.registration.lcd._collate``): ``frame`` ``[B, 1, H, W]`` in
+E2P batch keys read (``tasks.registration.lcd.collate_lcd``): ``frame`` ``[B, 1, H, W]`` in
 [0, 1], ``events_full`` (all the window's events, ``EventBatch``) and ``events`` (EP2T's random
 subset, ``EventBatch``).
 """

@@ -15,7 +15,7 @@ from adapters.seeding import init_digest, seeded
 from ep2t import EP2T, sample_events
 
 from ..data.e2p import collate_e2p, e2p_events
-from ..engine import _to_device, derive_seed
+from ..engine import to_device, derive_seed
 from .inputs import PointFeatureInput, row_input
 from .profile import Profile
 
@@ -72,7 +72,7 @@ class LCDModel(nn.Module):
         return self.point_enc(*self.point_input(batch)), None, None
 
 
-class _Split(torch.utils.data.Dataset):
+class Split(torch.utils.data.Dataset):
     """E2P samples plus, per item, the random subset of events EP2T sees: a pure function of
     ``(seed, epoch, index)`` (``set_epoch``), so training resumes exactly and evaluation is
     deterministic (``train=False`` uses epoch -1)."""
@@ -94,7 +94,7 @@ class _Split(torch.utils.data.Dataset):
         return dict(it, events_sub=it["events"][pick])
 
 
-def _collate(items: List[Dict], grid: int = 0) -> Dict:
+def collate_lcd(items: List[Dict], grid: int = 0) -> Dict:
     """``collate_e2p`` batch; ``events`` is EP2T's subset, ``events_full`` all events, ``points_n`` unit-sphere points.
 
     ``grid`` > 0: both event batches are downsampled to a ``grid``-pixel-wide sensor
@@ -112,7 +112,7 @@ def _collate(items: List[Dict], grid: int = 0) -> Dict:
     return b
 
 
-def _lcd_step(ctx, b, same_place: bool = True, mining: str = "all") -> Dict[str, float]:
+def lcd_step(ctx, b, same_place: bool = True, mining: str = "all") -> Dict[str, float]:
 
     with ctx.autocast():
         d2, rec2, tgt2, d3, rec3 = ctx.models["lcd"](b)
@@ -129,13 +129,13 @@ def describe(model: LCDModel, items: List[Dict], prof: Profile, side: str, seed:
     """``(descriptors [N, 256] (numpy), seconds per item)`` of ``items``' 2D side (the row's
     input) or 3D side (their point clouds), on the model's device, in eval mode."""
     model.eval()
-    ds, dev = _Split(items, prof, seed, False), next(model.parameters()).device
+    ds, dev = Split(items, prof, seed, False), next(model.parameters()).device
     out, t_total = [], 0.0
     for s in range(0, len(items), prof.batch):
         if side == "3d":  # only the point clouds: no event batch to build (most of the time a batch costs)
             b = {"points_n": normalise_points(torch.from_numpy(np.stack([it["points"] for it in items[s:s + prof.batch]]))).to(dev)}
         else:
-            b = _to_device(_collate([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid), dev)
+            b = to_device(collate_lcd([ds[i] for i in range(s, min(s + prof.batch, len(items)))], prof.grid), dev)
         t0 = time.perf_counter()
         d = model.encode_2d(b)[0] if side == "2d" else model.pointnet.encode(b["points_n"])
         t_total += time.perf_counter() - t0

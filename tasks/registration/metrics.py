@@ -68,18 +68,18 @@ def reference_metrics(q_items: List[Dict], g_pose: np.ndarray, seed: int = 0) ->
 
         rng = np.random.default_rng(seed)
         T = np.stack([oriented_pose(it["scene_prior"], rng.uniform(0, 2 * np.pi)) for it in q_items])
-        out["prior"] = {**_pose_metrics(q_items, T), "ms_per_query": 0.0}
+        out["prior"] = {**pose_metrics(q_items, T), "ms_per_query": 0.0}
         priors = np.stack([it["scene_prior"] for it in q_items]).astype(np.float64)  # [Q, 3]
         nearest = np.linalg.norm(priors[:, None] - camera_centre(g_pose)[None], axis=-1).argmin(1)  # [Q]
         R = g_pose[nearest, :3, :3]
         T = np.tile(np.eye(4), (len(q_items), 1, 1))
         T[:, :3, :3] = R
         T[:, :3, 3] = -np.einsum("qij,qj->qi", R, priors)  # that orientation, at the prior
-        out["nearest_camera"] = {**_pose_metrics(q_items, T), "ms_per_query": 0.0}
+        out["nearest_camera"] = {**pose_metrics(q_items, T), "ms_per_query": 0.0}
     return out
 
 
-def _pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
+def pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
     """RE/TE mean and median and the success rate of ``T_pred [N, 4, 4]`` against the items' GT."""
     T_gt = np.stack([it["T_cw"] for it in items]).astype(np.float64)
     e = pose_errors_and_success(T_gt, T_pred)

@@ -13,11 +13,11 @@ import torch
 from adapters.deepi2p_solver import camera_pitch, cell_error_scale, solve_pose
 from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
 
-from .deepi2p import CELL_GRID, DeepI2PModel, _collate_deepi2p, _scene_labels_of
-from .lcd import _Split
-from ..engine import _to_device
+from .deepi2p import CELL_GRID, DeepI2PModel, collate_deepi2p, scene_labels_of
+from .lcd import Split
+from ..engine import to_device
 from ..metrics import roc_auc
-from .metrics import _pose_metrics
+from .metrics import pose_metrics
 from .profile import Profile
 
 
@@ -59,7 +59,7 @@ def _pose_stage(it: Dict, prob: np.ndarray, cell: np.ndarray, prof: Profile, cal
 
 def gt_labeller(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
     """The ground-truth labels as a labeller: ``(p [N, P]`` 0.95 inside / 0.05 outside, ``cell [N, P])``."""
-    labels = [_scene_labels_of(it) for it in items]
+    labels = [scene_labels_of(it) for it in items]
     return np.stack([np.where(l[0], 0.95, 0.05) for l in labels]), np.stack([np.maximum(l[1], 0) for l in labels])
 
 
@@ -69,10 +69,10 @@ def network_labeller(model: "DeepI2PModel", prof: Profile, seed: int = 0):
     @torch.no_grad()
     def fn(items: List[Dict]) -> Tuple[np.ndarray, np.ndarray]:
         model.eval()
-        ds, dev = _Split(items, prof, seed, False), next(model.parameters()).device
+        ds, dev = Split(items, prof, seed, False), next(model.parameters()).device
         probs, cells = [], []
         for s in range(0, len(items), prof.batch):
-            b = _to_device(_collate_deepi2p(prof)([ds[i] for i in range(s, min(s + prof.batch, len(items)))]), dev)
+            b = to_device(collate_deepi2p(prof)([ds[i] for i in range(s, min(s + prof.batch, len(items)))]), dev)
             fr, cl = model(b)
             probs.append(fr.float().softmax(-1)[..., 1].cpu().numpy().astype(np.float64))
             cells.append(cl.argmax(-1).cpu().numpy())
@@ -88,7 +88,7 @@ def pose_stage_context(train: List[Dict], trained_on: List[Dict], prof: Profile,
     (:func:`pitch_grid` of their cameras) and the calibration windows: ``prof.solver_calib``
     of the validation windows ``val`` (evenly spread), or without a validation split,
     training windows not trained on (:func:`calibration_items`)."""
-    inside_fraction = float(np.mean([_scene_labels_of(it)[0].mean() for it in trained_on]))
+    inside_fraction = float(np.mean([scene_labels_of(it)[0].mean() for it in trained_on]))
     pitches = pitch_grid(np.stack([it["T_cw"] for it in trained_on]).astype(np.float64), prof.solver_pitches)
     calib = evenly(val, prof.solver_calib) if val else calibration_items(train, trained_on, prof.solver_calib)
     return inside_fraction, pitches, calib
@@ -159,8 +159,8 @@ def eval_pose_stage(labeller, items: List[Dict], prof: Profile, cal: PoseCalibra
     t0 = time.perf_counter()
     prob, cell = labeller(items)
     T_pred = np.stack([_pose_stage(it, prob[j], cell[j], prof, cal) for j, it in enumerate(items)])
-    m = _pose_metrics(items, T_pred)
-    labels = np.stack([_scene_labels_of(it)[0] for it in items])
+    m = pose_metrics(items, T_pred)
+    labels = np.stack([scene_labels_of(it)[0] for it in items])
     ps = m["per_sample"]
     m.update({"pose_error": pose_error_score(ps["RE"], ps["TE"]), "frustum_acc": float(((prob >= 0.5) == labels).mean()), "frustum_auc": roc_auc(prob.ravel(), labels.ravel()),
               "label_weight": cal.label_weight, "cell_scale_px": [float(x) for x in cal.cell_scale],

@@ -86,7 +86,7 @@ class Profile:
     # success is measured every val_every epochs and after the last, DeepI2P's loss every deepi2p_val_every
     val_every: int = 3
     deepi2p_val_every: int = 5
-    grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see _collate
+    grid: int = 0  # event grids (EP2T, E-Statistic) are built at this width (0: the crop's); see collate_lcd
     # DeepI2P's EP2T: "joint" trains its own with DeepI2P (the paper); "lcd" reuses the EP2T
     # trained with LCD in the same run, frozen (a fixed learned tensoriser: the CPU budget)
     deepi2p_ep2t: str = "joint"

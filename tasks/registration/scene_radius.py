@@ -24,7 +24,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 from ..worlds import SPLITS, build_kwargs, prepare_world
-from .deepi2p import _scene_labels_of
+from .deepi2p import scene_labels_of
 from .profile import Profile
 
 
@@ -40,7 +40,7 @@ def scene_coverage(seq, world_map: np.ndarray, radii: Sequence[float], fen: int,
     for r in radii:
         samples = build_samples(seq, world_map, fen=fen, crop=crop, n_points=1, mode="eval", seed=seed, scene_points=scene_points,
                                 scene_radius=float(r))
-        inside = np.array([int(_scene_labels_of(s)[0].sum()) for s in samples])
+        inside = np.array([int(scene_labels_of(s)[0].sum()) for s in samples])
         if len(inside) == 0:
             raise ValueError(f"{seq.name}: no window to measure the scene radius on")
         out[float(r)] = {"windows": int(len(inside)), "empty": int((inside < min_inside).sum()),

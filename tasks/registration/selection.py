@@ -28,9 +28,9 @@ from adapters.deepi2p import deepi2p_loss
 
 from ..best_epoch import BestEpoch
 from ..checkpoint import load_weights
-from ..engine import _to_device
+from ..engine import to_device
 from ..metrics import roc_auc
-from .lcd import LCDModel, _Split, describe
+from .lcd import LCDModel, Split, describe
 from .metrics import retrieval_metrics
 from .profile import Profile
 
@@ -115,9 +115,9 @@ def _val_batches(model: nn.Module, val: List[Dict], prof: Profile, collate):
     """The validation windows in batches (eval mode, their evaluation event subsets), each
     with the model's ``(frustum, cells)`` outputs: ``(batch, frustum, cells)``."""
     model.eval()
-    ds, dev = _Split(val, prof, 0, False), next(model.parameters()).device
+    ds, dev = Split(val, prof, 0, False), next(model.parameters()).device
     for s in range(0, len(val), prof.batch):
-        b = _to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
+        b = to_device(collate([ds[i] for i in range(s, min(s + prof.batch, len(val)))]), dev)
         fr, cells = model(b)
         yield b, fr.float(), cells.float()
 

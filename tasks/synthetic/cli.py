@@ -54,7 +54,7 @@ from .writers import write_ecd, write_mvsec, write_pcd, write_vector
 PRESETS = ("e2p", "flow", "recon", "recognition")
 
 
-def _tiny_camera() -> Pinhole:
+def tiny_camera() -> Pinhole:
     return Pinhole(64, 48, 42.0, 42.0, 32.0, 24.0)
 
 
@@ -66,7 +66,7 @@ def _bar(total: float, desc: str):
                     bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} {unit} [{elapsed}<{remaining}]")
 
 
-def _record(scene, camera, cond, seed, desc, base_seed=None, trajectory=None) -> Dict:
+def record_sequence_of(scene, camera, cond, seed, desc, base_seed=None, trajectory=None) -> Dict:
     bar = _bar(cond.duration, desc)
     last = [0.0]
 
@@ -184,7 +184,7 @@ def sequence_job(job: Dict) -> Tuple[Dict, Optional[Dict]]:
     keep_freed_memory()
     with render_threads():
         preset, out, dur = job["preset"], Path(job["out"]), job["duration"]
-        camera = _tiny_camera() if job["tiny"] else Pinhole()
+        camera = tiny_camera() if job["tiny"] else Pinhole()
         cond = Conditions.preset(job["conditions"], dur)
         if job["sensor"]:
             cond = dataclasses.replace(cond, sim=dataclasses.replace(cond.sim, **job["sensor"]))
@@ -192,12 +192,12 @@ def sequence_job(job: Dict) -> Tuple[Dict, Optional[Dict]]:
         name, s, speed = job["name"], job["path_seed"], None
         if preset == "e2p":
             # E2P sequences are repeated flights along one base path (as MVSEC's), revisiting its views
-            rec = _record(sc, camera, cond, s, name, base_seed=job["paths"] * 10 + 7)
+            rec = record_sequence_of(sc, camera, cond, s, name, base_seed=job["paths"] * 10 + 7)
         else:
             # independent paths, each retimed to one image speed: train, validation and test
             # (and every world) then differ in what they see, not in how fast it moves
             traj, speed = speed_matched_trajectory(sc, camera, cond, s, ImageSpeed())
-            rec = _record(sc, camera, cond, s, name, trajectory=traj)
+            rec = record_sequence_of(sc, camera, cond, s, name, trajectory=traj)
         if preset == "recon":
             write_ecd(out / name, rec["events"], rec["frames"], rec["frame_ts"], rec["poses"], rec["pose_ts"], camera)
         else:
@@ -250,7 +250,7 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    camera = _tiny_camera() if tiny else Pinhole()
+    camera = tiny_camera() if tiny else Pinhole()
     info: Dict = {"preset": preset, "seed": seed, "tiny": tiny, "sensor": f"{camera.width}x{camera.height}", "attempt": attempt,
                   "cpu": isa.state(),  # the kernels' instruction set: bits match across machines when "pinned"
                   "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "sequences": {}}

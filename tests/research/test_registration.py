@@ -197,16 +197,16 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     # a gallery's 3D descriptors (points only, no event batch) are those of the training batch's path
     from tasks.data.e2p import E2PDataset
     from tasks.registration import LCDModel, Profile
-    from tasks.registration.lcd import _Split, _collate, describe
+    from tasks.registration.lcd import Split, collate_lcd, describe
 
     prof = Profile.get("quick")
     items = [E2PDataset(tmp_path / "cache" / "train.h5")[i] for i in range(10)]
     model = LCDModel("ep2t", prof).eval()
-    split = _Split(items, prof, 0, False)
+    split = Split(items, prof, 0, False)
     with torch.no_grad():
         # batch by batch as describe() runs (prof.batch = 8: 8 + 2): a sample's last bits may
         # depend on how many share its batch (the GEMM's blocking), not on the path
-        ref = torch.cat([model.pointnet(_collate([split[i] for i in range(s, min(s + prof.batch, 10))], prof.grid)["points_n"])[0]
+        ref = torch.cat([model.pointnet(collate_lcd([split[i] for i in range(s, min(s + prof.batch, 10))], prof.grid)["points_n"])[0]
                          for s in range(0, 10, prof.batch)])
     assert np.array_equal(describe(model, items, prof, "3d")[0], ref.numpy())
     # this cache has no validation split: the last epochs are evaluated, and the output says so
@@ -464,7 +464,7 @@ def test_the_kept_epochs_gallery_descriptors_equal_a_recomputation(tmp_path):
     from tasks.data.cli import build
     from tasks.data.e2p import E2PDataset
     from tasks.registration import LCDModel, Profile
-    from tasks.registration.lcd import _collate, _Split, describe
+    from tasks.registration.lcd import collate_lcd, Split, describe
     from tasks.registration.selection import EpochSelection, lcd_val_success
     from tasks.synthetic.cli import run_preset
 
@@ -480,10 +480,10 @@ def test_the_kept_epochs_gallery_descriptors_equal_a_recomputation(tmp_path):
     memo = {}
     score = functools.partial(lcd_val_success, model, val, gallery, prof, memo=memo)
     sel = EpochSelection(tmp_path / "row", model, score, "success", True, 1, 4, tmp_path / "row.ckpt", memo=memo)
-    split, descs = _Split(gallery, prof, 0, True), {}
+    split, descs = Split(gallery, prof, 0, True), {}
     for epoch in range(4):
         model.train()
-        b = _collate([split[i] for i in range(8 * (epoch % 3), 8 * (epoch % 3) + 8)], prof.grid)
+        b = collate_lcd([split[i] for i in range(8 * (epoch % 3), 8 * (epoch % 3) + 8)], prof.grid)
         d2, rec2, tgt2, d3, rec3 = model(b)
         loss = lcd_loss(d2, d3, rec2, tgt2, rec3, b["points_n"])["loss"]
         opt.zero_grad()

@@ -242,7 +242,7 @@ def test_scene_radius_coverage_matches_the_cache_and_is_chosen_on_validation(tmp
     from tasks.data.e2p import E2PDataset, map_from_scans
     from tasks.data.filters import RefractoryFiltered
     from tasks.data.mvsec import MVSECSequence
-    from tasks.registration.deepi2p import _scene_labels_of
+    from tasks.registration.deepi2p import scene_labels_of
     from tasks.registration.scene_radius import choose_radius, scene_coverage
 
     kw = dict(TINY_BUILD, refractory=1e-3, scene_radius=6.0)
@@ -250,7 +250,7 @@ def test_scene_radius_coverage_matches_the_cache_and_is_chosen_on_validation(tmp
     seq = RefractoryFiltered(MVSECSequence(w.raw / "indoor_flying5_data.hdf5"), 1e-3)
     cov = scene_coverage(seq, map_from_scans(seq), [0.3, 6.0], kw["fen"], seed=0, crop=kw["crop"], scene_points=kw["scene_points"])
     ds = E2PDataset(w.cache / "val.h5")
-    inside = np.array([_scene_labels_of(ds[i])[0].sum() for i in range(len(ds))])
+    inside = np.array([scene_labels_of(ds[i])[0].sum() for i in range(len(ds))])
     assert cov[6.0]["windows"] == len(ds)
     assert cov[6.0]["inside_share"] == pytest.approx(float((inside / kw["scene_points"]).mean()))
     assert cov[0.3]["empty"] > cov[6.0]["empty"]
