@@ -124,7 +124,7 @@ def comparisons(rec: Dict) -> Iterator[Dict]:
 
         for p in summary_rows(per_seed, rec.get("ablation", False))["pairs"]:
             yield {"comparison": f"registration, {p['framework']}, {p['split']}: {p['B']} vs {p['A']}", "metric": p["metric"],
-                   "A": p["A mean"], "B": p["B mean"], "difference [95 % CI]": f"{p['B - A']} {p['95 % CI']}", "p": p["p"],
+                   "trivial reference": "-", "A": p["A mean"], "B": p["B mean"], "difference [95 % CI]": f"{p['B - A']} {p['95 % CI']}", "p": p["p"],
                    "detectable (80 %)": p["detectable (80 %)"], "paper": p["paper"], "block": p["block"], "role": p["role"],
                    "verdict": p["verdict"]}
     else:
@@ -133,8 +133,9 @@ def comparisons(rec: Dict) -> Iterator[Dict]:
         for r in seed_rows(per_seed):
             if r["verdict"] == "-":
                 continue
+            ref = r.get("reference")
             yield {"comparison": f"{r['experiment']}, {r['model']} ({r['dataset']}): + EP2T vs baseline", "metric": r["metric"],
-                   "A": r["baseline"], "B": r["ep2t"], "difference [95 % CI]": f"{r['difference']} {r['95 % CI']}", "p": r["p"],
+                   "trivial reference": ref if isinstance(ref, str) else f"{ref:.4g}", "A": r["baseline"], "B": r["ep2t"], "difference [95 % CI]": f"{r['difference']} {r['95 % CI']}", "p": r["p"],
                    "detectable (80 %)": r["detectable"], "paper": r["paper"], "block": r["block"], "role": r["role"],
                    "verdict": r["verdict"]}
 
@@ -147,7 +148,8 @@ def document(paths: Optional[List[Path]] = None) -> str:
            "Each comparison: B - A on the same test samples over training seeds, its 95 % interval (Banerjee's, over seeds",
            "and test samples, the block of correlated samples read from the data), p (Holm-adjusted over the experiment's",
            "primary metrics, the paper's own; unadjusted for exploratory ones), the effect the run detects with 80 % power",
-           "(relative to A), the paper's effect for the same comparison (relative to A) and the verdict.", ""]
+           "(relative to A), the paper's effect for the same comparison (relative to A) and the verdict. The trivial",
+           "reference (zero flow, the mean training frame, chance) says whether the baseline has learned its task at all.", ""]
     for path in paths:
         rec = load(path)
         rows = list(comparisons(rec))
