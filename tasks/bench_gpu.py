@@ -3,20 +3,25 @@
 1. the CUDA tests (``pytest -m cuda``: CUDA vs CPU agreement, autocast);
 2. EP2T at the paper's settings (30x30x5 centres, K = 64, 8192 events, 256x256), fast
    path, inference and train step (forward + ``out.pow(2).mean().backward()``) at B = 1
-   and 8: median time by CUDA events after a warm-up, peak ``torch.cuda.max_memory_allocated``
-   above what was allocated before;
+   and 8, eager and ``torch.compile``d (the first call, its compilation, timed apart): median
+   time by CUDA events after a warm-up, peak ``torch.cuda.max_memory_allocated`` above what
+   was allocated before;
 3. one bf16-autocast train step of each experiment's model with EP2T injected (EV-FlowNet,
    E-cGAN for flow and for reconstruction, BTEB, EST, LCD, DeepI2P) at the CPU presets'
    sizes, on random events: it shows that every model runs under autocast on CUDA.
 
-Everything is printed as one table. Without CUDA it says so and exits 0 (nothing measured).
+Everything is printed as one table (``--json PATH`` writes it as a result file). Without CUDA it
+says so and exits 0 (nothing measured); ``--dry-run`` runs the same script on the CPU at a tiny
+size with the compiler's ``eager`` backend, so that CI checks every line before a GPU is lent.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Callable, Dict, List
 
@@ -106,64 +111,130 @@ def _experiment_models(dev: torch.device) -> Dict[str, Callable[[], torch.Tensor
     return out
 
 
-def bench_gpu(args: argparse.Namespace) -> List[Dict[str, object]]:
-    if not torch.cuda.is_available():
-        print("no CUDA device here (torch.cuda.is_available() is False): the GPU benchmark needs one; nothing was measured")
-        return []
+class _Probe:
+    """How one run times and measures: CUDA events and the allocator's peak on a GPU; in the
+    dry run (``--dry-run``, on the CPU) ``perf_counter`` and no peak, the same code path."""
+
+    def __init__(self, dev: torch.device) -> None:
+        self.dev, self.cuda = dev, dev.type == "cuda"
+
+    def time(self, fn: Callable[[], object], repeats: int) -> float:
+        if self.cuda:
+            return _cuda_time(fn, repeats)
+        fn()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    def first(self, fn: Callable[[], object]) -> float:
+        """Seconds of one call (the first of a compiled model: its compilation)."""
+        if self.cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    def peak_mb(self, fn: Callable[[], object]) -> str:
+        return f"{_peak(fn) / 2**20:.0f}" if self.cuda else "-"
+
+
+# the sizes: the paper's EP2T on a GPU; a tiny one in the dry run (every line of the script runs)
+SIZES = {"gpu": {"centres": (30, 30, 5), "k": 64, "points": 8192, "grid": 256, "batches": (1, 8)},
+         "dry-run": {"centres": (4, 4, 2), "k": 8, "points": 256, "grid": 32, "batches": (1,)}}
+
+
+def _ep2t_rows(probe: _Probe, size: Dict, repeats: int, compile_backend: str) -> List[Dict[str, object]]:
+    """EP2T inference and train step, eager and compiled, at each batch size."""
     from ep2t import EP2T, EP2TConfig, EventBatch
 
-    dev = torch.device("cuda")
     rows: List[Dict[str, object]] = []
-    print(f"GPU benchmark on {torch.cuda.get_device_name(dev)}, torch {torch.__version__}", flush=True)
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "cuda", "-p", "no:cacheprovider", "tests"],
-                       cwd=ROOT, capture_output=True, text=True)
-    last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-200:]
-    rows.append({"what": "CUDA tests (pytest -m cuda)", "B": "", "seconds": "", "peak MB": "", "result": last})
-
     torch.manual_seed(0)
-    model = EP2T(EP2TConfig()).to(dev)  # the default: the lean backward
-    torch.manual_seed(0)
-    plain = EP2T(EP2TConfig(recompute=False)).to(dev)
-    one = _batch("edges", 20_000, 8192, 256)
-    for b in (1, 8):
-        batch = EventBatch.from_tensors([one.events[0]] * b, 256, 256).to(dev)
+    eager = EP2T(EP2TConfig(centres=size["centres"], k=size["k"])).to(probe.dev)
+    compiled = torch.compile(eager, backend=compile_backend)  # the same weights, traced
+    one = _batch("edges", max(20_000, size["points"]), size["points"], size["grid"])
+    label = f"{'x'.join(map(str, size['centres']))}, K={size['k']}, {size['points']} events"
+    for b in size["batches"]:
+        batch = EventBatch.from_tensors([one.events[0]] * b, size["grid"], size["grid"]).to(probe.dev)
+        for how, model in (("eager", eager), (f"compiled ({compile_backend})", compiled)):
+            def infer(model=model):
+                with torch.no_grad():
+                    eager.eval()
+                    model(batch)
 
-        def infer():
-            with torch.inference_mode():
-                model.eval()(batch)
+            def train(model=model):
+                eager.train().zero_grad(set_to_none=True)
+                model(batch).pow(2).mean().backward()
 
-        def train(m=model):
-            m.train().zero_grad(set_to_none=True)
-            m(batch).pow(2).mean().backward()
+            for what, fn in (("inference", infer), ("train step", train)):
+                first = probe.first(fn)
+                t = probe.time(fn, repeats)
+                rows.append({"what": f"EP2T {what}, {how} ({label})", "B": b, "first call s": f"{first:.3f}",
+                             "seconds": f"{t:.4f}", "peak MB": probe.peak_mb(fn), "result": "ok"})
+        print(format_table(rows[-4:], list(rows[0].keys())), flush=True)
+    return rows
 
-        for what, fn in (("EP2T inference (paper settings)", infer), ("EP2T train step (paper settings, lean backward)", train),
-                         ("EP2T train step (plain autograd, recompute=False)", lambda: train(plain))):
-            t = _cuda_time(fn, args.repeats)
-            rows.append({"what": what, "B": b, "seconds": f"{t:.4f}", "peak MB": f"{_peak(fn) / 2**20:.0f}", "result": "ok"})
-        print(format_table(rows[-3:], list(rows[0].keys())), flush=True)
-    model = plain = None  # free the GPU memory before the experiment models
-    torch.cuda.empty_cache()
 
-    for name, fwd in _experiment_models(dev).items():
+def _model_rows(probe: _Probe) -> List[Dict[str, object]]:
+    """One bf16-autocast train step of every experiment's model with EP2T injected."""
+    rows: List[Dict[str, object]] = []
+    for name, fwd in _experiment_models(probe.dev).items():
         def step(fwd=fwd):
-            with torch.autocast("cuda", dtype=torch.bfloat16):
+            with torch.autocast(probe.dev.type, dtype=torch.bfloat16):
                 loss = fwd()
             loss.backward()
             return loss
 
         try:
-            t = _cuda_time(step, 2)
-            peak = _peak(step)
+            t = probe.time(step, 2)
             res = "ok (finite)" if torch.isfinite(step().detach()) else "NON-FINITE loss"
-            rows.append({"what": f"{name}, bf16 train step", "B": 2, "seconds": f"{t:.4f}", "peak MB": f"{peak / 2**20:.0f}", "result": res})
+            rows.append({"what": f"{name}, bf16 train step", "B": 2, "first call s": "", "seconds": f"{t:.4f}",
+                         "peak MB": probe.peak_mb(step), "result": res})
         except Exception as e:  # one failing model must not hide the others' figures
-            rows.append({"what": f"{name}, bf16 train step", "B": 2, "seconds": "", "peak MB": "", "result": f"FAILED {type(e).__name__}: {str(e)[:80]}"})
+            rows.append({"what": f"{name}, bf16 train step", "B": 2, "first call s": "", "seconds": "", "peak MB": "",
+                         "result": f"FAILED {type(e).__name__}: {str(e)[:80]}"})
+    return rows
+
+
+def bench_gpu(args: argparse.Namespace) -> List[Dict[str, object]]:
+    dry = getattr(args, "dry_run", False)
+    if not dry and not torch.cuda.is_available():
+        print("no CUDA device here (torch.cuda.is_available() is False): the GPU benchmark needs one; nothing was measured "
+              "(--dry-run runs the same script on the CPU at a tiny size)")
+        return []
+    dev = torch.device("cpu" if dry else "cuda")
+    probe = _Probe(dev)
+    name = "CPU (dry run: tiny sizes, not a GPU figure)" if dry else torch.cuda.get_device_name(dev)
+    print(f"GPU benchmark on {name}, torch {torch.__version__}", flush=True)
+    rows: List[Dict[str, object]] = []
+    if not dry:
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "cuda", "-p", "no:cacheprovider", "tests"],
+                           cwd=ROOT, capture_output=True, text=True)
+        last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-200:]
+        rows.append({"what": "CUDA tests (pytest -m cuda)", "B": "", "first call s": "", "seconds": "", "peak MB": "", "result": last})
+    rows += _ep2t_rows(probe, SIZES["dry-run" if dry else "gpu"], args.repeats, "eager" if dry else "inductor")
+    if dev.type == "cuda":
+        torch.cuda.empty_cache()  # the EP2T models' memory before the experiment models
+    rows += _model_rows(probe)
     print()
     print(format_table(rows, list(rows[0].keys())))
+    if getattr(args, "json", None):
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"command": "python -m tasks.benchmark gpu" + (" --dry-run" if dry else ""), "device": name,
+                                   "torch": torch.__version__, "rows": rows}, indent=1))
+        print(f"written: {out}")
     return rows
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("gpu", help="CUDA tests, EP2T inference/train step at B=1 and 8, a bf16 train step of every experiment's model")
+    p = sub.add_parser("gpu", help="CUDA tests, EP2T inference/train step at B=1 and 8 (eager and compiled), a bf16 train step "
+                                   "of every experiment's model")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--dry-run", action="store_true", help="the same script on the CPU at a tiny size (checks it runs; no GPU figure)")
+    p.add_argument("--json", default=None, help="also write the table as a JSON result file")
     p.set_defaults(fn=bench_gpu)

@@ -103,3 +103,21 @@ def test_synth_benchmark_build_ab_builds_the_same_caches_in_process_and_on_a_poo
     build(tmp_path / "raw", tmp_path / "a", SPLITS, seed=0, **kw)
     build(tmp_path / "raw", tmp_path / "b", SPLITS, seed=1, **kw)  # other crops and points
     assert cache_sha1(tmp_path / "a") != cache_sha1(tmp_path / "b") and len(cache_sha1(tmp_path / "a")) == 40
+
+
+def test_gpu_benchmark_dry_run_runs_every_line_on_the_cpu(tmp_path):
+    """``benchmark gpu --dry-run``: the GPU script's whole path (EP2T eager and compiled, every
+    experiment model) on the CPU at a tiny size, written as a JSON result file."""
+    import json
+
+    out = tmp_path / "gpu.json"
+    r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "gpu", "--dry-run", "--repeats", "1", "--json", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rec = json.loads(out.read_text())
+    assert rec["command"] == "python -m tasks.benchmark gpu --dry-run" and rec["device"].startswith("CPU (dry run")
+    whats = [row["what"] for row in rec["rows"]]
+    for w in ("EP2T inference, eager", "EP2T train step, eager", "EP2T inference, compiled", "EP2T train step, compiled"):
+        assert any(x.startswith(w) for x in whats), w
+    assert sum("bf16 train step" in w for w in whats) == 7
+    assert all(row["result"].startswith("ok") for row in rec["rows"]), rec["rows"]
