@@ -18,36 +18,24 @@ def _number(text: str, kind: type, domain: str):
     return value
 
 
-def positive_int(text: str) -> int:
-    """An integer >= 1 (epochs, batch sizes, workers, window sizes)."""
-    v = _number(text, int, "expected an integer >= 1")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{v} is below 1 (expected an integer >= 1)")
-    return v
+def _bounded(kind: type, low: float, strict: bool, what: str):
+    """An argument type: a ``kind`` number above ``low`` (``strict``) or at least ``low``."""
+    domain = f"expected {what}"
+
+    def parse(text: str):
+        v = _number(text, kind, domain)
+        if v < low or (strict and v == low):
+            why = f"not above {low:g}" if strict else ("negative" if low == 0 else f"below {low:g}")
+            raise argparse.ArgumentTypeError(f"{v:g} is {why} ({domain})")
+        return v
+
+    return parse
 
 
-def nonnegative_int(text: str) -> int:
-    """An integer >= 0 (seeds; 0 as "off" where a flag documents it)."""
-    v = _number(text, int, "expected an integer >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{v} is negative (expected an integer >= 0)")
-    return v
-
-
-def positive_float(text: str) -> float:
-    """A finite number > 0 (durations, sizes)."""
-    v = _number(text, float, "expected a number > 0")
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{v:g} is not above 0 (expected a number > 0)")
-    return v
-
-
-def nonnegative_float(text: str) -> float:
-    """A finite number >= 0 (filters whose 0 means off)."""
-    v = _number(text, float, "expected a number >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{v:g} is negative (expected a number >= 0)")
-    return v
+positive_int = _bounded(int, 1, False, "an integer >= 1")  # epochs, batch sizes, workers, window sizes
+nonnegative_int = _bounded(int, 0, False, "an integer >= 0")  # seeds; 0 as "off" where a flag documents it
+positive_float = _bounded(float, 0, True, "a number > 0")  # durations, sizes
+nonnegative_float = _bounded(float, 0, False, "a number >= 0")  # filters whose 0 means off
 
 
 def fraction(text: str) -> float:

@@ -9,19 +9,10 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from ep2t import EStatistic, EventBatch, count_image, stack_by_count, stack_by_time, timestamp_image, voxel_grid  # noqa: E402
+from ep2t import EventBatch, count_image, stack_by_count, stack_by_time, voxel_grid  # noqa: E402
 from tests.conftest import random_sample  # noqa: E402
+from tests.ep2t.test_tensorize import TENSORISERS  # noqa: E402
 
-TENSORISERS = {
-    "count": lambda b, v=None: count_image(b, v),
-    "time": lambda b, v=None: timestamp_image(b, v),
-    "voxel": lambda b, v=None: voxel_grid(b, 3, v),
-    "voxel_tonic": lambda b, v=None: voxel_grid(b, 4, v, scaling="tonic"),
-    "voxel_centered": lambda b, v=None: voxel_grid(b, 2, v, scaling="centered"),
-    "sbt": lambda b, v=None: stack_by_time(b, 3, v),
-    "sbn": lambda b, v=None: stack_by_count(b, 3, v),
-    "estat": lambda b, v=None: EStatistic()(b, v),
-}
 
 @st.composite
 def batches(draw, max_b=3, max_n=40, subpixel=None):
