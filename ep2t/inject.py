@@ -49,6 +49,9 @@ def widen_input_conv(conv: nn.Conv2d, extra: int) -> nn.Conv2d:
                          "inject EP2T into a fresh backbone, or replace the EP2T of the InjectedNetwork")
     if conv.groups != 1:
         raise ValueError("widening a grouped input convolution is not supported; name an ungrouped conv as input_conv")
+    if getattr(conv, "parametrizations", None) is not None or not isinstance(conv._parameters.get("weight"), nn.Parameter):
+        raise TypeError(f"{type(conv).__name__}: its weight is parametrised (weight or spectral norm): inject cannot widen "
+                        "it; remove the parametrisation first or name another input_conv")
     if extra < 0:
         raise ValueError(f"extra must be >= 0, got {extra}")
     # copied, not rebuilt: a subclass keeps its forward and attributes, and no random number is

@@ -229,3 +229,6 @@ def test_inject_refuses_a_subclass_it_cannot_widen_and_a_second_injection():
     with pytest.raises(ValueError, match="already widened"):
         ep2t.inject(net, _small_ep2t())  # the same backbone again: its conv would grow twice
     assert net[0].in_channels == 2 + model.ep2t.out_channels
+    normed = torch.nn.Sequential(torch.nn.utils.parametrizations.weight_norm(torch.nn.Conv2d(2, 4, 3)))
+    with pytest.raises(TypeError, match="weight is parametrised"):
+        ep2t.inject(normed, _small_ep2t())
