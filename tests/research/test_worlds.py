@@ -145,13 +145,13 @@ def test_event_rate_sets_one_contrast_per_world_from_the_pilot():
 def test_log_variation_predicts_the_simulator_and_normalises_the_event_count():
     """The pilot is the mean |d log I/dt| over the pixels; the simulator's event count grows with
     the variation and falls at least as fast as 1 / threshold."""
-    from tasks.synthetic.cli import _tiny_camera
+    from tasks.synthetic.cli import tiny_camera
     from tasks.synthetic.esim import EventSimulator, SimulatorConfig, simulate
     from tasks.synthetic.render import Renderer
     from tasks.synthetic.scene import Scene
     from tasks.synthetic.world import Conditions, EventRate, flight_trajectory, log_variation
 
-    cam, dur = _tiny_camera(), 0.4
+    cam, dur = tiny_camera(), 0.4
     scene = Scene.room(0)
     traj = flight_trajectory(scene, Conditions.preset("normal", dur), 0, base_seed=7, base_only=True)
     rate = EventRate(samples=8)
@@ -264,12 +264,12 @@ def test_speed_matched_paths_move_the_image_equally_fast():
     ``speed_matched_trajectory`` they keep their shape and all give the target mean flow
     (measured on every frame interval, as the written GT flow is), and a path that cannot
     reach the target is flown whole and reported clipped."""
-    from tasks.synthetic.cli import _tiny_camera
+    from tasks.synthetic.cli import tiny_camera
     from tasks.synthetic.render import Renderer, flow_from_depth
     from tasks.synthetic.scene import Scene
     from tasks.synthetic.world import Conditions, ImageSpeed, flight_trajectory, image_speed, speed_matched_trajectory
 
-    cam, dur = _tiny_camera(), 0.6
+    cam, dur = tiny_camera(), 0.6
     cond = Conditions.preset("normal", dur)
     rate = cond.frames.rate
     spec = ImageSpeed(coarse=24, fine=32, samples=8)
