@@ -1,8 +1,6 @@
-"""The event container of the library, :class:`EventBatch`, and its constructors.
-
-The one container of the library is :class:`EventBatch`: a padded float32 tensor
-``events`` of shape ``[B, N, 4]`` with columns ``(x, y, t, p)``, a bool ``mask`` of shape
-``[B, N]`` saying which rows are real events, and the sensor ``height`` / ``width``.
+"""The one event container of the library, :class:`EventBatch`: a padded float32 tensor
+``events [B, N, 4]`` with columns ``(x, y, t, p)``, a bool ``mask [B, N]`` saying which rows
+are real events, and the sensor ``height`` / ``width``; and its constructors.
 
 Conventions (those of tonic, EST and E2VID where they agree):
 
@@ -14,10 +12,8 @@ Conventions (those of tonic, EST and E2VID where they agree):
 * Padded rows are all-zero and ``mask`` is ``False`` there. A sample with no events is
   legal (its mask row is all ``False``) and yields zero grids in every tensoriser.
 
-Every constructor validates its input (:mod:`ep2t.convert`) and raises :class:`ValueError`
-naming the problem and the fix. Nothing here loops over events in Python; loops over samples
-happen only in the constructors that take Python lists of samples. The window helpers live in
-:mod:`ep2t.windows` (re-exported here).
+Every constructor validates its input (:mod:`ep2t.convert`), raising :class:`ValueError` that
+names the problem and the fix; no Python loop over events. Windows: :mod:`ep2t.windows`.
 """
 from __future__ import annotations
 
@@ -31,21 +27,13 @@ from torch import Tensor
 from .convert import ArrayLike, check_size, compiling, fields, is_structured, prepare_sample, split_columns, to_tensor
 from .windows import Windows, fen_windows, fit_windows, sample_events, select_windows  # re-exported: their old home
 
-__all__ = [
-    "EventBatch",
-    "Windows",
-    "fen_windows",
-    "fit_windows",
-    "select_windows",
-    "sample_events",
-]
+__all__ = ["EventBatch", "Windows", "fen_windows", "fit_windows", "select_windows", "sample_events"]
 
 
 def require_batch(obj: Any, where: str) -> "EventBatch":
     """``obj`` if it is an :class:`EventBatch`, else a ``TypeError`` that says how to build one."""
     if isinstance(obj, EventBatch):
         return obj
-    hint = ""
     if is_structured(obj):
         hint = "ep2t.EventBatch.from_tonic(events, sensor_size=(W, H, 2))"
     elif isinstance(obj, (np.ndarray, Tensor)):
@@ -55,9 +43,6 @@ def require_batch(obj: Any, where: str) -> "EventBatch":
     raise TypeError(f"{where} expects an ep2t.EventBatch, got {type(obj).__module__}.{type(obj).__name__}; build one with {hint}")
 
 
-# --------------------------------------------------------------------------------------
-# the container
-# --------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class EventBatch:
     """A batch of event windows, padded to a common length.
