@@ -23,7 +23,7 @@ views of the table:
 
 The interval is Banerjee's: ``D +- sqrt(t_seed^2 * seed part + t_sample^2 * sample part)``,
 each part of the variance scaled by its own Student t quantile (``S - 1`` degrees of freedom for
-the seed part, the lag window's for the sample part). It is conservative whatever the ratio of
+the seed part, the batch means' for the sample part). It is conservative whatever the ratio of
 the two parts, where one t quantile at Welch-Satterthwaite degrees of freedom undercovers when
 the seed part's estimate happens to be small (the estimated degrees of freedom then grow
 just when the seed spread was underestimated). Why not a percentile
