@@ -3,6 +3,7 @@
 Learned (EP2T, from E2PNet, NeurIPS 2023) and hand-crafted (E-Statistic) tensorisation of
 event-camera streams into ``[B, C, H, W]`` grids. Depends on torch and numpy only.
 """
+from . import pytree as _pytree  # noqa: F401  (registers EventBatch for compile and export)
 from . import transforms
 from .attention import STA, OffsetAttention
 from .collate import EventCollate

@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .traceable import tracing
+
 
 __all__ = ["offset_attention_weights", "OffsetAttention", "STA", "ATTENTION_IMPLS"]
 
@@ -195,7 +197,7 @@ class OffsetAttention(nn.Module):
         v = self.v(x)
         if impl == "dense":
             r = _attend_dense(q, k, v, mask)
-        elif self.lean and torch.is_grad_enabled():
+        elif self.lean and torch.is_grad_enabled() and not tracing():
             r = _attend_lean(q, k, v, mask, self.chunk).to(v.dtype)
         else:
             r = _attend_fast(q, k, v, mask, self.chunk)

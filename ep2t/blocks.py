@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .traceable import tracing
+
 __all__ = ["MaskedBatchNorm", "SharedMLP"]
 
 
@@ -19,6 +21,8 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     """
 
     def forward(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:  # type: ignore[override]
+        if mask is not None and tracing():
+            return self._forward_static(x, mask)
         if mask is None or bool(mask.all()):
             if self.training and x.shape[0] < 2:
                 return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
@@ -28,6 +32,36 @@ class MaskedBatchNorm(nn.BatchNorm1d):
         train = self.training and xv.shape[0] >= 2
         out[mask] = F.batch_norm(xv, self.running_mean, self.running_var, self.weight, self.bias, train, self.momentum, self.eps)
         return out
+
+    def _forward_static(self, x: Tensor, mask: Tensor) -> Tensor:
+        """:meth:`forward` without host syncs or data-dependent shapes (for compilers):
+        statistics as mask-weighted sums, the "fewer than two rows" rule as a ``where``."""
+        w = mask.to(x.dtype).unsqueeze(1)  # [R, 1]
+        if self.training and self.track_running_stats and self.momentum is None:
+            raise ValueError("MaskedBatchNorm: momentum=None (a cumulative average) cannot be compiled; set a momentum")
+        if not self.training:
+            y = F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+            return y * w
+        rows = w.sum()
+        mean = (x * w).sum(0) / rows.clamp_min(1)
+        var = ((x - mean) ** 2 * w).sum(0) / rows.clamp_min(1)
+        enough = rows >= 2
+        use_mean = torch.where(enough, mean, self.running_mean.to(x.dtype))
+        use_var = torch.where(enough, var, self.running_var.to(x.dtype))
+        y = (x - use_mean) * torch.rsqrt(use_var + self.eps)
+        if self.affine:
+            y = y * self.weight + self.bias
+        if self.track_running_stats:
+            with torch.no_grad():
+                f = self.momentum
+                unbiased = var * rows / (rows - 1).clamp_min(1)
+                new_mean = self.running_mean * (1 - f) + mean.detach().to(self.running_mean.dtype) * f
+                new_var = self.running_var * (1 - f) + unbiased.detach().to(self.running_var.dtype) * f
+                self.running_mean.copy_(torch.where(enough, new_mean, self.running_mean))
+                self.running_var.copy_(torch.where(enough, new_var, self.running_var))
+                # eager counts a batch only when every row is valid (nn.BatchNorm1d's own path)
+                self.num_batches_tracked.add_((mask.all() & enough).to(self.num_batches_tracked.dtype))
+        return y * w
 
     @torch.no_grad()
     def update_running(self, mean: Tensor, var: Tensor, rows: int, count_batch: bool) -> None:

@@ -15,8 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ArrayLike", "TIME_UNITS", "to_tensor", "check_size", "prepare_sample", "is_structured", "split_columns", "fields",
-           "compiling"]
+__all__ = ["ArrayLike", "TIME_UNITS", "to_tensor", "check_size", "prepare_sample", "is_structured", "split_columns", "fields"]
 
 ArrayLike = Union[np.ndarray, Tensor]
 
@@ -280,10 +279,5 @@ def fields(sample: Any, where: str) -> Tuple[ArrayLike, ...]:
         f"columns, got {type(sample).__name__}"
     )
 
-
-def compiling() -> bool:
-    # value checks sync with the host; skip them while torch.compile traces (torch >= 2.3)
-    fn = getattr(getattr(torch, "compiler", None), "is_compiling", None)
-    return bool(fn()) if fn is not None else False
 
 TIME_UNITS = tuple(_TIME_SCALE)

@@ -24,7 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .convert import ArrayLike, check_size, compiling, fields, is_structured, prepare_sample, split_columns, to_tensor
+from .convert import ArrayLike, check_size, fields, is_structured, prepare_sample, split_columns, to_tensor
+from .traceable import tracing
 from .windows import Windows, fen_windows, fit_windows, sample_events, select_windows  # re-exported: their old home
 
 __all__ = ["EventBatch", "Windows", "fen_windows", "fit_windows", "select_windows", "sample_events"]
@@ -86,7 +87,7 @@ class EventBatch:
                 raise ValueError(f"EventBatch: {name} must be a positive int, got {v!r}")
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "width", int(self.width))
-        if ev.numel() and not compiling():
+        if ev.numel() and not tracing():
             self._check_values()
 
     def _check_values(self) -> None:

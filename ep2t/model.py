@@ -44,6 +44,7 @@ from .blocks import MaskedBatchNorm, SharedMLP
 from .config import DROPPED_FIELDS, TENSORIZERS, EP2TConfig
 from .events import EventBatch, require_batch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
+from .traceable import centre_knn_static, event_centre_knn_static, tracing
 from .lean_mlp import mlp_max
 from .tensorize import EStatistic, feature_image, normalized_time
 
@@ -93,7 +94,10 @@ class LocalAggregation(nn.Module):
         # neighbour selection runs in float32 whatever the model dtype, so that both
         # implementations order candidates by the same rounded distances
         p32, c32 = points.float(), centres.float()
-        idx, _, found = centre_knn(p32, mask, c32, self.k, self.w_space, self.w_time, impl=impl, chunk=self.knn_chunk)
+        if impl == "fast" and tracing():  # static shapes for the compiler; the same neighbours
+            idx, _, found = centre_knn_static(p32, mask, c32, self.k, self.w_space, self.w_time)
+        else:
+            idx, _, found = centre_knn(p32, mask, c32, self.k, self.w_space, self.w_time, impl=impl, chunk=self.knn_chunk)
         d = _gather_points(p32, idx) - c32[None, :, None, :]
         d_space = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) * 0.5
         d_time = d[..., 2] * d[..., 2]
@@ -103,7 +107,8 @@ class LocalAggregation(nn.Module):
     def forward(self, points: Tensor, polarity: Tensor, mask: Tensor, centres: Tensor, impl: str = "fast") -> Tensor:
         idx = self.neighbours(points, mask, centres, impl)
         nonempty = mask.any(1)  # [B]
-        if self.lean and self.training and torch.is_grad_enabled() and impl == "fast" and self._lean_ok(idx, nonempty):
+        lean = self.lean and self.training and torch.is_grad_enabled() and impl == "fast" and not tracing()
+        if lean and self._lean_ok(idx, nonempty):
             y = self._aggregate_lean(points, polarity, centres, idx, nonempty)
         else:
             y = self._aggregate(points, polarity, centres, idx, nonempty)
@@ -174,8 +179,11 @@ class FeaturePropagation(nn.Module):
                 w = w / w.sum(-1, keepdim=True)
                 out.append(torch.bmm(w, fm))
             return torch.cat(out, 1)[:, :n]
-        idx, _ = event_centre_knn(points.float(), self.grid, self.k, impl=impl)
         centres = self.grid.coords(points.device, points.dtype)
+        if impl == "fast" and tracing():
+            idx, _ = event_centre_knn_static(points.float(), centres.float(), self.k)
+        else:
+            idx, _ = event_centre_knn(points.float(), self.grid, self.k, impl=impl)
         d = points.unsqueeze(2) - centres[idx]  # [B, N, k, 3]
         w = 1.0 / (d * d).sum(-1).clamp_min(1e-5)
         w = w / w.sum(-1, keepdim=True)

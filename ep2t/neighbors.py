@@ -31,11 +31,11 @@ from typing import List, Optional, Tuple
 import torch
 from torch import Tensor
 
+from .knn_keys import LOW32, SENTINEL, finish_knn, pack_keys, sq_dist, unpack_keys, weighted_sq_dist
+
 __all__ = ["CentreGrid", "weighted_sq_dist", "centre_knn", "event_centre_knn", "KNN_IMPLS"]
 
 KNN_IMPLS = ("fast", "dense")
-_SENTINEL = torch.iinfo(torch.int64).max
-_LOW32 = (1 << 32) - 1
 HEADROOM, GROWTH, LEVELS = 1.5, 2.0, 6  # first-ball size, its growth per retry, retries
 
 
@@ -85,47 +85,6 @@ class CentreGrid:
         xs, ys, ts = self.axes(device, dtype)
         t, y, x = torch.meshgrid(ts, ys, xs, indexing="ij")
         return torch.stack([x.reshape(-1), y.reshape(-1), t.reshape(-1)], dim=1)
-
-
-# --------------------------------------------------------------------------------------
-# shared pieces
-# --------------------------------------------------------------------------------------
-def weighted_sq_dist(a: Tensor, b: Tensor, w_space: float, w_time: float) -> Tensor:
-    """``w_space * (dx^2 + dy^2) / 2 + w_time * dt^2`` over the last axis (x, y, t).
-
-    Both implementations call this one function on the same coordinates, so their
-    distances agree bit for bit.
-    """
-    d = a - b
-    dx, dy, dt = d.unbind(-1)
-    return w_space * ((dx * dx + dy * dy) * 0.5) + w_time * (dt * dt)
-
-
-def _sq_dist(a: Tensor, b: Tensor) -> Tensor:
-    d = a - b
-    dx, dy, dt = d.unbind(-1)
-    return dx * dx + dy * dy + dt * dt
-
-
-def _pack(dist: Tensor, index: Tensor) -> Tensor:
-    """int64 key ordering by (distance, index); ``dist`` float32 >= 0, ``index`` < 2**32."""
-    bits = dist.to(torch.float32).contiguous().view(torch.int32).to(torch.int64)
-    return (bits << 32) | index.to(torch.int64)
-
-
-def _unpack(key: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-    """(index int64, distance float32, found bool) from keys; the sentinel is 'not found'."""
-    found = key != _SENTINEL
-    index = torch.where(found, key & _LOW32, torch.zeros_like(key))
-    bits = torch.where(found, key >> 32, torch.full_like(key, 0x7F800000))  # +inf
-    dist = bits.to(torch.int32).view(torch.float32)
-    return index, dist, found
-
-
-def _finish(idx: Tensor, dist: Tensor, found: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-    """Slots without a neighbour point at the nearest one (slot 0), or 0 when none exists."""
-    idx = torch.where(found, idx, idx[..., :1].expand_as(idx))
-    return idx, dist, found
 
 
 def _check_impl(impl: str) -> None:
@@ -193,7 +152,7 @@ def _centre_knn_dense(points, mask, centres, k, ws, wt):
         idx = torch.cat([idx, idx.new_zeros(b, m, pad)], -1)
         dist = torch.cat([dist, dist.new_full((b, m, pad), math.inf)], -1)
     found = torch.isfinite(dist)
-    return _finish(idx, dist, found)
+    return finish_knn(idx, dist, found)
 
 
 def _default_cells(rho: float, ws: float, wt: float, per_extent: float = 2.0) -> Tuple[int, int, int]:
@@ -235,11 +194,11 @@ def _centre_knn_grid(points, mask, centres, k, ws, wt, cells, chunk):
     b, n, _ = points.shape
     m = centres.shape[0]
     dev = points.device
-    out_key = torch.full((b * m, k), _SENTINEL, dtype=torch.int64, device=dev)
+    out_key = torch.full((b * m, k), SENTINEL, dtype=torch.int64, device=dev)
     n_valid = mask.sum(1)
     if n == 0 or int(n_valid.max()) == 0:
-        idx, dist, found = _unpack(out_key.view(b, m, k))
-        return _finish(idx, dist, found)
+        idx, dist, found = unpack_keys(out_key.view(b, m, k))
+        return finish_knn(idx, dist, found)
     # first ball: the k-NN distance expected for uniformly spread events, with 1.5x headroom
     # (volume of {ws*(dx^2+dy^2)/2 + wt*dt^2 <= rho} is (4pi/3) * (2/ws) * rho^1.5 / sqrt(wt))
     nv = n_valid.to(torch.float64).clamp_min(1)
@@ -272,8 +231,8 @@ def _centre_knn_grid(points, mask, centres, k, ws, wt, cells, chunk):
         for s in range(0, todo.numel(), max(1, chunk // 4)):
             qi = todo[s : s + max(1, chunk // 4)]
             out_key[qi] = _scan_keys(points, mask, centres[q_m[qi]], q_b[qi], k, ws, wt)
-    idx, dist, found = _unpack(out_key.view(b, m, k))
-    return _finish(idx, dist, found)
+    idx, dist, found = unpack_keys(out_key.view(b, m, k))
+    return finish_knn(idx, dist, found)
 
 
 def _local_rho(counts, cells, q, qb, rho, k, ws, wt, rounds: int = 2) -> Tensor:
@@ -311,12 +270,12 @@ def _scan_keys(points, mask, q, qb, k, ws, wt) -> Tensor:
     """Exact k smallest keys of queries ``q`` [Q, 3] against all events of their samples."""
     n = points.shape[1]
     d = weighted_sq_dist(q[:, None, :], points[qb], ws, wt)  # [Q, N]
-    key = _pack(d, torch.arange(n, device=points.device).expand_as(d))
-    key = key.masked_fill(~mask[qb], _SENTINEL)
+    key = pack_keys(d, torch.arange(n, device=points.device).expand_as(d))
+    key = key.masked_fill(~mask[qb], SENTINEL)
     kk = min(k, n)
     top = torch.topk(key, kk, dim=1, largest=False, sorted=True).values
     if kk < k:
-        top = torch.cat([top, top.new_full((top.shape[0], k - kk), _SENTINEL)], 1)
+        top = torch.cat([top, top.new_full((top.shape[0], k - kk), SENTINEL)], 1)
     return top
 
 
@@ -363,7 +322,7 @@ def _grid_pass(pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, ce
     q_len = torch.zeros(nq, dtype=torch.int64, device=dev).index_add_(0, row_q, r_len)
     total = int(q_len.sum())
     width = max(int(q_len.max()), 1) if nq else 1
-    keys = torch.full((nq, max(width, 1)), _SENTINEL, dtype=torch.int64, device=dev)
+    keys = torch.full((nq, max(width, 1)), SENTINEL, dtype=torch.int64, device=dev)
     if total:
         r_off = torch.cumsum(r_len, 0) - r_len
         cand_row = torch.arange(row_q.numel(), device=dev).repeat_interleave(r_len)
@@ -372,15 +331,15 @@ def _grid_pass(pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, ce
         q_off = torch.cumsum(q_len, 0) - q_len
         slot = torch.arange(total, device=dev) - q_off[cq]
         d = weighted_sq_dist(q[cq], pts_sorted[pos], ws, wt)
-        keys[cq, slot] = _pack(d, idx_sorted[pos])
+        keys[cq, slot] = pack_keys(d, idx_sorted[pos])
     kk = min(k, keys.shape[1])
     top = torch.topk(keys, kk, dim=1, largest=False, sorted=True).values
     if kk < k:
-        top = torch.cat([top, top.new_full((nq, k - kk), _SENTINEL)], 1)
+        top = torch.cat([top, top.new_full((nq, k - kk), SENTINEL)], 1)
     # every event with d <= rho lies in a searched cell, so the result is exact when the
     # k-th candidate is below rho (a small safety factor covers float32 rounding of d);
     # a ball reaching every corner of the domain searched everything
-    _, dk, found_k = _unpack(top[:, k - 1])
+    _, dk, found_k = unpack_keys(top[:, k - 1])
     resolved = (found_k & (dk.to(torch.float64) < rho * (1 - 1e-5))) | (rho > ws + wt)
     return top, resolved
 
@@ -409,13 +368,13 @@ def event_centre_knn(
     b, n, _ = points.shape
     flat = points.reshape(-1, 3)
     if impl == "dense":
-        d = _sq_dist(flat[:, None, :], centres[None, :, :])  # [B*N, M]
+        d = sq_dist(flat[:, None, :], centres[None, :, :])  # [B*N, M]
         d2, idx = torch.sort(d, dim=-1, stable=True)
         return idx[:, :k].reshape(b, n, k), d2[:, :k].reshape(b, n, k)
     keys = torch.empty(flat.shape[0], k, dtype=torch.int64, device=points.device)
     for s in range(0, flat.shape[0], chunk):
         keys[s : s + chunk] = _grid_event_keys(flat[s : s + chunk], grid, centres, k)
-    idx, d2, _ = _unpack(keys)
+    idx, d2, _ = unpack_keys(keys)
     return idx.reshape(b, n, k), d2.reshape(b, n, k)
 
 
@@ -443,12 +402,12 @@ def _box_keys(p: Tensor, grid: CentreGrid, centres: Tensor, runs, k: int):
     cidx = (it[:, :, None, None] * ny + iy[:, None, :, None]) * nx + ix[:, None, None, :]
     valid = vt[:, :, None, None] & vy[:, None, :, None] & vx[:, None, None, :]
     cidx, valid = cidx.reshape(p.shape[0], -1), valid.reshape(p.shape[0], -1)
-    d = _sq_dist(p[:, None, :], centres[cidx])
-    key = _pack(d, cidx).masked_fill(~valid, _SENTINEL)
+    d = sq_dist(p[:, None, :], centres[cidx])
+    key = pack_keys(d, cidx).masked_fill(~valid, SENTINEL)
     top = torch.topk(key, k, dim=1, largest=False, sorted=True).values
     # anything outside the box is farther than its smallest per-axis gap
     bound = torch.minimum(torch.minimum(gx * gx, gy * gy), gt * gt)
-    _, dk, found = _unpack(top[:, k - 1])
+    _, dk, found = unpack_keys(top[:, k - 1])
     exact = found & ((dk < bound * (1 - 1e-5)) | torch.isinf(bound))
     return top, dk, exact
 
@@ -471,8 +430,8 @@ def _grid_event_keys(p: Tensor, grid: CentreGrid, centres: Tensor, k: int) -> Te
         # the k nearest of a sorted axis are a contiguous run inside [i - k, i + k)
         lo = (i - kk).clamp(0, max(n - 2 * kk, 0))
         cand = lo[:, None] + torch.arange(min(2 * kk, n), device=p.device)
-        top = torch.topk(_pack((p[:, a, None] - ax[cand]) ** 2, cand), kk, dim=1, largest=False).values
-        runs.append(_axis_runs(p[:, a], ax, (top & _LOW32).amin(1), kk))
+        top = torch.topk(pack_keys((p[:, a, None] - ax[cand]) ** 2, cand), kk, dim=1, largest=False).values
+        runs.append(_axis_runs(p[:, a], ax, (top & LOW32).amin(1), kk))
     top, dk, exact = _box_keys(p, grid, centres, runs, k)
     if bool(exact.all()):
         return top

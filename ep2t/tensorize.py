@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from .traceable import tracing
 from .events import EventBatch, require_batch
 
 __all__ = [
@@ -79,7 +80,7 @@ def normalized_time(batch: EventBatch) -> Tensor:
     t, m = batch.t.contiguous(), batch.mask
     if t.shape[1] == 0:
         return torch.zeros_like(t)
-    if bool(m.all()):
+    if not tracing() and bool(m.all()):
         # common case, no padding: no masked reductions needed
         t_min = t.amin(dim=1, keepdim=True)
         span = t.amax(dim=1, keepdim=True) - t_min
@@ -153,7 +154,7 @@ def _scatter_sum(index: Tensor, weight: Tensor, size: int) -> Tensor:
     Deterministic on every device: CPU uses an ordered pass; CUDA uses the sort-based
     ``index_put_(accumulate=True)`` rather than order-dependent float atomics.
     """
-    if index.device.type == "cpu" and weight.dtype in (torch.float32, torch.float64):
+    if index.device.type == "cpu" and weight.dtype in (torch.float32, torch.float64) and not tracing():
         return _BincountSum.apply(index, weight, size)
     out = torch.zeros(size, dtype=weight.dtype, device=weight.device)
     return out.index_put((index.to(torch.int64),), weight, accumulate=True)
@@ -184,7 +185,9 @@ def count_image(batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
     base = _base_index(batch, 2)
     idx = torch.add(base, _polarity_index(batch, base.dtype), alpha=hw).reshape(-1)
     size = batch.batch_size * 2 * hw
-    if values is None:
+    if values is None and tracing():  # static shapes: padding adds 0 (exact while counts < 2**24)
+        out = _scatter_sum(idx, batch.mask.reshape(-1).to(torch.float32), size)
+    elif values is None:
         # integer counting is exact and order-free on every device
         keep = batch.mask.reshape(-1)
         idx = idx if bool(keep.all()) else idx[keep]
@@ -208,6 +211,8 @@ def timestamp_image(batch: EventBatch, values: Optional[Tensor] = None) -> Tenso
         without ``values``; 0 where no event fell.
     """
     values = _check_values(batch, values, where="timestamp_image")
+    if tracing():
+        return _timestamp_image_static(batch, values)
     bsz, n = batch.mask.shape
     size = bsz * 2 * batch.height * batch.width
     tn = normalized_time(batch).reshape(-1)
@@ -228,6 +233,29 @@ def timestamp_image(batch: EventBatch, values: Optional[Tensor] = None) -> Tenso
         val = val * values.reshape(-1)[src]
     out = torch.zeros(size, dtype=val.dtype, device=batch.device)
     out = out.masked_scatter(filled, val) if val.numel() else out
+    return out.view(bsz, 2, batch.height, batch.width)
+
+
+def _timestamp_image_static(batch: EventBatch, values: Optional[Tensor]) -> Tensor:
+    """:func:`timestamp_image` with static shapes: padding takes part with a time of -1,
+    which never wins a cell (the cells start at -1 and real times are >= 0)."""
+    bsz, n = batch.mask.shape
+    size = bsz * 2 * batch.height * batch.width
+    tn = normalized_time(batch).reshape(-1)
+    keep = batch.mask.reshape(-1)
+    base = _base_index(batch, 2)
+    idx = torch.add(base, _polarity_index(batch, base.dtype), alpha=batch.height * batch.width).reshape(-1).to(torch.int64)
+    tn_k = torch.where(keep, tn, torch.full_like(tn, -1.0))
+    t_cell = torch.full((size,), -1.0, device=batch.device).scatter_reduce(0, idx, tn_k, "amax")
+    is_latest = keep & (tn_k == t_cell[idx])
+    order = torch.where(is_latest, torch.arange(bsz * n, device=batch.device), torch.full_like(idx, -1))
+    last = torch.full((size,), -1, dtype=torch.int64, device=batch.device).scatter_reduce(0, idx, order, "amax")
+    filled = last >= 0
+    src = last.clamp_min(0)
+    val = tn[src]
+    if values is not None:
+        val = val * values.reshape(-1)[src]
+    out = torch.where(filled, val, torch.zeros((), dtype=val.dtype, device=batch.device))
     return out.view(bsz, 2, batch.height, batch.width)
 
 
@@ -352,6 +380,12 @@ def feature_image(batch: EventBatch, features: Tensor) -> Tensor:
     b = torch.arange(bsz, device=batch.device).unsqueeze(1)
     idx = (b * hw + _pixel_index(batch, torch.int64)).reshape(-1)
     keep = batch.mask.reshape(-1)
+    if tracing():  # static shapes: padding rows carry weight 0 instead of being dropped
+        w = keep.to(features.dtype)
+        counts = torch.zeros(bsz * hw, dtype=features.dtype, device=features.device).index_add(0, idx, w)
+        feat = features.reshape(-1, c) * (w / counts[idx].clamp_min(1)).unsqueeze(1)
+        sums = torch.zeros(bsz * hw, c, dtype=features.dtype, device=features.device).index_add(0, idx, feat)
+        return sums.view(bsz, batch.height, batch.width, c).permute(0, 3, 1, 2)
     idx_k, feat_k = idx[keep], features.reshape(-1, c)[keep]
     # divide each event by its pixel's count first: the scatter then yields the mean
     # directly, and the division touches N rows instead of B*H*W
