@@ -27,6 +27,8 @@ from typing import Dict, List
 import numpy as np
 import torch
 
+from .bench_compile import add_arguments as add_compile_arguments
+from .bench_compile import bench_compile
 from .timing import format_table, median_time, peak_memory
 
 
@@ -58,7 +60,7 @@ def uniform_events(n: int, size: int, seed: int) -> np.ndarray:
                      rng.choice([-1.0, 1.0], n)], 1).astype(np.float64)
 
 
-def _batch(kind: str, fen: int, points: int, size: int, seed: int = 0):
+def window_batch(kind: str, fen: int, points: int, size: int, seed: int = 0):
     from ep2t import EventBatch, sample_events
 
     window = (edge_events if kind == "edges" else uniform_events)(fen, size, seed)
@@ -94,7 +96,7 @@ def train_step_child(args: argparse.Namespace, variant: str, batch_size: int, re
     torch.manual_seed(0)
     dev = torch.device(args.device)
     model = EP2T(_config(args, recompute)).train().to(dev)
-    one = _batch("edges", 20_000, args.points, 256)
+    one = window_batch("edges", 20_000, args.points, 256)
     batch = EventBatch.from_tensors([one.events[0]] * batch_size, 256, 256).to(dev)
 
     def step():
@@ -151,6 +153,8 @@ def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
 def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
     from ep2t import EP2T
 
+    if args.compile or args.compile_child:
+        return bench_compile(args)
     if args.train_child:
         impl, b, reps = args.train_child
         print(json.dumps(train_step_child(args, impl, int(b), int(reps))))
@@ -171,7 +175,7 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
 
     print(f"EP2T benchmark on {dev} ({torch.get_num_threads()} CPU threads), {_setting(args)}, B=1, inference")
     for kind in args.kinds:
-        b = _batch(kind, 20_000, args.points, 256)
+        b = window_batch(kind, 20_000, args.points, 256)
         t_f, m_f = measure(b, "fast", args.repeats)
         if args.skip_dense:
             t_d = m_d = float("nan")
@@ -185,7 +189,7 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
     scale: List[Dict[str, object]] = []
     base = None
     for n in args.scaling:
-        b = _batch("edges", n, n, 256)
+        b = window_batch("edges", n, n, 256)
         t, m = measure(b, "fast", max(1, args.repeats // 2))
         base = base or (n, t)
         scale.append({"N events": f"{n:,}", "fast ms": f"{t * 1e3:.0f}", "MB": f"{m / 2**20:.0f}",
@@ -199,7 +203,7 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
     for fen, pts in [(20_000, 512), (20_000, 4096), (20_000, 8192), (20_000, 16384), (8192, 8192), (60_000, 8192)]:
         if not args.sweep:
             break
-        b = _batch("edges", fen, pts, 256)
+        b = window_batch("edges", fen, pts, 256)
         t, m = measure(b, "fast", max(1, args.repeats // 2))
         sweep.append({"FEN": f"{fen:,}", "sampling points": f"{pts:,}", "fast ms": f"{t * 1e3:.0f}", "MB": f"{m / 2**20:.0f}"})
     if sweep:
@@ -226,4 +230,5 @@ def add_parser(sub) -> None:
     p.add_argument("--variants", nargs="+", default=list(TRAIN_VARIANTS), choices=list(TRAIN_VARIANTS),
                    help="train-step variants of --train: lean (default config), plain (recompute=False), dense (reference)")
     p.add_argument("--train-child", nargs=3, metavar=("VARIANT", "B", "REPEATS"), help=argparse.SUPPRESS)
+    add_compile_arguments(p)
     p.set_defaults(fn=bench_ep2t)

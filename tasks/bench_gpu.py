@@ -28,7 +28,7 @@ from typing import Callable, Dict, List
 import numpy as np
 import torch
 
-from .bench_ep2t import _batch
+from .bench_ep2t import window_batch
 from .timing import format_table
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -156,7 +156,7 @@ def _ep2t_rows(probe: _Probe, size: Dict, repeats: int, compile_backend: str) ->
     torch.manual_seed(0)
     eager = EP2T(EP2TConfig(centres=size["centres"], k=size["k"])).to(probe.dev)
     compiled = torch.compile(eager, backend=compile_backend)  # the same weights, traced
-    one = _batch("edges", max(20_000, size["points"]), size["points"], size["grid"])
+    one = window_batch("edges", max(20_000, size["points"]), size["points"], size["grid"])
     label = f"{'x'.join(map(str, size['centres']))}, K={size['k']}, {size['points']} events"
     for b in size["batches"]:
         batch = EventBatch.from_tensors([one.events[0]] * b, size["grid"], size["grid"]).to(probe.dev)
