@@ -14,7 +14,7 @@ optical flow and event-to-image reconstruction; our own code following the paper
   (``L_k(x) ~ L_{k-1}(x - u_k(x))``, weight 0.05), unrolled over consecutive windows.
 
 The reconstruction is known up to an offset and scale (a self-supervised method sees only
-brightness *changes*). ``tasks.generalisation.reconstruction`` therefore evaluates it after a
+brightness *changes*). ``tasks.experiments.generalisation.reconstruction`` therefore evaluates it after a
 per-frame least-squares affine fit to the frame, applied to its mean-image reference too;
 :func:`normalise_image` (1st/99th percentiles to [0, 1]) is the GT-free alternative for display.
 """
@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from ep2t import EventBatch
 from ep2t.tensorize import count_image, normalized_time
 
-from .evflownet import charbonnier, smoothness_loss, warp
+from adapters.evflownet import charbonnier, smoothness_loss, warp
 
 __all__ = ["ConvGRU", "RecurrentReconstruction", "contrast_loss", "reconstruction_loss", "normalise_image", "flow_at_events"]
 

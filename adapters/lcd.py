@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .seeding import independent
+from tasks.core.seeding import independent
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:

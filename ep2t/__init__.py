@@ -11,8 +11,8 @@ from .events import EventBatch, Windows, fen_windows, fit_windows, sample_events
 from .inject import InjectedNetwork, inject
 from .model import EP2T, EP2TConfig
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
+from .estatistic import EStatistic
 from .tensorize import (
-    EStatistic,
     count_image,
     feature_image,
     normalized_time,

@@ -12,8 +12,7 @@ Conventions (those of tonic, EST and E2VID where they agree):
 * Padded rows are all-zero and ``mask`` is ``False`` there. A sample with no events is
   legal (its mask row is all ``False``) and yields zero grids in every tensoriser.
 
-Every constructor validates its input (:mod:`ep2t.convert`), raising :class:`ValueError` that
-names the problem and the fix; no Python loop over events. Windows: :mod:`ep2t.windows`.
+Constructors validate input (:mod:`ep2t.convert`): a :class:`ValueError` names problem and fix.
 """
 from __future__ import annotations
 

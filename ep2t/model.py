@@ -46,7 +46,8 @@ from .events import EventBatch, require_batch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
 from .traceable import centre_knn_static, event_centre_knn_static, tracing
 from .lean_mlp import mlp_max
-from .tensorize import EStatistic, feature_image, normalized_time
+from .estatistic import EStatistic
+from .tensorize import feature_image, normalized_time
 
 __all__ = ["EP2TConfig", "EP2T", "LocalAggregation", "FeaturePropagation", "MaskedBatchNorm", "TENSORIZERS"]
 

@@ -24,13 +24,13 @@ built; work and memory grow with the number of candidate pairs, i.e. linearly in
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor
 
+from .centres import CentreGrid
 from .knn_keys import LOW32, SENTINEL, finish_knn, pack_keys, sq_dist, unpack_keys, weighted_sq_dist
 
 __all__ = ["CentreGrid", "weighted_sq_dist", "centre_knn", "event_centre_knn", "KNN_IMPLS"]
@@ -39,62 +39,12 @@ KNN_IMPLS = ("fast", "dense")
 HEADROOM, GROWTH, LEVELS = 1.5, 2.0, 6  # first-ball size, its growth per retry, retries
 
 
-# --------------------------------------------------------------------------------------
-# the centre grid
-# --------------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class CentreGrid:
-    """A uniform ``nx x ny x nt`` grid of aggregation centres in normalised space.
-
-    Args:
-        shape: ``(nx, ny, nt)``; the paper uses ``(30, 30, 5)`` = 4500 centres.
-        margin: per-axis distance from 0 and 1 of the outermost centres. ``None`` places
-            centres at cell centres, ``(i + 0.5) / n`` (a margin of half a spacing).
-
-    Centre ``m`` has grid index ``(ix, iy, it)`` with ``m = (it * ny + iy) * nx + ix``.
-    """
-
-    shape: Tuple[int, int, int] = (30, 30, 5)
-    margin: Optional[Tuple[float, float, float]] = None
-
-    def __post_init__(self) -> None:
-        if len(self.shape) != 3 or any(int(n) < 1 for n in self.shape):
-            raise ValueError(f"CentreGrid.shape must be three positive ints, got {self.shape}")
-        if self.margin is not None and (len(self.margin) != 3 or any(not 0 <= m <= 0.5 for m in self.margin)):
-            raise ValueError(f"CentreGrid.margin must be three floats in [0, 0.5], got {self.margin}")
-
-    @property
-    def num_centres(self) -> int:
-        nx, ny, nt = self.shape
-        return nx * ny * nt
-
-    def axes(self, device=None, dtype=torch.float32) -> List[Tensor]:
-        """Per-axis centre coordinates ``[nx]``, ``[ny]``, ``[nt]``."""
-        out = []
-        for i, n in enumerate(self.shape):
-            if self.margin is None:
-                out.append((torch.arange(n, device=device, dtype=torch.float64) + 0.5).div(n).to(dtype))
-            else:
-                m = self.margin[i]
-                ax = torch.linspace(m, 1 - m, n, device=device, dtype=torch.float64) if n > 1 else torch.full((1,), 0.5, device=device, dtype=torch.float64)
-                out.append(ax.to(dtype))
-        return out
-
-    def coords(self, device=None, dtype=torch.float32) -> Tensor:
-        """``[M, 3]`` centre coordinates (x, y, t), ordered as documented above."""
-        xs, ys, ts = self.axes(device, dtype)
-        t, y, x = torch.meshgrid(ts, ys, xs, indexing="ij")
-        return torch.stack([x.reshape(-1), y.reshape(-1), t.reshape(-1)], dim=1)
-
-
 def _check_impl(impl: str) -> None:
     if impl not in KNN_IMPLS:
         raise ValueError(f"impl={impl!r} must be one of {KNN_IMPLS}")
 
 
-# --------------------------------------------------------------------------------------
-# centre -> events (Local Aggregation)
-# --------------------------------------------------------------------------------------
+# ---- centre -> events (Local Aggregation) --------------------------------------------
 def centre_knn(
     points: Tensor,
     mask: Tensor,
@@ -344,9 +294,7 @@ def _grid_pass(pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, ce
     return top, resolved
 
 
-# --------------------------------------------------------------------------------------
-# events -> centres (Feature Propagation)
-# --------------------------------------------------------------------------------------
+# ---- events -> centres (Feature Propagation) -----------------------------------------
 def event_centre_knn(
     points: Tensor, grid: CentreGrid, k: int, impl: str = "fast", chunk: int = 8192
 ) -> Tuple[Tensor, Tensor]:

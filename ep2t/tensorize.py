@@ -1,9 +1,8 @@
 """Hand-crafted event tensorisers ("E-Statistic") as pure, batched functions.
 
-Every function maps an :class:`~ep2t.events.EventBatch` (``B`` samples, ``N`` padded rows)
-to a float32 grid ``[B, C, H, W]``. All accept optional per-event ``values`` so that a
-learned per-event weight (EP2T) reaches every representation; outputs are differentiable
-in ``values``. Implementation rules:
+Each maps an :class:`~ep2t.events.EventBatch` (``B`` samples, ``N`` padded rows) to a float32
+grid ``[B, C, H, W]``, with optional per-event ``values`` (EP2T's learned weight) in which it is
+differentiable. :class:`ep2t.estatistic.EStatistic` stacks them. Implementation rules:
 
 * no Python loop over events or samples: one flat int64 index per event, one scatter;
 * deterministic: on CPU ``scatter_add`` runs in event order; on CUDA the sort-based
@@ -14,17 +13,16 @@ in ``values``. Implementation rules:
 Channel orders are polarity-major with the negative polarity first (as EST and RVT):
 ``count_image`` -> ``[neg, pos]``; ``voxel_grid`` -> ``[neg bin 0..bins-1, pos bin 0..bins-1]``.
 
-Time normalisation (:func:`normalized_time`): per sample
-``tn = (t - t_min) / (t_max - t_min)`` over the valid events, in ``[0, 1]``; a window whose
-events all share one stamp has ``tn = 0`` (the E2VID convention: no time structure).
+Time normalisation (:func:`normalized_time`): ``tn = (t - t_min) / (t_max - t_min)`` per sample
+over the valid events; a window whose events share one stamp has ``tn = 0`` (as E2VID).
 """
 from __future__ import annotations
 
-from typing import List, Optional, Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .traceable import tracing
 from .events import EventBatch, require_batch
@@ -37,17 +35,15 @@ __all__ = [
     "stack_by_time",
     "stack_by_count",
     "feature_image",
-    "EStatistic",
+    "check_count",
     "VOXEL_SCALINGS",
 ]
 
 VOXEL_SCALINGS = ("bilinear", "tonic", "centered")
 
 
-# --------------------------------------------------------------------------------------
-# shared pieces
-# --------------------------------------------------------------------------------------
-def _count(v, name: str) -> int:
+# ---- shared pieces ------------------------------------------------------------------
+def check_count(v, name: str) -> int:
     """``v`` as an int >= 1 (``bins``, ``frames``), or a ValueError naming it."""
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
         raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -168,9 +164,7 @@ def _masked_weight(batch: EventBatch, weight: Optional[Tensor]) -> Tensor:
     return torch.where(m, weight, torch.zeros((), dtype=weight.dtype, device=weight.device))
 
 
-# --------------------------------------------------------------------------------------
-# tensorisers
-# --------------------------------------------------------------------------------------
+# ---- tensorisers ---------------------------------------------------------------------
 def count_image(batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
     """Event count per pixel and polarity.
 
@@ -295,7 +289,7 @@ def voxel_grid(
         float32 ``[B, 2 * bins, H, W]``: ``[neg bins..., pos bins...]``.
     """
     values = _check_values(batch, values, where="voxel_grid")
-    bins = _count(bins, "voxel_grid: bins")
+    bins = check_count(bins, "voxel_grid: bins")
     hw = batch.height * batch.width
     ch = 2 * bins
     lower_f, frac = _time_bins(normalized_time(batch), bins, scaling)
@@ -338,7 +332,7 @@ def stack_by_time(batch: EventBatch, frames: int = 3, values: Optional[Tensor] =
         float32 ``[B, frames, H, W]`` (signed).
     """
     values = _check_values(batch, values, where="stack_by_time")
-    frames = _count(frames, "stack_by_time: frames")
+    frames = check_count(frames, "stack_by_time: frames")
     frame = (normalized_time(batch) * frames).to(torch.int64).clamp_(0, frames - 1)
     return _signed_stack(batch, frame, frames, values)
 
@@ -355,7 +349,7 @@ def stack_by_count(batch: EventBatch, frames: int = 3, values: Optional[Tensor] 
         float32 ``[B, frames, H, W]`` (signed).
     """
     values = _check_values(batch, values, where="stack_by_count")
-    frames = _count(frames, "stack_by_count: frames")
+    frames = check_count(frames, "stack_by_count: frames")
     m = batch.mask.to(torch.int64)
     rank = m.cumsum(dim=1) - 1
     n = m.sum(dim=1, keepdim=True).clamp_min(1)
@@ -397,97 +391,3 @@ def feature_image(batch: EventBatch, features: Tensor) -> Tensor:
     else:
         sums = sums.index_put((idx_k,), feat_k, accumulate=True)
     return sums.view(bsz, batch.height, batch.width, c).permute(0, 3, 1, 2)
-
-
-# --------------------------------------------------------------------------------------
-# the 13-channel E-Statistic
-# --------------------------------------------------------------------------------------
-def _max_normalise(x: Tensor, eps: float = 1e-6) -> Tensor:
-    """Divide each sample by its max |value| (1 for an all-zero sample); differentiable."""
-    scale = x.abs().amax(dim=(1, 2, 3), keepdim=True)
-    return x / scale.clamp_min(eps)
-
-
-class EStatistic(nn.Module):
-    """The hand-crafted 13-channel tensor: stacking 3 + voxel 6 + count 2 + time 2.
-
-    Channel order (``channel_names``)::
-
-        0-2   stack_by_time (or stack_by_count), frames 0..2, signed, / max|.| per sample
-        3-5   voxel_grid negative, bins 0..2,              / max per sample (whole voxel block)
-        6-8   voxel_grid positive, bins 0..2
-        9-10  count_image [neg, pos],                      / max per sample
-        11-12 timestamp_image [neg, pos], already in [0, 1]
-
-    Normalisation: each block is divided by its per-sample maximum absolute value
-    (an all-zero block stays zero). It is differentiable (the max carries gradient), so
-    learned per-event ``values`` may scale freely. Disable with ``normalize=False``.
-
-    Args:
-        frames: stacking frames; bins: voxel time bins; stacking: ``"time"`` or ``"count"``;
-        scaling: voxel time scaling (see :func:`voxel_grid`).
-    """
-
-    BLOCKS = ("stack", "voxel", "count", "time")
-
-    def __init__(
-        self,
-        frames: int = 3,
-        bins: int = 3,
-        stacking: str = "time",
-        scaling: str = "bilinear",
-        normalize: bool = True,
-        blocks: Tuple[str, ...] = BLOCKS,
-    ) -> None:
-        super().__init__()
-        frames, bins = _count(frames, "EStatistic: frames"), _count(bins, "EStatistic: bins")
-        if stacking not in ("time", "count"):
-            raise ValueError(f"stacking={stacking!r} must be 'time' or 'count'")
-        if scaling not in VOXEL_SCALINGS:
-            raise ValueError(f"scaling={scaling!r} must be one of {VOXEL_SCALINGS}")
-        bad = [b for b in blocks if b not in self.BLOCKS]
-        if bad:
-            raise ValueError(f"blocks {bad} not in {self.BLOCKS}")
-        self.frames, self.bins, self.stacking, self.scaling, self.normalize = frames, bins, stacking, scaling, normalize
-        self.blocks = tuple(blocks)
-
-    def block_channels(self, name: str) -> int:
-        return {"stack": self.frames, "voxel": 2 * self.bins, "count": 2, "time": 2}[name]
-
-    @property
-    def out_channels(self) -> int:
-        return sum(self.block_channels(b) for b in self.blocks)
-
-    def block_names(self, name: str) -> List[str]:
-        s = "sbt" if self.stacking == "time" else "sbn"
-        return {
-            "stack": [f"{s}{i}" for i in range(self.frames)],
-            "voxel": [f"voxel_{pol}{i}" for pol in ("neg", "pos") for i in range(self.bins)],
-            "count": ["count_neg", "count_pos"],
-            "time": ["time_neg", "time_pos"],
-        }[name]
-
-    @property
-    def channel_names(self) -> List[str]:
-        return [n for b in self.blocks for n in self.block_names(b)]
-
-    def block(self, name: str, batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
-        """One block ``[B, C_block, H, W]``, normalised as documented."""
-        if name == "stack":
-            fn = stack_by_time if self.stacking == "time" else stack_by_count
-            out = fn(batch, self.frames, values)
-        elif name == "voxel":
-            out = voxel_grid(batch, self.bins, values, self.scaling)
-        elif name == "count":
-            out = count_image(batch, values)
-        else:
-            return timestamp_image(batch, values)  # already in [0, 1]
-        return _max_normalise(out) if self.normalize else out
-
-    def forward(self, batch: EventBatch, values: Optional[Tensor] = None) -> Tensor:
-        """``[B, 13, H, W]`` (for the defaults); ``values``: optional ``[B, N]`` weights."""
-        require_batch(batch, "EStatistic")
-        return torch.cat([self.block(b, batch, values) for b in self.blocks], dim=1)
-
-    def extra_repr(self) -> str:
-        return f"frames={self.frames}, bins={self.bins}, stacking={self.stacking!r}, scaling={self.scaling!r}, normalize={self.normalize}, blocks={self.blocks}"

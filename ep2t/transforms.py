@@ -17,7 +17,8 @@ import numpy as np
 from torch import Tensor
 
 from .events import EventBatch, sample_events
-from .tensorize import EStatistic, count_image, voxel_grid
+from .estatistic import EStatistic
+from .tensorize import count_image, voxel_grid
 
 __all__ = ["ToEventBatch", "SampleEvents", "ToEStatistic", "ToCountImage", "ToVoxelGrid", "ToSplitVoxelGrid"]
 

@@ -71,7 +71,7 @@ def main(argv=None) -> None:
         run(a.experiment, a.data, a, ["--preset", a.preset] + (["--out", str(a.out)] if a.out else []))
         return
     # demonstration: tiny synthetic data written in the real layouts
-    from tasks.generalisation.common import synthetic_root
+    from tasks.experiments.generalisation.common import synthetic_root
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -12,13 +12,15 @@
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
     python -m tasks kernel-trace --out trace.json          # per-operation SHA-1s of one training step (machine A/B)
     python -m tasks power runs/registration/DIR            # seeds / test samples needed for the paper's effects
-    python -m tasks evidence table                         # docs/evidence.md from results/evidence/*.json.gz
+    python -m tasks evidence table                         # docs/results.md from results/evidence/*.json.gz
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from typing import List, Optional
+
+from tasks.core.commands import add_commands
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,48 +31,25 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("benchmark", help="speed and memory benchmarks (same as python -m tasks.benchmark)")
     bench.add_argument("rest", nargs=argparse.REMAINDER)
     bench.set_defaults(fn=None)
-    from .data.cli import add_parser as add_e2p
-    from .generalisation.flow import add_parser as add_flow
-    from .generalisation.recognition import add_parser as add_recognition
-    from .generalisation.reconstruction import add_parser as add_reconstruction
-    from .generalisation.suite import add_parser as add_generalisation
-    from .generalisation.tune import add_parser as add_tune
-    from .demo import add_parser as add_demo
-    from .kernel_trace import add_parser as add_kernel_trace
-    from .power import add_parser as add_power
-    from .evidence import add_parser as add_evidence
-    from .registration import add_parser as add_registration
-    from .synthetic.cli import add_parser as add_synth
-
-    add_synth(sub)
-    add_demo(sub)
-    add_e2p(sub)
-    add_registration(sub)
-    add_flow(sub)
-    add_reconstruction(sub)
-    add_recognition(sub)
-    add_generalisation(sub)
-    add_tune(sub)
-    add_kernel_trace(sub)
-    add_power(sub)
-    add_evidence(sub)
+    # every module under tasks/ (benchmarks apart) with an add_parser is a command
+    add_commands(sub, exclude=("benchmarks",))
     return parser
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    from .contention import decision
-    from .malloc import keep_freed_memory
+    from tasks.runtime.contention import decision
+    from tasks.runtime.malloc import keep_freed_memory
 
-    keep_freed_memory()  # freed blocks are reused, not faulted in afresh (tasks.malloc): the same results, faster
+    keep_freed_memory()  # freed blocks are reused, not faulted in afresh (tasks.runtime.malloc): the same results, faster
 
     if decision():  # said once, before the work, so that a slow run's cause is on screen
         print(decision(), file=sys.stderr)
     if args.command == "benchmark":
-        from .benchmark import main as bench_main
+        from tasks.benchmarks.cli import main as bench_main
 
         return bench_main(args.rest)
-    from .checkpoint import CheckpointError
+    from tasks.core.checkpoint import CheckpointError
 
     try:
         args.fn(args)

@@ -3,7 +3,7 @@ research code's (tests/research, which add their own conftest)."""
 from __future__ import annotations
 
 # the research code first, where it is present: ``tasks`` pins numpy's and torch's kernels to one
-# instruction set before they load (tasks.isa), so the tests generate the same synthetic data as
+# instruction set before they load (tasks.runtime.isa), so the tests generate the same synthetic data as
 # ``python -m tasks`` does; the library's tests need none of it
 try:
     import tasks  # noqa: F401

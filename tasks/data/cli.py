@@ -19,8 +19,8 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
-from ..progress import progress
+from tasks.core.argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
+from tasks.runtime.progress import progress
 
 DEFAULT_SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "test": ["indoor_flying4"],
                   "test_challenging": ["indoor_flying4_challenging"]}
@@ -43,11 +43,11 @@ def sequence_samples(job: Dict, seq_job: Dict) -> Tuple[List[Dict], Optional[flo
     ``file``, ``index`` (its position in the build) and :func:`build_samples`'s keywords under
     ``kw``) and the share of events its refractory filter kept (``None`` without one). It
     sends ``("windows", index, n)`` once its window count is known, then ``("window", 1)``
-    per sample (:func:`tasks.pool.send_to_parent`)."""
-    from ..pool import send_to_parent
-    from .e2p import build_samples, map_from_scans
-    from .filters import RefractoryFiltered
-    from .mvsec import MVSECSequence
+    per sample (:func:`tasks.runtime.pool.send_to_parent`)."""
+    from tasks.runtime.pool import send_to_parent
+    from tasks.data.e2p import build_samples, map_from_scans
+    from tasks.data.filters import RefractoryFiltered
+    from tasks.data.mvsec import MVSECSequence
 
     seq = MVSECSequence(Path(seq_job["file"]))
     kept = None
@@ -71,7 +71,7 @@ def split_cache(job: Dict) -> Dict:
     its windows' poses (``T_cw``, float64 ``[n, 4, 4]``). A pure function of ``job``: each
     sequence's crops and points draw from its own seed (``kw["seed"]``), so the split is the
     same bits in process and in a worker, and only this summary travels back from a worker."""
-    from .e2p import sample_figure, write_cache
+    from tasks.data.e2p import sample_figure, write_cache
 
     samples, kept = [], {}
     for sj in job["sequences"]:
@@ -105,11 +105,11 @@ def build(data: Path, out: Path, splits: Dict[str, List[str]], fen: int = 20000,
     prior (see :func:`~tasks.data.e2p.build_samples`).
 
     The splits are built ``workers`` at a time (1: in this process; 0: one per core, at most
-    one per split), or on ``pool`` (a :class:`tasks.pool.JobPool`, e.g. the one that
+    one per split), or on ``pool`` (a :class:`tasks.runtime.pool.JobPool`, e.g. the one that
     generated the sequences): :func:`split_cache`, the same bits either way."""
-    from ..parallel import available_cores
-    from ..pool import job_pool, run_jobs
-    from .mvsec import event_count
+    from tasks.runtime.parallel import available_cores
+    from tasks.runtime.pool import job_pool, run_jobs
+    from tasks.data.mvsec import event_count
 
     data, out = Path(data), Path(out)
     t0 = time.perf_counter()
@@ -173,7 +173,7 @@ def _check_world(report: Dict, poses: Dict[str, np.ndarray]) -> None:
     """Per non-train split, into ``report["splits"]``: ``queries`` and ``oracle_success`` (the
     share of its windows with some training window within both success thresholds: the
     ceiling of retrieval against the training gallery). Without a train split, nothing."""
-    from .e2p import retrieval_oracle
+    from tasks.data.e2p import retrieval_oracle
 
     if "train" not in poses:
         return

@@ -7,7 +7,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from adapters.geometry import check_poses, quat_to_rot, rotation_to_quaternion
+from tasks.core.geometry import check_poses, quat_to_rot, rotation_to_quaternion
 
 
 def require_file(path, what: str, fix: str = "") -> Path:

@@ -19,11 +19,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from adapters.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, invert, pose_errors
+from tasks.core.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, invert, pose_errors
 
-from ..viz import pyplot, save
-from .common import require_file
-from .windows import crop_window
+from tasks.eval.figures import pyplot, save
+from tasks.data.common import require_file
+from tasks.data.windows import crop_window
 
 
 def retrieval_oracle(q_pose: np.ndarray, g_pose: np.ndarray, te_thr: float = SUCCESS_TE_M, re_thr: float = SUCCESS_RE_DEG,
@@ -157,7 +157,7 @@ def build_samples(seq, world_map: np.ndarray, fen: int = 20000, crop: int = 256,
     noise (``prior_noise`` m horizontally, a fifth of it vertically), as a coarse GPS/odometry
     fix would give. ``scene_points=0`` leaves them out. The radius must reach what the camera
     sees from the true position, or the faced wall lies beyond it and the window has no
-    scene point in view (``tasks.registration.scene_radius`` measures this per radius).
+    scene point in view (``tasks.experiments.registration.scene_radius`` measures this per radius).
     """
     from ep2t import fen_windows
 

@@ -7,9 +7,9 @@ from typing import Optional
 
 import numpy as np
 
-from adapters.geometry import quat_to_rot
+from tasks.core.geometry import quat_to_rot
 
-from .common import PoseTrack, check_frame_stamps, loadtxt_quiet, require_file
+from tasks.data.common import PoseTrack, check_frame_stamps, loadtxt_quiet, require_file
 
 
 class ECDSequence:

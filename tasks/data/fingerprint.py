@@ -120,6 +120,6 @@ def _file_digest(f: Path, bar=None) -> bytes:
 
 
 def _progress(total: int, desc: str):
-    from ..progress import progress  # tqdm: imported only when a large file is read
+    from tasks.runtime.progress import progress  # tqdm: imported only when a large file is read
 
     return progress(total / 2**20, desc, unit="MiB", fmt="{:.0f}")

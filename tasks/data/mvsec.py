@@ -10,7 +10,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from .common import (PoseTrack, check_frame_stamps, check_polarity, check_sorted_column, h5_dataset, h5_searchsorted, open_h5,
+from tasks.data.common import (PoseTrack, check_frame_stamps, check_polarity, check_sorted_column, h5_dataset, h5_searchsorted, open_h5,
                      parse_simple_yaml, require_file)
 
 EV = "davis/left/events"

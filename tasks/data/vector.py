@@ -7,9 +7,9 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from adapters.geometry import invert, quat_to_rot
+from tasks.core.geometry import invert, quat_to_rot
 
-from .common import PoseTrack, check_polarity, check_sorted_column, h5_dataset, loadtxt_quiet, open_h5, parse_simple_yaml, require_file
+from tasks.data.common import PoseTrack, check_polarity, check_sorted_column, h5_dataset, loadtxt_quiet, open_h5, parse_simple_yaml, require_file
 
 
 class VECtorSequence:

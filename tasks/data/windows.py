@@ -31,3 +31,10 @@ def check_window_counts(counts, where: str) -> None:
     if len(counts) and empty > MAX_EMPTY_SHARE * len(counts):
         raise ValueError(f"{where}: {empty} of {len(counts)} event windows are empty; the frame stamps do not meet the "
                          "events (check their unit and order against the events', or the sequence's files)")
+
+
+def subsample(ev: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """At most ``n`` events of ``ev [m, 4]`` (random, sorted, no duplicates)."""
+    from ep2t import sample_events
+
+    return ev[sample_events(len(ev), n, "random", seed)] if len(ev) > n else ev

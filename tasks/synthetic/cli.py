@@ -38,18 +38,19 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..argtypes import nonnegative_int, positive_float
-from .. import isa
-from ..malloc import keep_freed_memory
-from ..progress import PlainProgress, progress
-from ..viz import pyplot, save
-from .geometry import Pinhole
-from .render import RENDER_THREADS, render_threads
-from .scene import Scene
-from .sensors import T_CAM_LIDAR
-from .world import (Conditions, EventRate, ImageSpeed, flight_trajectory, log_variation, record_sequence, sequence_figure,
+from tasks.core.argtypes import nonnegative_int, positive_float
+from tasks.runtime import isa
+from tasks.runtime.malloc import keep_freed_memory
+from tasks.runtime.progress import PlainProgress, progress
+from tasks.eval.figures import pyplot, save
+from tasks.synthetic.geometry import Pinhole
+from tasks.synthetic.render import RENDER_THREADS, render_threads
+from tasks.synthetic.scene import Scene
+from tasks.synthetic.sensors import T_CAM_LIDAR
+from tasks.synthetic.preview import sequence_figure
+from tasks.synthetic.world import (Conditions, EventRate, ImageSpeed, flight_trajectory, log_variation, record_sequence,
                     speed_matched_trajectory, write_manifest)
-from .writers import write_ecd, write_mvsec, write_pcd, write_vector
+from tasks.synthetic.writers import write_ecd, write_mvsec, write_pcd, write_vector
 
 PRESETS = ("e2p", "flow", "recon", "recognition")
 
@@ -138,12 +139,12 @@ def run_preset(preset: str, out: Path, seed: int = 0, tiny: bool = False, durati
     own world). A caller that refuses a world (too few queries, no revisited views) asks for
     the next attempt. The files are the same on every machine: rendering runs with a fixed
     thread count (:data:`tasks.synthetic.render.RENDER_THREADS`), set once here, and with
-    numpy's and torch's kernels pinned to one instruction set (:mod:`tasks.isa`): a caller
+    numpy's and torch's kernels pinned to one instruction set (:mod:`tasks.runtime.isa`): a caller
     that loaded numpy or torch before ``tasks`` (so is not pinned) gets its data from a
     pinned child process, ``python -m tasks synth``. ``manifest.json`` records under ``cpu``
     what the generating process ran. ``workers``: sequences recorded at a time
     (:func:`run_sequences`; 0: :func:`sequence_workers`), or ``pool``: a
-    :class:`tasks.pool.JobPool` to record them on (not used when the data come from a pinned
+    :class:`tasks.runtime.pool.JobPool` to record them on (not used when the data come from a pinned
     child); the files depend on neither."""
     # cheap checks first: is_pinned() reads numpy's and torch's dispatch state
     if isa.pinnable() and not isa.opted_out() and not isa.in_pinned_child() and not isa.is_pinned():
@@ -179,7 +180,7 @@ def sequence_job(job: Dict) -> Tuple[Dict, Optional[Dict]]:
     ``path_seed``, ``out``, ``keep``. A pure function of ``job``: the scene is rebuilt from
     the seed and every random draw is seeded, so in process or in a worker it writes the same
     bits (renders run at :data:`tasks.synthetic.render.RENDER_THREADS` threads either way).
-    The process keeps freed memory for reuse (:func:`tasks.malloc.keep_freed_memory`: a
+    The process keeps freed memory for reuse (:func:`tasks.runtime.malloc.keep_freed_memory`: a
     render's large temporaries are not faulted in afresh each time; the same bits)."""
     keep_freed_memory()
     with render_threads():
@@ -220,7 +221,7 @@ def sequence_workers(n_sequences: int) -> int:
     would only share the same cores on a 2-core machine), one per
     :data:`~tasks.synthetic.render.RENDER_THREADS` cores where there are more, at most one
     per sequence."""
-    from ..parallel import available_cores
+    from tasks.runtime.parallel import available_cores
 
     cores = available_cores()
     return max(1, min(n_sequences, 1 if cores < 2 else max(2, cores // RENDER_THREADS)))
@@ -228,11 +229,11 @@ def sequence_workers(n_sequences: int) -> int:
 
 def run_sequences(jobs: List[Dict], workers: int = 0, pool=None) -> List[Tuple[Dict, Optional[Dict]]]:
     """:func:`sequence_job` of every job, in order, ``workers`` at a time (0: :func:`sequence_workers`;
-    1: in this process), or on ``pool`` (a :class:`tasks.pool.JobPool` the caller reuses for
+    1: in this process), or on ``pool`` (a :class:`tasks.runtime.pool.JobPool` the caller reuses for
     later work; ``workers`` is then ignored). Workers are spawned processes that end with this
     one; they inherit its environment, so their numpy and torch load with the same kernels
-    (:mod:`tasks.isa`), and each sequence is written to the same bits as in process."""
-    from ..pool import job_pool, run_jobs
+    (:mod:`tasks.runtime.isa`), and each sequence is written to the same bits as in process."""
+    from tasks.runtime.pool import job_pool, run_jobs
 
     if pool is not None:
         return run_jobs(sequence_job, jobs, pool)
@@ -294,7 +295,7 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
         info["T_cam_lidar"] = T_CAM_LIDAR.tolist()
         info["pose_convention"] = "davis/left/pose holds T_world_cam (camera-to-world), 100 Hz"
     else:
-        from .recognition import write_ncaltech_like, write_ncars_like
+        from tasks.synthetic.recognition import write_ncaltech_like, write_ncars_like
 
         n_cls, per = (3, 4) if tiny else (10, 30)
         size = (48, 36) if tiny else (240, 180)
@@ -314,7 +315,7 @@ def _recognition_figure(out: Path) -> None:
     """One event image per class of both sets (ON red, OFF blue)."""
     plt = pyplot()
 
-    from ..data.recognition import read_ncaltech_bin, read_ncars_dat
+    from tasks.data.recognition import read_ncaltech_bin, read_ncars_dat
 
     files = [(d.name, sorted(d.glob("*.bin"))[0], read_ncaltech_bin) for d in sorted((out / "ncaltech101" / "Caltech101").iterdir())]
     files += [(f"n-cars {c}", sorted((out / "ncars" / "n-cars_train" / c).glob("*.dat"))[0], read_ncars_dat) for c in ("cars", "background")]

@@ -13,8 +13,8 @@ from typing import Callable, Dict, List, Tuple
 
 import numpy as np
 
-from .esim import EventSimulator, SimulatorConfig, simulate
-from .writers import write_ncaltech_bin, write_ncars_dat
+from tasks.synthetic.esim import EventSimulator, SimulatorConfig, simulate
+from tasks.synthetic.writers import write_ncaltech_bin, write_ncars_dat
 
 # every class stays distinguishable under the instance augmentations (any rotation, scale
 # 0.25-0.4 of the frame): no two are one shape rotated (horizontal / vertical stripes were)

@@ -6,11 +6,11 @@ from typing import ContextManager, Dict, List, Optional
 import numpy as np
 import torch
 
-from adapters.geometry import invert
+from tasks.core.geometry import invert
 
-from ..parallel import pinned_threads
-from .geometry import Pinhole, apply_linear
-from .scene import Scene
+from tasks.runtime.parallel import pinned_threads
+from tasks.synthetic.geometry import Pinhole, apply_linear
+from tasks.synthetic.scene import Scene
 
 
 # The intra-op thread count every render and LiDAR scan runs with, whatever the machine has.

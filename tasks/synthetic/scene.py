@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .geometry import apply_linear, column_sum
+from tasks.synthetic.geometry import apply_linear, column_sum
 
 
 @dataclasses.dataclass

@@ -7,9 +7,9 @@ from typing import Callable, Tuple
 import numpy as np
 import torch
 
-from .geometry import apply_linear
-from .render import render_threads
-from .scene import Scene
+from tasks.synthetic.geometry import apply_linear
+from tasks.synthetic.render import render_threads
+from tasks.synthetic.scene import Scene
 
 
 @dataclasses.dataclass

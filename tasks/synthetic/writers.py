@@ -11,9 +11,9 @@ from typing import Dict, Sequence
 
 import numpy as np
 
-from adapters.geometry import rotation_to_quaternion
+from tasks.core.geometry import rotation_to_quaternion
 
-from .geometry import Pinhole
+from tasks.synthetic.geometry import Pinhole
 
 MVSEC_T0 = 1_506_117_000.0  # ROS-epoch seconds, like MVSEC's indoor_flying recordings
 VECTOR_T0_US = 1_643_000_000_000_000  # microseconds

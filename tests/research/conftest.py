@@ -7,7 +7,7 @@ import pytest
 @pytest.fixture(scope="session")
 def work(tmp_path_factory):
     """Tiny synthetic data of the flow, recon and recognition presets (real file layouts), generated once."""
-    from tasks.generalisation.common import synthetic_root
+    from tasks.experiments.generalisation.common import synthetic_root
 
     w = tmp_path_factory.mktemp("gen_data")
     for preset in ("flow", "recon", "recognition"):

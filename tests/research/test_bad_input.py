@@ -393,7 +393,7 @@ def test_reconstruction_windows_that_miss_the_events_stop_before_training(tmp_pa
     from PIL import Image
 
     from tasks.data.windows import check_window_counts
-    from tasks.generalisation.reconstruction import ReconConfig, ReconWindows
+    from tasks.experiments.generalisation.reconstruction import ReconConfig, ReconWindows
 
     d = _ecd(tmp_path)
     (d / "images").mkdir()

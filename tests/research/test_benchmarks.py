@@ -21,9 +21,9 @@ def test_gpu_benchmark_without_cuda_says_so_and_exits_0():
 
 def test_gpu_benchmark_models_take_a_bf16_step_on_cpu():
     """Every experiment model the GPU script builds runs one autocast train step (here on CPU)."""
-    from tasks.bench_gpu import _experiment_models
+    from tasks.experiments.autocast import experiment_models
 
-    models = _experiment_models(torch.device("cpu"))
+    models = experiment_models(torch.device("cpu"))
     assert len(models) == 7
     for name, fwd in models.items():
         with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -51,7 +51,7 @@ def test_speeds_benchmark_prints_drawn_and_timed_spread(tmp_path):
 def test_synth_benchmark_render_ab_compares_the_culled_render_with_the_plain_one(capsys):
     """The render A/B of ``benchmark synth`` times the reference and both speed-ups and finds
     their outputs equal."""
-    from tasks.bench_synth import render_ab
+    from tasks.benchmarks.synth import render_ab
     from tasks.synthetic.geometry import Pinhole
 
     rows = render_ab(Pinhole(80, 60, 55.0, 55.0, 40.0, 30.0), n_poses=2, rounds=1)
@@ -67,7 +67,7 @@ GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 def test_synth_benchmark_malloc_ab_renders_the_same_bits_with_fewer_page_faults(capsys):
     """The malloc A/B runs each side in a child process: glibc's defaults and freed memory kept
     render the same bits; kept, the timed renders fault in (almost) no fresh pages."""
-    from tasks.bench_synth import malloc_ab
+    from tasks.benchmarks.synth import malloc_ab
 
     rows = malloc_ab(n_poses=1, rounds=1)
     assert len(rows) == 1 and rows[0]["bit-identical"] == "yes"
@@ -77,10 +77,10 @@ def test_synth_benchmark_malloc_ab_renders_the_same_bits_with_fewer_page_faults(
 
 @pytest.mark.skipif(not GLIBC, reason="glibc's malloc settings")
 def test_keep_freed_memory_is_applied_once_and_can_be_declined():
-    """``tasks.malloc.keep_freed_memory`` sets glibc's thresholds in the project's processes
+    """``tasks.runtime.malloc.keep_freed_memory`` sets glibc's thresholds in the project's processes
     (``python -m tasks`` calls it) and leaves them at glibc's defaults with
     ``EP2T_MALLOC_DEFAULTS=1``."""
-    code = "from tasks.malloc import keep_freed_memory as k; print(k(), k())"
+    code = "from tasks.runtime.malloc import keep_freed_memory as k; print(k(), k())"
     here = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ, EP2T_MALLOC_DEFAULTS="0"))
     off = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ, EP2T_MALLOC_DEFAULTS="1"))
     assert here.returncode == 0 and off.returncode == 0, here.stderr + off.stderr
@@ -90,10 +90,10 @@ def test_keep_freed_memory_is_applied_once_and_can_be_declined():
 def test_synth_benchmark_build_ab_builds_the_same_caches_in_process_and_on_a_pool(tmp_path, capsys):
     """``benchmark synth --build``: a tiny world's E2P caches built in process and on a warm
     two-worker pool; both timed, the same SHA-1 (a real comparison: another seed differs)."""
-    from tasks.bench_synth import build_ab, cache_sha1
+    from tasks.benchmarks.synth import build_ab, cache_sha1
     from tasks.data.cli import build
     from tasks.synthetic.cli import run_preset
-    from tasks.worlds import SPLITS
+    from tasks.experiments.worlds import SPLITS
 
     run_preset("e2p", tmp_path / "raw", seed=2, tiny=True)
     kw = dict(fen=300, n_points=32, crop=32, train_stride=150, refractory=1e-3, scene_points=8)
@@ -121,3 +121,20 @@ def test_gpu_benchmark_dry_run_runs_every_line_on_the_cpu(tmp_path):
         assert any(x.startswith(w) for x in whats), w
     assert sum("bf16 train step" in w for w in whats) == 7
     assert all(row["result"].startswith("ok") for row in rec["rows"]), rec["rows"]
+
+
+def test_compile_benchmark_writes_a_result_file(tmp_path):
+    """``benchmark ep2t --compile`` at the tiny preset: eager and compiled in a process each, a
+    result file with the library's digest."""
+    import json
+
+    from tasks.benchmarks.results import ep2t_digest
+
+    out = tmp_path / "compile.json"
+    r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "ep2t", "--compile", "--presets", "tiny", "--modes", "inference",
+                        "--repeats", "1", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rec = json.loads(out.read_text())
+    assert rec["ep2t_digest"] == ep2t_digest() and len(rec["rows"]) == 1
+    row = rec["rows"][0]
+    assert row["mode"] == "inference" and float(row["compiled s"]) > 0 and float(row["eager s"]) > 0

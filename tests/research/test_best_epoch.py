@@ -1,10 +1,10 @@
-"""tasks.best_epoch: the kept validation choice of a training run."""
+"""tasks.core.best_epoch: the kept validation choice of a training run."""
 import json
 
 import pytest
 import torch
 
-from tasks.best_epoch import BestEpoch
+from tasks.core.best_epoch import BestEpoch
 
 
 def _offer_all(best, values):
@@ -71,7 +71,7 @@ def test_a_full_disk_says_so_and_leaves_no_partial_file(tmp_path, monkeypatch):
 
     import torch
 
-    from tasks.checkpoint import save_atomic
+    from tasks.core.checkpoint import save_atomic
 
     path = tmp_path / "last.ckpt"
     save_atomic({"a": torch.zeros(3)}, path)
@@ -92,8 +92,8 @@ def test_a_full_disk_says_so_and_leaves_no_partial_file(tmp_path, monkeypatch):
 def test_a_corrupt_best_epoch_record_names_itself(tmp_path):
     import torch
 
-    from tasks.best_epoch import BestEpoch
-    from tasks.checkpoint import CheckpointError
+    from tasks.core.best_epoch import BestEpoch
+    from tasks.core.checkpoint import CheckpointError
 
     best = BestEpoch(tmp_path / "best.pt", tmp_path / "best.json", "acc", True, ties_to_later=False)
     best.offer(0, 0.5, lambda: {"w": torch.zeros(1)})
@@ -105,7 +105,7 @@ def test_a_corrupt_best_epoch_record_names_itself(tmp_path):
 def test_a_flipped_byte_in_best_epoch_weights_is_refused(tmp_path):
     import torch
 
-    from tasks.checkpoint import CheckpointError, load_weights, save_atomic
+    from tasks.core.checkpoint import CheckpointError, load_weights, save_atomic
     from tests.conftest import flip_a_weight_byte
 
     best = tmp_path / "best.pt"

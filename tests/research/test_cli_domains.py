@@ -43,7 +43,7 @@ def test_good_values_parse():
 def test_config_overrides_keep_their_fields_types_and_domains():
     import dataclasses
 
-    from tasks.argtypes import check_override
+    from tasks.core.argtypes import check_override
 
     @dataclasses.dataclass
     class Cfg:

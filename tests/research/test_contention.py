@@ -1,4 +1,4 @@
-"""How OpenMP's threads wait (tasks.contention): a short spin by default, asleep at once when
+"""How OpenMP's threads wait (tasks.runtime.contention): a short spin by default, asleep at once when
 other processes already use the cores at start-up, and never over the user's own setting."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tasks import contention
+from tasks.runtime import contention
 
 ROOT = Path(__file__).resolve().parents[2]
 linux = pytest.mark.skipif(not Path("/proc/stat").exists(), reason="the load is read from /proc/stat (Linux)")
@@ -133,7 +133,7 @@ def test_cli_says_so_beside_a_busy_process_and_not_over_the_users_setting():
 
 
 def test_benchmark_helpers(monkeypatch, tmp_path):
-    from tasks import bench_contention as bc
+    from tasks.benchmarks import contention as bc
 
     # the jobs' environments never carry this process's own wait settings
     monkeypatch.setenv(contention.SPIN_VARIABLE, "1000")

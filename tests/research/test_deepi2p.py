@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from adapters.deepi2p import DeepI2PNet, deepi2p_loss, focal_loss, point_features, select_inside
+from adapters.deepi2p.network import DeepI2PNet, deepi2p_loss, focal_loss, point_features, select_inside
 
 
 def test_shapes_and_errors():

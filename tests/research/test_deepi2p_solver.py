@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from adapters.deepi2p_pose import cell_targets, label_residuals, refine_poses, robust_cost, update_pose
-from adapters.deepi2p_solver import cell_error_scale, cell_labels, oriented_pose, solve_pose
-from adapters.geometry import invert, pose_errors
+from adapters.deepi2p.pose import cell_targets, label_residuals, refine_poses, robust_cost, update_pose
+from adapters.deepi2p.solver import cell_error_scale, cell_labels, oriented_pose, solve_pose
+from tasks.core.geometry import invert, pose_errors
 from tasks.synthetic.geometry import look_at
 
 
@@ -32,7 +32,7 @@ def _labels(pts, T_cw, K):
 
 
 def test_jacobian_matches_finite_differences():
-    from adapters.deepi2p_pose import _residuals_and_jacobian
+    from adapters.deepi2p.pose import _residuals_and_jacobian
 
     pts, K, T_cw = _scene()
     inside, _, target, scale = _labels(pts, T_cw, K)
@@ -132,7 +132,7 @@ def test_orientation_search_finds_the_heading_from_cautious_probabilities():
     """A cautious classifier (p in 0.2-0.4 inside, 0.01-0.1 outside: no point reaches 0.5)
     still fixes the heading: the GT pose scores best, where a plain likelihood would prefer
     the pose that sees the fewest points."""
-    from adapters.deepi2p_solver import frustum_score, search_orientation
+    from adapters.deepi2p.solver import frustum_score, search_orientation
 
     pts, K, _ = _scene(2)
     C = np.array([0.3, -0.2, 1.5])
@@ -161,7 +161,7 @@ def test_orientation_search_finds_the_heading_from_cautious_probabilities():
 def test_oriented_rotations_match_euler_composition():
     from scipy.spatial.transform import Rotation
 
-    from adapters.deepi2p_solver import _BASE, oriented_rotations
+    from adapters.deepi2p.solver import _BASE, oriented_rotations
 
     yaw, pitch = np.array([0.0, 0.7, 2.9, 5.5]), np.array([0.0, -0.3, 0.2, 0.45])
     R = oriented_rotations(yaw, pitch)

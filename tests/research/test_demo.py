@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import h5py
 
-from tasks.demo import run_demo
+from tasks.experiments.demo import run_demo
 
 
 def test_demo_end_to_end(tmp_path, capsys):

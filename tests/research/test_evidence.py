@@ -1,4 +1,4 @@
-"""The kept evidence runs (results/evidence) and docs/evidence.md, generated from them."""
+"""The kept evidence runs (results/evidence) and docs/results.md, generated from them."""
 from __future__ import annotations
 
 import json
@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from tasks import evidence
+from tasks.reports import evidence
 
 
 def _registration_run(d, seeds=2, queries=40):
@@ -26,7 +26,7 @@ def _registration_run(d, seeds=2, queries=40):
 
 
 def test_a_kept_run_recomputes_its_table(tmp_path, monkeypatch):
-    from tasks.registration.seeds import table_from_metrics
+    from tasks.experiments.registration.seeds import table_from_metrics
 
     monkeypatch.setattr(evidence, "RESULTS", tmp_path / "results")
     _registration_run(tmp_path / "run")
@@ -57,9 +57,31 @@ def test_keep_refuses_one_seed_and_odd_names(tmp_path, monkeypatch):
         evidence.keep(tmp_path / "two", "../escape", "cmd")
 
 
-def test_the_committed_evidence_documents_are_current():
-    """docs/evidence.md and the README's results are what ``python -m tasks evidence table``
-    writes from results/evidence."""
-    assert evidence.DOC.read_text() == evidence.document()
-    assert evidence.README.read_text() == evidence.readme_text(evidence.README.read_text())
+def test_the_committed_documents_are_what_report_generates():
+    """docs/results.md, docs/benchmarks.md, docs/wall-times.md and the README's results are what
+    ``python -m tasks report`` writes from results/."""
+    from tasks.reports import report
+
+    for path, text in report.documents().items():
+        assert path.read_text() == text, f"{path} is not current: run python -m tasks report"
     assert "| registration-lcd-w12 |" in evidence.glance()
+
+
+def test_a_run_on_an_older_world_is_superseded():
+    recs = [{"name": "registration-lcd-w11", "world_seed": 11}, {"name": "registration-lcd-w13", "world_seed": 13},
+            {"name": "flow-cgan-w11", "world_seed": 11}]
+    assert evidence.statuses(recs) == {"registration-lcd-w11": "superseded", "registration-lcd-w13": "current",
+                                       "flow-cgan-w11": "current"}
+
+
+def test_a_benchmark_measured_on_other_library_code_is_stale(tmp_path):
+    import json
+
+    from tasks.benchmarks.results import ep2t_digest
+    from tasks.reports import report
+
+    row = {"preset": "fast", "seconds": "0.1"}
+    (tmp_path / "a.json").write_text(json.dumps({"command": "c", "commit": "x", "ep2t_digest": ep2t_digest(), "rows": [row]}))
+    (tmp_path / "b.json").write_text(json.dumps({"command": "c", "commit": "y", "ep2t_digest": "000000000000", "rows": [row]}))
+    doc = report.benchmarks_document(tmp_path)
+    assert "## a (current)" in doc and "## b (stale: ep2t/ changed since)" in doc and "| fast | 0.1 |" in doc

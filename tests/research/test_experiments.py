@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from tasks.__main__ import main as tasks_main
-from tasks.engine import CheckpointError, load_checkpoint
+from tasks.core.engine import CheckpointError, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -61,7 +61,7 @@ def test_generalisation_runner_writes_one_table(work, tmp_path, capsys):
 def test_generalisation_suite_records_interrupted_parts_and_sums_them(tmp_path, monkeypatch):
     """An interrupted suite records the interrupted experiment's seconds; the rerun that
     finishes it reports the sum of both parts (and 2 parts), a clean one 1 part."""
-    from tasks.generalisation import suite
+    from tasks.experiments.generalisation import suite
 
     calls = []
 
@@ -93,7 +93,7 @@ def test_generalisation_suite_records_interrupted_parts_and_sums_them(tmp_path, 
 def test_generalisation_suite_runs_the_named_pairs_in_its_order(tmp_path, monkeypatch):
     """``--pairs`` runs only the named pairs, in the suite's order whatever the order given;
     an unknown name stops before anything runs, listing the known ones."""
-    from tasks.generalisation import suite
+    from tasks.experiments.generalisation import suite
 
     calls = []
     monkeypatch.setattr(suite, "run_seeds", lambda run, a, exp: calls.append((exp, a.model, a.dataset)) or {"rows": []})
@@ -142,7 +142,7 @@ def test_reconstruction_experiment(work, tmp_path, model):
 
 
 def test_lpips_is_unavailable_without_weights(tmp_path, monkeypatch):
-    from tasks.generalisation.lpips_metric import make_lpips
+    from tasks.eval.lpips_metric import make_lpips
 
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
     fn, why = make_lpips(None)
@@ -157,7 +157,7 @@ def test_lpips_loads_a_local_alexnet_file(tmp_path, monkeypatch):
     identical images score 0, different ones more."""
     import torchvision
 
-    from tasks.generalisation import lpips_metric
+    from tasks.experiments.generalisation import lpips_metric
 
     sd = torchvision.models.alexnet(weights=None).state_dict()
     torch.save(sd, tmp_path / "alexnet-owt-local.pth")
@@ -290,7 +290,7 @@ def test_resume_refuses_other_engine_options(work, tmp_path, uninterrupted):
 
 
 def test_checkpoint_with_a_flipped_byte_is_refused(tmp_path):
-    from tasks.engine import save_atomic
+    from tasks.core.engine import save_atomic
 
     ck = tmp_path / "c.ckpt"
     save_atomic({"format": "ep2t-train-v1", "models": {"w": torch.arange(4096, dtype=torch.float32)}}, ck)
@@ -322,7 +322,7 @@ def test_ddp_two_gloo_processes(work, tmp_path):
     single = torch.load(tmp_path / "one" / "rank0.pt", weights_only=True)["net"]
     for k in r0:
         assert torch.equal(r0[k], r1[k]), f"ranks differ in {k}"
-    from tasks.generalisation.flow import FlowConfig, build_model
+    from tasks.experiments.generalisation.flow import FlowConfig, build_model
 
     torch.manual_seed(0)
     init = build_model("evflownet", dataclasses.replace(FlowConfig.preset("tiny"), norm=False), False)["net"].state_dict()
@@ -341,7 +341,7 @@ def test_ddp_two_gloo_processes(work, tmp_path):
 def test_affine_align_fits_offset_and_scale():
     import numpy as np
 
-    from tasks.metrics import affine_align
+    from tasks.eval.metrics import affine_align
 
     rng = np.random.default_rng(0)
     t = rng.uniform(0.2, 0.8, (16, 16)).astype(np.float32)
@@ -353,7 +353,7 @@ def test_affine_align_fits_offset_and_scale():
 def test_a_stored_variant_with_other_options_is_never_merged(work, tmp_path, capsys):
     """A variant stored by an earlier run in the same folder is shown beside this run's only when
     its experiment, data, seed and config equal this run's; otherwise it is dropped, naming why."""
-    from tasks.generalisation.runner import merge_results
+    from tasks.experiments.generalisation.runner import merge_results
 
     out = tmp_path / "f"
     _run(["flow", "train", "--model", "evflownet", "--no-ep2t"], work, out)
@@ -406,7 +406,7 @@ def test_real_data_is_fingerprinted_by_the_bytes_of_the_files_read(work, tmp_pat
     one changed byte of a ground-truth file changes it, and the checkpoint is then refused."""
     import argparse
 
-    from tasks.generalisation.flow import mvsec_files
+    from tasks.experiments.generalisation.flow import mvsec_files
     from tasks.data.fingerprint import data_fingerprint
 
     src = next(work.glob("flow_tiny_seed0_v*"))
@@ -512,7 +512,7 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     """``flow train --seeds 0,1``: one run per seed in ``seed<S>/``, the table with the spread,
     the paired interval and a verdict per metric, the data fingerprint in its head, and the
     per-seed, per-sample values in ``metrics.json`` (the table can be recomputed from them)."""
-    from tasks.generalisation.seeds import table_from_metrics
+    from tasks.experiments.generalisation.seeds import table_from_metrics
     from tasks.data.fingerprint import data_fingerprint
 
     out = tmp_path / "f"
@@ -521,7 +521,7 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     fp = data_fingerprint(next(work.glob("flow_tiny_seed0_v*")))
     head = (out / "table.md").read_text().splitlines()[0]
     assert "training seeds 0,1" in head and f"data fingerprint {fp};" in head
-    from tasks.stats import VERDICTS
+    from tasks.eval.stats import VERDICTS
 
     assert all(r["verdict"] in VERDICTS for r in m["rows"] if r["verdict"] != "-")
     aee = next(r for r in m["rows"] if r["metric"].startswith("AEE") and r["experiment"] == "flow dt=1")
@@ -533,7 +533,7 @@ def test_pair_numbers_do_not_depend_on_the_callers_thread_count(work, tmp_path, 
     """Each variant trains on ``--threads`` torch threads (default 2) whatever the caller's count,
     so a 1-thread process and a 3-thread one give the same per-frame errors; ``--threads 1`` is
     another run key (its numbers may differ in the last bits) and is not merged beside them."""
-    from tasks.generalisation.common import VARIANT_THREADS
+    from tasks.experiments.generalisation.common import VARIANT_THREADS
 
     old = torch.get_num_threads()
     runs = {}
@@ -602,7 +602,7 @@ def test_recognition_fingerprint_reads_the_sample_files_only(work, tmp_path):
 def test_in_process_options_equal_the_command_line_defaults(name):
     """``python -m tasks generalisation`` builds each experiment's options without a command
     line (``common.options``); they must be what ``python -m tasks <name> train`` parses."""
-    from tasks.generalisation.suite import EXPERIMENTS, experiment_args
+    from tasks.experiments.generalisation.suite import EXPERIMENTS, experiment_args
 
     parser = argparse.ArgumentParser()
     EXPERIMENTS[name].add_parser(parser.add_subparsers(dest="command"))
@@ -616,7 +616,7 @@ def test_in_process_options_equal_the_command_line_defaults(name):
 def test_tune_chooses_on_validation_and_never_reads_the_test_split(work, tmp_path, capsys, monkeypatch):
     """``python -m tasks tune``: one run per value and seed, scored by the validation split's
     epoch-selection score; the test split's evaluation is never called."""
-    from tasks.generalisation import flow
+    from tasks.experiments.generalisation import flow
 
     def no_test(self, models):
         raise AssertionError("tune evaluated the test split")

@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
-from adapters.seeding import independent, init_digest, part_seed, seeded
-from tasks.generalisation import common, flow, recognition, reconstruction
-from tasks.registration import DeepI2PModel, LCDModel, Profile
+from tasks.core.seeding import independent, init_digest, part_seed, seeded
+from tasks.experiments.generalisation import common, flow, recognition, reconstruction
+from tasks.experiments.registration import DeepI2PModel, LCDModel, Profile
 
 
 def _shared(models):

@@ -95,7 +95,7 @@ for name in {blocked!r}:
         continue
     raise SystemExit(f"the blocker let {{name}} through")
 from tasks.data.cli import build
-from tasks.registration import run
+from tasks.experiments.registration import run
 from tasks.synthetic.cli import run_preset
 
 run_preset("e2p", tmp / "raw", seed=0, tiny=True, duration=0.6, workers=2)

@@ -1,4 +1,4 @@
-"""The instruction-set pin (tasks.isa): who gets pinned, and that an unpinned caller still gets
+"""The instruction-set pin (tasks.runtime.isa): who gets pinned, and that an unpinned caller still gets
 the pinned data."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tasks import isa
+from tasks.runtime import isa
 
 ROOT = Path(__file__).resolve().parents[2]
 needs_pin = pytest.mark.skipif(not isa.pinnable(), reason="not an x86-64 machine with AVX2 and FMA: nothing can be pinned")

@@ -1,11 +1,11 @@
-"""The per-operation trace of one registration training step (``tasks.kernel_trace``): it is
+"""The per-operation trace of one registration training step (``tasks.repro.kernel_trace``): it is
 deterministic in one process, allocations are not hashed, and the comparison names the first
 operation, parameter or code-path difference."""
 import copy
 
 import pytest
 
-from tasks import kernel_trace as kt
+from tasks.repro import kernel_trace as kt
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""One run per output folder (tasks.outlock)."""
+"""One run per output folder (tasks.core.outlock)."""
 from __future__ import annotations
 
 import subprocess
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tasks import outlock
+from tasks.core import outlock
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -17,7 +17,7 @@ def _holder(folder: Path) -> subprocess.Popen:
     """A second process that claims ``folder`` and waits for a line on stdin."""
     code = textwrap.dedent(f"""
         import sys
-        from tasks import outlock
+        from tasks.core import outlock
         outlock.hold({str(folder)!r}, "test holder")
         print("held", flush=True)
         sys.stdin.readline()
@@ -44,14 +44,14 @@ def test_a_second_run_into_the_same_folder_stops_and_a_dead_holder_does_not_bloc
 
 def test_two_experiment_runs_into_one_out(tmp_path):
     """The runner claims the experiment's output folder before any work."""
-    from tasks.experiment import Experiment, run
+    from tasks.core.experiment import Experiment, run
 
     class Tiny(Experiment):
         name = "tiny"
 
         def __init__(self, out):
             self.out = out
-            from tasks.engine import Dist
+            from tasks.core.engine import Dist
             self.dist = Dist()
 
     out = tmp_path / "o"
@@ -65,8 +65,8 @@ def test_two_experiment_runs_into_one_out(tmp_path):
 
 
 def test_the_runner_frees_the_folder_when_it_ends(tmp_path):
-    from tasks.engine import Dist
-    from tasks.experiment import Experiment, run
+    from tasks.core.engine import Dist
+    from tasks.core.experiment import Experiment, run
 
     class Empty(Experiment):
         name = "empty"

@@ -1,4 +1,4 @@
-"""The worker-process runner (tasks.parallel): order, requirements, errors, threads."""
+"""The worker-process runner (tasks.runtime.parallel): order, requirements, errors, threads."""
 from __future__ import annotations
 
 import functools
@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from tasks.engine import Dist
-from tasks.experiment import Experiment, run
+from tasks.core.engine import Dist
+from tasks.core.experiment import Experiment, run
 
 
 class Toy(Experiment):
@@ -152,7 +152,7 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
     """A parent killed outright (SIGKILL: none of its clean-up runs) leaves no worker behind:
     each worker ends within seconds instead of training on, unseen, on a core."""
     script = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import tasks\n"
-              f"from tasks.experiment import run\nfrom test_parallel import Toy\n"
+              f"from tasks.core.experiment import run\nfrom test_parallel import Toy\n"
               f"run(Toy({str(tmp_path)!r}, ('slow', 'b')), workers=2)\n")
     parent = subprocess.Popen([sys.executable, "-c", script])
     pid_file = tmp_path / "slow.pid"
@@ -174,7 +174,7 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
 
 def _square_job(job):
     """A pool job: sends ``job["n"]`` messages, then returns its square and its process id (or raises)."""
-    from tasks.pool import send_to_parent
+    from tasks.runtime.pool import send_to_parent
 
     if job.get("fail"):
         raise ValueError(f"job {job['n']} broke on purpose")
@@ -184,9 +184,9 @@ def _square_job(job):
 
 
 def test_job_pool_returns_results_in_order_with_messages_in_and_out_of_process():
-    """tasks.pool: the same results, in the jobs' order, in process and on two workers; every
+    """tasks.runtime.pool: the same results, in the jobs' order, in process and on two workers; every
     message a job sends reaches on_message in both; a job's error is raised with its message."""
-    from tasks.pool import job_pool, run_jobs
+    from tasks.runtime.pool import job_pool, run_jobs
 
     jobs = [{"n": n} for n in (5, 1, 4, 0, 3)]
     got_local, got_pool = [], []

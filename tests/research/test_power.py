@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from tasks.stats import design, detectable_effect, paired_interval
+from tasks.eval.stats import design, detectable_effect, paired_interval
 
 
 def _registration_run(tmp_path, seeds=3, queries=60, seed_sd=0.3):
@@ -29,7 +29,7 @@ def _registration_run(tmp_path, seeds=3, queries=60, seed_sd=0.3):
 
 def test_power_table_plans_seeds_and_samples_for_the_papers_effect(tmp_path, capsys):
     from tasks.__main__ import main
-    from tasks.power import plan
+    from tasks.reports.power import plan
 
     per_seed = _registration_run(tmp_path)
     assert main(["power", str(tmp_path)]) == 0
@@ -52,7 +52,7 @@ def test_power_table_plans_seeds_and_samples_for_the_papers_effect(tmp_path, cap
 
 
 def test_seed_variance_that_dominates_is_not_reachable_with_more_samples(tmp_path):
-    from tasks.power import plan
+    from tasks.reports.power import plan
 
     rng = np.random.default_rng(1)
     a = rng.normal(5, 1, (3, 80))

@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tasks.progress import PlainProgress, progress
+from tasks.runtime.progress import PlainProgress, progress
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, chamfer, lcd_loss, normalise_points, same_place_mask, triplet_loss
-from adapters.geometry import pose_errors
-from tasks.registration import retrieval_metrics
+from tasks.core.geometry import pose_errors
+from tasks.experiments.registration import retrieval_metrics
 
 
 def _pose(deg_z: float, t):
@@ -32,7 +32,7 @@ def test_pose_errors():
 def test_pose_error_score_is_in_threshold_units_and_clipped():
     """``TE / 0.5 m + RE / 5 deg`` per query, each clipped at 10, averaged: ranks poses that
     all miss the success thresholds; a lost query adds at most 20."""
-    from tasks.registration.pose import pose_error_score
+    from tasks.experiments.registration.pose import pose_error_score
 
     assert abs(pose_error_score([2.5], [0.25]) - 1.0) < 1e-12  # half of each threshold
     assert abs(pose_error_score([5.0, 10.0], [0.5, 1.0]) - 3.0) < 1e-12  # (2 + 4) / 2
@@ -57,7 +57,7 @@ def test_retrieval_metrics_perfect_and_shuffled():
 
 
 def test_cross_condition_match():
-    from tasks.registration import cross_condition_match
+    from tasks.experiments.registration import cross_condition_match
 
     rng = np.random.default_rng(1)
     ref_pose = np.stack([_pose(10 * i, [i, 0, 0]) for i in range(12)])
@@ -182,7 +182,7 @@ def test_same_place_views_are_not_negatives():
 
 def test_tiny_registration_end_to_end(tmp_path, capsys):
     from tasks.data.cli import build
-    from tasks.registration import run
+    from tasks.experiments.registration import run
     from tasks.synthetic.cli import run_preset
 
     run_preset("e2p", tmp_path / "raw", seed=0, tiny=True)
@@ -196,8 +196,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     out = capsys.readouterr().out
     # a gallery's 3D descriptors (points only, no event batch) are those of the training batch's path
     from tasks.data.e2p import E2PDataset
-    from tasks.registration import LCDModel, Profile
-    from tasks.registration.lcd import Split, collate_lcd, describe
+    from tasks.experiments.registration import LCDModel, Profile
+    from tasks.experiments.registration.lcd import Split, collate_lcd, describe
 
     prof = Profile.get("quick")
     items = [E2PDataset(tmp_path / "cache" / "train.h5")[i] for i in range(10)]
@@ -233,7 +233,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
         assert d[rep]["label_weight"] in (1.0, 0.3, 0.1, 0.03, 0.01) and len(d[rep]["cell_scale_px"]) == 2
     # the pose stage end to end on ground-truth labels, calibrated on training windows
     from tasks.data.e2p import E2PDataset
-    from tasks.registration import PoseCalibration, Profile, calibrate_pose_stage, eval_pose_stage, gt_labeller, pitch_grid
+    from tasks.experiments.registration import PoseCalibration, Profile, calibrate_pose_stage, eval_pose_stage, gt_labeller, pitch_grid
 
     prof = Profile.get("quick")
     # the tiny world's 128 scene points near the prior all lie outside the 32-px view: add the
@@ -251,7 +251,7 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     assert "DeepI2P" in out
     # checkpoints were written atomically and a rerun resumes (no further epochs to train)
     assert (tmp_path / "run" / "ep2t.ckpt").exists() and not list((tmp_path / "run").glob("*.partial"))
-    from tasks.engine import load_checkpoint
+    from tasks.core.engine import load_checkpoint
 
     state = load_checkpoint(tmp_path / "run" / "gray.ckpt")
     assert state["epoch"] == 1 and state["step"] == 0  # the next epoch to run
@@ -268,9 +268,9 @@ def test_deepi2p_references_and_the_prior_mark():
     """The no-learning references: the nearest training camera's orientation at the prior is
     exact when a query repeats a training view; TE is marked "= prior" when a row does not
     beat the prior's position."""
-    from adapters.deepi2p_solver import oriented_pose
-    from tasks.registration import reference_metrics
-    from tasks.registration.report import format_deepi2p_table
+    from adapters.deepi2p.solver import oriented_pose
+    from tasks.experiments.registration import reference_metrics
+    from tasks.experiments.registration.report import format_deepi2p_table
 
     rng = np.random.default_rng(0)
     gallery = np.stack([oriented_pose(rng.uniform(-2, 2, 3), rng.uniform(0, 6.3), rng.uniform(-0.3, 0.3)) for _ in range(30)])
@@ -292,7 +292,7 @@ def test_deepi2p_references_and_the_prior_mark():
 def test_paper_profile_builds_paper_sized_models():
     """``--profile paper`` (GPU-sized): EP2T with 30x30x5 centres and k = 64, 4096-point map
     patches, 8192 events per window, 50 epochs; both frameworks' models construct."""
-    from tasks.registration import DeepI2PModel, LCDModel, Profile
+    from tasks.experiments.registration import DeepI2PModel, LCDModel, Profile
 
     prof = Profile.get("paper")
     assert (prof.centres, prof.k, prof.points, prof.ep2t_points, prof.epochs, prof.deepi2p_epochs) == ((30, 30, 5), 64, 4096, 8192, 50, 50)
@@ -308,8 +308,8 @@ def test_paper_profile_builds_paper_sized_models():
 def test_deepi2p_profile_fields_reach_the_network_and_are_checked():
     """``deepi2p_fusion``, ``deepi2p_point_features`` and ``deepi2p_alpha`` (``--config``)
     build the network and loss they name; a bad value is refused with the field's name."""
-    from tasks.registration import DeepI2PModel, Profile
-    from tasks.registration.profile import with_overrides
+    from tasks.experiments.registration import DeepI2PModel, Profile
+    from tasks.experiments.registration.profile import with_overrides
 
     prof = with_overrides(Profile.get("quick"), {"deepi2p_fusion": "concat", "deepi2p_point_features": "xyz", "deepi2p_alpha": "balanced"})
     net = DeepI2PModel("gray", prof).net
@@ -321,8 +321,8 @@ def test_deepi2p_profile_fields_reach_the_network_and_are_checked():
 
 
 def test_pitch_grid_spans_the_training_pitches():
-    from adapters.deepi2p_solver import camera_pitch, oriented_pose
-    from tasks.registration import pitch_grid
+    from adapters.deepi2p.solver import camera_pitch, oriented_pose
+    from tasks.experiments.registration import pitch_grid
 
     pitches = np.linspace(0.0, 0.4, 41)
     T = np.stack([oriented_pose(np.zeros(3), 0.7 * i, p) for i, p in enumerate(pitches)])
@@ -333,7 +333,7 @@ def test_pitch_grid_spans_the_training_pitches():
 
 
 def test_roc_auc():
-    from tasks.registration import roc_auc
+    from tasks.experiments.registration import roc_auc
 
     y = np.array([0, 0, 1, 1], bool)
     assert roc_auc(np.array([0.1, 0.2, 0.8, 0.9]), y) == 1.0
@@ -348,7 +348,7 @@ def test_average_ranks_equal_scipys_rankdata_to_the_bit():
     reference, scipy.stats.rankdata: ties, many ties, no tie, one element, none."""
     from scipy.stats import rankdata
 
-    from tasks.metrics import average_ranks
+    from tasks.eval.metrics import average_ranks
 
     rng = np.random.default_rng(0)
     cases = [rng.integers(0, 5, 200).astype(np.float32), rng.random(300), rng.integers(0, 2, 50), np.array([0.3]),
@@ -361,7 +361,7 @@ def test_average_ranks_equal_scipys_rankdata_to_the_bit():
 def test_deepi2p_reuses_a_frozen_lcd_ep2t():
     """The quick profile's DeepI2P + EP2T reads the LCD-trained EP2T as a fixed tensoriser:
     a copy, no gradients, kept in eval mode by ``train()``; only DeepI2P's own layers train."""
-    from tasks.registration import DeepI2PModel, LCDModel, Profile
+    from tasks.experiments.registration import DeepI2PModel, LCDModel, Profile
 
     prof = Profile.get("quick")
     assert prof.deepi2p_ep2t == "lcd" and prof.grid == 64
@@ -385,8 +385,8 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
     """``--seeds 0,1``: a run per training seed on one world, then mean +- sd per row and, per
     pair of representations, the paired difference on the same queries with its CI and verdict."""
     from tasks.data.cli import build
-    from tasks.registration import run
-    from tasks.registration.seeds import run_seeds, summary_rows
+    from tasks.experiments.registration import run
+    from tasks.experiments.registration.seeds import run_seeds, summary_rows
     from tasks.synthetic.cli import run_preset
 
     run_preset("e2p", tmp_path / "raw", seed=0, tiny=True, duration=0.6)
@@ -401,7 +401,7 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
         assert json.loads((tmp_path / "s" / f"seed{s}" / "config.json").read_text())["train_seed"] == s
     pairs = res["summary"]["pairs"]
     assert {(p["B"], p["A"]) for p in pairs} == {("EP2T (E2PNet)", "E-Statistic"), ("EP2T (E2PNet)", "Grayscale image")}
-    from tasks.stats import VERDICTS
+    from tasks.eval.stats import VERDICTS
 
     assert all(p["verdict"] in VERDICTS for p in pairs)
     re_estat = next(p for p in pairs if p["A"] == "E-Statistic" and p["metric"] == "RE (deg)")
@@ -425,7 +425,7 @@ def test_registration_over_training_seeds_reports_spread_and_paired_intervals(tm
 def test_epoch_selection_keeps_the_best_validation_epoch_and_forgets_a_finished_run(tmp_path):
     """Scored only when due (every 3rd epoch and the last); the best score's weights are kept,
     a tie goes to the later epoch, lower-is-better works, a fresh run forgets the old choice."""
-    from tasks.registration.selection import EpochSelection
+    from tasks.experiments.registration.selection import EpochSelection
 
     model = torch.nn.Linear(2, 1)
     scores = iter([0.2, 0.5, 0.5, 0.1])
@@ -463,9 +463,9 @@ def test_the_kept_epochs_gallery_descriptors_equal_a_recomputation(tmp_path):
 
     from tasks.data.cli import build
     from tasks.data.e2p import E2PDataset
-    from tasks.registration import LCDModel, Profile
-    from tasks.registration.lcd import collate_lcd, Split, describe
-    from tasks.registration.selection import EpochSelection, lcd_val_success
+    from tasks.experiments.registration import LCDModel, Profile
+    from tasks.experiments.registration.lcd import collate_lcd, Split, describe
+    from tasks.experiments.registration.selection import EpochSelection, lcd_val_success
     from tasks.synthetic.cli import run_preset
 
     run_preset("e2p", tmp_path / "raw", seed=0, tiny=True)
@@ -507,7 +507,7 @@ def test_the_kept_epochs_gallery_descriptors_equal_a_recomputation(tmp_path):
 def test_validation_scoring_changes_no_training_draw(tmp_path):
     """The engine reseeds every step, so an ``on_epoch_end`` that draws random numbers (as
     scoring a model may) leaves the trained weights bit-identical."""
-    from tasks.engine import EngineConfig, TaskSpec, fit
+    from tasks.core.engine import EngineConfig, TaskSpec, fit
 
     def train(with_scoring: bool):
         torch.manual_seed(0)
@@ -535,7 +535,7 @@ def test_seed_table_keeps_the_deepi2p_marks_and_recomputes_from_metrics(tmp_path
     """Over seeds, a DeepI2P TE whose position was not solved is marked "= prior" (with the
     number of seeds), an EP2T row read frozen from LCD says so, and ``table_from_metrics``
     gives back the table from ``metrics.json``."""
-    from tasks.registration.seeds import summary_rows, summary_text, table_from_metrics
+    from tasks.experiments.registration.seeds import summary_rows, summary_text, table_from_metrics
 
     rng = np.random.default_rng(0)
 
@@ -572,7 +572,7 @@ def test_rows_in_worker_processes_give_the_numbers_of_rows_in_process(tmp_path, 
     gives exactly the per-query numbers of ``--workers 1`` (every row in process, one thread),
     and the run records both settings."""
     from tasks.data.cli import build
-    from tasks.registration import run
+    from tasks.experiments.registration import run
     from tasks.synthetic.cli import run_preset
 
     run_preset("e2p", tmp_path / "raw", seed=0, tiny=True, duration=0.6)
@@ -596,7 +596,7 @@ def test_rows_in_worker_processes_give_the_numbers_of_rows_in_process(tmp_path, 
 
 
 def test_worker_scheduling_starts_the_critical_chain_first():
-    from tasks.parallel import chain_priority
+    from tasks.runtime.parallel import chain_priority
 
     req = {"a": [], "b": [], "c": ["a"], "d": ["c"]}
     prio = chain_priority(list(req), req.__getitem__, lambda v: {"a": 1.0, "b": 2.5, "c": 1.0, "d": 1.0}[v])
@@ -609,7 +609,7 @@ def test_a_worker_writes_into_the_parents_default_output_folder(tmp_path, monkey
     """Without ``--out`` the folder is named by the time; a worker re-created later must use
     the parent's folder, not name a new one (DeepI2P + EP2T reads LCD's files from it)."""
     from tasks.data.cli import build
-    from tasks.registration import RegistrationExperiment
+    from tasks.experiments.registration import RegistrationExperiment
     from tasks.synthetic.cli import run_preset
 
     run_preset("e2p", tmp_path / "raw", seed=0, tiny=True, duration=0.6)
@@ -631,7 +631,7 @@ def test_a_worker_writes_into_the_parents_default_output_folder(tmp_path, monkey
 def test_frameworks_default_and_bad_names():
     """``--frameworks``: LCD alone by default (the main job's budget), both when asked, and a
     misspelt name stops the command before any data is generated, naming the known ones."""
-    from tasks.registration.experiment import parse_frameworks
+    from tasks.experiments.registration.options import parse_frameworks
 
     assert parse_frameworks(None) == ["lcd"] and parse_frameworks("") == ["lcd"]
     assert parse_frameworks("lcd,deepi2p") == ["lcd", "deepi2p"] and parse_frameworks("deepi2p") == ["deepi2p"]
@@ -644,8 +644,8 @@ def test_reps_default_all_and_bad_names():
     """``--reps``: Table 1's grid rows by default (the main job's budget), all four with
     ``all``, every ablation with ``--ablation``; a misspelt, empty or repeated name stops the
     command before any data is generated, naming the known rows."""
-    from tasks.registration.experiment import parse_reps
-    from tasks.registration.profile import ABLATIONS, REPRESENTATIONS
+    from tasks.experiments.registration.options import parse_reps
+    from tasks.experiments.registration.profile import ABLATIONS, REPRESENTATIONS
 
     assert parse_reps(None) == ["gray", "estat", "ep2t"] == parse_reps("")
     assert parse_reps("all") == list(REPRESENTATIONS) and "ep2t_wo_tr" in REPRESENTATIONS
@@ -659,7 +659,7 @@ def test_reps_default_all_and_bad_names():
 
 
 def test_selection_line_names_the_criteria_of_the_frameworks_that_ran():
-    from tasks.registration.experiment import describe_selection
+    from tasks.experiments.registration.options import describe_selection
 
     lcd = {"lcd:gray": {"epoch": 11, "metric": "success", "value": 0.586}}
     line = describe_selection(lcd, ["indoor_flying5"], 70)

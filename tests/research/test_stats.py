@@ -1,5 +1,5 @@
 """The calibrated paired interval, Holm's adjustment, the power figures and the verdicts of
-tasks.stats."""
+tasks.eval.stats."""
 from __future__ import annotations
 
 import math
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tasks.stats import (VERDICTS, adjust, block_length, compare, design, detectable_effect, holm, long_run_variance, mean_sd,
+from tasks.eval.stats import (VERDICTS, adjust, block_length, compare, design, detectable_effect, holm, long_run_variance, mean_sd,
                          paired_interval, student_t_cdf, student_t_ppf, verdict)
 
 
@@ -186,7 +186,7 @@ def test_seed_rows_give_spread_paired_interval_and_verdict():
     """The ``--seeds`` table of a generalisation experiment, from per-seed runs: mean +- sd of
     each variant, the paired difference, its interval, the paper's effect, the Holm-adjusted
     p-value of the primary metric and the verdict, per row."""
-    from tasks.generalisation.seeds import seed_rows, table
+    from tasks.experiments.generalisation.seeds import seed_rows, table
 
     rng = np.random.default_rng(0)
     frames = rng.gamma(2.0, 1.0, 200)  # per-frame difficulty, shared by both variants

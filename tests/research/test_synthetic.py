@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from tasks.synthetic.esim import EventSimulator, SimulatorConfig, simulate
-from adapters.geometry import invert, rotation_to_quaternion
+from tasks.core.geometry import invert, rotation_to_quaternion
 from tasks.synthetic.geometry import Pinhole, Trajectory, look_at
 from tasks.synthetic.render import Renderer, flow_from_depth
 from tasks.synthetic.scene import Scene
@@ -434,11 +434,11 @@ def test_tiny_presets_run_deterministically(tmp_path):
     """Two runs of a preset write the same bits, one in process (a tiny preset's default) and one
     recording two sequences at a time in worker processes (the full presets' default). The E2P
     caches built from them, in process and on the same two workers (one pool for both stages, as
-    ``tasks.worlds.prepare_world`` shares it), are the same bits too."""
+    ``tasks.experiments.worlds.prepare_world`` shares it), are the same bits too."""
     from tasks.data.cli import build
-    from tasks.pool import job_pool
+    from tasks.runtime.pool import job_pool
     from tasks.synthetic.cli import run_preset
-    from tasks.worlds import SPLITS
+    from tasks.experiments.worlds import SPLITS
 
     info = run_preset("e2p", tmp_path / "a", seed=1, tiny=True)
     assert info == json.loads((tmp_path / "a" / "manifest.json").read_text())
@@ -510,7 +510,7 @@ def test_tiny_presets_run_deterministically(tmp_path):
 def test_sequence_workers_by_core_count(monkeypatch):
     """Two sequences at a time from 2 cores on (a sequence's renders leave gaps), one per two
     cores beyond, never more than there are sequences; one on a single core."""
-    from tasks import parallel
+    from tasks.runtime import parallel
     from tasks.synthetic.cli import sequence_workers
 
     for cores, n, expected in ((1, 6, 1), (2, 6, 2), (3, 6, 2), (8, 6, 4), (64, 6, 6), (2, 1, 1), (16, 3, 3)):
@@ -562,7 +562,7 @@ def test_the_shape_oracle_recognises_clean_samples_and_caches(tmp_path):
     rotation and scale, three saccades): it finds the class of nearly all of them, refuses
     classes it does not know, and reuses its cache only for the same samples."""
     from tasks.data.recognition import ncaltech101
-    from tasks.generalisation.recognition_ceiling import oracle_accuracy
+    from tasks.experiments.generalisation.recognition_ceiling import oracle_accuracy
     from tasks.synthetic.recognition import write_ncaltech_like
 
     write_ncaltech_like(tmp_path, n_classes=10, per_class=2, seed=3, size=(120, 90))

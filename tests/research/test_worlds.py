@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from tasks.worlds import WorldBounds, prepare_world, world_problems
+from tasks.experiments.worlds import WorldBounds, prepare_world, world_problems
 
 TINY_BUILD = dict(fen=400, n_points=64, crop=32, scene_points=128, train_stride=200, strides={"test": 200, "test_challenging": 200})
 
 
 def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_then_refused(tmp_path):
-    from adapters.geometry import pose_errors
+    from tasks.core.geometry import pose_errors
     from tasks.data.e2p import E2PDataset
 
     w = prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
@@ -85,7 +85,7 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     beforehand), its checks are printed in the summary and recorded in config.json."""
     import argparse
 
-    from tasks.registration import run
+    from tasks.experiments.registration import run
 
     prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
     args = argparse.Namespace(profile="quick", data=None, out=str(tmp_path / "run"), work=str(tmp_path), reps="gray", epochs=1,
@@ -103,7 +103,7 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     assert "model selection on the validation split" in out and "test (validation)" not in out and "val (validation)" in out
     assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map
     # every checkpoint names the world's data fingerprint (the one the summary line prints)
-    from tasks.engine import load_checkpoint
+    from tasks.core.engine import load_checkpoint
 
     fp = config["data_fingerprint"]
     assert fp and f"data fingerprint {fp}" in out
@@ -115,14 +115,14 @@ def test_worlds_benchmark_prints_a_row_per_seed(tmp_path, capsys, monkeypatch):
     the sweep reuses it): queries and oracle per split, the random floor, the GT-label ceiling."""
     import argparse
 
-    from tasks.bench_worlds import bench_worlds
-    from tasks.stats import parse_seeds
+    from tasks.benchmarks.worlds import bench_worlds
+    from tasks.eval.stats import parse_seeds
 
     assert parse_seeds("0-2,7") == [0, 1, 2, 7] and parse_seeds("4") == [4]
     with pytest.raises(SystemExit, match="--seeds"):
         parse_seeds("3-1")
     prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
-    import tasks.registration as reg
+    import tasks.experiments.registration as reg
 
     get = reg.Profile.get
     # the tiny world has far fewer than 100 queries: loosen the quick profile's bounds for this test
@@ -188,7 +188,7 @@ def test_tune_registration_scores_rows_on_the_validation_flight(tmp_path, capsys
     """``python -m tasks tune registration``: per value and seed, the rows train with the
     override and are scored by their validation selection; no test split is evaluated."""
     from tasks.__main__ import main as tasks_main
-    import tasks.registration as reg
+    import tasks.experiments.registration as reg
 
     prepare_world("quick", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
     get = reg.Profile.get
@@ -242,8 +242,8 @@ def test_scene_radius_coverage_matches_the_cache_and_is_chosen_on_validation(tmp
     from tasks.data.e2p import E2PDataset, map_from_scans
     from tasks.data.filters import RefractoryFiltered
     from tasks.data.mvsec import MVSECSequence
-    from tasks.registration.deepi2p import scene_labels_of
-    from tasks.registration.scene_radius import choose_radius, scene_coverage
+    from tasks.experiments.registration.deepi2p import scene_labels_of
+    from tasks.experiments.registration.scene_radius import choose_radius, scene_coverage
 
     kw = dict(TINY_BUILD, refractory=1e-3, scene_radius=6.0)
     w = prepare_world("quick", 0, tmp_path, 1.0, kw, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)

@@ -1,0 +1,1 @@
+"""Evaluation: metrics, the calibrated paired statistics, power, evidence tables and figures."""

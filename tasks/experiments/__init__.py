@@ -1,0 +1,1 @@
+"""The experiments: E2P registration, the generalisation pairs (flow, reconstruction, recognition), worlds."""

@@ -1,0 +1,1 @@
+"""Reports over finished runs: the evidence tables, power, and the generated documents."""

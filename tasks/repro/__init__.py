@@ -1,0 +1,1 @@
+"""Reproducibility tools: per-operation kernel traces and their references."""

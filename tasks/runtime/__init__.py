@@ -1,0 +1,1 @@
+"""The run environment: instruction-set pinning, core contention, allocator, worker pools, progress."""
