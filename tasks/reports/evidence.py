@@ -25,6 +25,7 @@ from typing import Dict, Iterator, List, Optional
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results" / "evidence"
 DOC = ROOT / "docs" / "results.md"
+HISTORY = RESULTS / "history-percentile-bootstrap.json"
 README = ROOT / "README.md"
 _MARKS = ("<!-- results:start -->", "<!-- results:end -->")
 # per-row fields the registration and generalisation tables read besides the per-sample values
@@ -180,6 +181,12 @@ def document(paths: Optional[List[Path]] = None) -> str:
         out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         out += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
         out.append("")
+    if paths and HISTORY.exists():  # earlier sessions' rows, kept as data, never current
+        old = json.loads(HISTORY.read_text())
+        cols = ["status"] + list(old["rows"][0])
+        out += ["## Earlier sessions' table (superseded)", "", f"{old['source']}. {old['notes']}", "",
+                "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        out += ["| superseded | " + " | ".join(str(r.get(c, "")) for c in cols[1:]) + " |" for r in old["rows"]] + [""]
     return "\n".join(out)
 
 

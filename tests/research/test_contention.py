@@ -91,7 +91,7 @@ def test_import_tasks_sets_a_consistent_wait():
     env = {k: v for k, v in os.environ.items()
            if k not in (contention.VARIABLE, contention.SPIN_VARIABLE, contention._OURS)}
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    code = "import tasks, torch\nfrom tasks import contention\nprint(contention.wait_policy())"
+    code = "import tasks, torch\nfrom tasks.runtime import contention\nprint(contention.wait_policy())"
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() in (f"default, GOMP_SPINCOUNT={contention.SHORT_SPIN}", "PASSIVE, GOMP_SPINCOUNT=0"), out.stdout

@@ -157,7 +157,7 @@ def test_lpips_loads_a_local_alexnet_file(tmp_path, monkeypatch):
     identical images score 0, different ones more."""
     import torchvision
 
-    from tasks.experiments.generalisation import lpips_metric
+    from tasks.eval import lpips_metric
 
     sd = torchvision.models.alexnet(weights=None).state_dict()
     torch.save(sd, tmp_path / "alexnet-owt-local.pth")

@@ -26,7 +26,7 @@ def _fresh_env(**extra):
 
 def _state(code: str, **extra) -> dict:
     """``isa.state()`` (and ATEN_CPU_CAPABILITY) of a fresh interpreter that runs ``code`` first."""
-    out = subprocess.run([sys.executable, "-c", code + "\nimport json, os\nfrom tasks import isa\n"
+    out = subprocess.run([sys.executable, "-c", code + "\nimport json, os\nfrom tasks.runtime import isa\n"
                           "print(json.dumps(dict(isa.state(), aten=os.environ.get('ATEN_CPU_CAPABILITY'))))"],
                          env=_fresh_env(**extra), capture_output=True, text=True, check=True, cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])

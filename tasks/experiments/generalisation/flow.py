@@ -63,12 +63,7 @@ class FlowConfig:
     ep2t_k: int = 16
     loss: str = "auto"  # auto | supervised | photometric
     # Scale each window's supervised error by 1/dt (a dt=4 window's errors are ~4x larger). Off
-    # for both models, chosen on the validation sequence (the epoch-selection score, AEE averaged
-    # over the dts; `python -m tasks tune flow --model M --set dt_weight=true,false --seeds 0,1`,
-    # world seed 0, baseline): EV-FlowNet 1.57 +- 0.08 off vs 2.86 +- 0.44 on, E-cGAN 1.34 +- 0.03
-    # off vs 1.84 +- 0.05 on (flow data v2); chosen again on the v3 data (paths timed to one image
-    # speed): EV-FlowNet 1.157 +- 0.034 off vs 1.476 +- 0.35 on, E-cGAN 0.823 +- 0.06 off vs
-    # 1.28 +- 0.29 on. (The cGAN's earlier default, on, had been chosen on a test split.)
+    # for both models, chosen on the validation sequence (results/tune/flow-dt-weight.json)
     dt_weight: bool = False
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"

@@ -234,13 +234,9 @@ class RegistrationExperiment(Experiment):
             epochs, ckpt, tag, desc = prof.epochs, self.out / f"{rep}.ckpt", "registration", f"registration {rep}"
         else:
             opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=prof.lr)
-            # prof.deepi2p_schedule, "constant" or "cosine": constant, chosen on the validation flight
-            # (`python -m tasks tune registration --frameworks deepi2p --reps gray,estat --set
-            # deepi2p_schedule=constant,cosine --seeds 0,1`, world seed 0: validation loss 3.19 +- 0.05
-            # constant vs 3.24 +- 0.06 cosine, within the spread over seeds)
+            # prof.deepi2p_schedule: chosen on validation (results/tune/registration-deepi2p-schedule.json)
             scheds = {"deepi2p": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.deepi2p_epochs, 1))} if prof.deepi2p_schedule == "cosine" else {}
-            # prof.deepi2p_fusion, deepi2p_point_features, deepi2p_alpha: see the README's "Settings
-            # chosen on validation" (tune registration --frameworks deepi2p --score auc)
+            # prof.deepi2p_fusion, deepi2p_point_features, deepi2p_alpha: results/tune/registration-deepi2p-network.json
             step, collate = functools.partial(deepi2p_step, alpha=prof.focal_alpha), collate_deepi2p(prof)
             epochs, ckpt, tag, desc = prof.deepi2p_epochs, self.out / f"deepi2p_{rep}.ckpt", "registration-deepi2p", f"deepi2p {rep}"
         on_epoch_end = None

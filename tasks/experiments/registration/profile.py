@@ -49,26 +49,18 @@ class Profile:
     max_train: int = 0  # training samples per epoch, evenly spread over the train split (0 = all); the gallery keeps all
     deepi2p_epochs: int = 5
     # DeepI2P's learning rate over its epochs: "constant" or "cosine" (decayed to 0, as LCD's);
-    # constant was chosen on the validation flight (see RegistrationExperiment.stages)
+    # chosen on the validation flight (results/tune/registration-deepi2p-schedule.json)
     deepi2p_schedule: str = "constant"
     # DeepI2P's network and loss (adapters.deepi2p.network): how the image reaches the point branch
     # ("film" or "concat", the paper's), the point features ("direction": xyz with range and
     # azimuth, or "xyz"), and the focal weight of the "inside" class (a float, or "balanced":
-    # the batch's outside share, clamped to [0.5, 0.95]); chosen on the validation flight by
-    # frustum AUC at the chosen epoch (`python -m tasks tune registration --frameworks deepi2p --reps
-    # gray,estat --score auc --set KEY=A,B --seeds 0,1,2`, world seed 0; mean +- sd over seeds):
-    # fusion film 0.983 +- 0.001, concat 0.965 +- 0.011; point features direction 0.983 +- 0.001,
-    # xyz 0.963 +- 0.012; alpha 0.5 0.983 +- 0.001, balanced 0.980 +- 0.003 (within the spread: 0.5 kept);
-    # re-compared by validation pose error (--score pose, seeds 0,1; lower is better), each default kept:
-    # fusion film 3.77 +- 0.004, concat 5.69 +- 0.39; point features direction 3.77 +- 0.004, xyz 7.53 +- 3.0;
-    # alpha 0.5 3.77 +- 0.004, balanced 7.40 +- 4.0
+    # the batch's outside share, clamped to [0.5, 0.95]); chosen on the validation flight
+    # (results/tune/registration-deepi2p-network.json)
     deepi2p_fusion: str = "film"
     deepi2p_point_features: str = "direction"
     deepi2p_alpha: object = 0.5
     # DeepI2P scene points: the map within this radius of the position prior (also their scale
-    # for the network). 6 m, kept on the validation flight (`python -m tasks tune scene-radius --set
-    # scene_radius=3,4,5,6,8,10`, world seed 0, 70 windows): windows with < 10 scene points in view
-    # 31 / 2 / 0 / 0 / 0 / 0, mean in-view share 11.2 / 15.4 / 14.7 / 15.0 / 14.9 / 14.9 %
+    # for the network); chosen on the validation flight (results/tune/registration-scene-radius.json)
     scene_radius: float = 6.0
     # DeepI2P pose (adapters.deepi2p.solver.solve_pose): an orientation search at the position prior
     # (solver_yaw headings x solver_pitches pitches spread over the training cameras' pitches: pitch_grid),
