@@ -114,14 +114,14 @@ class EventBatch:
             raise ValueError("EventBatch: polarity must be -1 or +1 in events[..., 3]; use from_* to convert {0,1}")
 
     @classmethod
-    def _trusted(cls, events: Tensor, mask: Tensor, height: int, width: int) -> "EventBatch":
-        """Internal: wrap tensors the constructors have already validated (skips value checks)."""
+    def unchecked(cls, events: Tensor, mask: Tensor, height: int, width: int) -> "EventBatch":
+        """Wrap tensors taken from a validated batch (a device move, pytree unflattening) without
+        the value checks; anything else should use a ``from_*`` constructor."""
         obj = object.__new__(cls)
         for k, v in (("events", events), ("mask", mask), ("height", int(height)), ("width", int(width))):
             object.__setattr__(obj, k, v)
         return obj
 
-    # ------------------------------------------------------------------ properties
     @property
     def batch_size(self) -> int:
         """``B``."""
@@ -172,7 +172,7 @@ class EventBatch:
 
     def pin_memory(self) -> "EventBatch":
         """The same batch in page-locked host memory (``DataLoader(pin_memory=True)`` calls this)."""
-        return EventBatch._trusted(self.events.pin_memory(), self.mask.pin_memory(), self.height, self.width)
+        return EventBatch.unchecked(self.events.pin_memory(), self.mask.pin_memory(), self.height, self.width)
 
     def downsample(self, factor: int) -> "EventBatch":
         """The same events on a sensor ``factor`` times coarser (as tonic's ``Downsample``).
@@ -189,7 +189,7 @@ class EventBatch:
             return self
         xy = torch.div(self.events[..., :2], factor, rounding_mode="floor") * self.mask.unsqueeze(-1)
         ev = torch.cat([xy, self.events[..., 2:]], -1)
-        return EventBatch._trusted(ev, self.mask, -(-self.height // factor), -(-self.width // factor))
+        return EventBatch.unchecked(ev, self.mask, -(-self.height // factor), -(-self.width // factor))
 
     def __len__(self) -> int:
         return self.batch_size
@@ -287,7 +287,7 @@ class EventBatch:
                 out[i, : lens[i]] = s
                 mask[i, : lens[i]] = True
         if trusted:
-            return cls._trusted(out, mask, height, width)
+            return cls.unchecked(out, mask, height, width)
         return cls(out, mask, height, width)
 
     @classmethod

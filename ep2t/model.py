@@ -44,7 +44,7 @@ from .blocks import MaskedBatchNorm, SharedMLP
 from .config import DROPPED_FIELDS, TENSORIZERS, EP2TConfig
 from .events import EventBatch, require_batch
 from .neighbors import CentreGrid, centre_knn, event_centre_knn
-from .traceable import centre_knn_static, event_centre_knn_static, tracing
+from .traceable import traced_centre_knn, traced_event_centre_knn, tracing
 from .lean_mlp import mlp_max
 from .estatistic import EStatistic
 from .tensorize import feature_image, normalized_time
@@ -96,7 +96,7 @@ class LocalAggregation(nn.Module):
         # implementations order candidates by the same rounded distances
         p32, c32 = points.float(), centres.float()
         if impl == "fast" and tracing():  # static shapes for the compiler; the same neighbours
-            idx, _, found = centre_knn_static(p32, mask, c32, self.k, self.w_space, self.w_time)
+            idx, _, found = traced_centre_knn(p32, mask, c32, self.k, self.w_space, self.w_time, self.knn_chunk)
         else:
             idx, _, found = centre_knn(p32, mask, c32, self.k, self.w_space, self.w_time, impl=impl, chunk=self.knn_chunk)
         d = _gather_points(p32, idx) - c32[None, :, None, :]
@@ -182,7 +182,7 @@ class FeaturePropagation(nn.Module):
             return torch.cat(out, 1)[:, :n]
         centres = self.grid.coords(points.device, points.dtype)
         if impl == "fast" and tracing():
-            idx, _ = event_centre_knn_static(points.float(), centres.float(), self.k)
+            idx, _ = traced_event_centre_knn(points.float(), self.grid, self.k)
         else:
             idx, _ = event_centre_knn(points.float(), self.grid, self.k, impl=impl)
         d = points.unsqueeze(2) - centres[idx]  # [B, N, k, 3]

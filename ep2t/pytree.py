@@ -26,7 +26,7 @@ def _flatten_with_keys(batch: EventBatch):
 
 def _unflatten(leaves, context: Tuple[int, int]) -> EventBatch:
     events, mask = leaves
-    return EventBatch._trusted(events, mask, *context)
+    return EventBatch.unchecked(events, mask, *context)
 
 
 def _to_dumpable(context: Tuple[int, int]) -> List[int]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -81,7 +82,9 @@ def bench_compile(args: argparse.Namespace) -> List[Dict[str, object]]:
             for variant in ("eager", "compiled"):
                 cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device,
                        "--compile-child", preset, mode, variant, str(args.repeats)]
-                out = subprocess.run(cmd, capture_output=True, text=True)
+                # the compiler's on-disk caches off: the first call pays the whole compilation
+                env = {**os.environ, "TORCHINDUCTOR_FORCE_DISABLE_CACHES": "1"}
+                out = subprocess.run(cmd, capture_output=True, text=True, env=env)
                 if out.returncode != 0:
                     raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
                 res[variant] = json.loads(out.stdout.strip().splitlines()[-1])

@@ -29,7 +29,7 @@ HISTORY = RESULTS / "history-percentile-bootstrap.json"
 README = ROOT / "README.md"
 _MARKS = ("<!-- results:start -->", "<!-- results:end -->")
 # per-row fields the registration and generalisation tables read besides the per-sample values
-_KEEP = ("per_sample", "TE_median", "ep2t_frozen", "train_wall_s", "queries")
+_KEEP = ("per_sample", "TE_median", "ep2t_frozen", "train_wall_s", "queries", "gate")
 
 
 def _find(x, key: str, kind: type = str):
@@ -91,7 +91,7 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, w
     per_seed = {}
     for s, r in m["per_seed"].items():
         if registration:
-            per_seed[s] = {k: _slim(r.get(k, {})) for k in ("results", "results_deepi2p")}
+            per_seed[s] = {**{k: _slim(r.get(k, {})) for k in ("results", "results_deepi2p")}, "gates": r.get("gates", {})}
         else:
             per_seed[s] = {"rows": [{k: v for k, v in row.items() if not k.startswith("_")} for row in r["rows"]],
                            "results": _slim(r["results"])}
@@ -145,7 +145,7 @@ def comparisons(rec: Dict) -> Iterator[Dict]:
             yield {"comparison": f"registration, {p['framework']}, {p['split']}: {p['B']} vs {p['A']}", "metric": p["metric"],
                    "trivial reference": "-", "A": p["A mean"], "B": p["B mean"], "difference [95 % CI]": f"{p['B - A']} {p['95 % CI']}", "p": p["p"],
                    "detectable (80 %)": p["detectable (80 %)"], "paper": p["paper"], "block": p["block"], "role": p["role"],
-                   "verdict": p["verdict"]}
+                   "baseline gate (val)": p.get("A gate (val)", "not measured"), "verdict": p["verdict"]}
     else:
         from tasks.experiments.generalisation.seeds import seed_rows
 
@@ -156,7 +156,7 @@ def comparisons(rec: Dict) -> Iterator[Dict]:
             yield {"comparison": f"{r['experiment']}, {r['model']} ({r['dataset']}): + EP2T vs baseline", "metric": r["metric"],
                    "trivial reference": ref if isinstance(ref, str) else f"{ref:.4g}", "A": r["baseline"], "B": r["ep2t"], "difference [95 % CI]": f"{r['difference']} {r['95 % CI']}", "p": r["p"],
                    "detectable (80 %)": r["detectable"], "paper": r["paper"], "block": r["block"], "role": r["role"],
-                   "verdict": r["verdict"]}
+                   "baseline gate (val)": r.get("gate", "not measured"), "verdict": r["verdict"]}
 
 
 def document(paths: Optional[List[Path]] = None) -> str:

@@ -84,7 +84,7 @@ def machine() -> Dict:
     elsewhere."""
     from tasks.runtime import isa
 
-    flags = isa._cpu_flags()
+    flags = isa.cpu_flags()
     out: Dict = {"model": platform.processor() or platform.machine(),
                  "avx512f": None if flags is None else "avx512f" in flags, "caches": {}}
     try:

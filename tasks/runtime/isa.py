@@ -54,7 +54,7 @@ def opted_out() -> bool:
     return os.environ.get(OPT_OUT, "").strip().lower() not in ("", "0", "false", "no")
 
 
-def _cpu_flags() -> Optional[set]:
+def cpu_flags() -> Optional[set]:
     """The CPU's feature flags from ``/proc/cpuinfo`` (Linux), or None where unreadable."""
     try:
         with open("/proc/cpuinfo") as f:
@@ -71,7 +71,7 @@ def pinnable() -> bool:
     Linux; elsewhere the flags are not read and nothing is pinned)."""
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return False
-    flags = _cpu_flags()
+    flags = cpu_flags()
     return flags is not None and {"avx2", "fma"} <= flags
 
 

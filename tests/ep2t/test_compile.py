@@ -34,6 +34,24 @@ def test_tracing_is_false_in_eager_code():
     assert tracing() is False
 
 
+def test_the_knn_operators_equal_the_eager_searches():
+    import ep2t.traceable as tr
+
+    if not tr.OPS:
+        pytest.skip("this torch has no torch.library.custom_op")
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randint(0, 6, (2, 50, 3), generator=g).float() / 5
+    mask = torch.ones(2, 50, dtype=torch.bool)
+    mask[1, 31:] = False
+    grid = CentreGrid((3, 3, 2))
+    ref = centre_knn(pts, mask, grid.coords(), 6, 1.0, 0.5, impl="dense")
+    for a, b in zip(ref, tr.traced_centre_knn(pts, mask, grid.coords(), 6, 1.0, 0.5)):
+        assert torch.equal(a, b)
+    ref = event_centre_knn(pts, grid, 4, impl="dense")
+    got = tr.traced_event_centre_knn(pts, grid, 4)
+    assert torch.equal(ref[0], got[0]) and torch.equal(ref[1], got[1])
+
+
 # --------------------------------------------------------------------------------------
 # static-shape k-nearest neighbours: bit for bit the dense references
 # --------------------------------------------------------------------------------------
@@ -92,7 +110,13 @@ def test_static_masked_batch_norm_equals_the_eager_one(monkeypatch):
             torch.testing.assert_close(dict(b.named_buffers())[name], buf, rtol=1e-6, atol=1e-7, msg=name)
 
 
-def test_static_ep2t_equals_eager_in_values_gradients_and_running_statistics(monkeypatch):
+@pytest.mark.parametrize("ops", [True, False], ids=["knn-operators", "static-knn"])
+def test_static_ep2t_equals_eager_in_values_gradients_and_running_statistics(monkeypatch, ops):
+    """Every traced path run eagerly; ``static-knn``: the searches a torch without
+    ``torch.library.custom_op`` traces."""
+    import ep2t.traceable
+
+    monkeypatch.setattr(ep2t.traceable, "OPS", ops and ep2t.traceable.OPS)
     b = _batch(1)
     eager = EP2T(_config()).train()
     static = copy.deepcopy(eager)

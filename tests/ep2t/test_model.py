@@ -186,7 +186,7 @@ def test_cuda_matches_cpu():
 def _train_step(model: EP2T, batch: EventBatch, impl=None):
     """Output, event gradient, parameter gradients and buffers of one weighted-sum step."""
     pts = batch.events.clone().requires_grad_(True)
-    out = model(EventBatch._trusted(pts, batch.mask, batch.height, batch.width), impl=impl)
+    out = model(EventBatch.unchecked(pts, batch.mask, batch.height, batch.width), impl=impl)
     (out * torch.linspace(0, 1, out.numel(), dtype=out.dtype).reshape(out.shape)).sum().backward()
     return (out.detach(), pts.grad.clone(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None},
             {n: v.clone() for n, v in model.named_buffers()})

@@ -83,9 +83,9 @@ def test_no_pin_where_the_kernels_cannot_run(monkeypatch):
     monkeypatch.setattr(isa.platform, "machine", lambda: "arm64")
     assert not isa.pinnable()
     monkeypatch.setattr(isa.platform, "machine", lambda: "x86_64")
-    monkeypatch.setattr(isa, "_cpu_flags", lambda: {"sse4_2", "avx"})
+    monkeypatch.setattr(isa, "cpu_flags", lambda: {"sse4_2", "avx"})
     assert not isa.pinnable()
-    monkeypatch.setattr(isa, "_cpu_flags", lambda: {"avx2", "fma", "avx512f"})
+    monkeypatch.setattr(isa, "cpu_flags", lambda: {"avx2", "fma", "avx512f"})
     assert isa.pinnable()
     # numpy and torch are loaded in this process: too late to pin, and os.environ is left alone
     monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)

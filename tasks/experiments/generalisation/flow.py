@@ -35,6 +35,7 @@ from torch import nn
 from tasks.core.seeding import seeded
 
 from tasks.data.flow_windows import FlowWindows, collate
+from tasks.eval.gates import flow_gate
 from tasks.eval.metrics import flow_metrics
 from tasks.eval.figures import flow_figure
 from tasks.experiments.generalisation import common
@@ -235,6 +236,10 @@ class FlowExperiment(PairExperiment):
         """Mean over the dts of the validation AEE."""
         res = evaluate(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models))
         return float(np.mean([res[f"dt{dt}"]["AEE"] for dt in self.cfg.dts]))
+
+    def gate(self, models: Dict[str, nn.Module]) -> Dict:
+        """AEE at every dt against zero flow's, on the validation windows."""
+        return flow_gate(evaluate(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models)))
 
     def test(self, models: Dict[str, nn.Module]) -> Dict:
         return evaluate(models, self.args.model, self.test_ds, self.cfg.batch, self.device(models))

@@ -30,6 +30,7 @@ from tasks.core.engine import derive_seed
 from tasks.eval.metrics import top1_correct
 from tasks.eval.figures import confusion_figure
 from tasks.data.windows import subsample
+from tasks.eval.gates import recognition_gate
 from tasks.experiments.generalisation import common
 from tasks.experiments.generalisation.recognition_ceiling import oracle_accuracy
 from tasks.experiments.generalisation.runner import PairExperiment, Training, run_pair
@@ -179,6 +180,10 @@ class RecognitionExperiment(PairExperiment):
             frame = json.loads((root / "manifest.json").read_text())["ncaltech101_frame"]
             self.ceiling = oracle_accuracy(self.splits["test"].base, tuple(frame),
                                            data / f"ceiling_test_split{args.world_seed}.json")["accuracy"]
+        self.val_ceiling = None  # the same oracle on the validation split, for the baseline gate
+        if self.ceiling is not None:
+            self.val_ceiling = oracle_accuracy(self.splits["val"].base, tuple(frame),
+                                               data / f"ceiling_val_split{args.world_seed}.json")["accuracy"]
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         tr = self.splits["train"]
@@ -197,6 +202,11 @@ class RecognitionExperiment(PairExperiment):
         """``(accuracy, mean cross-entropy)`` on the validation split."""
         z, y, _ = predict(models["net"], self.splits["val"], self.cfg.batch, self.device(models))
         return float((z.argmax(1) == y).mean()), mean_cross_entropy(z, y)
+
+    def gate(self, models: Dict[str, nn.Module]) -> Dict:
+        """Validation top-1 against chance and the validation split's ceiling."""
+        z, y, _ = predict(models["net"], self.splits["val"], self.cfg.batch, self.device(models))
+        return recognition_gate(float((z.argmax(1) == y).mean()), 1.0 / len(self.classes), self.val_ceiling)
 
     def test(self, models: Dict[str, nn.Module]) -> Dict:
         z, y, ms = predict(models["net"], self.splits["test"], self.cfg.batch, self.device(models))

@@ -37,6 +37,7 @@ from torch import nn
 from tasks.core.seeding import seeded
 
 from tasks.data.recon_windows import ReconWindows, collate
+from tasks.eval.gates import reconstruction_gate
 from tasks.eval.metrics import affine_align, image_metrics
 from tasks.eval.figures import recon_figure
 from tasks.experiments.generalisation import common
@@ -183,6 +184,16 @@ def reconstruct(models: Dict[str, nn.Module], name: str, ds: ReconWindows, batch
     return np.concatenate(preds), np.concatenate(targets), 1e3 * t_model / max(len(ds), 1)
 
 
+def frame_metrics(name: str, preds: np.ndarray, targets: np.ndarray, mean_image: np.ndarray):
+    """``(preds, refs, metrics, ref_metrics)``: per-frame ``(MSE, SSIM)`` of the reconstructions
+    and of the mean training frame (BTEB: both after the same per-frame affine fit)."""
+    refs = np.broadcast_to(mean_image, targets.shape)
+    if name == "bteb":  # up to offset and scale: the same per-frame affine fit for model and reference
+        preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
+        refs = np.stack([affine_align(mean_image, t) for t in targets])
+    return preds, refs, [image_metrics(p, t) for p, t in zip(preds, targets)], [image_metrics(r, t) for r, t in zip(refs, targets)]
+
+
 def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.ndarray, batch: int, device, lpips_path=None) -> Dict:
     from tasks.eval.lpips_metric import make_lpips
 
@@ -191,12 +202,7 @@ def evaluate(models, name: str, tests: Dict[str, ReconWindows], mean_image: np.n
                  "alignment": ALIGNMENT[name]}
     for split, ds in tests.items():
         preds, targets, ms = reconstruct(models, name, ds, batch, device)
-        refs = np.broadcast_to(mean_image, targets.shape)
-        if name == "bteb":  # up to offset and scale: the same per-frame affine fit for model and reference
-            preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
-            refs = np.stack([affine_align(mean_image, t) for t in targets])
-        m = [image_metrics(p, t) for p, t in zip(preds, targets)]
-        ref = [image_metrics(r, t) for r, t in zip(refs, targets)]
+        preds, refs, m, ref = frame_metrics(name, preds, targets, mean_image)
         r = {"MSE": float(np.mean([a for a, _ in m])), "SSIM": float(np.mean([b for _, b in m])),
              "mean_image_MSE": float(np.mean([a for a, _ in ref])), "mean_image_SSIM": float(np.mean([b for _, b in ref])),
              "frames": len(preds), "ms_per_window": ms}
@@ -274,6 +280,14 @@ class ReconstructionExperiment(PairExperiment):
         if self.args.model == "bteb":
             preds = np.stack([affine_align(p, t) for p, t in zip(preds, targets)])
         return float(np.mean([image_metrics(p, t)[0] for p, t in zip(preds, targets)]))
+
+    def gate(self, models: Dict[str, nn.Module]) -> Dict:
+        """MSE and SSIM against the mean training frame's, on the validation sequence."""
+        preds, targets, _ = reconstruct(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models))
+        _, _, m, ref = frame_metrics(self.args.model, preds, targets, self.mean_image)
+        mse, ssim = (float(np.mean([x[i] for x in m])) for i in (0, 1))
+        mean_mse, mean_ssim = (float(np.mean([x[i] for x in ref])) for i in (0, 1))
+        return reconstruction_gate(mse, ssim, mean_mse, mean_ssim)
 
     def test(self, models: Dict[str, nn.Module]) -> Dict:
         return evaluate(models, self.args.model, self.tests, self.mean_image, self.cfg.batch, self.device(models), self.args.lpips_weights)

@@ -172,6 +172,11 @@ class PairExperiment(Experiment):
     def has_validation(self) -> bool:
         return False
 
+    def gate(self, models: Dict[str, nn.Module]) -> Optional[Dict[str, Any]]:
+        """Has this variant learned the task? Its validation figure against the experiment's
+        trivial reference (:mod:`tasks.eval.gates`), for the epoch it keeps; ``None``: no gate."""
+        return None
+
     @functools.cached_property
     def fingerprint(self) -> Optional[str]:
         """The data's fingerprint (read once, after the subclass has set ``data_root``): part of
@@ -313,6 +318,10 @@ class PairExperiment(Experiment):
 
     def evaluate(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, Any]:
         res = self.test(models)
+        if self.has_validation():  # the baseline gate, on the validation split (never test)
+            g = self.gate(models)
+            if g is not None:
+                res["gate"] = g
         chosen = self._best(self.out / variant).chosen()
         res["selection_split"] = "val" if chosen is not None else "none (last epoch)"
         if chosen is not None:
@@ -345,6 +354,11 @@ class PairExperiment(Experiment):
         (out / "table.md").write_text(head + "\n\n" + common.table3(self.rows(merged)) + "\n")
         print("\n" + head)
         print(common.table3(table_rows))
+        for v, r in results.items():
+            if r.get("gate"):
+                g = r["gate"]
+                vals = ", ".join(f"{k} {x:.4g}" for k, x in g["values"].items())
+                print(f"{v} gate ({g['rule']}): {'passed' if g['passed'] else 'FAILED'} ({vals})")
         print(f"written: {out}/table.md, metrics.json; per variant: */metrics.json, */*.png, */last.ckpt")
         return {"rows": table_rows, "results": results, "out": str(out)}
 

@@ -22,6 +22,7 @@ from typing import Callable, Dict, List
 
 import numpy as np
 
+from tasks.eval.gates import gate_status, gate_verdict
 from tasks.eval.paper_effects import generalisation_effect, generalisation_primary
 from tasks.eval.stats import adjust, compare, mean_sd, parse_seeds
 from tasks.experiments.generalisation import common
@@ -69,7 +70,7 @@ def seed_rows(per_seed: Dict[int, Dict]) -> List[Dict]:
                 r[v] = xs[0]
         key = row.get("key")
         if key is None or any(v not in per_seed[s]["results"] for s in seeds for v in ("baseline", "ep2t")):
-            r.update({c: "-" for c in ("difference", "95 % CI", "p", "detectable", "paper", "block", "role", "verdict")})
+            r.update({c: "-" for c in ("difference", "95 % CI", "p", "detectable", "paper", "block", "role", "gate", "verdict")})
             out.append(r)
             continue
         pv = row_values(per_seed, row)
@@ -78,19 +79,24 @@ def seed_rows(per_seed: Dict[int, Dict]) -> List[Dict]:
         r["_samples"] = pv["a_values"].shape[1]
         out.append(r)
     adjust([c for _, c in comparisons])  # the experiment's primary comparisons, one family
+    # the baseline's gate (validation split) in every seed: a comparison on a baseline that has
+    # not learned its task gets no verdict
+    gates = [per_seed[s]["results"].get("baseline", {}).get("gate") for s in seeds]
+    failed = gate_verdict(gates, seeds)
     for r, c in comparisons:
         r.update({"difference": f"{c.diff:+.4g}", "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]",
                   "p": f"{c.p_adjusted if c.primary else c.p:.2g}", "detectable": c.detectable_text(), "paper": c.paper_text(),
-                  "block": c.block, "role": c.role(), "verdict": c.verdict})
+                  "block": c.block, "role": c.role(), "gate": gate_status(gates, seeds), "verdict": failed or c.verdict})
     return out
 
 
 def table(rows: List[Dict]) -> str:
     """Markdown: the Table 3 layout with the spread, the paired difference and the verdict."""
     cols = ["experiment", "dataset", "model", "metric", "reference", "baseline", "ep2t", "difference", "95 % CI", "p", "detectable",
-            "paper", "block", "role", "verdict", "seeds"]
+            "paper", "block", "role", "gate", "verdict", "seeds"]
     head = ["experiment", "dataset", "model", "metric", "trivial reference", "baseline (mean +- sd)", "+ EP2T (mean +- sd)",
-            "+ EP2T - baseline", "95 % CI (paired)", "p", "detectable (80 %)", "paper's effect", "block", "role", "verdict", "seeds"]
+            "+ EP2T - baseline", "95 % CI (paired)", "p", "detectable (80 %)", "paper's effect", "block", "role",
+            "baseline gate (val)", "verdict", "seeds"]
 
     def f(v):
         return "-" if v is None else (v if isinstance(v, str) else f"{v:.4g}")

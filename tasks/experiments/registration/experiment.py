@@ -41,10 +41,10 @@ from tasks.experiments.worlds import build_kwargs, describe_checks, prepare_worl
 from tasks.experiments.registration.deepi2p import DeepI2PModel, collate_deepi2p, deepi2p_step
 from tasks.experiments.registration.selection import EpochSelection, deepi2p_val_loss, lcd_val_success
 from tasks.experiments.registration.lcd import LCDModel, collate_lcd, lcd_step, Split, describe
-from tasks.experiments.registration.metrics import cross_condition_match, reference_metrics, retrieval_metrics
+from tasks.experiments.registration.metrics import cross_condition_match, reference_metrics, retrieval_metrics, row_gate
 from tasks.experiments.registration.pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from tasks.experiments.registration.profile import DEEPI2P_REPS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, LABELS, Profile, with_overrides
-from tasks.experiments.registration.options import describe_selection, parse_frameworks, parse_reps, read_json_config, split_sequences
+from tasks.experiments.registration.options import describe_gates, describe_selection, parse_frameworks, parse_reps, read_json_config, split_sequences
 from tasks.experiments.registration.report import NOTES, NOTES_DEEPI2P, format_deepi2p_table, format_table, projection_figure
 
 GT_LABELS = "deepi2p:gt_labels"  # the side job of the DeepI2P table's "GT frustum + cell labels" row
@@ -271,6 +271,9 @@ class RegistrationExperiment(Experiment):
         sel = self.selections.get(variant)
         res = self._evaluate_lcd(models["lcd"], sel) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
         res["selected"] = sel.chosen() if sel is not None else None
+        if self.val:  # the row's gate on the validation flight
+            refs = reference_metrics(self.val, self.g_pose, self.args.seed)
+            res["gate"] = row_gate(framework, refs, res["selected"], lambda: self.deepi2p_val_pose(models["deepi2p"]))
         return res
 
     def _evaluate_lcd(self, model: LCDModel, sel: Optional[EpochSelection] = None) -> Dict[str, Any]:
@@ -345,6 +348,7 @@ class RegistrationExperiment(Experiment):
         results: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         results_d: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         init_sha: Dict[str, Dict[str, Dict[str, str]]] = {"lcd": {}, "deepi2p": {}}  # initial shared parameters per row
+        gates = {v: r.result.get("gate") for v, r in runs.items()}  # each row's gate on the validation flight
         selected: Dict[str, Any] = {}  # per row: the epoch chosen on the validation split
         for v, r in runs.items():
             framework, rep = v.split(":")
@@ -383,7 +387,7 @@ class RegistrationExperiment(Experiment):
         threads = self.variant_threads if self.dist.device.type == "cpu" else torch.get_num_threads()
         (out / "metrics.json").write_text(json.dumps({
             "results": results, "results_deepi2p": results_d, "backbone_init_sha256": init_sha,
-            "selection_split": config["selection_split"], "selected": selected, "wall_s": wall, "config": config,
+            "selection_split": config["selection_split"], "selected": selected, "gates": gates, "wall_s": wall, "config": config,
             "torch_threads": threads, "workers": self.workers, "omp_wait_policy": contention.wait_policy(), "cpu": cpu}, indent=2))
         (out / "table.md").write_text(table + "\n")
         print(f"\nE2P registration, {config['label']}: {len(self.train_items)} training samples, {len(self.items['train'])} in the gallery, "
@@ -391,7 +395,7 @@ class RegistrationExperiment(Experiment):
               + (f"; data fingerprint {self.fingerprint}" if self.fingerprint else "") + f"; {isa.describe(cpu)}"
               + (f"\nworld seed {args.seed}" + (f" (redraw {world.attempt})" if world and world.attempt else "") + ": "
                  + describe_checks(config["world_checks"]) if config["world_checks"] else "")
-              + "\n" + describe_selection(selected, config["splits"].get("val"), len(self.val or ())))
+              + "\n" + describe_selection(selected, config["splits"].get("val"), len(self.val or ())) + describe_gates(gates))
         print(table)
         print(f"\nwritten: {out}/metrics.json, table.md, config.json, fig_*.png")
-        return {"results": results, "results_deepi2p": results_d, "out": str(out)}
+        return {"results": results, "results_deepi2p": results_d, "gates": gates, "out": str(out)}

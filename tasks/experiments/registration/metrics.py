@@ -3,7 +3,7 @@ the authors' lenient top-10-min figure), cross-condition matching and the trivia
 references (random retrieval, the position prior with a random heading)."""
 from __future__ import annotations
 
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 
@@ -11,6 +11,7 @@ from adapters.deepi2p.solver import oriented_pose
 from tasks.core.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, pose_errors
 
 from tasks.data.e2p import retrieval_oracle
+from tasks.eval.gates import pose_gate, retrieval_gate
 from tasks.eval.metrics import pose_errors_and_success, pose_success
 
 
@@ -91,3 +92,17 @@ def pose_metrics(items: List[Dict], T_pred: np.ndarray) -> Dict[str, float]:
 def _per_query(re: np.ndarray, te: np.ndarray, ok: np.ndarray) -> Dict[str, List[float]]:
     """Per query, in order (for paired comparisons over training seeds): success (0/1), RE, TE."""
     return {"success": np.asarray(ok, float).tolist(), "RE": np.asarray(re, float).tolist(), "TE": np.asarray(te, float).tolist()}
+
+
+def row_gate(framework: str, refs: Dict[str, Dict[str, float]], selected: Optional[Dict], val_pose) -> Optional[Dict]:
+    """A row's gate on the validation flight (:mod:`tasks.eval.gates`): LCD's kept epoch's
+    retrieval success against random retrieval's (``refs``: :func:`reference_metrics` of the
+    validation windows); DeepI2P's median TE (``val_pose()``: its pose stage's validation
+    metrics) against the position prior's. ``None`` where the run cannot measure it."""
+    if framework == "lcd":
+        if not selected or selected.get("metric") != "success":
+            return None
+        return retrieval_gate(selected["value"], refs["random"]["success"])
+    if "prior" not in refs:
+        return None
+    return pose_gate(val_pose()["TE_median"], refs["prior"]["TE_median"])

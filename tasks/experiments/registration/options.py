@@ -9,7 +9,7 @@ from typing import Any, Dict, List
 
 from tasks.experiments.registration.profile import ABLATIONS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, FRAMEWORKS, REPRESENTATIONS
 
-__all__ = ["parse_frameworks", "parse_reps", "split_sequences", "describe_selection", "read_json_config"]
+__all__ = ["parse_frameworks", "parse_reps", "split_sequences", "describe_selection", "describe_gates", "read_json_config"]
 
 
 def parse_frameworks(spec) -> List[str]:
@@ -59,6 +59,16 @@ def describe_selection(selected: Dict[str, Any], val_sequences, n_val: int) -> s
     ran = {v.split(":")[0] for v in selected}
     how = "; ".join(c for f, c in criteria.items() if f in ran)
     return f"model selection on the validation split ({src}; {how}; epochs from 1): {rows}"
+
+
+def describe_gates(gates: Dict[str, Any]) -> str:
+    """A line (with its leading newline) per row that has a gate: passed or failed, and its figures."""
+    lines = []
+    for v, g in gates.items():
+        if g:
+            vals = ", ".join(f"{k} {x:.3g}" for k, x in g["values"].items())
+            lines.append(f"\n{v} gate ({g['rule']}): {'passed' if g['passed'] else 'FAILED'} ({vals})")
+    return "".join(lines)
 
 
 def read_json_config(path: Path) -> Dict[str, Any]:

@@ -27,6 +27,7 @@ from typing import Callable, Dict, Iterator, List
 
 import numpy as np
 
+from tasks.eval.gates import gate_status, gate_verdict
 from tasks.eval.paper_effects import REGISTRATION_PRIMARY, registration_effect
 from tasks.eval.stats import adjust, compare, mean_sd, parse_seeds
 from tasks.experiments.registration.profile import LABELS
@@ -110,11 +111,15 @@ def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False) -> Dict[str,
                                    primary=pv["primary"]))
         compared.append({"framework": pv["framework"], "split": pv["split"], "B": pv["B"], "A": pv["A"], "metric": pv["label"]})
     adjust(comparisons)  # the primary comparisons of the run, one family
-    for row, c in zip(compared, comparisons):
+    seeds = sorted(per_seed)
+    for row, pv, c in zip(compared, pair_values(per_seed, ablation), comparisons):
+        # A's gate on the validation flight in every seed: no verdict on a baseline that has not learned
+        fw = "lcd" if pv["framework"] == "LCD" else "deepi2p"
+        gates = [per_seed[s].get("gates", {}).get(f"{fw}:{pv['a']}") for s in seeds]
         row.update({"A mean": f"{c.a['mean']:.3g}", "B mean": f"{c.b['mean']:.3g}", "B - A": f"{c.diff:+.3g}",
                     "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]", "p": f"{c.p_adjusted if c.primary else c.p:.2g}",
                     "detectable (80 %)": c.detectable_text(), "paper": c.paper_text(), "block": c.block,
-                    "role": c.role(), "verdict": c.verdict})
+                    "role": c.role(), "A gate (val)": gate_status(gates, seeds), "verdict": gate_verdict(gates, seeds) or c.verdict})
     return {"variants": variants, "pairs": compared}
 
 
@@ -164,7 +169,7 @@ def run_seeds(run: Callable[[argparse.Namespace], Dict], args: argparse.Namespac
     text = summary_text(summary, seeds, args.seed, wall)
     base.mkdir(parents=True, exist_ok=True)
     (base / "metrics.json").write_text(json.dumps({"seeds": seeds, "world_seed": args.seed, "ablation": ablation, "wall_s": wall, **summary,
-                                                   "per_seed": {str(s): {k: r[k] for k in ("results", "results_deepi2p")} for s, r in per_seed.items()}}))
+                                                   "per_seed": {str(s): {k: r[k] for k in ("results", "results_deepi2p", "gates") if k in r} for s, r in per_seed.items()}}))
     (base / "table.md").write_text(text + "\n")
     print("\n" + text)
     print(f"written: {base}/table.md, metrics.json (per seed, per query); per seed: seed*/")
