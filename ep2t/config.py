@@ -149,15 +149,16 @@ class EP2TConfig:
         """A CPU-friendly size: 10x10x3 centres, K = 16; meant for about 2048 events per window
         (sample them: ``ep2t.transforms.SampleEvents(2048)``). ``overrides`` replace fields.
 
-        Cost against :meth:`paper` on 2 CPU threads, B = 1, 256x256 (``python -m tasks.benchmark
-        ep2t [--train]`` with ``--centres 10 10 3 --k 16 --points 2048`` for this preset):
+        Cost against :meth:`paper` on 2 CPU threads, B = 1, 256x256, eager (``python -m
+        tasks.benchmark ep2t --compile`` in the repository measures both presets, eager and
+        compiled, one process per configuration; its figures vary about 1.5x between runs):
 
-        ===========================  =============  ==================  ======================
-        preset                       inference      train step          peak memory, train
-        ===========================  =============  ==================  ======================
-        ``paper()``, 8192 events     about 0.6-2 s  about 1.5-5.5 s     about +0.5 GB
-        ``fast()``, 2048 events      about 0.2 s    about 0.4 s         about +0.2 GB
-        ===========================  =============  ==================  ======================
+        ===========================  ===============  ===============  ====================
+        preset                       inference        train step       peak memory, train
+        ===========================  ===============  ===============  ====================
+        ``paper()``, 8192 events     about 0.6-1.7 s  about 1.5-4 s    about +0.45 GB
+        ``fast()``, 2048 events      about 0.1-0.2 s  about 0.2-0.3 s  about +0.16 GB
+        ===========================  ===============  ===============  ====================
         """
         return cls(**{"centres": (10, 10, 3), "k": 16, **overrides})
 

@@ -85,3 +85,16 @@ def test_a_benchmark_measured_on_other_library_code_is_stale(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps({"command": "c", "commit": "y", "ep2t_digest": "000000000000", "rows": [row]}))
     doc = report.benchmarks_document(tmp_path)
     assert "## a (current)" in doc and "## b (stale: ep2t/ changed since)" in doc and "| fast | 0.1 |" in doc
+
+
+def test_the_library_digest_ignores_docs_but_not_code(tmp_path):
+    from tasks.benchmarks.results import ep2t_digest
+
+    def tree(name, src):
+        (tmp_path / name / "ep2t").mkdir(parents=True)
+        (tmp_path / name / "ep2t" / "m.py").write_text(src)
+        return ep2t_digest(tmp_path / name)
+
+    base = tree("a", '"""Doc."""\n\ndef f(x):\n    """Doc."""\n    return x + 1  # why\n')
+    assert tree("b", '"""Other doc."""\n\ndef f(x):\n    return x + 1\n') == base
+    assert tree("c", '"""Doc."""\n\ndef f(x):\n    return x + 2\n') != base
