@@ -19,6 +19,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from ep2t import sample_events
+from tasks.core.engine import derive_seed
 from tasks.core.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, camera_centre, invert, pose_errors
 
 from tasks.eval.figures import pyplot, save
@@ -372,3 +374,26 @@ def sample_figure(path, samples: Sequence[Dict], title: str = "") -> None:
             a.axis("off")
     fig.suptitle(title)
     save(fig, path, dpi=70)
+
+
+class Split(torch.utils.data.Dataset):
+    """E2P samples plus, per item, the random subset of events EP2T sees: a pure function of
+    ``(seed, epoch, index)`` (``set_epoch``), so training resumes exactly and evaluation is
+    deterministic (``train=False`` uses epoch -1). ``prof``: the registration profile
+    (``ep2t_points``)."""
+
+    def __init__(self, items: List[Dict], prof, seed: int, train: bool) -> None:
+        self.items, self.prof, self.seed, self.train, self.epoch = items, prof, seed, train, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> Dict:
+
+
+        it = self.items[i]
+        pick = sample_events(len(it["events"]), self.prof.ep2t_points, "random", derive_seed(self.seed, self.epoch if self.train else -1, i, "reg") % (1 << 31))
+        return dict(it, events_sub=it["events"][pick])

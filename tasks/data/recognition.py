@@ -11,9 +11,13 @@ Splits are deterministic and documented:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, List, Tuple
+from typing import Callable, Dict, List, Tuple
 
 import numpy as np
+import torch
+
+from tasks.core.engine import derive_seed
+from tasks.data.windows import subsample
 
 EVENT_DTYPE = np.dtype([("x", np.int16), ("y", np.int16), ("t", np.int64), ("p", np.int8)])
 
@@ -164,3 +168,48 @@ def ncars(root, split: str = "train", seed: int = 0, transform=None) -> EventCla
             tr, va, te = _split(files, (0.9, 0.1), seed)
             items += [(f, c) for f in ((tr + te) if split == "train" else va)]
     return EventClassification(items, classes, read_ncars_dat, (120, 100, 2), transform)
+
+
+class Recognition(torch.utils.data.Dataset):
+    """Wraps an ``EventClassification`` split: item = (events float32 ``[n, 4]`` (x, y, t s, p),
+    EP2T subset, label); training adds a random horizontal flip. ``cfg``: the experiment's
+    config (``max_events``, ``ep2t_points``)."""
+
+    def __init__(self, base, cfg, train: bool, seed: int) -> None:
+        self.base, self.cfg, self.train, self.seed, self.epoch = base, cfg, train, seed, 0
+        self.width, self.height = base.sensor_size[0], base.sensor_size[1]
+        if len(base) == 0:
+            raise ValueError("empty split: check the dataset folder")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> Dict:
+        ev, label = self.base[i]
+        arr = np.zeros((len(ev), 4), np.float32)
+        if len(ev):
+            t = ev["t"].astype(np.int64)
+            arr[:, 0], arr[:, 1] = ev["x"], ev["y"]
+            arr[:, 2] = (t - t.min()) * 1e-6
+            arr[:, 3] = np.where(ev["p"] > 0, 1.0, -1.0)
+            arr = arr[np.argsort(arr[:, 2], kind="stable")]
+            inside = (arr[:, 0] < self.width) & (arr[:, 1] < self.height)
+            arr = arr[inside]  # a few real recordings have stray pixels outside the nominal sensor
+        seed = derive_seed(self.seed, self.epoch if self.train else -1, i, "recog")
+        arr = subsample(arr, self.cfg.max_events, seed)
+        if self.train and np.random.default_rng(seed).random() < 0.5:
+            arr[:, 0] = self.width - 1 - arr[:, 0]
+        return {"events": arr, "ep2t_events": subsample(arr, self.cfg.ep2t_points, seed + 1), "label": int(label),
+                "size": (self.height, self.width)}
+
+
+def collate_recognition(items: List[Dict]) -> Dict:
+    from ep2t import EventBatch
+
+    h, w = items[0]["size"]
+    return {"events": EventBatch.from_samples([it["events"] for it in items], h, w),
+            "ep2t_events": EventBatch.from_samples([it["ep2t_events"] for it in items], h, w),
+            "label": torch.tensor([it["label"] for it in items])}

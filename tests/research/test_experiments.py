@@ -523,7 +523,10 @@ def test_flow_over_two_training_seeds_writes_the_paired_table(work, tmp_path, ca
     assert "training seeds 0,1" in head and f"data fingerprint {fp};" in head
     from tasks.eval.stats import VERDICTS
 
-    assert all(r["verdict"] in VERDICTS for r in m["rows"] if r["verdict"] != "-")
+    # a verdict, or (the tiny preset's baselines learn little) the gate's refusal to give one
+    assert all(r["verdict"] in VERDICTS or r["verdict"].startswith("baseline has not learned the task (gate: ")
+               for r in m["rows"] if r["verdict"] != "-")
+    assert all(r["gate"] in ("passed", "failed (seed 0)", "failed (seed 1)", "failed (seed 0, 1)") for r in m["rows"] if r["verdict"] != "-")
     aee = next(r for r in m["rows"] if r["metric"].startswith("AEE") and r["experiment"] == "flow dt=1")
     assert aee["role"] == "primary (Holm)" and aee["paper"] == "-3.3 %"  # EV-FlowNet, Table 3: 0.478 -> 0.462
     assert table_from_metrics(out / "metrics.json") == (out / "table.md").read_text().split("\n\n", 1)[1].rstrip("\n")

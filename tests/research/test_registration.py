@@ -197,7 +197,8 @@ def test_tiny_registration_end_to_end(tmp_path, capsys):
     # a gallery's 3D descriptors (points only, no event batch) are those of the training batch's path
     from tasks.data.e2p import E2PDataset
     from tasks.experiments.registration import LCDModel, Profile
-    from tasks.experiments.registration.lcd import Split, collate_lcd, describe
+    from tasks.data.e2p import Split
+    from tasks.experiments.registration.lcd import collate_lcd, describe
 
     prof = Profile.get("quick")
     items = [E2PDataset(tmp_path / "cache" / "train.h5")[i] for i in range(10)]

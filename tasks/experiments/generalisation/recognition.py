@@ -25,11 +25,10 @@ from torch import nn
 
 from tasks.core.seeding import seeded
 
-from tasks.data.recognition import ncaltech101, ncars
-from tasks.core.engine import derive_seed
+from tasks.data.recognition import Recognition, ncaltech101, ncars
+from tasks.data.recognition import collate_recognition as collate
 from tasks.eval.metrics import top1_correct
 from tasks.eval.figures import confusion_figure
-from tasks.data.windows import subsample
 from tasks.eval.gates import recognition_gate
 from tasks.experiments.generalisation import common
 from tasks.experiments.generalisation.recognition_ceiling import oracle_accuracy
@@ -66,50 +65,6 @@ class RecogConfig:
             return RecogConfig(input_size=224, width=64, max_events=100000, epochs=60, batch=8, lr=1e-4, ep2t_points=8192,
                                ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
         return RecogConfig()
-
-
-class Recognition(torch.utils.data.Dataset):
-    """Wraps an ``EventClassification`` split: item = (events float32 ``[n, 4]`` (x, y, t s, p),
-    EP2T subset, label); training adds a random horizontal flip."""
-
-    def __init__(self, base, cfg: RecogConfig, train: bool, seed: int) -> None:
-        self.base, self.cfg, self.train, self.seed, self.epoch = base, cfg, train, seed, 0
-        self.width, self.height = base.sensor_size[0], base.sensor_size[1]
-        if len(base) == 0:
-            raise ValueError("empty split: check the dataset folder")
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, i: int) -> Dict:
-        ev, label = self.base[i]
-        arr = np.zeros((len(ev), 4), np.float32)
-        if len(ev):
-            t = ev["t"].astype(np.int64)
-            arr[:, 0], arr[:, 1] = ev["x"], ev["y"]
-            arr[:, 2] = (t - t.min()) * 1e-6
-            arr[:, 3] = np.where(ev["p"] > 0, 1.0, -1.0)
-            arr = arr[np.argsort(arr[:, 2], kind="stable")]
-            inside = (arr[:, 0] < self.width) & (arr[:, 1] < self.height)
-            arr = arr[inside]  # a few real recordings have stray pixels outside the nominal sensor
-        seed = derive_seed(self.seed, self.epoch if self.train else -1, i, "recog")
-        arr = subsample(arr, self.cfg.max_events, seed)
-        if self.train and np.random.default_rng(seed).random() < 0.5:
-            arr[:, 0] = self.width - 1 - arr[:, 0]
-        return {"events": arr, "ep2t_events": subsample(arr, self.cfg.ep2t_points, seed + 1), "label": int(label),
-                "size": (self.height, self.width)}
-
-
-def collate(items: List[Dict]) -> Dict:
-    from ep2t import EventBatch
-
-    h, w = items[0]["size"]
-    return {"events": EventBatch.from_samples([it["events"] for it in items], h, w),
-            "ep2t_events": EventBatch.from_samples([it["ep2t_events"] for it in items], h, w),
-            "label": torch.tensor([it["label"] for it in items])}
 
 
 def build_model(cfg: RecogConfig, classes: int, height: int, width: int, with_ep2t: bool, seed: int = 0) -> Dict[str, nn.Module]:

@@ -30,7 +30,7 @@ from torch import nn
 from tasks.core import outlock
 from tasks.core.geometry import pose_errors
 from tasks.runtime import contention, isa
-from tasks.data.e2p import E2PDataset, map_from_scans
+from tasks.data.e2p import E2PDataset, Split, map_from_scans
 from tasks.data.mvsec import MVSECSequence
 from tasks.core.checkpoint import load_checkpoint, load_weights
 from tasks.core.engine import Dist, EngineConfig, TaskSpec
@@ -40,7 +40,7 @@ from tasks.data.fingerprint import data_fingerprint, files_fingerprint
 from tasks.experiments.worlds import build_kwargs, describe_checks, prepare_world, split_checks
 from tasks.experiments.registration.deepi2p import DeepI2PModel, collate_deepi2p, deepi2p_step
 from tasks.experiments.registration.selection import EpochSelection, deepi2p_val_loss, lcd_val_success
-from tasks.experiments.registration.lcd import LCDModel, collate_lcd, lcd_step, Split, describe
+from tasks.experiments.registration.lcd import LCDModel, collate_lcd, lcd_step, describe
 from tasks.experiments.registration.metrics import cross_condition_match, reference_metrics, retrieval_metrics, row_gate
 from tasks.experiments.registration.pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from tasks.experiments.registration.profile import DEEPI2P_REPS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, LABELS, Profile, with_overrides
@@ -227,8 +227,7 @@ class RegistrationExperiment(Experiment):
         prof, seed, (key, model) = self.prof, self.tseed, next(iter(models.items()))
         if framework == "lcd":
             opt = torch.optim.Adam(model.parameters(), lr=prof.lr)
-            # cosine decay over the epochs: the last epochs move the model little, so the evaluated
-            # model does not depend on where in a noisy trajectory training happened to stop
+            # cosine decay: the last epochs move the model little, whatever a noisy trajectory did
             scheds = {"lcd": torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(prof.epochs, 1))}
             step, collate = functools.partial(lcd_step, same_place=prof.same_place, mining=prof.mining), functools.partial(collate_lcd, grid=prof.grid)
             epochs, ckpt, tag, desc = prof.epochs, self.out / f"{rep}.ckpt", "registration", f"registration {rep}"

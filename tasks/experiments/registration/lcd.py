@@ -12,10 +12,10 @@ from torch import nn
 from adapters.lcd import PatchNet, PointFeatureEncoder, PointNetAE, lcd_loss, normalise_points, same_place_mask
 from adapters.inject import Injected
 from tasks.core.seeding import init_digest, seeded
-from ep2t import EP2T, sample_events
+from ep2t import EP2T
 
-from tasks.data.e2p import collate_e2p, e2p_events
-from tasks.core.engine import to_device, derive_seed
+from tasks.data.e2p import Split, collate_e2p, e2p_events
+from tasks.core.engine import to_device
 from tasks.experiments.registration.inputs import PointFeatureInput, row_input
 from tasks.experiments.registration.profile import Profile
 
@@ -70,28 +70,6 @@ class LCDModel(nn.Module):
         if hasattr(self, "image"):
             return self.image(batch)
         return self.point_enc(*self.point_input(batch)), None, None
-
-
-class Split(torch.utils.data.Dataset):
-    """E2P samples plus, per item, the random subset of events EP2T sees: a pure function of
-    ``(seed, epoch, index)`` (``set_epoch``), so training resumes exactly and evaluation is
-    deterministic (``train=False`` uses epoch -1)."""
-
-    def __init__(self, items: List[Dict], prof: Profile, seed: int, train: bool) -> None:
-        self.items, self.prof, self.seed, self.train, self.epoch = items, prof, seed, train, 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, i: int) -> Dict:
-
-
-        it = self.items[i]
-        pick = sample_events(len(it["events"]), self.prof.ep2t_points, "random", derive_seed(self.seed, self.epoch if self.train else -1, i, "reg") % (1 << 31))
-        return dict(it, events_sub=it["events"][pick])
 
 
 def collate_lcd(items: List[Dict], grid: int = 0) -> Dict:

@@ -14,7 +14,7 @@ from adapters.deepi2p.solver import camera_pitch, cell_error_scale, solve_pose
 from tasks.core.geometry import SUCCESS_RE_DEG, SUCCESS_TE_M, pose_errors
 
 from tasks.experiments.registration.deepi2p import CELL_GRID, DeepI2PModel, collate_deepi2p, scene_labels_of
-from tasks.experiments.registration.lcd import Split
+from tasks.data.e2p import Split
 from tasks.core.engine import to_device
 from tasks.eval.metrics import roc_auc
 from tasks.experiments.registration.metrics import pose_metrics

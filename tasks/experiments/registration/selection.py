@@ -30,7 +30,8 @@ from tasks.core.best_epoch import BestEpoch
 from tasks.core.checkpoint import load_weights
 from tasks.core.engine import to_device
 from tasks.eval.metrics import roc_auc
-from tasks.experiments.registration.lcd import LCDModel, Split, describe
+from tasks.data.e2p import Split
+from tasks.experiments.registration.lcd import LCDModel, describe
 from tasks.experiments.registration.metrics import retrieval_metrics
 from tasks.experiments.registration.profile import Profile
 
