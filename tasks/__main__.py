@@ -12,7 +12,7 @@
     python -m tasks benchmark tensorize                    # = python -m tasks.benchmark ...
     python -m tasks kernel-trace --out trace.json          # per-operation SHA-1s of one training step (machine A/B)
     python -m tasks power runs/registration/DIR            # seeds / test samples needed for the paper's effects
-    python -m tasks evidence table                         # docs/results.md from results/evidence/*.json.gz
+    python -m tasks report                                 # every generated document (docs/results.md, ...) from results/
 """
 from __future__ import annotations
 
