@@ -27,6 +27,7 @@ from tasks.runtime import contention, isa
 from tasks.core.best_epoch import BestEpoch
 from tasks.core.checkpoint import load_weights, read_json
 from tasks.core.engine import Dist, TaskSpec, planned_steps
+from tasks.eval.gates import describe_gate
 from tasks.core.experiment import Experiment, Stage, VariantRun
 from tasks.core.experiment import run as run_experiment
 from tasks.runtime.parallel import auto_workers
@@ -356,9 +357,7 @@ class PairExperiment(Experiment):
         print(common.table3(table_rows))
         for v, r in results.items():
             if r.get("gate"):
-                g = r["gate"]
-                vals = ", ".join(f"{k} {x:.4g}" for k, x in g["values"].items())
-                print(f"{v} gate ({g['rule']}): {'passed' if g['passed'] else 'FAILED'} ({vals})")
+                print(describe_gate(v, r["gate"]))
         print(f"written: {out}/table.md, metrics.json; per variant: */metrics.json, */*.png, */last.ckpt")
         return {"rows": table_rows, "results": results, "out": str(out)}
 

@@ -121,6 +121,7 @@ class RegistrationExperiment(Experiment):
         self.d_reps = [r for r in reps if r in DEEPI2P_REPS] if "deepi2p" in frameworks and not ablation else []
         self.reps = reps if "lcd" in frameworks else []
         self.g_pose = np.stack([it["T_cw"] for it in self.items["train"]]).astype(np.float64)
+        self.val_refs = reference_metrics(self.val, self.g_pose, args.seed) if self.val else None  # for the rows' gates
         self.lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
         self.pose_context = None  # computed before the first DeepI2P row
         self.world_maps: Dict[str, Any] = {}
@@ -153,8 +154,8 @@ class RegistrationExperiment(Experiment):
         return self.bar
 
     def side_jobs(self) -> List[str]:
-        """The pose stage on GT labels (the DeepI2P table's ceiling row) reads the data alone:
-        in a worker pool it runs on a worker that has no row to start, not after the last row."""
+        """The pose stage on GT labels (the DeepI2P table's ceiling row): it reads the data alone,
+        so a worker with no row to start runs it."""
         return [GT_LABELS] if self.d_reps and self._prior_splits() else []
 
     def run_side_job(self, name: str) -> Dict[str, Dict[str, Any]]:
@@ -166,8 +167,7 @@ class RegistrationExperiment(Experiment):
         cal = calibrate_pose_stage(gt_labeller, calib, self.items["train"], self.prof, inside_fraction, pitches)
         return {s: eval_pose_stage(gt_labeller, self.items[s], self.prof, cal)[0] for s in self._prior_splits()}
 
-    def _prior_splits(self) -> List[str]:
-        """The test splits whose queries carry a position prior (DeepI2P's references need one)."""
+    def _prior_splits(self) -> List[str]:  # test splits whose queries carry a position prior
         return [s for s in self.test_splits if self.items[s] and "scene_prior" in self.items[s][0]]
 
     def attach_progress(self, bar) -> None:
@@ -264,21 +264,18 @@ class RegistrationExperiment(Experiment):
             sel.load()
 
     def evaluate(self, variant: str, models: Dict[str, nn.Module]) -> Dict[str, Any]:
-        """Per test split: the row's metrics (with per-query values); ``_figures``: the queries
-        to draw with their predicted poses."""
+        """Per test split: the row's metrics (per-query values); ``_figures``: queries to draw; ``gate``."""
         framework, rep = variant.split(":")
         sel = self.selections.get(variant)
         res = self._evaluate_lcd(models["lcd"], sel) if framework == "lcd" else self._evaluate_deepi2p(models["deepi2p"])
         res["selected"] = sel.chosen() if sel is not None else None
         if self.val:  # the row's gate on the validation flight
-            refs = reference_metrics(self.val, self.g_pose, self.args.seed)
-            res["gate"] = row_gate(framework, refs, res["selected"], lambda: self.deepi2p_val_pose(models["deepi2p"]))
+            res["gate"] = row_gate(framework, self.val_refs, res["selected"], res.pop("_val_pose", None))
         return res
 
     def _evaluate_lcd(self, model: LCDModel, sel: Optional[EpochSelection] = None) -> Dict[str, Any]:
         """``sel``: the row's epoch selection; the gallery's descriptors computed when the chosen
-        epoch was scored are reused (the same weights: the same bits; about 7 s per row on a
-        2-core CPU at the quick profile), else they are computed here."""
+        epoch was scored are reused (the same weights: the same bits), else computed here."""
         prof, res, figs, queries = self.prof, {}, {}, {}
         g_desc = sel.kept("gallery_3d") if sel is not None else None
         if g_desc is None:
@@ -316,8 +313,11 @@ class RegistrationExperiment(Experiment):
         return eval_pose_stage(labeller, self.val, self.prof, cal)[0]
 
     def _evaluate_deepi2p(self, model: DeepI2PModel) -> Dict[str, Any]:
+        """Per test split, and on the validation windows (``_val_pose``, for the gate): one calibration."""
         labeller, cal = self._pose_stage_of(model)
         res, figs = {}, {}
+        if self.val:
+            res["_val_pose"] = eval_pose_stage(labeller, self.val, self.prof, cal)[0]
         for split in self.test_splits:
             m, T_pred = eval_pose_stage(labeller, self.items[split], self.prof, cal)
             res[split] = {**m, "ep2t_frozen": model.ep2t_frozen}  # the EP2T row's label says "frozen from LCD"

@@ -94,15 +94,16 @@ def _per_query(re: np.ndarray, te: np.ndarray, ok: np.ndarray) -> Dict[str, List
     return {"success": np.asarray(ok, float).tolist(), "RE": np.asarray(re, float).tolist(), "TE": np.asarray(te, float).tolist()}
 
 
-def row_gate(framework: str, refs: Dict[str, Dict[str, float]], selected: Optional[Dict], val_pose) -> Optional[Dict]:
+def row_gate(framework: str, refs: Dict[str, Dict[str, float]], selected: Optional[Dict],
+             val_pose: Optional[Dict[str, float]]) -> Optional[Dict]:
     """A row's gate on the validation flight (:mod:`tasks.eval.gates`): LCD's kept epoch's
     retrieval success against random retrieval's (``refs``: :func:`reference_metrics` of the
-    validation windows); DeepI2P's median TE (``val_pose()``: its pose stage's validation
+    validation windows); DeepI2P's median TE (``val_pose``: its pose stage's validation
     metrics) against the position prior's. ``None`` where the run cannot measure it."""
     if framework == "lcd":
         if not selected or selected.get("metric") != "success":
             return None
         return retrieval_gate(selected["value"], refs["random"]["success"])
-    if "prior" not in refs:
+    if "prior" not in refs or val_pose is None:
         return None
-    return pose_gate(val_pose()["TE_median"], refs["prior"]["TE_median"])
+    return pose_gate(val_pose["TE_median"], refs["prior"]["TE_median"])

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any, Dict, List
 
+from tasks.eval.gates import describe_gate
 from tasks.experiments.registration.profile import ABLATIONS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, FRAMEWORKS, REPRESENTATIONS
 
 __all__ = ["parse_frameworks", "parse_reps", "split_sequences", "describe_selection", "describe_gates", "read_json_config"]
@@ -63,12 +64,7 @@ def describe_selection(selected: Dict[str, Any], val_sequences, n_val: int) -> s
 
 def describe_gates(gates: Dict[str, Any]) -> str:
     """A line (with its leading newline) per row that has a gate: passed or failed, and its figures."""
-    lines = []
-    for v, g in gates.items():
-        if g:
-            vals = ", ".join(f"{k} {x:.3g}" for k, x in g["values"].items())
-            lines.append(f"\n{v} gate ({g['rule']}): {'passed' if g['passed'] else 'FAILED'} ({vals})")
-    return "".join(lines)
+    return "".join(f"\n{describe_gate(v, g, '.3g')}" for v, g in gates.items() if g)
 
 
 def read_json_config(path: Path) -> Dict[str, Any]:

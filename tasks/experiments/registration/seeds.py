@@ -106,16 +106,17 @@ def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False) -> Dict[str,
                     if metric == "TE" and unsolved:
                         row[label] += f" (= prior in {unsolved} of {n} seeds)"
                 variants.append(row)
+    seeds = sorted(per_seed)
+    a_gates = []  # per comparison, A's gate on the validation flight in every seed
     for pv in pair_values(per_seed, ablation):
         comparisons.append(compare(pv["a_values"], pv["b_values"], higher_is_better=pv["higher"], paper=pv["paper"],
                                    primary=pv["primary"]))
         compared.append({"framework": pv["framework"], "split": pv["split"], "B": pv["B"], "A": pv["A"], "metric": pv["label"]})
-    adjust(comparisons)  # the primary comparisons of the run, one family
-    seeds = sorted(per_seed)
-    for row, pv, c in zip(compared, pair_values(per_seed, ablation), comparisons):
-        # A's gate on the validation flight in every seed: no verdict on a baseline that has not learned
         fw = "lcd" if pv["framework"] == "LCD" else "deepi2p"
-        gates = [per_seed[s].get("gates", {}).get(f"{fw}:{pv['a']}") for s in seeds]
+        a_gates.append([per_seed[s].get("gates", {}).get(f"{fw}:{pv['a']}") for s in seeds])
+    adjust(comparisons)  # the primary comparisons of the run, one family
+    for row, gates, c in zip(compared, a_gates, comparisons):
+        # no verdict on a baseline that has not learned its task
         row.update({"A mean": f"{c.a['mean']:.3g}", "B mean": f"{c.b['mean']:.3g}", "B - A": f"{c.diff:+.3g}",
                     "95 % CI": f"[{c.lo:+.3g}, {c.hi:+.3g}]", "p": f"{c.p_adjusted if c.primary else c.p:.2g}",
                     "detectable (80 %)": c.detectable_text(), "paper": c.paper_text(), "block": c.block,
