@@ -10,12 +10,14 @@ query source ``q_src`` (cross-attention; default ``x``)::
     r_j = sum_i v_i A[i, j]
     out = x + ReLU(W_t (x - r))
 
-Exact memory-efficient form (the fast path): with ``lse_i = logsumexp_j E[i, j]``,
-``A[i, j] = softmax_i(E[i, j] - lse_i)``, so two chunked passes (one for ``lse``, one for
-the column softmax) give the same result without keeping an ``M x M`` matrix alive for
-more than one chunk. PCT adds 1e-9 to the column sum; the log-space form needs no guard,
-so neither implementation uses it. PCT's BatchNorm after ``W_t`` is left out, as it is
-unused in the published EP2T code (only modules that are used exist).
+Memory-efficient forms (:mod:`ep2t.attention_fast`): ``A[i, j] = S[i, j] / c_j`` with
+``c_j = sum_i S[i, j]``, so one chunked pass over query rows (each chunk's row softmax, then
+``[v; 1] S``) gives ``r`` without keeping an ``M x M`` matrix alive for more than one chunk;
+keys whose column sum underflows are recomputed in log space (``A[i, j] =
+softmax_i(E[i, j] - lse_i)``, ``lse_i = logsumexp_j E[i, j]``). PCT adds 1e-9 to the column
+sum; neither implementation needs that guard, so neither uses it. PCT's BatchNorm after
+``W_t`` is left out, as it is unused in the published EP2T code (only modules that are used
+exist).
 
 Positions can be masked (``mask`` ``[B, M]``): masked positions are neither keys nor
 queries, and their outputs are zero.
@@ -28,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .attention_fast import attend_fast, attend_lean, attend_log_space, neg_big
 from .traceable import tracing
 
 
@@ -36,133 +39,20 @@ __all__ = ["offset_attention_weights", "OffsetAttention", "STA", "ATTENTION_IMPL
 ATTENTION_IMPLS = ("fast", "dense")
 
 
-def _neg(dtype: torch.dtype) -> float:
-    # a finite "minus infinity": exp() of it is exactly 0, and fully masked rows stay
-    # finite (uniform) instead of NaN, so gradients never meet NaN
-    return torch.finfo(dtype).min / 2
-
-
 def _attend_dense(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor]) -> Tensor:
-    """Reference: the full ``[B, M, M]`` matrix, exactly as written in the module docstring."""
+    """Reference: the full ``[B, M, M]`` matrix, as written in the module docstring, with the
+    L1 normalisation over queries taken in log space (``softmax_i log S[i, j]``), which is
+    the same quantity and stays exact for a key whose every ``S[i, j]`` underflows."""
+    neg = neg_big(q.dtype)
     e = torch.bmm(q.transpose(1, 2), k)  # [B, M_i, M_j]
     if mask is not None:
-        e = e.masked_fill(~mask[:, None, :], _neg(e.dtype))  # masked keys
-    s = torch.softmax(e, dim=-1)
+        e = e.masked_fill(~mask[:, None, :], neg)  # masked keys
+    log_s = torch.log_softmax(e, dim=-1)
     if mask is not None:
-        s = s * mask[:, :, None].to(s.dtype)  # masked queries
-    a = s / s.sum(dim=1, keepdim=True).clamp_min(torch.finfo(s.dtype).tiny)
+        log_s = log_s.masked_fill(~mask[:, :, None], neg)  # masked queries
+    a = torch.softmax(log_s, dim=1)
     out = torch.bmm(v, a)  # [B, C, M_j]
     return out if mask is None else out * mask[:, None, :].to(out.dtype)
-
-
-def _attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int, normalisers: bool = False):
-    """Two-pass chunked evaluation of the same quantity; memory O(B * M * chunk).
-
-    ``normalisers=True`` (no mask) also returns ``lse`` ``[B, M_i]`` (over keys) and ``col``
-    ``[B, M_j]``, ``col_j = logsumexp_i (E[i, j] - lse_i)``: then ``A = exp(E - lse_i - col_j)``,
-    which is what :class:`_LeanAttention`'s backward rebuilds."""
-    b, _, m = q.shape
-    qt = q.transpose(1, 2)  # [B, M_i, d]
-    neg = _neg(q.dtype)
-    key_bias = None if mask is None else torch.zeros(b, 1, m, dtype=q.dtype, device=q.device).masked_fill(~mask[:, None, :], neg)
-    # pass 1: lse_i over keys j
-    lse = []
-    for s in range(0, m, chunk):
-        e = torch.bmm(qt[:, s : s + chunk], k)  # [B, c, M_j]
-        if key_bias is not None:
-            e = e + key_bias
-        if e.requires_grad:
-            lse.append(torch.logsumexp(e, dim=-1))
-        else:  # the same, in place: max + log(sum(exp(e - max)))
-            mx = e.amax(dim=-1, keepdim=True)
-            lse.append((mx + e.sub_(mx).exp_().sum(dim=-1, keepdim=True).log_()).squeeze(-1))
-    bias = -torch.cat(lse, 1)
-    # pass 2: for each chunk of positions j, softmax over queries i of E[i, j] - lse_i,
-    # laid out [j, i] so the reductions run along contiguous memory. The bias rides in
-    # the matmul as an extra coordinate (k_j, 1) . (q_i, -lse_i), and the softmax's
-    # division is applied to the small [c, C] output instead of the [c, M] weights.
-    if mask is not None:
-        bias = bias.masked_fill(~mask, neg)
-    q_aug = torch.cat([q, bias.unsqueeze(1)], 1)  # [B, d + 1, M_i]
-    kt = torch.cat([k, torch.ones_like(k[:, :1])], 1).transpose(1, 2)  # [B, M_j, d + 1]
-    vt = v.transpose(1, 2)  # [B, M_i, C]
-    out, col = [], []
-    for s in range(0, m, chunk):
-        e = torch.bmm(kt[:, s : s + chunk], q_aug)  # [B, c, M_i]
-        mx = e.amax(dim=-1, keepdim=True)
-        if e.requires_grad:
-            w = (e - mx).exp()
-        else:
-            w = e.sub_(mx).exp_()
-        total = w.sum(dim=-1, keepdim=True)
-        out.append(torch.bmm(w, vt) / total)
-        if normalisers:
-            col.append((mx + total.log()).squeeze(-1))
-    out = torch.cat(out, 1).transpose(1, 2)  # [B, C, M_j]
-    if normalisers:
-        return out, -bias, torch.cat(col, 1)
-    return out if mask is None else out * mask[:, None, :].to(out.dtype)
-
-
-class _LeanAttention(torch.autograd.Function):
-    """``_attend_fast`` (no mask) whose backward keeps only q, k, v, the output and the two
-    normalisers (``O(B M (d + C))``), never an ``M x M`` block beyond one chunk of queries.
-
-    With ``S = softmax_j(E)``, ``A = exp(E - lse_i - col_j)``, ``G[i, j] = v_i . dr_j`` and
-    ``D_j = dr_j . r_j``: ``dv_i = sum_j A[i, j] dr_j``, ``dF = A (G - D_j)`` (the column
-    softmax), ``dE = dF - S sum_j dF[i, j]`` (the row log-sum-exp), ``dq_i = sum_j dE k_j``,
-    ``dk_j = sum_i dE q_i``. Every sum over ``j`` stays inside a block of query rows, so one
-    pass over query chunks gives all gradients.
-    """
-
-    @staticmethod
-    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, chunk: int) -> Tensor:
-        r, lse, col = _attend_fast(q, k, v, None, chunk, normalisers=True)
-        ctx.save_for_backward(q, k, v, r, lse, col)
-        ctx.chunk = chunk
-        return r
-
-    @staticmethod
-    def backward(ctx, dr: Tensor):
-        q, k, v, r, lse, col = ctx.saved_tensors
-        dr = dr.contiguous()
-        d_out = (dr * r).sum(1).unsqueeze(1)  # D_j: [B, 1, M_j]
-        dq, dk, dv = torch.empty_like(q), torch.zeros_like(k), torch.empty_like(v)
-        col = col.unsqueeze(1)
-        m = q.shape[2]
-        for s in range(0, m, ctx.chunk):
-            sl = slice(s, s + ctx.chunk)
-            qc = q[:, :, sl]  # [B, d, c]
-            f = torch.bmm(qc.transpose(1, 2), k).sub_(lse[:, sl, None])  # E - lse_i: [B, c, M_j]
-            a = (f - col).exp_()
-            p = f.exp_()  # S (in place of f)
-            g = torch.bmm(v[:, :, sl].transpose(1, 2), dr).sub_(d_out)  # G - D_j
-            dv[:, :, sl] = torch.bmm(dr, a.transpose(1, 2))
-            d_f = a.mul_(g)  # dF (in place of A)
-            d_e = d_f.sub_(p.mul_(d_f.sum(-1, keepdim=True)))  # dF - S sum_j dF
-            dq[:, :, sl] = torch.bmm(k, d_e.transpose(1, 2))
-            dk.baddbmm_(qc, d_e)
-        return dq, dk, dv, None
-
-
-def _attend_lean(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: int) -> Tensor:
-    """``_attend_fast``'s values with :class:`_LeanAttention`'s backward. A masked batch is
-    attended sample by sample over its valid positions (masked positions are neither keys
-    nor queries, so dropping them is the same attention) and scattered back as zeros."""
-    with torch.autocast(q.device.type, enabled=False):  # exact arithmetic in one float dtype
-        dtype = torch.promote_types(q.dtype, torch.float32)
-        q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
-        if mask is None:
-            return _LeanAttention.apply(q, k, v, chunk)
-        rows = []
-        for b in range(q.shape[0]):
-            keep = mask[b].nonzero().squeeze(1)
-            r = v.new_zeros(v.shape[1:])
-            if keep.numel():
-                rb = _LeanAttention.apply(q[b : b + 1, :, keep], k[b : b + 1, :, keep], v[b : b + 1, :, keep], chunk)[0]
-                r = r.index_copy(1, keep, rb)
-            rows.append(r)
-        return torch.stack(rows)
 
 
 def offset_attention_weights(q: Tensor, k: Tensor, mask: Optional[Tensor] = None) -> Tensor:
@@ -197,10 +87,12 @@ class OffsetAttention(nn.Module):
         v = self.v(x)
         if impl == "dense":
             r = _attend_dense(q, k, v, mask)
-        elif self.lean and torch.is_grad_enabled() and not tracing():
-            r = _attend_lean(q, k, v, mask, self.chunk).to(v.dtype)
+        elif tracing():  # no data-dependent step for the compiler
+            r = attend_log_space(q, k, v, mask, self.chunk)
+        elif self.lean and torch.is_grad_enabled():
+            r = attend_lean(q, k, v, mask, self.chunk).to(v.dtype)
         else:
-            r = _attend_fast(q, k, v, mask, self.chunk)
+            r = attend_fast(q, k, v, mask, self.chunk)
         out = x + F.relu(self.trans(x - r))
         return out if mask is None else out * mask[:, None, :].to(out.dtype)
 

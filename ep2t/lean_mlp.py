@@ -38,7 +38,7 @@ from torch import Tensor
 
 __all__ = ["mlp_max", "ROWS_PER_CHUNK"]
 
-ROWS_PER_CHUNK = 65536  # rows per pass step: [rows, 64] float32 temporaries of 16 MB
+ROWS_PER_CHUNK = 8192  # rows per pass step: [rows, 64] float32 temporaries of 2 MB, which stay in cache
 
 
 class _Moments:

@@ -67,6 +67,9 @@ def _check_crc(path) -> None:
 
 
 
+INFERENCE_ROWS = 8192  # (centre, neighbour) rows per chunk of inference: [rows, 64] float32 is 2 MB
+
+
 def _gather_points(values: Tensor, idx: Tensor) -> Tensor:
     """``values`` ``[B, N, C]`` at ``idx`` ``[B, ...]`` -> ``[B, ..., C]``."""
     b, n, c = values.shape
@@ -146,12 +149,24 @@ class LocalAggregation(nn.Module):
         """Gather, shared MLP and max over K: ``[B, M, C]``."""
         b, m = idx.shape[:2]
         feats = torch.cat([points, polarity.unsqueeze(-1)], -1)  # [B, N, 4]
-        nb = _gather_points(feats, idx)  # [B, M, K, 4]
+        if not (self.training or torch.is_grad_enabled() or tracing()):
+            # inference: rows are independent (BatchNorm uses its running statistics), so the
+            # centres go through in chunks whose [rows, C] activations stay in cache
+            step = max(1, INFERENCE_ROWS // self.k)
+            y = torch.cat([self._rows(feats, centres[s : s + step], idx[:, s : s + step], nonempty) for s in range(0, m, step)], 1)
+        else:
+            y = self._rows(feats, centres, idx, nonempty)
+        return y * nonempty[:, None, None].to(y.dtype)
+
+    def _rows(self, feats: Tensor, centres: Tensor, idx: Tensor, nonempty: Tensor) -> Tensor:
+        """Centres ``[M', 3]`` with neighbours ``idx`` ``[B, M', K]`` of events ``feats``
+        ``[B, N, 4]`` through the shared MLP, max over K: ``[B, M', C]``."""
+        b, m = idx.shape[:2]
+        nb = _gather_points(feats, idx)  # [B, M', K, 4]
         rel = nb[..., :3] - centres[None, :, None, :]
         x = torch.cat([rel, nb], -1)  # dx, dy, dt, x, y, t, p
         row_mask = nonempty[:, None].expand(b, m * self.k).reshape(-1)
-        y = self.mlp(x.reshape(-1, 7), row_mask, pool=self.k).reshape(b, m, -1)  # max over K: [B, M, C]
-        return y * nonempty[:, None, None].to(y.dtype)
+        return self.mlp(x.reshape(-1, 7), row_mask, pool=self.k).reshape(b, m, -1)
 
 
 class FeaturePropagation(nn.Module):

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from ep2t import lean_mlp
-from ep2t.attention import _attend_dense, _attend_lean
+from ep2t.attention import _attend_dense
+from ep2t.attention_fast import attend_lean as _attend_lean
 from ep2t.lean_mlp import _pack_bits, _unpack_bits, mlp_max
 from ep2t.model import SharedMLP, _gather_points
 

@@ -81,6 +81,22 @@ def test_fast_equals_dense(kind, train):
     assert torch.isfinite(outs["fast"]).all()
 
 
+@pytest.mark.parametrize("kind", ["random", "empty", "sparse"])
+def test_inference_in_centre_chunks_equals_one_pass(kind, monkeypatch):
+    """Without autograd, LA runs its centres in chunks of ``INFERENCE_ROWS`` rows (3 centres
+    here, so 32 centres take 11 chunks, the last one short); the grid equals the single pass
+    taken under autograd, bit for bit up to matmul rounding."""
+    import ep2t.model as model_module
+
+    batch = make_batch(kind)
+    model = tiny().eval()
+    one_pass = model(batch).detach()  # grad enabled: one pass over all centres
+    monkeypatch.setattr(model_module, "INFERENCE_ROWS", 3 * TINY["k"])
+    with torch.no_grad():
+        chunked = model(batch)
+    torch.testing.assert_close(chunked, one_pass, atol=1e-6, rtol=1e-6)
+
+
 def test_batch_equals_each_sample_alone_and_padding_invariance():
     batch = make_batch("random", seed=3)
     model = tiny().eval()
