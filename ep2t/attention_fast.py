@@ -22,6 +22,10 @@ time. With ``G[i, j] = v_i . dr_j`` and ``D_j = dr_j . r_j``: ``dv_i = sum_j A[i
 ``dF = A (G - D_j)`` (the column softmax), ``dE = dF - S sum_j dF[i, j]`` (the row softmax),
 ``dq_i = sum_j dE[i, j] k_j`` and ``dk_j = sum_i dE[i, j] q_i``; every sum over ``j`` stays
 inside a chunk of query rows.
+
+``chunk`` counts query rows per step for one sample; a batch of ``B`` takes ``chunk // B``
+rows per step, so a step's ``[B, rows, M]`` blocks keep one size (and stay in cache)
+whatever the batch.
 """
 from __future__ import annotations
 
@@ -52,9 +56,15 @@ def _key_bias(mask: Optional[Tensor], like: Tensor) -> Optional[Tensor]:
     return torch.zeros(b, 1, m, dtype=like.dtype, device=like.device).masked_fill(~mask[:, None, :], neg_big(like.dtype))
 
 
+def _rows(chunk: int, q: Tensor) -> int:
+    """Query rows per step for the batch of ``q`` ``[B, d, M]`` (module docstring)."""
+    return max(1, chunk // max(1, q.shape[0]))
+
+
 def _row_lse(q: Tensor, k: Tensor, key_bias: Optional[Tensor], chunk: int) -> Tensor:
     """``lse_i = logsumexp_j E[i, j]`` over valid keys, ``[B, M_i]``, chunk by chunk."""
     qt = q.transpose(1, 2)
+    chunk = _rows(chunk, q)
     out = []
     for s in range(0, q.shape[2], chunk):
         e = torch.bmm(qt[:, s : s + chunk], k)
@@ -88,18 +98,18 @@ def attend_fast(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], chunk: 
     if mask is not None:
         v_aug = v_aug * mask[:, None, :].to(v.dtype)  # masked queries add nothing
     in_place = not (torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)))
-    acc = None
-    for s in range(0, m, chunk):
-        e = torch.bmm(qt[:, s : s + chunk], k)  # [B, c, M_j]
+    acc, rows = None, _rows(chunk, q)
+    for s in range(0, m, rows):
+        e = torch.bmm(qt[:, s : s + rows], k)  # [B, c, M_j]
         if key_bias is not None:
             e = e.add_(key_bias) if in_place else e + key_bias
         p = torch.softmax(e, dim=-1)  # S, one chunk of query rows
         if acc is None:
-            acc = torch.bmm(v_aug[:, :, s : s + chunk], p)
+            acc = torch.bmm(v_aug[:, :, s : s + rows], p)
         elif in_place:
-            acc.baddbmm_(v_aug[:, :, s : s + chunk], p)
+            acc.baddbmm_(v_aug[:, :, s : s + rows], p)
         else:
-            acc = torch.baddbmm(acc, v_aug[:, :, s : s + chunk], p)
+            acc = torch.baddbmm(acc, v_aug[:, :, s : s + rows], p)
     col_sum = acc[:, cv]  # c_j: [B, M_j]
     small = col_sum < _low_bound(col_sum.dtype)
     inv_c = torch.where(small, torch.zeros_like(col_sum), 1.0 / torch.where(small, torch.ones_like(col_sum), col_sum))
@@ -135,7 +145,7 @@ def attend_log_space(q: Tensor, k: Tensor, v: Tensor, mask: Optional[Tensor], ch
     q_aug = torch.cat([q, bias.unsqueeze(1)], 1)  # [B, d + 1, M_i]
     kt = torch.cat([k, torch.ones_like(k[:, :1])], 1).transpose(1, 2)  # [B, M_j, d + 1]
     vt = v.transpose(1, 2)  # [B, M_i, C]
-    out = []
+    out, chunk = [], _rows(chunk, q)
     for s in range(0, m, chunk):
         w = torch.softmax(torch.bmm(kt[:, s : s + chunk], q_aug), dim=-1)  # [B, c, M_i]
         out.append(torch.bmm(w, vt))
@@ -164,8 +174,9 @@ class LeanAttention(torch.autograd.Function):
         fix = ctx.fix
         lows = None if fix is None else [fix[0][bi].nonzero().squeeze(1) for bi in range(q.shape[0])]
         dq, dk, dv = torch.empty_like(q), torch.zeros_like(k), torch.empty_like(v)
-        for s in range(0, q.shape[2], ctx.chunk):
-            sl = slice(s, s + ctx.chunk)
+        chunk = _rows(ctx.chunk, q)
+        for s in range(0, q.shape[2], chunk):
+            sl = slice(s, s + chunk)
             qc = q[:, :, sl]  # [B, d, c]
             e = torch.bmm(qc.transpose(1, 2), k)  # E: [B, c, M_j]
             p = torch.softmax(e, dim=-1)  # S

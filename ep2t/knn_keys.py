@@ -12,7 +12,7 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-__all__ = ["SENTINEL", "LOW32", "weighted_sq_dist", "sq_dist", "pack_keys", "unpack_keys", "finish_knn"]
+__all__ = ["SENTINEL", "LOW32", "weighted_sq_dist", "weighted_sq_dist_", "sq_dist", "pack_keys", "unpack_keys", "finish_knn"]
 
 SENTINEL = torch.iinfo(torch.int64).max  # "no candidate": larger than every real key
 LOW32 = (1 << 32) - 1
@@ -27,6 +27,15 @@ def weighted_sq_dist(a: Tensor, b: Tensor, w_space: float, w_time: float) -> Ten
     d = a - b
     dx, dy, dt = d.unbind(-1)
     return w_space * ((dx * dx + dy * dy) * 0.5) + w_time * (dt * dt)
+
+
+def weighted_sq_dist_(dx: Tensor, dy: Tensor, dt: Tensor, w_space: float, w_time: float) -> Tensor:
+    """:func:`weighted_sq_dist` from the coordinate differences, computed in place on them
+    (all three are overwritten; the result is ``dx``). The same float32 operations in the
+    same order, so the same bits, without the temporaries."""
+    dx.mul_(dx)
+    dt.mul_(dt).mul_(w_time)
+    return dx.add_(dy.mul_(dy)).mul_(0.5).mul_(w_space).add_(dt)
 
 
 def sq_dist(a: Tensor, b: Tensor) -> Tensor:

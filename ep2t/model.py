@@ -109,7 +109,10 @@ class LocalAggregation(nn.Module):
         return torch.where(far, idx[..., :1].expand_as(idx), idx)
 
     def forward(self, points: Tensor, polarity: Tensor, mask: Tensor, centres: Tensor, impl: str = "fast") -> Tensor:
-        idx = self.neighbours(points, mask, centres, impl)
+        return self.aggregate(points, polarity, mask, centres, self.neighbours(points, mask, centres, impl), impl)
+
+    def aggregate(self, points: Tensor, polarity: Tensor, mask: Tensor, centres: Tensor, idx: Tensor, impl: str = "fast") -> Tensor:
+        """The shared MLP and max over the neighbours ``idx`` ``[B, M, K]``: ``[B, C, M]``."""
         nonempty = mask.any(1)  # [B]
         lean = self.lean and self.training and torch.is_grad_enabled() and impl == "fast" and not tracing()
         if lean and self._lean_ok(idx, nonempty):

@@ -31,12 +31,13 @@ import torch
 from torch import Tensor
 
 from .centres import CentreGrid
-from .knn_keys import LOW32, SENTINEL, finish_knn, pack_keys, sq_dist, unpack_keys, weighted_sq_dist
+from .knn_keys import LOW32, SENTINEL, finish_knn, pack_keys, sq_dist, unpack_keys, weighted_sq_dist, weighted_sq_dist_
 
 __all__ = ["CentreGrid", "weighted_sq_dist", "centre_knn", "event_centre_knn", "KNN_IMPLS"]
 
 KNN_IMPLS = ("fast", "dense")
 HEADROOM, GROWTH, LEVELS = 1.5, 2.0, 6  # first-ball size, its growth per retry, retries
+QUERY_GROUP = 256  # queries whose candidate keys share one padded block
 
 
 def _check_impl(impl: str) -> None:
@@ -156,7 +157,7 @@ def _centre_knn_grid(points, mask, centres, k, ws, wt, cells, chunk):
     if cells is None:
         cells = _default_cells(float(rho0.mean()), ws, wt)
     order, starts, counts = _bucket(points, mask, cells)
-    pts_sorted = points.reshape(-1, 3)[order]
+    pts_sorted = points.reshape(-1, 3)[order].t().contiguous()  # [3, B N]: x, y, t rows
     idx_sorted = order % n  # index within its sample
 
     q_b = torch.arange(b, device=dev).repeat_interleave(m)
@@ -230,7 +231,8 @@ def _scan_keys(points, mask, q, qb, k, ws, wt) -> Tensor:
 
 
 def _grid_pass(pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, cells):
-    """One box search for queries ``q`` [Q, 3]; returns their k smallest keys and which are exact."""
+    """One box search for queries ``q`` [Q, 3] among the cell-sorted events ``pts_sorted``
+    ``[3, B N]`` (coordinate rows); returns their k smallest keys and which are exact."""
     dev = q.device
     gx, gy, gt = cells
     qd = q.to(torch.float64)
@@ -271,21 +273,36 @@ def _grid_pass(pts_sorted, idx_sorted, starts, counts, q, qb, rho, k, ws, wt, ce
     r_len = torch.where(budget >= 0, starts[last] + counts[last] - r_start, torch.zeros_like(r_start))
     q_len = torch.zeros(nq, dtype=torch.int64, device=dev).index_add_(0, row_q, r_len)
     total = int(q_len.sum())
-    width = max(int(q_len.max()), 1) if nq else 1
-    keys = torch.full((nq, max(width, 1)), SENTINEL, dtype=torch.int64, device=dev)
+    # queries ranked by candidate count and padded group by group (QUERY_GROUP a group) to
+    # their group's longest, so the key blocks hold little padding whatever the spread
+    rank_order = torch.argsort(q_len, descending=True, stable=True)
+    rank = torch.empty_like(rank_order)
+    rank[rank_order] = torch.arange(nq, device=dev)
+    group_start = torch.arange(0, nq, QUERY_GROUP, device=dev)
+    widths = q_len[rank_order[group_start]].clamp_min(1)  # [groups]
+    sizes = (nq - group_start).clamp_max(QUERY_GROUP)
+    offsets = torch.cumsum(sizes * widths, 0) - sizes * widths
+    layout = torch.stack([widths, sizes, offsets]).tolist()  # one host sync for the block shapes
+    keys = torch.full((int((sizes * widths).sum()) if nq else 1,), SENTINEL, dtype=torch.int64, device=dev)
     if total:
+        # candidates come query by query and row by row, so each one's position among the
+        # sorted events and its slot in the key blocks follow from per-row and per-query
+        # offsets, repeated (no per-candidate gathers of row or query indices)
         r_off = torch.cumsum(r_len, 0) - r_len
-        cand_row = torch.arange(row_q.numel(), device=dev).repeat_interleave(r_len)
-        pos = torch.arange(total, device=dev) + (r_start - r_off)[cand_row]
-        cq = row_q[cand_row]
+        pos = torch.arange(total, device=dev) + (r_start - r_off).repeat_interleave(r_len, output_size=total)
         q_off = torch.cumsum(q_len, 0) - q_len
-        slot = torch.arange(total, device=dev) - q_off[cq]
-        d = weighted_sq_dist(q[cq], pts_sorted[pos], ws, wt)
-        keys[cq, slot] = pack_keys(d, idx_sorted[pos])
-    kk = min(k, keys.shape[1])
-    top = torch.topk(keys, kk, dim=1, largest=False, sorted=True).values
-    if kk < k:
-        top = torch.cat([top, top.new_full((nq, k - kk), SENTINEL)], 1)
+        grp = torch.div(rank, QUERY_GROUP, rounding_mode="floor")
+        base = offsets[grp] + (rank - group_start[grp]) * widths[grp] - q_off
+        flat = torch.arange(total, device=dev) + base.repeat_interleave(q_len, output_size=total)
+        diffs = [q[:, a].repeat_interleave(q_len, output_size=total).sub_(pts_sorted[a].index_select(0, pos)) for a in range(3)]
+        d = weighted_sq_dist_(*diffs, ws, wt)
+        keys.scatter_(0, flat, pack_keys(d, idx_sorted.index_select(0, pos)))
+    tops = []
+    for w, n_g, off in zip(*layout):
+        block = keys[off : off + n_g * w].view(n_g, w)
+        t = torch.topk(block, min(k, w), dim=1, largest=False, sorted=True).values
+        tops.append(t if w >= k else torch.cat([t, t.new_full((n_g, k - w), SENTINEL)], 1))
+    top = torch.cat(tops)[rank] if tops else torch.full((0, k), SENTINEL, dtype=torch.int64, device=dev)
     # every event with d <= rho lies in a searched cell, so the result is exact when the
     # k-th candidate is below rho (a small safety factor covers float32 rounding of d);
     # a ball reaching every corner of the domain searched everything

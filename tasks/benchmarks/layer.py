@@ -29,6 +29,7 @@ import torch
 from tasks.benchmarks.compiled import add_arguments as add_compile_arguments
 from tasks.benchmarks.compiled import bench_compile
 from tasks.benchmarks.events import window_batch
+from tasks.benchmarks.parts import bench_parts
 from tasks.benchmarks.timing import format_table, median_time, peak_memory
 
 
@@ -123,6 +124,8 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
         impl, b, reps = args.train_child
         print(json.dumps(train_step_child(args, impl, int(b), int(reps))))
         return []
+    if args.parts:
+        return bench_parts(args)
     if args.train:
         return bench_train(args)
     torch.manual_seed(0)
@@ -193,6 +196,8 @@ def add_parser(sub) -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4], help="batch sizes of --train")
     p.add_argument("--variants", nargs="+", default=list(TRAIN_VARIANTS), choices=list(TRAIN_VARIANTS),
                    help="train-step variants of --train: lean (default config), plain (recompute=False), dense (reference)")
+    p.add_argument("--parts", action="store_true",
+                   help="each part's inference and train-step time beside its FLOP floor (batch: the first of --batches)")
     p.add_argument("--train-child", nargs=3, metavar=("VARIANT", "B", "REPEATS"), help=argparse.SUPPRESS)
     add_compile_arguments(p)
     p.set_defaults(fn=bench_ep2t)
