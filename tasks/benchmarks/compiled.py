@@ -10,7 +10,10 @@ apart from the steady state (median of ``--repeats`` calls after it).
 
 Eager training uses the default configuration (the lean backward of ``recompute=True``);
 compiled training uses plain autograd through the compiled graph (the lean backward's
-custom functions are eager-only).
+custom functions are eager-only). ``--batches 1 4`` repeats every configuration at each batch
+size (B copies of the window); ``--dense`` adds the dense reference (``impl="dense"``, plain
+autograd) at B = 1. Where the project sets a target for a configuration (``TARGETS``: the
+paper preset's inference and training step), the table prints it and eager's distance to it.
 """
 from __future__ import annotations
 
@@ -32,22 +35,29 @@ from tasks.benchmarks.timing import format_table, median_time, peak_memory
 # centres, K, events; "tiny" exists for the test of this script
 PRESETS = {"fast": ((10, 10, 3), 16, 2048), "paper": ((30, 30, 5), 64, 8192), "tiny": ((4, 4, 2), 8, 512)}
 MODES = ("inference", "train")
+# (preset, mode, B) -> (seconds, MB): the speed and memory the project aims at on 2 CPU cores
+TARGETS = {("paper", "inference", 1): (0.40, 150), ("paper", "train", 1): (1.0, 300), ("paper", "train", 4): (3.6, 1229)}
 
 
-def run_child(preset: str, mode: str, variant: str, repeats: int, device: str) -> Dict[str, float]:
-    """One configuration in this process: first-call and steady-state seconds, peak memory."""
+def run_child(preset: str, mode: str, variant: str, repeats: int, device: str, batch_size: int = 1) -> Dict[str, float]:
+    """One configuration in this process: first-call and steady-state seconds, peak memory.
+    ``variant``: ``eager``, ``compiled`` or ``dense`` (the reference implementation, eager)."""
     from ep2t import EP2T, EP2TConfig, EventBatch
-
-
 
     centres, k, points = PRESETS[preset]
     torch.manual_seed(0)
     dev = torch.device(device)
-    model = EP2T(EP2TConfig(centres=centres, k=k)).to(dev)
+    model = EP2T(EP2TConfig(centres=centres, k=k, recompute=variant != "dense")).to(dev)
     model.train(mode == "train")
     one = window_batch("edges", 20_000, points, 256)
-    batch = EventBatch.from_tensors([one.events[0]], 256, 256).to(dev)
-    fn = torch.compile(model, fullgraph=True) if variant == "compiled" else model
+    batch = EventBatch.from_tensors([one.events[0]] * batch_size, 256, 256).to(dev)
+    if variant == "compiled":
+        fn = torch.compile(model, fullgraph=True)
+    elif variant == "dense":
+        def fn(b):
+            return model(b, impl="dense")
+    else:
+        fn = model
 
     def call():
         if mode == "train":
@@ -67,41 +77,62 @@ def run_child(preset: str, mode: str, variant: str, repeats: int, device: str) -
     return {"first_s": first, "steady_s": steady, "peak_bytes": float(peak_memory(call, device=dev))}
 
 
+def _child(args: argparse.Namespace, preset: str, mode: str, variant: str, b: int) -> Dict[str, float]:
+    reps = args.dense_repeats if variant == "dense" else args.repeats
+    cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device,
+           "--compile-child", preset, mode, variant, str(reps), str(b)]
+    # the compiler's on-disk caches off: the first call pays the whole compilation
+    env = {**os.environ, "TORCHINDUCTOR_FORCE_DISABLE_CACHES": "1"}
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if out.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _row(preset: str, mode: str, b: int, res: Dict[str, Dict[str, float]]) -> Dict[str, object]:
+    e, c = res["eager"], res["compiled"]
+    centres, k, points = PRESETS[preset]
+    row: Dict[str, object] = {"preset": f"{preset} ({'x'.join(map(str, centres))}, K={k}, {points})", "mode": mode, "B": b}
+    if "dense" in res:
+        d = res["dense"]
+        row.update({"dense s": f"{d['steady_s']:.2f}", "dense MB": f"{d['peak_bytes'] / 2**20:.0f}",
+                    "dense/eager": f"{d['steady_s'] / e['steady_s']:.1f}x"})
+    row.update({"eager s": f"{e['steady_s']:.3f}", "eager MB": f"{e['peak_bytes'] / 2**20:.0f}",
+                "compile (first call) s": f"{c['first_s']:.1f}", "compiled s": f"{c['steady_s']:.3f}",
+                "compiled MB": f"{c['peak_bytes'] / 2**20:.0f}", "speed-up": f"{e['steady_s'] / c['steady_s']:.2f}x"})
+    target = TARGETS.get((preset, mode, b))
+    if target:
+        t, mb = target
+        best = min(e["steady_s"], c["steady_s"])
+        row.update({"target": f"{t:.2f} s, {mb} MB",
+                    "best / target": f"{best / t:.2f}x time, {e['peak_bytes'] / 2**20 / mb:.2f}x memory (eager)"})
+    row["_raw"] = res
+    return row
+
+
 def bench_compile(args: argparse.Namespace) -> List[Dict[str, object]]:
-    """Every (preset, mode) eager and compiled, one process each; prints one table."""
+    """Every (preset, mode, B) eager and compiled (and dense at B = 1 with ``--dense``), one
+    process each; prints one table."""
     if args.compile_child:
-        preset, mode, variant, reps = args.compile_child
-        print(json.dumps(run_child(preset, mode, variant, int(reps), args.device)))
+        preset, mode, variant, reps, b = args.compile_child
+        print(json.dumps(run_child(preset, mode, variant, int(reps), args.device, int(b))))
         return []
-    print(f"EP2T eager vs torch.compile(fullgraph=True) on {args.device}, B=1, 256x256, "
+    print(f"EP2T eager vs torch.compile(fullgraph=True) on {args.device}, 256x256, "
           f"{torch.get_num_threads()} CPU threads; each configuration in its own process")
     rows: List[Dict[str, object]] = []
     for preset in args.presets:
         for mode in args.modes:
-            res = {}
-            for variant in ("eager", "compiled"):
-                cmd = [sys.executable, "-m", "tasks.benchmark", "ep2t", "--device", args.device,
-                       "--compile-child", preset, mode, variant, str(args.repeats)]
-                # the compiler's on-disk caches off: the first call pays the whole compilation
-                env = {**os.environ, "TORCHINDUCTOR_FORCE_DISABLE_CACHES": "1"}
-                out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-                if out.returncode != 0:
-                    raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
-                res[variant] = json.loads(out.stdout.strip().splitlines()[-1])
-            e, c = res["eager"], res["compiled"]
-            centres, k, points = PRESETS[preset]
-            rows.append({"preset": f"{preset} ({'x'.join(map(str, centres))}, K={k}, {points})", "mode": mode,
-                         "eager s": f"{e['steady_s']:.3f}", "eager MB": f"{e['peak_bytes'] / 2**20:.0f}",
-                         "compile (first call) s": f"{c['first_s']:.1f}", "compiled s": f"{c['steady_s']:.3f}",
-                         "compiled MB": f"{c['peak_bytes'] / 2**20:.0f}",
-                         "speed-up": f"{e['steady_s'] / c['steady_s']:.2f}x", "_raw": res})
-    cols = [c for c in rows[0] if not c.startswith("_")]
+            for b in args.batches:
+                variants = ("eager", "compiled") + (("dense",) if args.dense and b == 1 else ())
+                rows.append(_row(preset, mode, b, {v: _child(args, preset, mode, v, b) for v in variants}))
+    cols = list(dict.fromkeys(c for r in rows for c in r if not c.startswith("_")))
+    rows = [{c: r.get(c, "-") for c in cols} | {"_raw": r["_raw"]} for r in rows]
     print(format_table(rows, cols))
     if args.json:
         import ep2t
 
         doc = {"command": "python -m tasks.benchmark ep2t --compile " + " ".join(sys.argv[3:]), **provenance(args.device),
-               "ep2t": ep2t.__version__, "data": "moving edges, 20000-event window, seed 0",
+               "ep2t": ep2t.__version__, "data": "moving edges, 20000-event window, seed 0; B copies of it",
                "rows": [{**{k: v for k, v in r.items() if k != "_raw"}, "raw": r["_raw"]} for r in rows]}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
@@ -114,5 +145,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", action="store_true", help="eager against torch.compile(fullgraph=True), per preset and mode")
     p.add_argument("--presets", nargs="+", default=["fast", "paper"], choices=list(PRESETS), help="presets of --compile")
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="modes of --compile")
-    p.add_argument("--json", help="with --compile: also write the table as a result file")
-    p.add_argument("--compile-child", nargs=4, metavar=("PRESET", "MODE", "VARIANT", "REPEATS"), help=argparse.SUPPRESS)
+    p.add_argument("--dense", action="store_true", help="with --compile: also the dense reference, at B = 1")
+    p.add_argument("--json", help="with --compile or --parts: also write the table as a result file")
+    p.add_argument("--compile-child", nargs=5, metavar=("PRESET", "MODE", "VARIANT", "REPEATS", "B"), help=argparse.SUPPRESS)

@@ -118,6 +118,7 @@ def bench_train(args: argparse.Namespace) -> List[Dict[str, object]]:
 def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
     from ep2t import EP2T
 
+    args.batches = args.batches or ([1, 4] if args.train else [1])
     if args.compile or args.compile_child:
         return bench_compile(args)
     if args.train_child:
@@ -193,7 +194,8 @@ def add_parser(sub) -> None:
     p.add_argument("--k", type=int, default=64, help="LA neighbours per centre (default: the paper's 64)")
     p.add_argument("--points", type=int, default=8192, help="events sampled from each 20000-event window (default: 8192)")
     p.add_argument("--train", action="store_true", help="train step (forward + backward) instead of inference")
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 4], help="batch sizes of --train")
+    p.add_argument("--batches", type=int, nargs="+", default=None,
+                   help="batch sizes of --train (default 1 4) and --compile (default 1); --parts takes the first (default 1)")
     p.add_argument("--variants", nargs="+", default=list(TRAIN_VARIANTS), choices=list(TRAIN_VARIANTS),
                    help="train-step variants of --train: lean (default config), plain (recompute=False), dense (reference)")
     p.add_argument("--parts", action="store_true",

@@ -12,6 +12,7 @@ memory-bound work whose minimum is not a matmul count.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from typing import Callable, Dict, List, Optional, Tuple
 
@@ -155,4 +156,17 @@ def bench_parts(args: argparse.Namespace) -> List[Dict[str, object]]:
                  "train ms": f"{totals['train'] * 1e3:.0f}", "train floor ms": f"{3 * floor_all * 1e3:.0f}",
                  "train x floor": f"{totals['train'] / (3 * floor_all):.1f}"})
     print(format_table(rows, list(rows[0].keys())))
+    if args.json:
+        import json
+        from pathlib import Path
+
+        import ep2t
+        from tasks.benchmarks.results import provenance
+
+        doc = {"command": "python -m tasks.benchmark ep2t " + " ".join(sys.argv[3:]), **provenance("cpu"), "ep2t": ep2t.__version__,
+               "data": f"moving edges, 20000-event window, seed 0; B = {b}", "gemm_gflops": round(rate * 2 / 1e9, 1),
+               "rows": rows}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        print(f"wrote {args.json}")
     return rows

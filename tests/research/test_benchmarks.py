@@ -124,17 +124,36 @@ def test_gpu_benchmark_dry_run_runs_every_line_on_the_cpu(tmp_path):
 
 
 def test_compile_benchmark_writes_a_result_file(tmp_path):
-    """``benchmark ep2t --compile`` at the tiny preset: eager and compiled in a process each, a
-    result file with the library's digest."""
+    """``benchmark ep2t --compile`` at the tiny preset, B = 1 and 2, with the dense reference at
+    B = 1: eager, compiled and dense in a process each, a result file with the library's digest."""
     import json
 
     from tasks.benchmarks.results import ep2t_digest
 
     out = tmp_path / "compile.json"
     r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "ep2t", "--compile", "--presets", "tiny", "--modes", "inference",
-                        "--repeats", "1", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+                        "--batches", "1", "2", "--dense", "--repeats", "1", "--dense-repeats", "1", "--json", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(out.read_text())
-    assert rec["ep2t_digest"] == ep2t_digest() and len(rec["rows"]) == 1
-    row = rec["rows"][0]
-    assert row["mode"] == "inference" and float(row["compiled s"]) > 0 and float(row["eager s"]) > 0
+    assert rec["ep2t_digest"] == ep2t_digest() and [row["B"] for row in rec["rows"]] == [1, 2]
+    one, two = rec["rows"]
+    assert one["mode"] == "inference" and float(one["compiled s"]) > 0 and float(one["eager s"]) > 0
+    assert float(one["dense s"]) > 0 and set(one["raw"]) == {"eager", "compiled", "dense"}
+    assert two["dense s"] == "-" and set(two["raw"]) == {"eager", "compiled"}
+
+
+def test_parts_benchmark_prints_floors_and_writes_a_result_file(tmp_path):
+    """``benchmark ep2t --parts`` at a tiny size: every part timed in both modes, a FLOP floor
+    for the matmul parts and none for the searches, the whole model's row last."""
+    import json
+
+    out = tmp_path / "parts.json"
+    r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "ep2t", "--parts", "--centres", "4", "4", "2", "--k", "8",
+                        "--points", "512", "--repeats", "1", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {row["part"]: row for row in json.loads(out.read_text())["rows"]}
+    assert list(rows)[-1] == "whole model (one call)" and len(rows) == 7
+    assert rows["LA kNN (3 metrics)"]["floor ms"] == "-" and float(rows["STA (5 attentions)"]["train floor ms"]) >= 0
+    for row in rows.values():
+        assert float(row["inference ms"]) > 0 and float(row["train ms"]) > 0
