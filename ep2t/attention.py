@@ -66,7 +66,7 @@ class OffsetAttention(nn.Module):
 
     Args:
         channels: ``C``; qk_ratio: ``C / d`` of the shared query/key projection (PCT: 4).
-        impl: ``"fast"`` (chunked two-pass) or ``"dense"`` (reference); can be overridden
+        impl: ``"fast"`` (chunked, :mod:`ep2t.attention_fast`) or ``"dense"`` (reference); can be overridden
             per call. chunk: positions per chunk of the fast path.
     """
 

@@ -151,14 +151,15 @@ class EP2TConfig:
 
         Cost against :meth:`paper` on 2 CPU threads, B = 1, 256x256, eager (``python -m
         tasks.benchmark ep2t --compile`` in the repository measures both presets, eager and
-        compiled, one process per configuration; its figures vary about 1.5x between runs):
+        compiled, one process per configuration; ``--parts`` splits the cost by part; the
+        figures vary about 1.5x between runs on a shared machine):
 
-        ===========================  ===============  ===============  ====================
-        preset                       inference        train step       peak memory, train
-        ===========================  ===============  ===============  ====================
-        ``paper()``, 8192 events     about 0.6-1.7 s  about 1.5-4 s    about +0.45 GB
-        ``fast()``, 2048 events      about 0.1-0.2 s  about 0.2-0.3 s  about +0.16 GB
-        ===========================  ===============  ===============  ====================
+        ===========================  =================  =================  ====================
+        preset                       inference          train step         peak memory, train
+        ===========================  =================  =================  ====================
+        ``paper()``, 8192 events     about 0.8-1.2 s    about 2.3-3.6 s    about +0.4 GB
+        ``fast()``, 2048 events      about 0.1-0.2 s    about 0.15-0.3 s   about +0.15 GB
+        ===========================  =================  =================  ====================
         """
         return cls(**{"centres": (10, 10, 3), "k": 16, **overrides})
 

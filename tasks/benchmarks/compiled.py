@@ -131,7 +131,7 @@ def bench_compile(args: argparse.Namespace) -> List[Dict[str, object]]:
     if args.json:
         import ep2t
 
-        doc = {"command": "python -m tasks.benchmark ep2t --compile " + " ".join(sys.argv[3:]), **provenance(args.device),
+        doc = {"command": "python -m tasks.benchmark " + " ".join(sys.argv[1:]), **provenance(args.device),
                "ep2t": ep2t.__version__, "data": "moving edges, 20000-event window, seed 0; B copies of it",
                "rows": [{**{k: v for k, v in r.items() if k != "_raw"}, "raw": r["_raw"]} for r in rows]}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

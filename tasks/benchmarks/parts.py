@@ -163,7 +163,7 @@ def bench_parts(args: argparse.Namespace) -> List[Dict[str, object]]:
         import ep2t
         from tasks.benchmarks.results import provenance
 
-        doc = {"command": "python -m tasks.benchmark ep2t " + " ".join(sys.argv[3:]), **provenance("cpu"), "ep2t": ep2t.__version__,
+        doc = {"command": "python -m tasks.benchmark " + " ".join(sys.argv[1:]), **provenance("cpu"), "ep2t": ep2t.__version__,
                "data": f"moving edges, 20000-event window, seed 0; B = {b}", "gemm_gflops": round(rate * 2 / 1e9, 1),
                "rows": rows}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

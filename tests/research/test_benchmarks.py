@@ -136,6 +136,7 @@ def test_compile_benchmark_writes_a_result_file(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(out.read_text())
+    assert rec["command"].startswith("python -m tasks.benchmark ep2t --compile --presets tiny ")
     assert rec["ep2t_digest"] == ep2t_digest() and [row["B"] for row in rec["rows"]] == [1, 2]
     one, two = rec["rows"]
     assert one["mode"] == "inference" and float(one["compiled s"]) > 0 and float(one["eager s"]) > 0
@@ -152,7 +153,9 @@ def test_parts_benchmark_prints_floors_and_writes_a_result_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "ep2t", "--parts", "--centres", "4", "4", "2", "--k", "8",
                         "--points", "512", "--repeats", "1", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    rows = {row["part"]: row for row in json.loads(out.read_text())["rows"]}
+    rec = json.loads(out.read_text())
+    assert rec["command"].startswith("python -m tasks.benchmark ep2t --parts ")
+    rows = {row["part"]: row for row in rec["rows"]}
     assert list(rows)[-1] == "whole model (one call)" and len(rows) == 7
     assert rows["LA kNN (3 metrics)"]["floor ms"] == "-" and float(rows["STA (5 attentions)"]["train floor ms"]) >= 0
     for row in rows.values():
