@@ -6,7 +6,9 @@ kernels by other rules can break that again. To find the operation responsible, 
 quick profile: forward, LCD loss, backward, one Adam update) on inputs drawn from integers only
 (``numpy.random.default_rng``'s integers, scaled: no transcendental function, so they are the
 same bits everywhere) and records every ATen operation the step dispatches, with a SHA-1 of
-each output tensor.
+each output tensor. Allocations (``empty`` and the like) and views of them while the allocated
+tensor lives (a slice about to be written) hold whatever the memory held: they are recorded as
+``uninitialised``, and the operations that write and read them are hashed.
 
 Two machines' traces (``--out``) compared with ``--compare`` name the first operation whose
 output differs. Every earlier output (and every parameter, hashed first) was equal, so that
@@ -34,6 +36,7 @@ import json
 import os
 import platform
 import sys
+import weakref
 from typing import Dict, List, Optional
 
 import numpy as np
@@ -128,19 +131,38 @@ class _Recorder(TorchDispatchMode):
     def __init__(self) -> None:
         super().__init__()
         self.records: List[Dict] = []
+        # storages of live allocations (data pointer -> the allocated tensor, weakly)
+        self.allocated: Dict[int, "weakref.ref"] = {}
+
+    def _of_allocation(self, t: torch.Tensor) -> bool:
+        ref = self.allocated.get(t.untyped_storage().data_ptr())
+        return ref is not None and ref() is not None
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
         leaves = [t for t in tree_leaves(out) if isinstance(t, torch.Tensor)]
         if leaves:
             name = func.overloadpacket.__name__
-            # an allocation's values are whatever the memory held: recorded, not hashed
+            # an allocation's values are whatever the memory held: recorded, not hashed; so is a
+            # view of one (a slice about to be written: ``out[:, s:e] = ...``) while the
+            # allocated tensor lives; the operations that write and read it are hashed
             uninitialised = name in _ALLOCATIONS
+            if uninitialised:
+                for t in leaves:
+                    self.allocated[t.untyped_storage().data_ptr()] = weakref.ref(t)
+            view = _is_view(func)
             self.records.append({"op": name + "." + func._overloadname,
                                  "shapes": [list(t.shape) for t in leaves], "dtype": str(leaves[0].dtype),
-                                 "digests": ["uninitialised" if uninitialised else tensor_digest(t) for t in leaves],
+                                 "digests": ["uninitialised" if uninitialised or (view and self._of_allocation(t)) else tensor_digest(t)
+                                             for t in leaves],
                                  "site": _call_site()})
         return out
+
+
+def _is_view(func) -> bool:
+    """The operation returns aliases of its inputs without writing them (slice, view, ...)."""
+    rets = func._schema.returns
+    return bool(rets) and all(r.alias_info is not None and not r.alias_info.is_write for r in rets)
 
 
 def _inputs(batch: int, events: int, size: int, points: int, seed: int = 0) -> Dict:
