@@ -145,13 +145,12 @@ def bench_ep2t(args: argparse.Namespace) -> List[Dict[str, object]]:
     for kind in args.kinds:
         b = window_batch(kind, 20_000, args.points, 256)
         t_f, m_f = measure(b, "fast", args.repeats)
-        if args.skip_dense:
-            t_d = m_d = float("nan")
-        else:
+        row = {"events": kind, "fast ms": f"{t_f * 1e3:.0f}", "fast MB": f"{m_f / 2**20:.0f}"}
+        if not args.skip_dense:
             t_d, m_d = measure(b, "dense", args.dense_repeats)
-        rows.append({"events": kind, "fast ms": f"{t_f * 1e3:.0f}", "fast MB": f"{m_f / 2**20:.0f}",
-                     "dense ms": f"{t_d * 1e3:.0f}", "dense MB": f"{m_d / 2**20:.0f}",
-                     "speed-up": f"{t_d / t_f:.1f}x", "memory ratio": f"{m_d / max(m_f, 1):.1f}x"})
+            row.update({"dense ms": f"{t_d * 1e3:.0f}", "dense MB": f"{m_d / 2**20:.0f}",
+                        "speed-up": f"{t_d / t_f:.1f}x", "memory ratio": f"{m_d / max(m_f, 1):.1f}x"})
+        rows.append(row)
     print(format_table(rows, list(rows[0].keys())))
 
     scale: List[Dict[str, object]] = []

@@ -6,6 +6,7 @@ import torch
 
 from ep2t.attention import STA, OffsetAttention, _attend_dense, offset_attention_weights
 from ep2t.attention_fast import attend_fast as _attend_fast
+from ep2t.attention_fast import attend_lean
 
 
 @pytest.mark.parametrize("m, chunk", [(37, 8), (64, 64), (50, 128)])
@@ -61,9 +62,6 @@ def test_keys_every_query_ignores_are_recomputed_in_log_space(dtype, masked):
     gradients) and the lean backward agree with the dense reference evaluated in float64 on
     the same inputs, as closely as the dense reference itself does in the tested dtype
     plus the rounding of scores of that size (an ulp of 4e-6 at 60 in float32)."""
-    from ep2t.attention_fast import attend_fast as fast_with_normalisers
-    from ep2t.attention_fast import attend_lean
-
     g = torch.Generator().manual_seed(3)
     m = 11
     q = torch.randn(2, 3, m, generator=g, dtype=torch.float64)
@@ -78,7 +76,7 @@ def test_keys_every_query_ignores_are_recomputed_in_log_space(dtype, masked):
         mask = torch.ones(2, m, dtype=torch.bool)
         mask[1, -3:] = False
     with torch.no_grad():
-        assert fast_with_normalisers(q.to(dtype), k.to(dtype), v.to(dtype), None, 4, normalisers=True)[2] is not None
+        assert _attend_fast(q.to(dtype), k.to(dtype), v.to(dtype), None, 4, normalisers=True)[2] is not None
 
     def run(fn, dt):
         x = [t.to(dt).requires_grad_() for t in (q, k, v)]
