@@ -31,7 +31,7 @@ def world_row(seed: int, prof, work: Path) -> Dict[str, object]:
     from tasks.experiments.worlds import build_kwargs, prepare_world
 
     t0 = time.perf_counter()
-    world = prepare_world(prof.name, seed, work, prof.seconds, build_kwargs(prof), prof.world_bounds)
+    world = prepare_world(prof.world_name, seed, work, prof.seconds, build_kwargs(prof), prof.world_bounds)
     items = {s: ds.all_items() for s, ds in ((s, E2PDataset(world.cache / f"{s}.h5")) for s in ["train", *world.checks])}
     trained_on = training_subset(items["train"], prof)
     inside_fraction, pitches, calib = pose_stage_context(items["train"], trained_on, prof, items.get("val"))
@@ -85,6 +85,6 @@ def bench_worlds(args: argparse.Namespace) -> List[Dict[str, object]]:
 def add_parser(sub) -> None:
     p = sub.add_parser("worlds", help="synthetic registration worlds over seeds: queries, oracle, random floor, GT-label ceiling")
     p.add_argument("--seeds", default="0-9", help="world seeds: 0-9, 0,3,5 or 0-2,7")
-    p.add_argument("--profile", choices=["quick", "paper"], default="quick")
+    p.add_argument("--profile", choices=["quick", "paper"], default="quick")  # "large" reads quick's worlds
     p.add_argument("--work", default="runs/registration", help="where worlds are generated and reused (registration's --work)")
     p.set_defaults(fn=bench_worlds)

@@ -4,11 +4,13 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
 
 * ``e2p``: one room; ``indoor_flying1..4`` (normal, 10 s each, as MVSEC's E2P split:
   train 1-3, test 4), ``indoor_flying4_challenging`` (same layout with HDR emitters,
-  fast motion, low light) and ``indoor_flying5`` (normal: the validation flight, which
-  MVSEC lacks, for model selection and calibration); MVSEC HDF5 layout + calibration, the dense map (``.pcd``),
-  and ``vector/``: the first sequence in the VECtor layout. The world's contrast threshold
-  is set by a pilot along the base path (``tasks.synthetic.world.EventRate``), so that every
-  world gives a comparable number of events per flight; the manifest's ``event_rate`` says how.
+  fast motion, low light), ``indoor_flying5`` (normal: the validation flight, which
+  MVSEC lacks, for model selection and calibration) and ``indoor_flying6`` /
+  ``indoor_flying6_challenging`` (a second test flight per condition, along its own path);
+  MVSEC HDF5 layout + calibration, the dense map (``.pcd``), and ``vector/``: the first
+  sequence in the VECtor layout. The world's contrast threshold is set by a pilot along the
+  base path (``tasks.synthetic.world.EventRate``), so that every world gives a comparable
+  number of events per flight; the manifest's ``event_rate`` says how.
 * ``flow``: three MVSEC-layout sequences with GT flow (``flow_train``, ``flow_val`` for
   model selection, ``flow_test``), 5 s.
 * ``recon``: six ECD-layout sequence folders, 5 s, in a room textured almost everywhere
@@ -111,6 +113,9 @@ def sequence_plan(preset: str, seed: int, attempt: int = 0) -> List[Tuple[str, s
         names.append(("indoor_flying4_challenging", "challenging", paths * 10 + 4))
         # the validation flight last, from a seed of its own: flights 1-4 stay those of earlier versions
         names.append(("indoor_flying5", "normal", paths * 10 + 5))
+        # a second test flight per condition (a test set of two flights, not one, for power),
+        # after the others: flights 1-5 stay those of earlier versions
+        names += [("indoor_flying6", "normal", paths * 10 + 6), ("indoor_flying6_challenging", "challenging", paths * 10 + 6)]
         return names
     if preset == "flow":
         return [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3)]

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from tasks.experiments.worlds import WorldBounds, prepare_world, world_problems
+from tasks.experiments.worlds import WORLD_VERSION, WorldBounds, prepare_world, world_problems
 
 TINY_BUILD = dict(fen=400, n_points=64, crop=32, scene_points=128, train_stride=200, strides={"test": 200, "test_challenging": 200})
 
@@ -34,8 +34,8 @@ def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_the
     with pytest.raises(SystemExit, match=r"(?s)attempt 0: test: \d+ queries < 1000000.*attempt 1:"):
         prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=10 ** 6), max_attempts=2, tiny=True, log=logs.append)
     assert any("redrawing its paths as attempt 1" in m for m in logs)
-    a0 = json.loads((tmp_path / "data_tiny_seed0_v7" / "raw" / "manifest.json").read_text())
-    a1 = json.loads((tmp_path / "data_tiny_seed0_v7_redraw1" / "raw" / "manifest.json").read_text())
+    a0 = json.loads((tmp_path / f"data_tiny_seed0_{WORLD_VERSION}" / "raw" / "manifest.json").read_text())
+    a1 = json.loads((tmp_path / f"data_tiny_seed0_{WORLD_VERSION}_redraw1" / "raw" / "manifest.json").read_text())
     assert a1["attempt"] == 1 and a0["attempt"] == 0
     assert a0["sequences"]["indoor_flying4"]["events_sha1"] != a1["sequences"]["indoor_flying4"]["events_sha1"]  # another path
     # no generation allowed: reading a world that does not exist is a clear error

@@ -2,8 +2,9 @@
 
 The quick profile (the README's main job) runs end to end on a 2-core CPU:
 
-1. synthetic E2P data (four short flights revisiting one base path in one room, train 1-3 /
-   test 4, plus a challenging version of 4 and a validation flight), generated once, checked to be a fair benchmark
+1. synthetic E2P data (short flights revisiting one base path in one room: train 1-3, test 4
+   and 6, challenging versions of 4 and 6, and a validation flight 5), generated once, checked
+   to be a fair benchmark
    (test queries, retrieval oracle: :mod:`tasks.experiments.worlds`, redrawn if not) and reused
    (``runs/registration/data_*``);
 2. E2P caches (FEN windows, crops, frames, frustum points) via ``tasks.data.e2p``;

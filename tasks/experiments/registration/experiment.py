@@ -91,7 +91,7 @@ class RegistrationExperiment(Experiment):
         else:  # a synthetic world, checked to be a well-posed benchmark (redrawn if not); rank 0 generates it
             if not dist.main:
                 dist.barrier()
-            world = prepare_world(prof.name, args.seed, Path(args.work), prof.seconds, build_kwargs(prof), prof.world_bounds,
+            world = prepare_world(prof.world_name, args.seed, Path(args.work), prof.seconds, build_kwargs(prof), prof.world_bounds,
                                   generate=dist.main and not worker)
             if dist.main:
                 dist.barrier()  # the data is ready for the other ranks

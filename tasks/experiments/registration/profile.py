@@ -1,5 +1,5 @@
-"""The registration profiles (quick: the README's main job on a 2-core CPU; paper: the paper's
-sizes) and the representations the tables compare."""
+"""The registration profiles (quick: the README's main job on a 2-core CPU; large: quick with
+EP2T at a real size; paper: the paper's sizes) and the representations the tables compare."""
 from __future__ import annotations
 
 import dataclasses
@@ -14,6 +14,7 @@ REPRESENTATIONS = ("gray", "estat", "ep2t", "ep2t_wo_tr")
 ABLATIONS = ("ep2t", "ep2t_nosep", "ep2t_nosta", "ep2t_nolafp", "ep2t_none")
 ABLATION_FLAGS = {"ep2t": {}, "ep2t_nosep": {"sta_separation": False}, "ep2t_nosta": {"use_sta": False},
                   "ep2t_nolafp": {"use_la_fp": False}, "ep2t_none": {"use_sta": False, "use_la_fp": False}}
+PROFILES = ("quick", "large", "paper")
 DEEPI2P_REPS = ("gray", "estat", "ep2t")  # grid representations (DeepI2P needs an image-like input)
 FRAMEWORKS = ("lcd", "deepi2p")
 # What `python -m tasks registration` trains unless --frameworks says otherwise: LCD's rows only.
@@ -91,6 +92,9 @@ class Profile:
     refractory: float = 1e-3
     # a synthetic world is accepted only when every test split has this many queries and retrieval oracle (tasks.experiments.worlds)
     world_bounds: WorldBounds = dataclasses.field(default_factory=WorldBounds)
+    # the profile whose synthetic world (flights and E2P build) this one reads, when its data
+    # settings are that profile's ("" = its own): "large" trains on the quick profile's data
+    world: str = ""
 
     def __post_init__(self) -> None:
         if self.mining not in ("all", "hardest"):
@@ -110,6 +114,11 @@ class Profile:
             raise ValueError(f"grid={self.grid} must be 0 (the crop's size) or a positive multiple of 16 (PatchNet's strides)")
 
     @property
+    def world_name(self) -> str:
+        """The name of the synthetic world's folder (``data_<world_name>_seed<s>_...``)."""
+        return self.world or self.name
+
+    @property
     def focal_alpha(self):
         """``deepi2p_alpha`` as :func:`adapters.deepi2p.network.deepi2p_loss` takes it (``None``: balanced)."""
         return None if self.deepi2p_alpha == "balanced" else float(self.deepi2p_alpha)
@@ -122,16 +131,21 @@ class Profile:
             # DeepI2P: 15 epochs (300 steps); at 100 the classifier had not learnt the heading yet
             return Profile("quick", 3.0, 20000, 512, 1024, (8, 8, 3), 16, 12, 8, 1e-3, 64, max_train=160, grid=64, deepi2p_ep2t="lcd",
                            deepi2p_epochs=15)
+        if name == "large":
+            # EP2T at a real size (16x16x4 centres, K = 32, 4096 of a window's 20000 events; the
+            # paper's 30x30x5 / 64 / 8192) on the quick profile's data and schedule: the same
+            # world, every other row as in quick. An EP2T step costs about 8x quick's on 2 cores
+            return dataclasses.replace(Profile.get("quick"), name="large", ep2t_points=4096, centres=(16, 16, 4), k=32, world="quick")
         if name == "paper":
             return Profile("paper", 10.0, 20000, 4096, 8192, (30, 30, 5), 64, 50, 8, 1e-3, 64, deepi2p_epochs=50, solver_yaw=144,
                            solver_starts=8, solver_iterations=30, val_every=5)
-        raise ValueError(f"profile {name!r} must be 'quick' or 'paper'")
+        raise ValueError(f"profile {name!r} must be one of {PROFILES}")
 
 
 def with_overrides(prof: Profile, over: dict, source: str = "--config") -> Profile:
     """``prof`` with the fields of ``over`` replaced (JSON lists become tuples); an unknown or
     nested field is refused, naming the known ones."""
-    known = {f.name for f in dataclasses.fields(prof)} - {"name", "world_bounds"}
+    known = {f.name for f in dataclasses.fields(prof)} - {"name", "world_bounds", "world"}
     bad = sorted(set(over) - known)
     if bad:
         raise SystemExit(f"{source}: unknown keys {bad}; known: {sorted(known)} (world bounds: --min-queries, --min-oracle)")

@@ -10,7 +10,7 @@ from tasks.core.argtypes import fraction, nonnegative_int, positive_int
 from tasks.core.experiment import run as run_experiment
 from tasks.runtime.parallel import auto_workers
 from tasks.experiments.registration.experiment import RegistrationExperiment
-from tasks.experiments.registration.profile import DEFAULT_FRAMEWORKS, DEFAULT_REPS, REPRESENTATIONS
+from tasks.experiments.registration.profile import DEFAULT_FRAMEWORKS, DEFAULT_REPS, PROFILES, REPRESENTATIONS
 from tasks.experiments.registration.seeds import run_seeds
 
 
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> Dict:
 
 def add_parser(sub) -> None:
     p = sub.add_parser("registration", help="E2P registration benchmark (LCD; synthetic data by default)")
-    p.add_argument("--profile", choices=["quick", "paper"], default="quick")
+    p.add_argument("--profile", choices=PROFILES, default="quick")
     p.add_argument("--data", default=None, help="an E2P cache folder (train.h5, test.h5[, test_challenging.h5]) instead of synthetic data")
     p.add_argument("--out", default=None)
     p.add_argument("--work", default="runs/registration", help="where synthetic data is generated and reused")

@@ -69,7 +69,7 @@ def tune_scene_radius(radii: List[float], world_seed: int, work: Path, out: Path
 
     prof = Profile.get(profile)
     kw = build_kwargs(prof)
-    world = prepare_world(prof.name, world_seed, Path(work), prof.seconds, kw, prof.world_bounds)
+    world = prepare_world(prof.world_name, world_seed, Path(work), prof.seconds, kw, prof.world_bounds)
     (name,) = SPLITS["val"]
     seq = MVSECSequence(world.raw / f"{name}_data.hdf5")
     if prof.refractory > 0:
