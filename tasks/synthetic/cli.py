@@ -307,7 +307,9 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
         with progress(n_cls * per, "N-Caltech101-like", unit="sample") as bar:
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
         info["ncaltech101_frame"] = list(size)  # the largest frame (W, H); the files do not store it
-        tr, te = (4, 1) if tiny else (100, 100)  # per class; 10 % of train is the validation split
+        # per class; 10 % of train is the validation split. 200 test samples per class (400 in
+        # all): accuracy moves in steps of 0.0025, finer than the paper's +3.4 % on N-Cars
+        tr, te = (4, 1) if tiny else (100, 200)
         with progress(2 * (tr + te), "N-Cars-like", unit="sample") as bar:
             info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
         _recognition_figure(out)

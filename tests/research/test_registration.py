@@ -306,6 +306,27 @@ def test_paper_profile_builds_paper_sized_models():
         Profile.get("huge")
 
 
+def test_large_profile_is_quick_with_a_real_size_ep2t_on_quicks_world():
+    """``--profile large``: EP2T at >= 16x16x4 centres, K >= 32, >= 4096 events per window;
+    every other field, the world (its folder) and the E2P build are the quick profile's, and
+    ``--config`` cannot point it at another world."""
+    import dataclasses
+
+    from tasks.experiments.registration import LCDModel, Profile
+    from tasks.experiments.registration.profile import PROFILES, with_overrides
+    from tasks.experiments.worlds import build_kwargs
+
+    quick, large = Profile.get("quick"), Profile.get("large")
+    assert "large" in PROFILES and large.centres == (16, 16, 4) and large.k == 32 and large.ep2t_points == 4096
+    assert large.world_name == quick.world_name == "quick" and build_kwargs(large) == build_kwargs(quick)
+    same = dataclasses.replace(large, name="quick", world="", centres=quick.centres, k=quick.k, ep2t_points=quick.ep2t_points)
+    assert same == quick
+    ep2t = LCDModel("ep2t", large).ep2t
+    assert ep2t.config.centres == (16, 16, 4) and ep2t.config.k == 32
+    with pytest.raises(SystemExit, match="unknown keys"):
+        with_overrides(large, {"world": "paper"})
+
+
 def test_deepi2p_profile_fields_reach_the_network_and_are_checked():
     """``deepi2p_fusion``, ``deepi2p_point_features`` and ``deepi2p_alpha`` (``--config``)
     build the network and loss they name; a bad value is refused with the field's name."""

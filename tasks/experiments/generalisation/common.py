@@ -155,8 +155,9 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     # recognition v2: classes distinguishable under the augmentations; v3: the manifest records the
     # N-Caltech101-like frame size (for the ceiling oracle); v4: cluttered N-Cars-like scenes with
     # shot noise and a larger test split; flow v2, recon v4: a validation sequence; flow v3,
-    # recon v5: every path retimed to one image speed (``tasks.synthetic.world.ImageSpeed``)
-    version = {"flow": 3, "recon": 5, "recognition": 4}.get(preset, 1)
+    # recon v5: every path retimed to one image speed (``tasks.synthetic.world.ImageSpeed``);
+    # recognition v5: 400 N-Cars-like test samples (was 200; the training samples unchanged)
+    version = {"flow": 3, "recon": 5, "recognition": 5}.get(preset, 1)
     root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v{version}"
     if not (root / "manifest.json").exists():
         if int(os.environ.get("RANK", "0")) == 0:
