@@ -5,7 +5,7 @@ Why: numpy and torch choose their elementwise and BLAS kernels at run time from 
 On an AVX-512 machine numpy's float64 ``log``/``sin``/``cos`` run AVX-512 loops and torch's
 vectorised ``sin``/``tanh`` split their work into 16-lane blocks instead of 8, so some
 values come out one bit off the AVX2 machine's. The event simulator turns such a bit into
-different events: world 0's six E2P flights, generated from the same code and seed, had the
+different events: world 0's six E2P flights (data v7), generated from the same code and seed, had the
 same event counts but a different SHA-1 for every flight on an AVX-512 machine (data
 fingerprint ``9fe79b68c8cc``) than on AVX2 machines (``27002c059176``). Capping both
 libraries at AVX2 (:data:`PINNED_ENV`) on the AVX-512 machine reproduced ``27002c059176``.

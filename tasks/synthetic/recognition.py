@@ -138,6 +138,12 @@ def write_ncaltech_like(out: Path, n_classes: int, per_class: int, seed: int, si
 NCARS_SIZE = (120, 100)  # (W, H)
 NCARS_NOISE_HZ = 2.0  # shot noise, events per pixel per second (both polarities)
 CLUTTER = SHAPES + ["box", "disc"]  # "box" and "disc" are car parts without the car
+# the ranges the N-Cars-like generator draws from (the ceiling oracle knows them)
+EGO_SPEED = (30.0, 200.0)  # px/s sideways, either direction
+EGO_VERTICAL = 20.0  # px/s up or down, at most
+CAR_CENTRE = ((0.15, 0.85), (0.4, 0.7))  # of the width, of the height
+CAR_LENGTH = (0.35, 0.75)  # of the width
+CAR_HEIGHT = (0.3, 0.45)  # the body's height over half its length
 
 
 def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed: int, progress=None) -> Dict[str, int]:
@@ -155,7 +161,7 @@ def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed:
         for cls in ("cars", "background"):
             for i in range(n):
                 f = street_scene(rng, w, h, with_car=cls == "cars")
-                vel = (rng.uniform(30, 200) * rng.choice([-1, 1]), rng.uniform(-20, 20))
+                vel = (rng.uniform(*EGO_SPEED) * rng.choice([-1, 1]), rng.uniform(-EGO_VERTICAL, EGO_VERTICAL))
                 ev = moving_sample(f, w, h, vel, cfg, seed * 7919 + k)
                 k += 1
                 write_ncars_dat(out / split / cls / f"obj_{i:05d}_td.dat", ev["x"], ev["y"],
@@ -212,15 +218,18 @@ def _clutter(rng: np.random.Generator, w: int, h: int, kind: str, base: float) -
 def _car(rng: np.random.Generator, w: int, h: int, base: float) -> Layer:
     """A side-view car (body, cabin, two wheels), 0.35-0.75 of the view long, its centre
     anywhere from 0.15 to 0.85 of the width (so long cars leave the frame), facing left or right."""
-    cx, cy = rng.uniform(0.15, 0.85) * w, rng.uniform(0.4, 0.7) * h
-    L = rng.uniform(0.35, 0.75) * w
-    H = L * rng.uniform(0.3, 0.45) * 0.5  # body height
+    cx, cy = rng.uniform(*CAR_CENTRE[0]) * w, rng.uniform(*CAR_CENTRE[1]) * h
+    L = rng.uniform(*CAR_LENGTH) * w
+    H = L * rng.uniform(*CAR_HEIGHT) * 0.5  # body height
     face = rng.choice([-1, 1])  # which side the cabin leans to
+    return (lambda x, y: _soft(car_sdf(x, y, cx, cy, L, H, face))), _level(rng, base)
 
-    def alpha(x, y):
-        body = np.maximum(np.abs(x - cx) - L / 2, np.abs(y - cy) - H / 2)
-        cabin = np.maximum(np.abs(x - cx + face * L * 0.05) - L * 0.25, np.abs(y - (cy - H * 0.9)) - H * 0.45)
-        wheels = np.minimum(np.hypot(x - (cx - L * 0.3), y - (cy + H / 2)), np.hypot(x - (cx + L * 0.3), y - (cy + H / 2))) - H * 0.4
-        return _soft(np.minimum(np.minimum(body, cabin), wheels))
 
-    return alpha, _level(rng, base)
+def car_sdf(x: np.ndarray, y: np.ndarray, cx: float, cy: float, L: float, H: float, face: float) -> np.ndarray:
+    """Signed distance (pixels, negative inside) of the N-Cars-like side-view car: a body
+    ``L`` long and ``H`` high centred at ``(cx, cy)``, a cabin leaning to ``face`` (+-1) and
+    two wheels at the body's lower edge."""
+    body = np.maximum(np.abs(x - cx) - L / 2, np.abs(y - cy) - H / 2)
+    cabin = np.maximum(np.abs(x - cx + face * L * 0.05) - L * 0.25, np.abs(y - (cy - H * 0.9)) - H * 0.45)
+    wheels = np.minimum(np.hypot(x - (cx - L * 0.3), y - (cy + H / 2)), np.hypot(x - (cx + L * 0.3), y - (cy + H / 2))) - H * 0.4
+    return np.minimum(np.minimum(body, cabin), wheels)

@@ -6,8 +6,10 @@ Data: N-Caltech101 (``.bin`` files, one folder per class) or N-Cars (``.dat``,
 default writes both layouts (``tasks.synthetic`` ``recognition`` preset). Model selection:
 the epoch with the best validation accuracy (never the test split) is kept in
 ``best.pt`` and evaluated on test. References: chance (1 / classes), the majority class and,
-on the synthetic N-Caltech101-like set, the accuracy ceiling estimated by an oracle that knows
-its shapes (:mod:`tasks.experiments.generalisation.recognition_ceiling`; "not measured" elsewhere).
+on the synthetic sets, the accuracy ceiling estimated by an oracle that knows the generator:
+its shapes on the N-Caltech101-like set (:mod:`tasks.experiments.generalisation.recognition_ceiling`),
+the car and the ego-motion on the N-Cars-like set
+(:mod:`tasks.experiments.generalisation.ncars_ceiling`); "not measured" on real data.
 Figure: the test confusion matrix.
 """
 from __future__ import annotations
@@ -31,6 +33,7 @@ from tasks.eval.metrics import top1_correct
 from tasks.eval.figures import confusion_figure
 from tasks.eval.gates import recognition_gate
 from tasks.experiments.generalisation import common
+from tasks.experiments.generalisation import ncars_ceiling
 from tasks.experiments.generalisation.recognition_ceiling import oracle_accuracy
 from tasks.experiments.generalisation.runner import PairExperiment, Training, run_pair
 from tasks.experiments.generalisation.seeds import run_seeds
@@ -128,17 +131,20 @@ class RecognitionExperiment(PairExperiment):
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
         self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}
         self.classes = self.splits["train"].base.classes
-        # the synthetic N-Caltech101-like set's accuracy ceiling, estimated by an oracle that knows
-        # its shapes (a reference like chance: it reads the test samples but chooses nothing)
-        self.ceiling = None
+        # a synthetic set's accuracy ceiling, estimated by an oracle that knows its generator (a
+        # reference like chance: it reads the test samples but chooses nothing), and the same
+        # oracle on the validation split for the baseline gate
+        self.ceiling = self.val_ceiling = None
         if args.data is None and args.dataset == "ncaltech101":
             frame = json.loads((root / "manifest.json").read_text())["ncaltech101_frame"]
             self.ceiling = oracle_accuracy(self.splits["test"].base, tuple(frame),
                                            data / f"ceiling_test_split{args.world_seed}.json")["accuracy"]
-        self.val_ceiling = None  # the same oracle on the validation split, for the baseline gate
-        if self.ceiling is not None:
             self.val_ceiling = oracle_accuracy(self.splits["val"].base, tuple(frame),
                                                data / f"ceiling_val_split{args.world_seed}.json")["accuracy"]
+        elif args.data is None:  # N-Cars-like: its one threshold is fitted on the training split
+            acc = ncars_ceiling.oracle_accuracy(self.splits["train"].base, {s: self.splits[s].base for s in ("val", "test")},
+                                                data, args.world_seed)
+            self.ceiling, self.val_ceiling = acc["test"]["accuracy"], acc["val"]["accuracy"]
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         tr = self.splits["train"]
@@ -183,7 +189,7 @@ class RecognitionExperiment(PairExperiment):
         r0 = next(iter(results.values()))["test"]
         return [{"experiment": "recognition", "dataset": self.args.dataset, "model": "est", "metric": "top-1 accuracy",
                  "reference": f"chance {r0['chance']:.3f} / majority {r0['majority']:.3f} / ceiling "
-                              + (f"{r0['ceiling_oracle']:.3f} (shape oracle)" if r0.get("ceiling_oracle") is not None else "not measured"),
+                              + (f"{r0['ceiling_oracle']:.3f} (oracle)" if r0.get("ceiling_oracle") is not None else "not measured"),
                  **{v: r["test"]["accuracy"] for v, r in results.items()},
                  "key": "test/accuracy", "higher": True}]
 

@@ -67,7 +67,7 @@ def event_image(x: np.ndarray, y: np.ndarray, width: int, height: int) -> np.nda
     return _blur(np.sqrt(img), BLUR)
 
 
-class _Matcher:
+class Matcher:
     """Normalised cross-correlation of one event image with square templates of one size ``S``
     (zero padding, no wrap-around), read at the admissible template centres only."""
 
@@ -87,11 +87,15 @@ class _Matcher:
         """``out[dy, dx] = sum_yx a[y + dy, x + dx] b[y, x]`` at the admissible shifts."""
         return np.fft.irfft2(A * np.conj(B), self.shape)[np.ix_(self.rows, self.cols)]
 
-    def best(self, tmpl: np.ndarray) -> float:
-        """Max NCC of ``tmpl`` over the admissible centres."""
+    def ncc(self, tmpl: np.ndarray) -> np.ndarray:
+        """NCC of ``tmpl`` at every admissible centre."""
         t0 = tmpl - tmpl.mean()  # zero mean: the window's mean drops out of the numerator
         num = self._corr(self.F, np.fft.rfft2(t0, self.shape))
-        return float((num / (self.spread * max(np.linalg.norm(t0), 1e-12))).max())
+        return num / (self.spread * max(np.linalg.norm(t0), 1e-12))
+
+    def best(self, tmpl: np.ndarray) -> float:
+        """Max NCC of ``tmpl`` over the admissible centres."""
+        return float(self.ncc(tmpl).max())
 
 
 def scales_px(sensor: Tuple[int, int]) -> np.ndarray:
@@ -112,7 +116,7 @@ def classify(x: np.ndarray, y: np.ndarray, sensor: Tuple[int, int], classes: Lis
         for ci, name in enumerate(classes):
             for a in ANGLES:
                 t = edge_template(name, s, a)
-                m = m or _Matcher(img, t.shape[0], lo, hi)  # every template of this scale has the same size
+                m = m or Matcher(img, t.shape[0], lo, hi)  # every template of this scale has the same size
                 scores[ci] = max(scores[ci], m.best(t))
     return int(np.argmax(scores))
 
