@@ -12,10 +12,17 @@ from typing import Tuple
 import torch
 from torch import Tensor
 
-__all__ = ["SENTINEL", "LOW32", "weighted_sq_dist", "weighted_sq_dist_", "sq_dist", "pack_keys", "unpack_keys", "finish_knn"]
+__all__ = ["KNN_IMPLS", "check_impl", "SENTINEL", "LOW32", "weighted_sq_dist", "weighted_sq_dist_", "sq_dist", "pack_keys", "unpack_keys", "finish_knn"]
 
+KNN_IMPLS = ("fast", "dense")  # every search's implementations: the fast path and its dense reference
 SENTINEL = torch.iinfo(torch.int64).max  # "no candidate": larger than every real key
 LOW32 = (1 << 32) - 1
+
+
+def check_impl(impl: str) -> None:
+    """Refuse an unknown search implementation, naming the known ones."""
+    if impl not in KNN_IMPLS:
+        raise ValueError(f"impl={impl!r} must be one of {KNN_IMPLS}")
 
 
 def weighted_sq_dist(a: Tensor, b: Tensor, w_space: float, w_time: float) -> Tensor:

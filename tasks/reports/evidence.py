@@ -80,8 +80,10 @@ def _commit() -> str:
         return "unknown"
 
 
-def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, world_seed: Optional[int] = None) -> Path:
-    """Write ``results/evidence/<name>.json.gz`` from the ``--seeds`` run in ``run_dir``."""
+def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, world_seed: Optional[int] = None,
+         wall_s: Optional[float] = None, notes: str = "") -> Path:
+    """Write ``results/evidence/<name>.json.gz`` from the ``--seeds`` run in ``run_dir``;
+    ``wall_s`` replaces the run's own where it was made in parts (``notes`` say how)."""
     if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
     m = json.loads((Path(run_dir) / "metrics.json").read_text())
@@ -104,7 +106,9 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, w
     record = {"name": name, "kind": "registration" if registration else "generalisation", "command": command, "commit": commit or _commit(),
               "data_fingerprint": fingerprint, "machine": _machine(), "kernels": isa.describe(cpu) if cpu else "unknown",
               "world_seed": m.get("world_seed", world_seed), "seeds": m["seeds"], "ablation": m.get("ablation", False),
-              "wall_s": m.get("wall_s"), "per_seed": per_seed}
+              "wall_s": m.get("wall_s") if wall_s is None else float(wall_s), "per_seed": per_seed}
+    if notes:
+        record["notes"] = notes
     RESULTS.mkdir(parents=True, exist_ok=True)
     dest = RESULTS / f"{name}.json.gz"
     tmp = dest.with_suffix(".partial")
@@ -216,7 +220,7 @@ def readme_text(readme: str) -> str:
 
 def run(args: argparse.Namespace) -> None:
     if args.action == "add":
-        dest = keep(Path(args.dir), args.name, args.command, args.commit, args.world_seed)
+        dest = keep(Path(args.dir), args.name, args.command, args.commit, args.world_seed, args.wall_s, args.notes)
         print(f"written: {dest} ({dest.stat().st_size / 1024:.0f} kB)")
         return
     text, readme = document(), readme_text(README.read_text())
@@ -242,6 +246,8 @@ def add_parser(sub) -> None:
     a.add_argument("--command", required=True, help="the command that made the run (recorded with it)")
     a.add_argument("--commit", default=None, help="the commit whose code made the run (default: the checkout's HEAD)")
     a.add_argument("--world-seed", type=int, default=None, help="the run's world seed where its metrics.json does not record it")
+    a.add_argument("--wall-s", type=float, default=None, help="the run's wall time (s) where it was made in parts (default: its metrics.json's)")
+    a.add_argument("--notes", default="", help="how the run was made, where its command alone does not say (e.g. seeds run in two processes)")
     t = act.add_parser("table", help="recompute every kept run's comparisons into docs/results.md")
     t.add_argument("--check", action="store_true", help="only say whether docs/results.md is current")
     p.set_defaults(fn=run)

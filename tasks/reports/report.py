@@ -77,7 +77,7 @@ def wall_times_document(folder: Path = WALL_TIMES) -> str:
     status = evidence.statuses(recs)
     rows = [{"run": r["name"], "status": status[r["name"]], "seeds": len(r["seeds"]),
              "wall (min)": f"{r['wall_s'] / 60:.1f}" if isinstance(r.get("wall_s"), (int, float)) else "-",
-             "commit": r["commit"], "machine": r["machine"], "command": f"`{r['command']}`"} for r in recs]
+             "commit": r["commit"], "machine": r["machine"], "command": f"`{r['command']}`", "notes": r.get("notes", "")} for r in recs]
     out += (_table(rows) if rows else ["(none)"]) + ["", "## The main job from a fresh clone", ""]
     history = json.loads((folder / "history.json").read_text()) if (folder / "history.json").exists() else {}
     fresh = [dict(r) for r in history.get("main_job_fresh_clones", [])]

@@ -45,6 +45,10 @@ def test_a_kept_run_recomputes_its_table(tmp_path, monkeypatch):
         assert r["difference [95 % CI]"].split(" ", 1)[1] in table
     doc = evidence.document([path])
     assert "## registration-w5" in doc and "abc123def456" in doc and "primary (Holm)" in doc
+    assert rec["wall_s"] == 100.0 and "notes" not in rec
+    # a run made in parts: its wall time and how it was made, as given
+    parts = evidence.load(evidence.keep(tmp_path / "run", "registration-w6", "cmd", wall_s=250.0, notes="seeds in two processes"))
+    assert parts["wall_s"] == 250.0 and parts["notes"] == "seeds in two processes"
 
 
 def test_keep_refuses_one_seed_and_odd_names(tmp_path, monkeypatch):
