@@ -111,10 +111,31 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, w
         record["notes"] = notes
     RESULTS.mkdir(parents=True, exist_ok=True)
     dest = RESULTS / f"{name}.json.gz"
+    return _write(record, dest)
+
+
+def _write(record: Dict, dest: Path) -> Path:
+    """``record`` to ``dest`` (gzip, mtime 0: the same bytes for the same content), atomically."""
     tmp = dest.with_suffix(".partial")
-    with gzip.GzipFile(tmp, "wb", mtime=0) as f:  # mtime 0: the same bytes for the same content
+    with gzip.GzipFile(tmp, "wb", mtime=0) as f:
         f.write(json.dumps(record, sort_keys=True).encode())
     tmp.replace(dest)
+    return dest
+
+
+def supersede(name: str, by: str, rename: str, why: str) -> Path:
+    """Keep run ``name`` as ``rename``, marked superseded by run ``by`` (``why``: what changed):
+    a rerun on the same world under the same name (new data or settings) then leaves the old
+    figures in the results, never in the current table."""
+    src, dest = RESULTS / f"{name}.json.gz", RESULTS / f"{rename}.json.gz"
+    if not src.exists():
+        raise SystemExit(f"{src}: no kept run of that name")
+    if dest.exists():
+        raise SystemExit(f"{dest}: already kept; choose another --rename")
+    rec = load(src)
+    rec.update(name=rename, superseded_by=f"{by} ({why})" if why else by)
+    _write(rec, dest)
+    src.unlink()
     return dest
 
 
@@ -130,13 +151,15 @@ def experiment_tag(rec: Dict) -> str:
 
 def statuses(recs: List[Dict]) -> Dict[str, str]:
     """``{name: "current" | "superseded"}``: within one experiment, the run on the newest world is
-    current and every older world's is superseded (the file keeps its figures)."""
+    current and every older world's is superseded, as is a run marked ``superseded_by`` (the
+    file keeps its figures)."""
     newest: Dict[str, int] = {}
     for r in recs:
-        tag = experiment_tag(r)
-        newest[tag] = max(newest.get(tag, -1), int(r.get("world_seed") or 0))
-    return {r["name"]: "current" if int(r.get("world_seed") or 0) == newest[experiment_tag(r)] else "superseded"
-            for r in recs}
+        if not r.get("superseded_by"):
+            tag = experiment_tag(r)
+            newest[tag] = max(newest.get(tag, -1), int(r.get("world_seed") or 0))
+    return {r["name"]: "current" if not r.get("superseded_by") and int(r.get("world_seed") or 0) == newest.get(experiment_tag(r))
+            else "superseded" for r in recs}
 
 
 def comparisons(rec: Dict) -> Iterator[Dict]:
@@ -180,7 +203,10 @@ def document(paths: Optional[List[Path]] = None) -> str:
         out += [f"## {rec['name']} ({status[rec['name']]})", "",
                 f"- command: `{rec['command']}`", f"- commit {rec['commit']}, world seed {rec['world_seed']}, training seeds "
                 f"{','.join(map(str, rec['seeds']))}, data fingerprint `{rec['data_fingerprint']}`",
-                f"- machine: {rec['machine']}; kernels: {rec['kernels']}", ""]
+                f"- machine: {rec['machine']}; kernels: {rec['kernels']}"]
+        out += [f"- how it was made: {rec['notes']}"] if rec.get("notes") else []
+        out += [f"- superseded by {rec['superseded_by']}"] if rec.get("superseded_by") else []
+        out.append("")
         cols = list(rows[0]) if rows else []
         out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         out += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
@@ -219,6 +245,9 @@ def readme_text(readme: str) -> str:
 
 
 def run(args: argparse.Namespace) -> None:
+    if args.action == "supersede":
+        print(f"written: {supersede(args.name, args.by, args.rename, args.why)}")
+        return
     if args.action == "add":
         dest = keep(Path(args.dir), args.name, args.command, args.commit, args.world_seed, args.wall_s, args.notes)
         print(f"written: {dest} ({dest.stat().st_size / 1024:.0f} kB)")
@@ -248,6 +277,11 @@ def add_parser(sub) -> None:
     a.add_argument("--world-seed", type=int, default=None, help="the run's world seed where its metrics.json does not record it")
     a.add_argument("--wall-s", type=float, default=None, help="the run's wall time (s) where it was made in parts (default: its metrics.json's)")
     a.add_argument("--notes", default="", help="how the run was made, where its command alone does not say (e.g. seeds run in two processes)")
+    u = act.add_parser("supersede", help="keep a run under another name, marked superseded by a newer one")
+    u.add_argument("name", help="the kept run's name")
+    u.add_argument("--by", required=True, help="the run that supersedes it")
+    u.add_argument("--rename", required=True, help="the name it is kept under (e.g. registration-lcd-w12-v7)")
+    u.add_argument("--why", default="", help="what changed (recorded with it)")
     t = act.add_parser("table", help="recompute every kept run's comparisons into docs/results.md")
     t.add_argument("--check", action="store_true", help="only say whether docs/results.md is current")
     p.set_defaults(fn=run)

@@ -51,6 +51,23 @@ def test_a_kept_run_recomputes_its_table(tmp_path, monkeypatch):
     assert parts["wall_s"] == 250.0 and parts["notes"] == "seeds in two processes"
 
 
+def test_a_rerun_on_the_same_world_supersedes_the_kept_run(tmp_path, monkeypatch):
+    """The old run is kept under another name, marked superseded: not current, its figures kept."""
+    monkeypatch.setattr(evidence, "RESULTS", tmp_path / "results")
+    _registration_run(tmp_path / "run")
+    evidence.keep(tmp_path / "run", "registration-w5", "old command")
+    old = evidence.supersede("registration-w5", "registration-w5", "registration-w5-v1", "new data")
+    new = evidence.keep(tmp_path / "run", "registration-w5", "new command")
+    recs = [evidence.load(p) for p in (old, new)]
+    assert evidence.statuses(recs) == {"registration-w5-v1": "superseded", "registration-w5": "current"}
+    assert recs[0]["superseded_by"] == "registration-w5 (new data)" and recs[0]["per_seed"] == recs[1]["per_seed"]
+    assert "superseded by registration-w5 (new data)" in evidence.document([old, new])
+    with pytest.raises(SystemExit, match="already kept"):
+        evidence.supersede("registration-w5", "x", "registration-w5-v1", "")
+    with pytest.raises(SystemExit, match="no kept run"):
+        evidence.supersede("nothing", "x", "y", "")
+
+
 def test_keep_refuses_one_seed_and_odd_names(tmp_path, monkeypatch):
     monkeypatch.setattr(evidence, "RESULTS", tmp_path / "results")
     _registration_run(tmp_path / "one", seeds=1)
