@@ -10,7 +10,7 @@ child process of its own: ms, page faults and system time per pose. Then simulat
 per wall second and events per wall second for the 'normal' and 'challenging' conditions of
 the E2P preset.
 
-``--sequences S``: instead, world 0's whole E2P preset (six flights of ``S`` simulated
+``--sequences S``: instead, world 0's whole E2P preset (its eight flights of ``S`` simulated
 seconds, the pilot, files and figures) written one sequence at a time in this process (the
 reference) and two at a time in worker processes (the default on 2 cores,
 :func:`tasks.synthetic.cli.run_sequences`), in ``--rounds`` interleaved rounds; it prints the
@@ -111,14 +111,21 @@ def render_ab(cam, n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
                      "plain / culled": f"{plain / culled:.2f}", "plain / culled + fast": f"{plain / fast:.2f}",
                      "culled / culled + fast": f"{culled / fast:.2f}",
                      "bit-identical": "yes" if d_culled == ref and d_fast == ref else "NO"})
-    print(f"render A/B: {len(views)} poses of world 0's six flights, {cam.width}x{cam.height}, CPU, "
+    print(f"render A/B: {len(views)} poses of world 0's {_flights()} flights, {cam.width}x{cam.height}, CPU, "
           f"{RENDER_THREADS} torch threads in the renders")
     print(format_table(rows, list(rows[0].keys())))
     return rows
 
 
+def _flights() -> int:
+    """How many flights the E2P preset records."""
+    from tasks.synthetic.cli import sequence_plan
+
+    return len(sequence_plan("e2p", 0))
+
+
 def _world0_views(n_poses: int):
-    """``(scene, T_wc)`` at ``n_poses`` times of each of world 0's six flights (3 s each)."""
+    """``(scene, T_wc)`` at ``n_poses`` times of each of world 0's flights (3 s each)."""
     from tasks.synthetic.cli import preset_scene, sequence_plan
     from tasks.synthetic.world import Conditions, flight_trajectory
 
@@ -198,7 +205,7 @@ def malloc_ab(n_poses: int, rounds: int = 2) -> List[Dict[str, object]]:
 def sequences_ab(seconds: float, rounds: int = 1, workers: int = 2) -> List[Dict[str, object]]:
     """World 0's E2P preset written with one sequence at a time (in process) against
     ``workers`` at a time, ``rounds`` rounds of (one, then ``workers``) into a temporary folder:
-    wall seconds each, the ratio, and whether the six flights' event SHA-1s are equal."""
+    wall seconds each, the ratio, and whether every flight's event SHA-1s are equal."""
     import tempfile
     from pathlib import Path
 
@@ -215,7 +222,7 @@ def sequences_ab(seconds: float, rounds: int = 1, workers: int = 2) -> List[Dict
                 sha[w] = {n: q["events_sha1"] for n, q in info["sequences"].items()}
             rows.append({"round": r + 1, "one at a time (reference) s": f"{wall[1]:.1f}", f"{workers} at a time s": f"{wall[workers]:.1f}",
                          "ratio": f"{wall[1] / wall[workers]:.2f}", "same events (SHA-1)": "yes" if sha[1] == sha[workers] else "NO"})
-    print(f"E2P preset A/B: world 0, six flights of {seconds:g} s, one sequence at a time against {workers}, CPU")
+    print(f"E2P preset A/B: world 0, {_flights()} flights of {seconds:g} s, one sequence at a time against {workers}, CPU")
     print(format_table(rows, list(rows[0].keys())))
     return rows
 

@@ -57,7 +57,10 @@ def test_synth_benchmark_render_ab_compares_the_culled_render_with_the_plain_one
     rows = render_ab(Pinhole(80, 60, 55.0, 55.0, 40.0, 30.0), n_poses=2, rounds=1)
     assert len(rows) == 1 and rows[0]["bit-identical"] == "yes"
     assert float(rows[0]["plain / culled"]) > 0 and float(rows[0]["plain / culled + fast"]) > 0
-    assert "render A/B: 12 poses" in capsys.readouterr().out
+    from tasks.synthetic.cli import sequence_plan
+
+    flights = len(sequence_plan("e2p", 0))  # two poses of each flight
+    assert f"render A/B: {2 * flights} poses of world 0's {flights} flights" in capsys.readouterr().out
 
 
 GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
