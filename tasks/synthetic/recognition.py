@@ -48,7 +48,7 @@ def shape_sdf(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     raise ValueError(name)
 
 
-def _soft(d: np.ndarray, edge: float = 0.8) -> np.ndarray:
+def soft_mask(d: np.ndarray, edge: float = 0.8) -> np.ndarray:
     """The soft mask (1 inside, 0 outside) of a signed distance in pixels (negative inside),
     ``edge`` pixels wide."""
     return 1 / (1 + np.exp(np.clip(d / edge, -50, 50)))
@@ -61,7 +61,7 @@ def shape_mask(name: str, cx: float, cy: float, scale: float, ca: float, sa: flo
     def alpha(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         u, v = (x - cx) / scale, (y - cy) / scale
         u, v = ca * u + sa * v, -sa * u + ca * v
-        return _soft(shape_sdf(name, u, v) * scale)
+        return soft_mask(shape_sdf(name, u, v) * scale)
 
     return alpha
 
@@ -208,10 +208,10 @@ def _clutter(rng: np.random.Generator, w: int, h: int, kind: str, base: float) -
     ca, sa = np.cos(ang), np.sin(ang)
     if kind == "box":  # an axis-aligned car-body-like rectangle
         hw, hh = rng.uniform(0.1, 0.3) * w, rng.uniform(0.05, 0.12) * h
-        return (lambda x, y: _soft(np.maximum(np.abs(x - cx) - hw, np.abs(y - cy) - hh))), _level(rng, base)
+        return (lambda x, y: soft_mask(np.maximum(np.abs(x - cx) - hw, np.abs(y - cy) - hh))), _level(rng, base)
     if kind == "disc":  # a wheel-sized disc
         r = rng.uniform(0.04, 0.1) * h
-        return (lambda x, y: _soft(np.hypot(x - cx, y - cy) - r)), _level(rng, base)
+        return (lambda x, y: soft_mask(np.hypot(x - cx, y - cy) - r)), _level(rng, base)
     return shape_mask(kind, cx, cy, scale, ca, sa), _level(rng, base)
 
 
@@ -222,7 +222,7 @@ def _car(rng: np.random.Generator, w: int, h: int, base: float) -> Layer:
     L = rng.uniform(*CAR_LENGTH) * w
     H = L * rng.uniform(*CAR_HEIGHT) * 0.5  # body height
     face = rng.choice([-1, 1])  # which side the cabin leans to
-    return (lambda x, y: _soft(car_sdf(x, y, cx, cy, L, H, face))), _level(rng, base)
+    return (lambda x, y: soft_mask(car_sdf(x, y, cx, cy, L, H, face))), _level(rng, base)
 
 
 def car_sdf(x: np.ndarray, y: np.ndarray, cx: float, cy: float, L: float, H: float, face: float) -> np.ndarray:

@@ -35,7 +35,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from tasks.experiments.generalisation.recognition_ceiling import Matcher, _blur
-from tasks.synthetic.recognition import CAR_CENTRE, CAR_HEIGHT, CAR_LENGTH, EGO_SPEED, EGO_VERTICAL, NCARS_SIZE, car_sdf
+from tasks.synthetic.recognition import CAR_CENTRE, CAR_HEIGHT, CAR_LENGTH, EGO_SPEED, EGO_VERTICAL, NCARS_SIZE, car_sdf, soft_mask
 
 MARGIN = 24  # px on each side of the compensated image: events moved back by up to 200 px/s x 0.1 s
 BLUR = 1.0  # px: the compensated edges are sharp to about a pixel
@@ -75,7 +75,7 @@ def car_template(length: float, height_ratio: float, face: float, direction: Tup
     height = length * height_ratio * 0.5
     half = int(np.ceil(length / 2 + 3 * BLUR)) + 2
     ys, xs = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
-    inside = 1 / (1 + np.exp(np.clip(car_sdf(xs, ys, 0.0, 0.0, length, height, face) / 0.8, -50, 50)))
+    inside = soft_mask(car_sdf(xs, ys, 0.0, 0.0, length, height, face))  # the generator's own soft edge
     gy, gx = np.gradient(inside)
     t = _blur(gx * direction[0] + gy * direction[1], BLUR)
     t.flags.writeable = False
@@ -146,11 +146,15 @@ def oracle_accuracy(train, splits: Dict[str, object], data: Path, seed: int) -> 
     the per-split scores are cached under ``data``."""
     tr = split_scores(train, Path(data) / f"ceiling_ncars_train_split{seed}.json")
     thr = fit_threshold(tr["scores"], tr["labels"])
+
+    def correct(sc: Dict) -> np.ndarray:
+        return (np.asarray(sc["scores"]) >= thr) == (np.asarray(sc["labels"]) == 1)
+
+    train_accuracy = float(correct(tr).mean())
     out = {}
     for name, ds in splits.items():
-        sc = split_scores(ds, Path(data) / f"ceiling_ncars_{name}_split{seed}.json")
-        correct = (np.asarray(sc["scores"]) >= thr) == (np.asarray(sc["labels"]) == 1)
-        out[name] = {"accuracy": float(correct.mean()) if len(correct) else float("nan"), "samples": int(len(correct)),
-                     "threshold": thr, "train_accuracy": float(((np.asarray(tr["scores"]) >= thr) == (np.asarray(tr["labels"]) == 1)).mean()),
+        ok = correct(split_scores(ds, Path(data) / f"ceiling_ncars_{name}_split{seed}.json"))
+        out[name] = {"accuracy": float(ok.mean()) if len(ok) else float("nan"), "samples": int(len(ok)),
+                     "threshold": thr, "train_accuracy": train_accuracy,
                      "method": "motion-compensating car-template oracle (knows the car, the ego-motion ranges; one threshold fitted on train)"}
     return out

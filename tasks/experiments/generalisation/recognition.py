@@ -141,7 +141,7 @@ class RecognitionExperiment(PairExperiment):
                                            data / f"ceiling_test_split{args.world_seed}.json")["accuracy"]
             self.val_ceiling = oracle_accuracy(self.splits["val"].base, tuple(frame),
                                                data / f"ceiling_val_split{args.world_seed}.json")["accuracy"]
-        elif args.data is None:  # N-Cars-like: its one threshold is fitted on the training split
+        elif args.data is None and args.dataset == "ncars":  # its one threshold is fitted on the training split
             acc = ncars_ceiling.oracle_accuracy(self.splits["train"].base, {s: self.splits[s].base for s in ("val", "test")},
                                                 data, args.world_seed)
             self.ceiling, self.val_ceiling = acc["test"]["accuracy"], acc["val"]["accuracy"]
