@@ -11,12 +11,14 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
   sequence in the VECtor layout. The world's contrast threshold is set by a pilot along the
   base path (``tasks.synthetic.world.EventRate``), so that every world gives a comparable
   number of events per flight; the manifest's ``event_rate`` says how.
-* ``flow``: three MVSEC-layout sequences with GT flow (``flow_train``, ``flow_val`` for
-  model selection, ``flow_test``), 5 s.
-* ``recon``: six ECD-layout sequence folders, 5 s, in a room textured almost everywhere
+* ``flow``: seven MVSEC-layout sequences with GT flow, 5 s: ``flow_train``, ``flow_train2``,
+  ``flow_train3`` (train), ``flow_val`` (model selection), ``flow_test``, ``flow_test2``,
+  ``flow_test3`` (test); :data:`FLOW_SPLITS` names them.
+* ``recon``: eight ECD-layout sequence folders, 5 s, in a room textured almost everywhere
   (as ECD's scenes are): ``recon_seq1``, ``recon_seq4``, ``recon_seq5`` (train, as ECD's
-  several training sequences), ``recon_seq6`` (validation: model selection), ``recon_seq3``
-  (test), ``recon_seq2`` (challenging test).
+  several training sequences), ``recon_seq6`` (validation: model selection), ``recon_seq3``,
+  ``recon_seq7``, ``recon_seq8`` (test), ``recon_seq2`` (challenging test);
+  :data:`RECON_SPLITS` names them.
   The flow and recon sequences are independent random paths, each retimed to one image speed
   (``tasks.synthetic.world.ImageSpeed``: 1.5 px of mean GT flow per frame at normal speed on
   the DAVIS lens), so that train, validation and test move the image equally fast in every
@@ -55,6 +57,13 @@ from tasks.synthetic.world import (Conditions, EventRate, ImageSpeed, flight_tra
 from tasks.synthetic.writers import write_ecd, write_mvsec, write_pcd, write_vector
 
 PRESETS = ("e2p", "flow", "recon", "recognition")
+
+# the flow preset's sequences per split (train, validation for model selection, test)
+FLOW_SPLITS = {"train": ("flow_train", "flow_train2", "flow_train3"), "val": ("flow_val",),
+               "test": ("flow_test", "flow_test2", "flow_test3")}
+# the recon preset's sequence folders per split
+RECON_SPLITS = {"train": ("recon_seq1", "recon_seq4", "recon_seq5"), "val": ("recon_seq6",),
+                "test": ("recon_seq3", "recon_seq7", "recon_seq8"), "test_challenging": ("recon_seq2",)}
 
 
 def tiny_camera() -> Pinhole:
@@ -118,11 +127,17 @@ def sequence_plan(preset: str, seed: int, attempt: int = 0) -> List[Tuple[str, s
         names += [("indoor_flying6", "normal", paths * 10 + 6), ("indoor_flying6_challenging", "challenging", paths * 10 + 6)]
         return names
     if preset == "flow":
-        return [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3)]
+        # the first three as in earlier versions (the same bits); then two more training and two
+        # more test paths, each from its own seed: a test set of three sequences, not one, for power
+        return [("flow_train", "normal", seed * 10 + 1), ("flow_test", "normal", seed * 10 + 2), ("flow_val", "normal", seed * 10 + 3),
+                ("flow_train2", "normal", seed * 10 + 4), ("flow_train3", "normal", seed * 10 + 5),
+                ("flow_test2", "normal", seed * 10 + 6), ("flow_test3", "normal", seed * 10 + 7)]
     if preset == "recon":
         return [("recon_seq1", "normal", seed * 10 + 1), ("recon_seq2", "challenging", seed * 10 + 2),
                 ("recon_seq3", "normal", seed * 10 + 3), ("recon_seq4", "normal", seed * 10 + 4),
-                ("recon_seq5", "normal", seed * 10 + 5), ("recon_seq6", "normal", seed * 10 + 6)]
+                ("recon_seq5", "normal", seed * 10 + 5), ("recon_seq6", "normal", seed * 10 + 6),
+                # two more test paths after the others (seq1-6 keep their bits): three test sequences
+                ("recon_seq7", "normal", seed * 10 + 7), ("recon_seq8", "normal", seed * 10 + 8)]
     raise ValueError(f"preset {preset!r} records no sequences (one of 'e2p', 'flow', 'recon')")
 
 

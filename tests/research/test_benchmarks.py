@@ -36,13 +36,15 @@ def test_speeds_benchmark_prints_drawn_and_timed_spread(tmp_path):
     """``benchmark speeds`` runs on the tiny camera and its timed paths spread less than the drawn ones."""
     import json
 
+    from tasks.synthetic.cli import sequence_plan
+
     out = tmp_path / "speeds.json"
     r = subprocess.run([sys.executable, "-m", "tasks.benchmark", "speeds", "--seeds", "11", "--presets", "flow", "--tiny",
                         "--duration", "0.5", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "fastest/slowest drawn" in r.stdout and "timed fastest/slowest" in r.stdout
     rows = json.loads(out.read_text())["sequences"]
-    assert [q["sequence"] for q in rows] == ["flow_train", "flow_test", "flow_val"]
+    assert [q["sequence"] for q in rows] == [n for n, _, _ in sequence_plan("flow", 11)]
     drawn = [q["drawn px/frame"] for q in rows]
     timed = [q["timed px/frame"] for q in rows]
     assert max(timed) / min(timed) < max(drawn) / min(drawn) and all(abs(t / rows[0]["target"] - 1) <= 0.15 for t in timed)

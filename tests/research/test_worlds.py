@@ -314,6 +314,25 @@ def test_flow_and_recon_presets_record_their_image_speed(tmp_path):
 
     info = run_preset("flow", tmp_path, seed=11, tiny=True, duration=0.5)
     speeds = {n: (q["image_speed"]["target_px_per_frame"], q["gt_flow_px_per_frame"]) for n, q in info["sequences"].items()}
-    assert set(speeds) == {"flow_train", "flow_val", "flow_test"}
+    from tasks.synthetic.cli import FLOW_SPLITS
+
+    assert set(speeds) == {n for names in FLOW_SPLITS.values() for n in names} and len(FLOW_SPLITS["test"]) >= 3
     assert all(abs(gt / t - 1) < 0.15 for t, gt in speeds.values()), speeds
     assert "gt_flow_px_per_frame" in (tmp_path / "MANIFEST.md").read_text()
+
+
+def test_flow_and_recon_splits_name_every_sequence_once_with_three_test_sequences():
+    """The splits the flow and reconstruction experiments read cover their preset's sequences
+    exactly, share none, keep the validation sequence apart and test on at least three."""
+    from tasks.synthetic.cli import FLOW_SPLITS, RECON_SPLITS, sequence_plan
+
+    for preset, splits in (("flow", FLOW_SPLITS), ("recon", RECON_SPLITS)):
+        named = [n for names in splits.values() for n in names]
+        plan = sequence_plan(preset, 12)
+        assert sorted(named) == sorted(n for n, _, _ in plan) and len(set(named)) == len(named), preset
+        assert len(splits["test"]) >= 3 and len(splits["val"]) == 1 and len(splits["train"]) >= 3, preset
+        seeds = [s for _, _, s in plan]
+        assert len(set(seeds)) == len(seeds) or preset == "e2p", preset  # every path drawn from its own seed
+    # the sequences of earlier versions keep their path seeds (and so their bits)
+    assert sequence_plan("flow", 12)[:3] == [("flow_train", "normal", 121), ("flow_test", "normal", 122), ("flow_val", "normal", 123)]
+    assert [s for _, _, s in sequence_plan("recon", 12)[:6]] == [121, 122, 123, 124, 125, 126]

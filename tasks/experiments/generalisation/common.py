@@ -156,8 +156,10 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     # N-Caltech101-like frame size (for the ceiling oracle); v4: cluttered N-Cars-like scenes with
     # shot noise and a larger test split; flow v2, recon v4: a validation sequence; flow v3,
     # recon v5: every path retimed to one image speed (``tasks.synthetic.world.ImageSpeed``);
-    # recognition v5: 400 N-Cars-like test samples (was 200; the training samples unchanged)
-    version = {"flow": 3, "recon": 5, "recognition": 5}.get(preset, 1)
+    # recognition v5: 400 N-Cars-like test samples (was 200; the training samples unchanged);
+    # flow v4: three training and three test sequences (the first three sequences unchanged);
+    # recon v6: three test sequences (seq1-6 unchanged)
+    version = {"flow": 4, "recon": 6, "recognition": 5}.get(preset, 1)
     root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v{version}"
     if not (root / "manifest.json").exists():
         if int(os.environ.get("RANK", "0")) == 0:

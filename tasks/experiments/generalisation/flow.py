@@ -1,7 +1,8 @@
 """``python -m tasks flow train|eval --model evflownet|cgan``: optical flow (paper Table 3).
 
 Data: MVSEC-layout sequences with GT flow (``davis/left/flow_dist``). Synthetic default: the
-``flow`` preset of ``tasks.synthetic`` (``flow_train`` / ``flow_val`` / ``flow_test``); real data:
+``flow`` preset of ``tasks.synthetic`` (three training sequences, ``flow_val``, three test sequences:
+``tasks.synthetic.cli.FLOW_SPLITS``); real data:
 ``--dataset mvsec --data DIR`` with ``--train-seqs`` / ``--test-seqs`` [/ ``--val-seqs``] names in DIR.
 Model selection: after every epoch the validation AEE (every 4th window, mean over the dts)
 is measured and the best epoch's network is evaluated on test (``FlowExperiment.validate``;
@@ -54,9 +55,15 @@ class FlowConfig:
     dts: Tuple[int, ...] = (1, 4)
     base: int = 16  # network width (64 = the papers)
     norm: bool = True  # EV-FlowNet BatchNorm (off: DDP on CPU matches one process exactly; SyncBatchNorm needs CUDA)
+    # EV-FlowNet's heads give tanh(.) * max_flow px: the published 256 px bounds flows of a
+    # 256-px crop (the paper preset); 32 px, a gentler slope at zero for the few-px flows of the
+    # 128-px crops, chosen on validation (results/tune/flow-max-flow.json)
+    max_flow: float = 32.0
     cgan_depth: int = 7
     cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
-    epochs: int = 12
+    # 8 epochs over the three training sequences (twice the steps of 12 over one): the most that
+    # keeps a pair's three seeds, both variants, within 90 minutes on 2 cores
+    epochs: int = 8
     batch: int = 8
     lr: float = 1e-3
     ep2t_points: int = 2048
@@ -75,7 +82,7 @@ class FlowConfig:
             return FlowConfig(crop=32, base=4, cgan_depth=5, epochs=1, batch=2, ep2t_points=256, ep2t_centres=(3, 3, 2), ep2t_k=4,
                               max_steps=2, label="tiny preset (tests)")
         if name == "paper":
-            return FlowConfig(crop=256, base=64, cgan_depth=8, epochs=30, batch=8, lr=3e-4, ep2t_points=8192,
+            return FlowConfig(crop=256, base=64, max_flow=256.0, cgan_depth=8, epochs=30, batch=8, lr=3e-4, ep2t_points=8192,
                               ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
         return FlowConfig()
 
@@ -91,7 +98,7 @@ def build_model(name: str, cfg: FlowConfig, with_ep2t: bool, seed: int = 0) -> D
     ep2t = common.make_ep2t(cfg, seed) if with_ep2t else None
     with seeded(seed, "backbone"):
         if name == "evflownet":
-            return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, norm=cfg.norm), ep2t)}
+            return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, max_flow=cfg.max_flow, norm=cfg.norm), ep2t)}
         net = Injected(EventStack(3, "time"), UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear", norm=cfg.cgan_norm), ep2t)
     with seeded(seed, "disc"):
         return {"net": net, "disc": PatchDiscriminator(2 + 3, cfg.base)}
@@ -183,7 +190,9 @@ def datasets(args: argparse.Namespace, cfg: FlowConfig) -> Tuple[FlowWindows, Op
     """Train, validation (``None`` when real data names no ``--val-seqs``) and test windows."""
     if args.dataset == "synthetic":
         root = common.synthetic_root("flow", args.work, args.world_seed, tiny=args.preset == "tiny") if args.data is None else args.data
-        train, val, test = [root / "flow_train_data.hdf5"], [root / "flow_val_data.hdf5"], [root / "flow_test_data.hdf5"]
+        from tasks.synthetic.cli import FLOW_SPLITS
+
+        train, val, test = ([root / f"{n}_data.hdf5" for n in FLOW_SPLITS[k]] for k in ("train", "val", "test"))
     else:
         if args.data is None:
             raise SystemExit("--dataset mvsec needs --data DIR (the folder of <seq>_data.hdf5 / <seq>_gt.hdf5)")

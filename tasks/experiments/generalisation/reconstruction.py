@@ -1,7 +1,7 @@
 """``python -m tasks reconstruction train|eval --model cgan|bteb``: event-to-image reconstruction (Table 3).
 
 Data: ECD-layout sequence folders (events.txt, images.txt + images/). Synthetic default: the
-``recon`` preset (``recon_seq1,4,5`` train, ``recon_seq6`` validation, ``recon_seq3`` test,
+``recon`` preset (``recon_seq1,4,5`` train, ``recon_seq6`` validation, ``recon_seq3,7,8`` test,
 ``recon_seq2`` a challenging test: fast motion, HDR, low light); real data: ``--dataset ecd
 --data DIR --train-seqs a,b --test-seqs c [--val-seqs d]``. Model selection: after every
 epoch the validation MSE is measured and the best epoch's network is evaluated on test
@@ -234,9 +234,10 @@ class ReconstructionExperiment(PairExperiment):
         cfg = self.cfg
         if args.dataset == "synthetic":
             root = args.data or common.synthetic_root("recon", args.work, args.world_seed, tiny=args.preset == "tiny")
-            train_f = [root / "recon_seq1", root / "recon_seq4", root / "recon_seq5"]
-            test_f = {"test": [root / "recon_seq3"], "test_challenging": [root / "recon_seq2"]}
-            val_f = [root / "recon_seq6"]
+            from tasks.synthetic.cli import RECON_SPLITS
+
+            train_f, val_f = ([root / n for n in RECON_SPLITS[k]] for k in ("train", "val"))
+            test_f = {k: [root / n for n in RECON_SPLITS[k]] for k in ("test", "test_challenging")}
             self.data_root = root
         else:
             if args.data is None:
