@@ -61,9 +61,9 @@ class FlowConfig:
     max_flow: float = 32.0
     cgan_depth: int = 7
     cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
-    # 8 epochs over the three training sequences (twice the steps of 12 over one): the most that
-    # keeps a pair's three seeds, both variants, within 90 minutes on 2 cores
-    epochs: int = 8
+    # 12 epochs over the three training sequences, chosen on validation against 8
+    # (results/tune/flow-epochs.json); a pair's three seeds, both variants, fit 90 minutes on 2 cores
+    epochs: int = 12
     batch: int = 8
     lr: float = 1e-3
     ep2t_points: int = 2048
