@@ -7,6 +7,8 @@
   status computed from its fields: ``current`` when the library's source digest recorded with it
   equals today's ``ep2t/``, ``stale`` otherwise;
 * ``docs/tuning.md``: the settings chosen on validation (``results/tune/*.json``);
+* ``docs/gates.md``: the baseline gates measured on validation (``results/gates/*.json`` and the
+  kept evidence runs, see :mod:`tasks.reports.gates`);
 * ``docs/wall-times.md``: what each kept run cost (the evidence files' ``wall_s``) and the
   recorded end-to-end runs of the main job (``results/wall-times/*.json``); the newest record of
   a command is ``current``, older ones ``superseded``.
@@ -22,7 +24,7 @@ from pathlib import Path
 from typing import Dict, List
 
 from tasks.benchmarks.results import ep2t_digest
-from tasks.reports import evidence
+from tasks.reports import evidence, gates
 
 ROOT = evidence.ROOT
 BENCHMARKS = ROOT / "results" / "benchmarks"
@@ -111,7 +113,7 @@ def documents() -> Dict[Path, str]:
     readme = evidence.README.read_text()
     return {evidence.DOC: evidence.document(), evidence.README: evidence.readme_text(readme),
             DOCS / "benchmarks.md": benchmarks_document(), DOCS / "wall-times.md": wall_times_document(),
-            DOCS / "tuning.md": tuning_document()}
+            DOCS / "tuning.md": tuning_document(), gates.DOC: gates.document()}
 
 
 def run(args: argparse.Namespace) -> None:
@@ -129,6 +131,6 @@ def run(args: argparse.Namespace) -> None:
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("report", help="regenerate docs/results.md, benchmarks.md, tuning.md, wall-times.md and the README's results")
+    p = sub.add_parser("report", help="regenerate docs/results.md, benchmarks.md, tuning.md, wall-times.md, gates.md and the README's results")
     p.add_argument("--check", action="store_true", help="change nothing; fail when a committed document is not current")
     p.set_defaults(fn=run)
