@@ -52,9 +52,10 @@ def recognition_gate(accuracy: float, chance: float, ceiling: Optional[float]) -
                  {"accuracy": accuracy, "chance": chance, "ceiling": top, "needed": need}, accuracy >= need)
 
 
-def retrieval_gate(success: float, random_success: float) -> Dict:
-    """LCD's validation retrieval success against uniformly random retrieval's."""
-    return _gate(f"val success >= {RETRIEVAL_FACTOR:g} x random retrieval's",
+def retrieval_gate(success: float, random_success: float, split: str = "val") -> Dict:
+    """LCD's retrieval success on a validation split (``val``, or ``val_challenging``: the
+    validation flight under the challenging conditions) against uniformly random retrieval's."""
+    return _gate(f"{split} success >= {RETRIEVAL_FACTOR:g} x random retrieval's",
                  {"success": success, "random success": random_success}, success >= RETRIEVAL_FACTOR * random_success)
 
 

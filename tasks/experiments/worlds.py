@@ -9,7 +9,7 @@ is redrawn deterministically: attempt ``k`` of seed ``s`` draws its flights' pat
 written to the cache's ``manifest.json`` by the builder (``queries``, ``oracle_success`` per
 split), so they cost nothing once a world exists.
 
-Folders: ``<work>/data_<profile>_seed<s>_v8[_redraw<k>]/{raw, cache_v12}``.
+Folders: ``<work>/data_<profile>_seed<s>_v9[_redraw<k>]/{raw, cache_v13}``.
 """
 from __future__ import annotations
 
@@ -21,18 +21,22 @@ from typing import Callable, Dict, List, Optional
 # bump when the generator changes (v4: BLAS-free rendering; v5: repeated flights revisit
 # orientations (angle jitter, bounded look distance) at a normalised speed; v6: the contrast
 # threshold set per world by an event-rate pilot; v7: a fifth, validation flight; flights 1-4 unchanged;
-# v8: a second test flight per condition, indoor_flying6[_challenging]; flights 1-5 unchanged)
-WORLD_VERSION = "v8"
+# v8: a second test flight per condition, indoor_flying6[_challenging]; flights 1-5 unchanged;
+# v9: the validation flight under the challenging conditions, indoor_flying5_challenging; the others unchanged)
+WORLD_VERSION = "v9"
 # bump when the E2P samples change (v4: scene points for DeepI2P; v5: overlapping test windows;
 # v6: 1 ms refractory filter, overlapping challenging windows; v8: 6 m scene radius, scene points from their own random stream;
 # v9: the build id that readers check; v10: queries and retrieval oracle per split in the manifest; v11: the val split;
-# v12: two test flights per condition)
-CACHE_NAME = "cache_v12"
+# v12: two test flights per condition; v13: the val_challenging split)
+CACHE_NAME = "cache_v13"
 # "val" (a fifth flight along the same base path, disjoint windows) chooses epochs and calibrates
 # the pose stage; the test splits are read once, at the end. Each test split holds two flights
 # (one flight's half-overlapping windows are strongly correlated: a second flight adds more
-# independent evidence than longer windows of the first would)
+# independent evidence than longer windows of the first would). "val_challenging" (the fifth
+# flight under the challenging conditions) chooses nothing: it measures the rows' gates on the
+# condition of test_challenging
 SPLITS = {"train": ["indoor_flying1", "indoor_flying2", "indoor_flying3"], "val": ["indoor_flying5"],
+          "val_challenging": ["indoor_flying5_challenging"],
           "test": ["indoor_flying4", "indoor_flying6"], "test_challenging": ["indoor_flying4_challenging", "indoor_flying6_challenging"]}
 TEST_SPLITS = ("test", "test_challenging")
 

@@ -5,8 +5,10 @@ Presets (the full sizes run on a 2-core CPU; ``--tiny`` shrinks everything for t
 * ``e2p``: one room; ``indoor_flying1..4`` (normal, 10 s each, as MVSEC's E2P split:
   train 1-3, test 4), ``indoor_flying4_challenging`` (same layout with HDR emitters,
   fast motion, low light), ``indoor_flying5`` (normal: the validation flight, which
-  MVSEC lacks, for model selection and calibration) and ``indoor_flying6`` /
-  ``indoor_flying6_challenging`` (a second test flight per condition, along its own path);
+  MVSEC lacks, for model selection and calibration), ``indoor_flying6`` /
+  ``indoor_flying6_challenging`` (a second test flight per condition, along its own path) and
+  ``indoor_flying5_challenging`` (the validation flight under the challenging conditions: the
+  baselines' gates on that condition);
   MVSEC HDF5 layout + calibration, the dense map (``.pcd``), and ``vector/``: the first
   sequence in the VECtor layout. The world's contrast threshold is set by a pilot along the
   base path (``tasks.synthetic.world.EventRate``), so that every world gives a comparable
@@ -125,6 +127,9 @@ def sequence_plan(preset: str, seed: int, attempt: int = 0) -> List[Tuple[str, s
         # a second test flight per condition (a test set of two flights, not one, for power),
         # after the others: flights 1-5 stay those of earlier versions
         names += [("indoor_flying6", "normal", paths * 10 + 6), ("indoor_flying6_challenging", "challenging", paths * 10 + 6)]
+        # the validation flight under the challenging conditions, last (the others keep their bits):
+        # a baseline's gate is measured on each condition it is tested on
+        names.append(("indoor_flying5_challenging", "challenging", paths * 10 + 5))
         return names
     if preset == "flow":
         # the first three as in earlier versions (the same bits); then two more training and two

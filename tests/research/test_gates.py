@@ -69,3 +69,33 @@ def test_registration_pairs_read_the_baseline_row_s_gate():
     mine = [p for p in pairs if p["A"] == "E-Statistic"]
     assert mine and all(p["verdict"].startswith("baseline has not learned the task") for p in mine)
     assert all(p["A gate (val)"] == "failed (seed 2)" for p in mine)
+
+
+def test_a_challenging_test_comparison_reads_the_challenging_validation_gate():
+    """test_challenging is gated on the challenging validation flight where the run measured
+    it; the normal test split keeps the normal one. Runs without it (worlds before v9) read the
+    normal gate for both."""
+    from tasks.experiments.registration.metrics import CHALLENGING_GATE
+    from tasks.experiments.registration.seeds import summary_rows
+
+    rng = np.random.default_rng(2)
+
+    def rows():
+        return {rep: {"per_sample": {"RE": list(5 + rng.standard_normal(30)), "TE": list(0.2 + 0.01 * rng.standard_normal(30)),
+                                     "success": list((rng.random(30) < 0.4).astype(float))}} for rep in ("estat", "ep2t")}
+
+    def run(challenging: bool):
+        per_seed = {}
+        for s in range(3):
+            g = {"lcd:estat": gates.retrieval_gate(0.4, 0.05), "lcd:ep2t": gates.retrieval_gate(0.4, 0.05)}
+            if challenging:  # E-Statistic at random retrieval's level on the challenging validation flight
+                g["lcd:estat" + CHALLENGING_GATE] = gates.retrieval_gate(0.05, 0.05, "val_challenging")
+            per_seed[s] = {"results": {"test": rows(), "test_challenging": rows()}, "results_deepi2p": {}, "gates": g}
+        return {p["split"]: p for p in summary_rows(per_seed)["pairs"] if p["A"] == "E-Statistic" and p["metric"].startswith("RE")}
+
+    pairs = run(True)
+    assert pairs["test_challenging"]["verdict"].startswith("baseline has not learned the task (gate: val_challenging success")
+    assert pairs["test_challenging"]["A gate (val)"] == "failed (seed 0, 1, 2)"
+    assert pairs["test"]["A gate (val)"] == "passed" and not pairs["test"]["verdict"].startswith("baseline has not learned")
+    old = run(False)
+    assert old["test_challenging"]["A gate (val)"] == "passed"

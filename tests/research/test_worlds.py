@@ -18,7 +18,7 @@ def test_world_checks_are_computed_and_a_world_missing_the_bounds_is_redrawn_the
     from tasks.data.e2p import E2PDataset
 
     w = prepare_world("tiny", 0, tmp_path, 1.0, TINY_BUILD, WorldBounds(min_queries=1, min_oracle=0.0), tiny=True, log=lambda m: None)
-    assert w.attempt == 0 and set(w.checks) == {"val", "test", "test_challenging"}
+    assert w.attempt == 0 and set(w.checks) == {"val", "val_challenging", "test", "test_challenging"}
     # the manifest's oracle is the brute-force one over the cached poses
     train = E2PDataset(w.cache / "train.h5")
     g = np.stack([train[i]["T_cw"] for i in range(len(train))]).astype(np.float64)
@@ -95,10 +95,14 @@ def test_registration_runs_on_a_checked_synthetic_world(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "world seed 0: test:" in out and "oracle" in out and "test_challenging:" in out
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["world_attempt"] == 0 and set(config["world_checks"]) == {"val", "test", "test_challenging"}
+    assert config["world_attempt"] == 0 and set(config["world_checks"]) == {"val", "val_challenging", "test", "test_challenging"}
     # the epoch is chosen on the validation flight, which the world names
     assert config["selection_split"] == "val" and config["splits"]["val"] == ["indoor_flying5"]
     stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    # the row's gate on each validation flight: the normal one, and the challenging one that gates test_challenging
+    gates = stored["gates"]
+    assert gates["lcd:gray"]["rule"].startswith("val success") and gates["lcd:gray@val_challenging"]["rule"].startswith("val_challenging success")
+    assert 0 <= gates["lcd:gray@val_challenging"]["values"]["success"] <= 1 and "lcd:gray@val_challenging gate" in out
     assert stored["selected"]["lcd:gray"]["split"] == "val" and stored["selected"]["lcd:gray"]["epoch"] == 0
     assert "model selection on the validation split" in out and "test (validation)" not in out and "val (validation)" in out
     assert list((tmp_path / "run").glob("fig_test_gray_*.png"))  # figures read the world's map

@@ -41,7 +41,8 @@ from tasks.experiments.worlds import build_kwargs, describe_checks, prepare_worl
 from tasks.experiments.registration.deepi2p import DeepI2PModel, collate_deepi2p, deepi2p_step
 from tasks.experiments.registration.selection import EpochSelection, deepi2p_val_loss, lcd_val_success
 from tasks.experiments.registration.lcd import LCDModel, collate_lcd, lcd_step, describe
-from tasks.experiments.registration.metrics import cross_condition_match, reference_metrics, retrieval_metrics, row_gate
+from tasks.eval.gates import retrieval_gate
+from tasks.experiments.registration.metrics import CHALLENGING_GATE, cross_condition_match, reference_metrics, retrieval_metrics, row_gate
 from tasks.experiments.registration.pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from tasks.experiments.registration.profile import DEEPI2P_REPS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, LABELS, Profile, with_overrides
 from tasks.experiments.registration.options import describe_gates, describe_selection, parse_frameworks, parse_reps, read_json_config, split_sequences
@@ -97,12 +98,15 @@ class RegistrationExperiment(Experiment):
                 dist.barrier()  # the data is ready for the other ranks
             cache = world.cache
         self.world = world
-        splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "val", "test", "test_challenging") if (cache / f"{s}.h5").exists()}
+        splits = {s: E2PDataset(cache / f"{s}.h5") for s in ("train", "val", "val_challenging", "test", "test_challenging")
+                  if (cache / f"{s}.h5").exists()}
         if "train" not in splits or "test" not in splits:
             raise SystemExit(f"{cache}: needs train.h5 and test.h5 (build with python -m tasks e2p-build)")
         self.items = {s: ds.all_items() for s, ds in splits.items()}
-        self.test_splits = [s for s in self.items if s not in ("train", "val")]
+        self.test_splits = [s for s in self.items if s not in ("train", "val", "val_challenging")]
         self.val = self.items.get("val")
+        # the challenging validation flight: only the rows' gates on that condition read it
+        self.val_challenging = self.items.get("val_challenging") if self.val else None
         if not self.val and dist.main and not worker:
             print(f"note: {cache} has no val.h5: every row keeps its last epoch and DeepI2P's pose stage is calibrated on training "
                   "windows it did not train on (build a validation split with python -m tasks e2p-build --split val=SEQ)")
@@ -122,6 +126,7 @@ class RegistrationExperiment(Experiment):
         self.reps = reps if "lcd" in frameworks else []
         self.g_pose = np.stack([it["T_cw"] for it in self.items["train"]]).astype(np.float64)
         self.val_refs = reference_metrics(self.val, self.g_pose, args.seed) if self.val else None  # for the rows' gates
+        self.val_refs_challenging = reference_metrics(self.val_challenging, self.g_pose, args.seed) if self.val_challenging else None
         self.lcd_ep2t = None  # the LCD-trained EP2T, reused by DeepI2P when prof.deepi2p_ep2t == "lcd"
         self.pose_context = None  # computed before the first DeepI2P row
         self.world_maps: Dict[str, Any] = {}
@@ -271,6 +276,10 @@ class RegistrationExperiment(Experiment):
         res["selected"] = sel.chosen() if sel is not None else None
         if self.val:  # the row's gate on the validation flight
             res["gate"] = row_gate(framework, self.val_refs, res["selected"], res.pop("_val_pose", None))
+        challenging = res.pop("_val_challenging", None)
+        if challenging is not None and res["gate"] is not None:  # and on the challenging one (LCD)
+            res["gate_challenging"] = retrieval_gate(challenging["success"], self.val_refs_challenging["random"]["success"],
+                                                     "val_challenging")
         return res
 
     def _evaluate_lcd(self, model: LCDModel, sel: Optional[EpochSelection] = None) -> Dict[str, Any]:
@@ -293,6 +302,10 @@ class RegistrationExperiment(Experiment):
             figs[split] = [(qi, self.g_pose[nearest[qi]]) for qi in sorted({0, len(q_desc) // 2})]
         if "test_challenging" in queries and "test" in queries:
             res["test_challenging"].update(cross_condition_match(*queries["test_challenging"], *queries["test"]))
+        if self.val_challenging:  # the chosen epoch's retrieval on the challenging validation flight, for its gate
+            q_desc, _ = describe(model, self.val_challenging, prof, "2d")
+            q_pose = np.stack([it["T_cw"] for it in self.val_challenging]).astype(np.float64)
+            res["_val_challenging"] = retrieval_metrics(q_desc, g_desc, q_pose, self.g_pose, official=self.args.protocol == "official-top10-min")
         res["_figures"] = figs
         return res
 
@@ -348,6 +361,8 @@ class RegistrationExperiment(Experiment):
         results_d: Dict[str, Dict[str, Dict]] = {s: {} for s in self.test_splits}
         init_sha: Dict[str, Dict[str, Dict[str, str]]] = {"lcd": {}, "deepi2p": {}}  # initial shared parameters per row
         gates = {v: r.result.get("gate") for v, r in runs.items()}  # each row's gate on the validation flight
+        # and on the challenging validation flight (LCD rows), which gates the test_challenging comparisons
+        gates.update({f"{v}{CHALLENGING_GATE}": r.result["gate_challenging"] for v, r in runs.items() if r.result.get("gate_challenging")})
         selected: Dict[str, Any] = {}  # per row: the epoch chosen on the validation split
         for v, r in runs.items():
             framework, rep = v.split(":")

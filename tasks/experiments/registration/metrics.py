@@ -94,6 +94,10 @@ def _per_query(re: np.ndarray, te: np.ndarray, ok: np.ndarray) -> Dict[str, List
     return {"success": np.asarray(ok, float).tolist(), "RE": np.asarray(re, float).tolist(), "TE": np.asarray(te, float).tolist()}
 
 
+# the key suffix of a row's gate on the challenging validation flight (``"lcd:estat@val_challenging"``)
+CHALLENGING_GATE = "@val_challenging"
+
+
 def row_gate(framework: str, refs: Dict[str, Dict[str, float]], selected: Optional[Dict],
              val_pose: Optional[Dict[str, float]]) -> Optional[Dict]:
     """A row's gate on the validation flight (:mod:`tasks.eval.gates`): LCD's kept epoch's

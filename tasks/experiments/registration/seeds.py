@@ -28,6 +28,7 @@ from typing import Callable, Dict, Iterator, List
 import numpy as np
 
 from tasks.eval.gates import gate_status, gate_verdict
+from tasks.experiments.registration.metrics import CHALLENGING_GATE
 from tasks.eval.paper_effects import REGISTRATION_PRIMARY, registration_effect
 from tasks.eval.stats import adjust, compare, mean_sd, parse_seeds
 from tasks.experiments.registration.profile import LABELS
@@ -113,7 +114,12 @@ def summary_rows(per_seed: Dict[int, Dict], ablation: bool = False) -> Dict[str,
                                    primary=pv["primary"]))
         compared.append({"framework": pv["framework"], "split": pv["split"], "B": pv["B"], "A": pv["A"], "metric": pv["label"]})
         fw = "lcd" if pv["framework"] == "LCD" else "deepi2p"
-        a_gates.append([per_seed[s].get("gates", {}).get(f"{fw}:{pv['a']}") for s in seeds])
+        # a test_challenging comparison is gated on the challenging validation flight where the run measured it
+        # (worlds before v9 have none: their normal validation flight's gate stands for both)
+        key = f"{fw}:{pv['a']}"
+        if pv["split"] == "test_challenging" and all(key + CHALLENGING_GATE in per_seed[s].get("gates", {}) for s in seeds):
+            key += CHALLENGING_GATE
+        a_gates.append([per_seed[s].get("gates", {}).get(key) for s in seeds])
     adjust(comparisons)  # the primary comparisons of the run, one family
     for row, gates, c in zip(compared, a_gates, comparisons):
         # no verdict on a baseline that has not learned its task
