@@ -125,9 +125,15 @@ class EventClassification:
         return (self.transform(ev) if self.transform else ev), label
 
 
-def ncaltech101(root, split: str = "train", seed: int = 0, transform=None) -> EventClassification:
+def ncaltech101(root, split: str = "train", seed: int = 0, transform=None,
+                fractions: Tuple[float, float] = (0.7, 0.15)) -> EventClassification:
     """N-Caltech101 from ``root`` (the folder holding one sub-folder per class, or its parent
-    ``Caltech101/``); works offline, no archive check. sensor_size = (240, 180, 2)."""
+    ``Caltech101/``); works offline, no archive check. sensor_size = (240, 180, 2).
+
+    N-Caltech101 has no official split: each class's files are shuffled by ``seed`` and split
+    into ``fractions`` = (train, val) shares, the rest test (70 / 15 / 15 by default)."""
+    if len(fractions) != 2 or not all(0 < f < 1 for f in fractions) or sum(fractions) >= 1:
+        raise ValueError(f"fractions={tuple(fractions)}: give (train, val) shares in (0, 1) that leave a test share")
     root = Path(root)
     if (root / "Caltech101").is_dir():
         root = root / "Caltech101"
@@ -145,7 +151,7 @@ def ncaltech101(root, split: str = "train", seed: int = 0, transform=None) -> Ev
         raise ValueError(f"split={split!r} must be train, val or test")
     items = []
     for c, name in enumerate(classes):
-        parts = _split(list((root / name).glob("*.bin")), (0.7, 0.15), seed)
+        parts = _split(list((root / name).glob("*.bin")), tuple(fractions), seed)
         items += [(f, c) for f in parts[which[split]]]
     return EventClassification(items, classes, read_ncaltech_bin, (240, 180, 2), transform)
 

@@ -60,6 +60,9 @@ from tasks.synthetic.writers import write_ecd, write_mvsec, write_pcd, write_vec
 
 PRESETS = ("e2p", "flow", "recon", "recognition")
 
+# the (train, val) shares of the N-Caltech101-like set's files (the rest: test); real
+# N-Caltech101 is split 70 / 15 / 15
+NCALTECH_LIKE_SPLIT = (0.3, 0.1)
 # the flow preset's sequences per split (train, validation for model selection, test)
 FLOW_SPLITS = {"train": ("flow_train", "flow_train2", "flow_train3"), "val": ("flow_val",),
                "test": ("flow_test", "flow_test2", "flow_test3")}
@@ -322,11 +325,14 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
     else:
         from tasks.synthetic.recognition import write_ncaltech_like, write_ncars_like
 
-        n_cls, per = (3, 4) if tiny else (10, 30)
+        # 70 per class split 30 / 10 / 60 %: 21 training samples per class (as 70 % of 30 before),
+        # 7 validation and 42 test (420 in all: accuracy moves in steps of 0.0024)
+        n_cls, per = (3, 4) if tiny else (10, 70)
         size = (48, 36) if tiny else (240, 180)
         with progress(n_cls * per, "N-Caltech101-like", unit="sample") as bar:
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
         info["ncaltech101_frame"] = list(size)  # the largest frame (W, H); the files do not store it
+        info["ncaltech101_split"] = list(NCALTECH_LIKE_SPLIT)  # the (train, val) shares the experiment splits it by
         # per class; 10 % of train is the validation split. 200 test samples per class (400 in
         # all): accuracy moves in steps of 0.0025, finer than the paper's +3.4 % on N-Cars
         tr, te = (4, 1) if tiny else (100, 200)

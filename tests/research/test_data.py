@@ -198,6 +198,13 @@ def test_recognition_splits(tmp_path):
     assert [str(f) for f, _ in again.items] == [str(f) for f, _ in parts["train"].items]  # deterministic
     ev, label = parts["test"][0]
     assert label in (0, 1) and len(ev) == 1
+    # other (train, val) shares: the synthetic set's 30 / 10 / 60 %
+    shares = {s: ncaltech101(tmp_path, s, fractions=(0.3, 0.1)) for s in ("train", "val", "test")}
+    assert [len(shares[s]) for s in shares] == [6, 2, 12]
+    assert {str(f) for s in shares for f, _ in shares[s].items} == set().union(*files)
+    for bad in ((0.7, 0.3), (0.0, 0.1), (0.5,)):
+        with pytest.raises(ValueError, match="fractions"):
+            ncaltech101(tmp_path, "train", fractions=bad)
     with pytest.raises(FileNotFoundError, match="N-Caltech101"):
         ncaltech101(tmp_path / "missing")
     for split in ("n-cars_train", "n-cars_test"):

@@ -437,7 +437,7 @@ def test_tiny_presets_run_deterministically(tmp_path):
     ``tasks.experiments.worlds.prepare_world`` shares it), are the same bits too."""
     from tasks.data.cli import build
     from tasks.runtime.pool import job_pool
-    from tasks.synthetic.cli import run_preset
+    from tasks.synthetic.cli import run_preset, sequence_plan
     from tasks.experiments.worlds import SPLITS
 
     info = run_preset("e2p", tmp_path / "a", seed=1, tiny=True)
@@ -448,7 +448,7 @@ def test_tiny_presets_run_deterministically(tmp_path):
         run_preset("e2p", tmp_path / "b", seed=1, tiny=True, pool=pool)
         rep_b = build(tmp_path / "b", tmp_path / "b_cache", SPLITS, pool=pool, **kw)
     assert [r["samples"] for r in rep_a["splits"].values()] == [r["samples"] for r in rep_b["splits"].values()]
-    assert rep_a["refractory_kept"] == rep_b["refractory_kept"] and len(rep_a["refractory_kept"]) == 8
+    assert rep_a["refractory_kept"] == rep_b["refractory_kept"] and len(rep_a["refractory_kept"]) == len(sequence_plan("e2p", 0))
     assert all(0 < v <= 1 for v in rep_a["refractory_kept"].values())
     for split in SPLITS:
         with h5py.File(tmp_path / "a_cache" / f"{split}.h5") as fa, h5py.File(tmp_path / "b_cache" / f"{split}.h5") as fb:
@@ -457,7 +457,8 @@ def test_tiny_presets_run_deterministically(tmp_path):
                 assert fa[k].dtype == fb[k].dtype and fa[k][()].tobytes() == fb[k][()].tobytes(), (split, k)
             assert {k: v for k, v in fa.attrs.items() if k != "build_id"} == {k: v for k, v in fb.attrs.items() if k != "build_id"}
     assert set(info["sequences"]) == {"indoor_flying1", "indoor_flying2", "indoor_flying3", "indoor_flying4", "indoor_flying4_challenging",
-                                      "indoor_flying5", "indoor_flying6", "indoor_flying6_challenging"}  # 5: validation; 6: test
+                                      "indoor_flying5", "indoor_flying5_challenging", "indoor_flying6",
+                                      "indoor_flying6_challenging"}  # 5: validation; 6: test
     with h5py.File(tmp_path / "a" / "indoor_flying1_data.hdf5") as fa, h5py.File(tmp_path / "b" / "indoor_flying1_data.hdf5") as fb:
         ea, eb = fa["davis/left/events"][:], fb["davis/left/events"][:]
         np.testing.assert_array_equal(ea, eb)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -127,7 +128,14 @@ class RecognitionExperiment(PairExperiment):
             self.data_root = root
         else:
             data = self.data_root = args.data
-        make = ncaltech101 if args.dataset == "ncaltech101" else ncars
+        if args.dataset == "ncaltech101":
+            # the synthetic set names its (train, val) shares (more test samples, the training set of
+            # earlier versions' size); real data keeps the 70 / 15 / 15 split
+            manifest = root / "manifest.json" if args.data is None else None
+            shares = json.loads(manifest.read_text()).get("ncaltech101_split") if manifest is not None else None
+            make = functools.partial(ncaltech101, fractions=tuple(shares) if shares else (0.7, 0.15))
+        else:
+            make = ncars
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
         self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}
         self.classes = self.splits["train"].base.classes
