@@ -14,7 +14,7 @@ import argparse
 import json
 import os
 from pathlib import Path
-from typing import Dict, Iterable, List
+from typing import Dict, Iterable, List, Optional
 
 from tasks.reports import evidence
 
@@ -38,8 +38,9 @@ def seed_gates(metrics: Dict) -> List[Dict]:
     return sorted(out, key=lambda g: (g["row"], g["seed"]))
 
 
-def keep(run_dir: Path, name: str, command: str) -> Path:
-    """Write ``results/gates/<name>.json`` from the ``--seeds`` run in ``run_dir``."""
+def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, notes: str = "") -> Path:
+    """Write ``results/gates/<name>.json`` from the ``--seeds`` run in ``run_dir`` (``commit``:
+    the code that made it, default the checkout's HEAD; ``notes``: what the command does not say)."""
     if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
     path = Path(run_dir) / "metrics.json"
@@ -52,8 +53,8 @@ def keep(run_dir: Path, name: str, command: str) -> Path:
     sources = [m] + [json.loads(f.read_text()) for f in sorted(Path(run_dir).glob("seed*/metrics.json"))]
     fingerprint = next((f for f in (evidence._find(x, "data_fingerprint") for x in sources) if f), "unknown")
     label = next((f for f in (evidence._find(x, "label") for x in sources) if f), "")
-    record = {"name": name, "command": command, "commit": evidence._commit(), "world_seed": m.get("world_seed"),
-              "data_fingerprint": fingerprint, "machine": evidence._machine(), "label": label, "gates": gates}
+    record = {"name": name, "command": command, "commit": commit or evidence._commit(), "world_seed": m.get("world_seed"),
+              "data_fingerprint": fingerprint, "machine": evidence._machine(), "label": label, "notes": notes, "gates": gates}
     RESULTS.mkdir(parents=True, exist_ok=True)
     dest = RESULTS / f"{name}.json"
     tmp = dest.with_name(dest.name + ".partial")
@@ -66,9 +67,9 @@ def _figures(values: Dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.4g}" for k, v in values.items())
 
 
-def _rows(name: str, world, gates: Iterable[Dict], source: str) -> List[Dict]:
+def _rows(name: str, world, gates: Iterable[Dict], source: str, notes: str = "") -> List[Dict]:
     return [{"run": name, "world": world, "row": g["row"], "seed": g["seed"], "passed": "yes" if g["passed"] else "**no**",
-             "figures (validation)": _figures(g["values"]), "rule": g["rule"], "source": source} for g in gates]
+             "figures (validation)": _figures(g["values"]), "rule": g["rule"], "source": source, "notes": notes} for g in gates]
 
 
 def document(folder: Path = RESULTS) -> str:
@@ -81,7 +82,8 @@ def document(folder: Path = RESULTS) -> str:
     rows: List[Dict] = []
     for path in sorted(folder.glob("*.json")):
         rec = json.loads(path.read_text())
-        rows += _rows(rec["name"], rec.get("world_seed"), rec["gates"], f"results/gates, commit {rec['commit']}, data {rec['data_fingerprint']}")
+        rows += _rows(rec["name"], rec.get("world_seed"), rec["gates"], f"results/gates, commit {rec['commit']}, data {rec['data_fingerprint']}",
+                      rec.get("notes", ""))
     recs = [evidence.load(p) for p in sorted(evidence.RESULTS.glob("*.json.gz"))]
     status = evidence.statuses(recs)
     for rec in recs:
@@ -99,7 +101,7 @@ def document(folder: Path = RESULTS) -> str:
 
 def run(args: argparse.Namespace) -> None:
     if args.action == "add":
-        print(f"written: {keep(Path(args.dir), args.name, args.command)}")
+        print(f"written: {keep(Path(args.dir), args.name, args.command, args.commit, args.notes)}")
 
 
 def add_parser(sub) -> None:
@@ -109,4 +111,6 @@ def add_parser(sub) -> None:
     a.add_argument("dir", help="the run's --out folder (with metrics.json)")
     a.add_argument("--name", required=True, help="the result file's name, e.g. flow-evflownet-w12")
     a.add_argument("--command", required=True, help="the command that made the run (recorded with it)")
+    a.add_argument("--commit", default=None, help="the commit whose code made the run (default: the checkout's HEAD)")
+    a.add_argument("--notes", default="", help="what the command does not say (e.g. the preset it ran has since changed)")
     p.set_defaults(fn=run)
