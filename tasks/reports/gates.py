@@ -26,9 +26,13 @@ __all__ = ["seed_gates", "keep", "document", "add_parser"]
 
 def seed_gates(metrics: Dict) -> List[Dict]:
     """``[{"seed", "row", "rule", "values", "passed"}]`` of a ``--seeds`` run's ``metrics.json``
-    (its ``per_seed``): a generalisation run's baseline gate, or each registration row's."""
+    (its ``per_seed``): a generalisation run's baseline gate, or each registration row's; a
+    one-seed registration run (the main job) gives its rows' gates under its training seed."""
     out = []
-    for s, r in sorted(metrics.get("per_seed", {}).items(), key=lambda kv: int(kv[0])):
+    per_seed = metrics.get("per_seed")
+    if per_seed is None and "gates" in metrics:  # one registration run, not a --seeds one
+        per_seed = {str(metrics.get("config", {}).get("train_seed", 0)): metrics}
+    for s, r in sorted((per_seed or {}).items(), key=lambda kv: int(kv[0])):
         if "gates" in r:  # registration: one gate per row, keyed "framework:rep"
             items = [(k, g) for k, g in sorted(r["gates"].items()) if g]
         else:
@@ -48,12 +52,13 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, n
         raise SystemExit(f"{run_dir}: no metrics.json (give the --out folder of a finished --seeds run)")
     m = json.loads(path.read_text())
     gates = seed_gates(m)
+    world = m.get("world_seed", m.get("config", {}).get("seed") if "gates" in m else None)
     if not gates:
         raise SystemExit(f"{run_dir}: no seed recorded a gate (a run without a validation split measures none)")
     sources = [m] + [json.loads(f.read_text()) for f in sorted(Path(run_dir).glob("seed*/metrics.json"))]
     fingerprint = next((f for f in (evidence._find(x, "data_fingerprint") for x in sources) if f), "unknown")
     label = next((f for f in (evidence._find(x, "label") for x in sources) if f), "")
-    record = {"name": name, "command": command, "commit": commit or evidence._commit(), "world_seed": m.get("world_seed"),
+    record = {"name": name, "command": command, "commit": commit or evidence._commit(), "world_seed": world,
               "data_fingerprint": fingerprint, "machine": evidence._machine(), "label": label, "notes": notes, "gates": gates}
     RESULTS.mkdir(parents=True, exist_ok=True)
     dest = RESULTS / f"{name}.json"

@@ -40,6 +40,13 @@ def test_registration_rows_each_keep_their_gate():
     assert [(g["row"], g["seed"], g["passed"]) for g in got] == [("lcd:estat", 0, False), ("lcd:estat", 1, True)]
 
 
+def test_a_one_seed_registration_run_keeps_its_rows_gates_under_its_training_seed():
+    m = {"gates": {"lcd:gray": {"rule": "r", "values": {"success": 0.5}, "passed": True},
+                   "lcd:gray@val_challenging": {"rule": "c", "values": {"success": 0.0}, "passed": False}},
+         "config": {"train_seed": 3, "seed": 0}}
+    assert [(g["row"], g["seed"], g["passed"]) for g in gates.seed_gates(m)] == [("lcd:gray", 3, True), ("lcd:gray@val_challenging", 3, False)]
+
+
 def test_a_run_without_gates_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(gates, "RESULTS", tmp_path / "gates")
     (tmp_path / "run").mkdir()
