@@ -40,9 +40,10 @@ from tasks.data.fingerprint import data_fingerprint, files_fingerprint
 from tasks.experiments.worlds import build_kwargs, describe_checks, prepare_world, split_checks
 from tasks.experiments.registration.deepi2p import DeepI2PModel, collate_deepi2p, deepi2p_step
 from tasks.experiments.registration.selection import EpochSelection, deepi2p_val_loss, lcd_val_success
-from tasks.experiments.registration.lcd import LCDModel, collate_lcd, lcd_step, describe
+from tasks.experiments.registration.lcd import LCDModel, collate_lcd, lcd_step
 from tasks.eval.gates import retrieval_gate
-from tasks.experiments.registration.metrics import CHALLENGING_GATE, cross_condition_match, reference_metrics, retrieval_metrics, row_gate
+from tasks.experiments.registration.lcd_eval import evaluate_lcd
+from tasks.experiments.registration.metrics import CHALLENGING_GATE, reference_metrics, row_gate
 from tasks.experiments.registration.pose import calibrate_pose_stage, eval_pose_stage, gt_labeller, network_labeller, pose_stage_context, training_subset
 from tasks.experiments.registration.profile import DEEPI2P_REPS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, LABELS, Profile, with_overrides
 from tasks.experiments.registration.options import describe_gates, describe_selection, parse_frameworks, parse_reps, read_json_config, split_sequences
@@ -285,29 +286,8 @@ class RegistrationExperiment(Experiment):
     def _evaluate_lcd(self, model: LCDModel, sel: Optional[EpochSelection] = None) -> Dict[str, Any]:
         """``sel``: the row's epoch selection; the gallery's descriptors computed when the chosen
         epoch was scored are reused (the same weights: the same bits), else computed here."""
-        prof, res, figs, queries = self.prof, {}, {}, {}
-        g_desc = sel.kept("gallery_3d") if sel is not None else None
-        if g_desc is None:
-            g_desc, _ = describe(model, self.items["train"], prof, "3d")
-        for split in self.test_splits:
-            q_desc, t_q = describe(model, self.items[split], prof, "2d")
-            q_pose = np.stack([it["T_cw"] for it in self.items[split]]).astype(np.float64)
-            queries[split] = (q_desc, q_pose)
-            m = retrieval_metrics(q_desc, g_desc, q_pose, self.g_pose, official=self.args.protocol == "official-top10-min")
-            t0 = time.perf_counter()
-            nearest = ((q_desc[:, None] - g_desc[None]) ** 2).sum(-1).argmin(1)
-            m["ms_per_query"] = 1e3 * (t_q + (time.perf_counter() - t0) / max(len(q_desc), 1))
-            res[split] = m
-            # figures: the map with the GT and the predicted (top-1 gallery) pose, first and middle query
-            figs[split] = [(qi, self.g_pose[nearest[qi]]) for qi in sorted({0, len(q_desc) // 2})]
-        if "test_challenging" in queries and "test" in queries:
-            res["test_challenging"].update(cross_condition_match(*queries["test_challenging"], *queries["test"]))
-        if self.val_challenging:  # the chosen epoch's retrieval on the challenging validation flight, for its gate
-            q_desc, _ = describe(model, self.val_challenging, prof, "2d")
-            q_pose = np.stack([it["T_cw"] for it in self.val_challenging]).astype(np.float64)
-            res["_val_challenging"] = retrieval_metrics(q_desc, g_desc, q_pose, self.g_pose, official=self.args.protocol == "official-top10-min")
-        res["_figures"] = figs
-        return res
+        return evaluate_lcd(model, self.items, self.test_splits, self.g_pose, self.prof, self.args.protocol == "official-top10-min",
+                            sel.kept("gallery_3d") if sel is not None else None, bool(self.val_challenging))
 
     def _pose_stage_of(self, model: DeepI2PModel):
         """A trained DeepI2P row's labeller and its pose-stage calibration (on the calibration
