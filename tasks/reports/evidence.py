@@ -80,12 +80,28 @@ def _commit() -> str:
         return "unknown"
 
 
+def check_name(name: str) -> None:
+    """Refuse a result file name that is not letters, digits, '-', '_' and '.' (no path)."""
+    if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
+        raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
+
+
+def run_records(run_dir: Path, m: Dict) -> List[Dict]:
+    """A run's ``metrics.json`` (``m``) and its seeds' (``seed*/metrics.json``): where its own
+    fields (data fingerprint, kernels, label) are recorded."""
+    return [m] + [json.loads(f.read_text()) for f in sorted(Path(run_dir).glob("seed*/metrics.json"))]
+
+
+def first_field(records: List[Dict], key: str, kind: type = str, default=None):
+    """The first value of ``key`` found in ``records`` (see :func:`_find`), else ``default``."""
+    return next((f for f in (_find(x, key, kind) for x in records) if f), default)
+
+
 def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, world_seed: Optional[int] = None,
          wall_s: Optional[float] = None, notes: str = "") -> Path:
     """Write ``results/evidence/<name>.json.gz`` from the ``--seeds`` run in ``run_dir``;
     ``wall_s`` replaces the run's own where it was made in parts (``notes`` say how)."""
-    if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
-        raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
+    check_name(name)
     m = json.loads((Path(run_dir) / "metrics.json").read_text())
     if len(m.get("seeds", [])) < 2:
         raise SystemExit(f"{run_dir}: not a --seeds run of two or more seeds")
@@ -100,9 +116,9 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, w
     from tasks.runtime import isa
 
     # the run's own fingerprint and kernels, as it recorded them (in the seeds' folders for a registration run)
-    sources = [m] + [json.loads(f.read_text()) for f in sorted(Path(run_dir).glob("seed*/metrics.json"))]
-    fingerprint = next((f for f in (_find(x, "data_fingerprint") for x in sources) if f), "unknown")
-    cpu = next((c for c in (_find(x, "cpu", dict) for x in sources) if c), None)
+    sources = run_records(run_dir, m)
+    fingerprint = first_field(sources, "data_fingerprint", default="unknown")
+    cpu = first_field(sources, "cpu", dict)
     record = {"name": name, "kind": "registration" if registration else "generalisation", "command": command, "commit": commit or _commit(),
               "data_fingerprint": fingerprint, "machine": _machine(), "kernels": isa.describe(cpu) if cpu else "unknown",
               "world_seed": m.get("world_seed", world_seed), "seeds": m["seeds"], "ablation": m.get("ablation", False),

@@ -45,8 +45,7 @@ def seed_gates(metrics: Dict) -> List[Dict]:
 def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, notes: str = "") -> Path:
     """Write ``results/gates/<name>.json`` from the ``--seeds`` run in ``run_dir`` (``commit``:
     the code that made it, default the checkout's HEAD; ``notes``: what the command does not say)."""
-    if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
-        raise SystemExit(f"--name {name!r}: use letters, digits, '-', '_' and '.' only")
+    evidence.check_name(name)
     path = Path(run_dir) / "metrics.json"
     if not path.is_file():
         raise SystemExit(f"{run_dir}: no metrics.json (give the --out folder of a finished --seeds run)")
@@ -55,9 +54,9 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, n
     world = m.get("world_seed", m.get("config", {}).get("seed") if "gates" in m else None)
     if not gates:
         raise SystemExit(f"{run_dir}: no seed recorded a gate (a run without a validation split measures none)")
-    sources = [m] + [json.loads(f.read_text()) for f in sorted(Path(run_dir).glob("seed*/metrics.json"))]
-    fingerprint = next((f for f in (evidence._find(x, "data_fingerprint") for x in sources) if f), "unknown")
-    label = next((f for f in (evidence._find(x, "label") for x in sources) if f), "")
+    sources = evidence.run_records(run_dir, m)
+    fingerprint = evidence.first_field(sources, "data_fingerprint", default="unknown")
+    label = evidence.first_field(sources, "label", default="")
     record = {"name": name, "command": command, "commit": commit or evidence._commit(), "world_seed": world,
               "data_fingerprint": fingerprint, "machine": evidence._machine(), "label": label, "notes": notes, "gates": gates}
     RESULTS.mkdir(parents=True, exist_ok=True)
