@@ -62,7 +62,7 @@ class FlowConfig:
     cgan_depth: int = 7
     cgan_norm: str = "batch"  # or "instance" (pix2pix at batch size 1)
     # 12 epochs over the three training sequences, chosen on validation against 8
-    # (results/tune/flow-epochs.json); a pair's three seeds, both variants, fit 90 minutes on 2 cores
+    # (results/tune/flow-epochs.json)
     epochs: int = 12
     batch: int = 8
     lr: float = 1e-3

@@ -133,7 +133,7 @@ class RecognitionExperiment(PairExperiment):
             # earlier versions' size); real data keeps the 70 / 15 / 15 split
             manifest = root / "manifest.json" if args.data is None else None
             shares = json.loads(manifest.read_text()).get("ncaltech101_split") if manifest is not None else None
-            make = functools.partial(ncaltech101, fractions=tuple(shares) if shares else (0.7, 0.15))
+            make = functools.partial(ncaltech101, fractions=tuple(shares)) if shares else ncaltech101
         else:
             make = ncars
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
