@@ -234,9 +234,18 @@ def param_count(m: torch.nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
 
-def adam_optimisers(models: Dict[str, torch.nn.Module], lr: float, epochs: int):
+SCHEDULES = ("step", "cosine")
+
+
+def adam_optimisers(models: Dict[str, torch.nn.Module], lr: float, epochs: int, schedule: str = "step"):
     """One Adam per model (pix2pix betas (0.5, 0.999) when a discriminator is present) and a
-    StepLR halving the rate every third of the run. Returns ``(optimisers, schedulers)``."""
+    per-epoch learning-rate schedule: ``"step"`` halves the rate every third of the run,
+    ``"cosine"`` decays it to 0 over the run (so the last epochs, among which validation picks,
+    move the weights little). Returns ``(optimisers, schedulers)``."""
+    if schedule not in SCHEDULES:
+        raise SystemExit(f"schedule={schedule!r} must be one of {', '.join(SCHEDULES)}")
     betas = (0.5, 0.999) if "disc" in models else (0.9, 0.999)
     opts = {k: torch.optim.Adam(m.parameters(), lr=lr, betas=betas) for k, m in models.items()}
+    if schedule == "cosine":
+        return opts, {k: torch.optim.lr_scheduler.CosineAnnealingLR(o, T_max=max(epochs, 1)) for k, o in opts.items()}
     return opts, {k: torch.optim.lr_scheduler.StepLR(o, step_size=max(epochs // 3, 1), gamma=0.5) for k, o in opts.items()}

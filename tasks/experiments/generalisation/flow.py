@@ -66,6 +66,7 @@ class FlowConfig:
     epochs: int = 12
     batch: int = 8
     lr: float = 1e-3
+    schedule: str = "step"  # the learning rate over the epochs: common.adam_optimisers
     ep2t_points: int = 2048
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
@@ -237,6 +238,9 @@ class FlowExperiment(PairExperiment):
 
     def training(self, models: Dict[str, nn.Module]) -> List[Training]:
         return [Training("train", list(models), make_step(self.args.model, self.cfg), self.train_ds, collate)]
+
+    def optimisers(self, models: Dict[str, nn.Module]):
+        return common.adam_optimisers(models, self.cfg.lr, self.cfg.epochs, self.cfg.schedule)
 
     def has_validation(self) -> bool:
         return self.val_ds is not None
