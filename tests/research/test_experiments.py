@@ -40,6 +40,10 @@ def test_flow_experiment(work, tmp_path, model):
         assert (tmp_path / "f" / v / "flow_dt1.png").stat().st_size > 5000
         assert (tmp_path / "f" / v / "last.ckpt").exists()
         assert (tmp_path / "f" / v / "best.pt").exists() and m["results"][v]["selection_split"] == "val"  # selected on flow_val
+        # each epoch's validation row keeps each dt's AEE beside the score, their mean
+        rows = [json.loads(line) for line in (tmp_path / "f" / v / "log.jsonl").read_text().splitlines()]
+        val = [r for r in rows if "val_AEE" in r]
+        assert val and all(r["val_AEE"] == pytest.approx((r["val_dt1_AEE"] + r["val_dt4_AEE"]) / 2) for r in val)
     assert m["results"]["ep2t"]["parameters"]["net"] > m["results"]["baseline"]["parameters"]["net"]
     # eval reloads the weights and reproduces the numbers
     m2 = _run(["flow", "eval", "--model", model], work, tmp_path / "f")

@@ -248,6 +248,7 @@ class FlowExperiment(PairExperiment):
     def validate(self, models: Dict[str, nn.Module]) -> float:
         """Mean over the dts of the validation AEE."""
         res = evaluate(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models))
+        self.val_details = {f"dt{dt}_AEE": res[f"dt{dt}"]["AEE"] for dt in self.cfg.dts}  # each dt's part, in the log
         return float(np.mean([res[f"dt{dt}"]["AEE"] for dt in self.cfg.dts]))
 
     def gate(self, models: Dict[str, nn.Module]) -> Dict:

@@ -144,6 +144,9 @@ class PairExperiment(Experiment):
         self.variant_threads = common.variant_threads(args)
         self.workers = pair_workers(args, len(common.variants(args)), self.variant_threads, self.dist.device, self.dist.distributed)
         self.bar: Any = None  # one progress bar over both variants' steps when they train side by side
+        # figures behind the last validation score that log.jsonl keeps beside it (``val_<name>``),
+        # for reading an epoch's choice afterwards; :meth:`validate` may fill it, nothing selects on it
+        self.val_details: Dict[str, float] = {}
 
     # --- what a subclass provides -----------------------------------------------------
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
@@ -298,7 +301,8 @@ class PairExperiment(Experiment):
                        tie=tie)
             for m in models.values():
                 m.train()
-            return {f"val_{self.val_metric}": value, **({f"val_{self.val_tie_metric}": tie} if tie is not None else {})}
+            extra = {f"val_{k}": float(v) for k, v in self.val_details.items()}
+            return {f"val_{self.val_metric}": value, **({f"val_{self.val_tie_metric}": tie} if tie is not None else {}), **extra}
 
         return fn
 
