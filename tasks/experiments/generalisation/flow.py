@@ -249,7 +249,7 @@ class FlowExperiment(PairExperiment):
         """Mean over the dts of the validation AEE."""
         res = evaluate(models, self.args.model, self.val_ds, self.cfg.batch, self.device(models))
         self.val_details = {f"dt{dt}_AEE": res[f"dt{dt}"]["AEE"] for dt in self.cfg.dts}  # each dt's part, in the log
-        return float(np.mean([res[f"dt{dt}"]["AEE"] for dt in self.cfg.dts]))
+        return float(np.mean(list(self.val_details.values())))
 
     def gate(self, models: Dict[str, nn.Module]) -> Dict:
         """AEE at every dt against zero flow's, on the validation windows."""
