@@ -638,8 +638,13 @@ def test_tune_chooses_on_validation_and_never_reads_the_test_split(work, tmp_pat
         for seed, rows in per.items():  # each score is the run's own selection record
             assert rows == {"baseline": json.loads((out / f"dt_weight={label}" / f"seed{seed}" / "baseline" / "best.json").read_text())}
     assert res["best"] == min(res["means"], key=res["means"].get)
+    # each run's gate, measured on validation at the chosen epoch, is kept and summarised
+    for label, per in res["gates"].items():
+        assert set(per) == {"0", "1"} and all(set(g["values"]) >= {"dt1 AEE", "dt1 zero-flow AEE"} for g in per.values())
+        passed = sum(g["passed"] for g in per.values())
+        assert f"passed {passed}/2" in (out / "tune.md").read_text().split(f"| {label}", 1)[1].split("\n", 1)[0]
     text = capsys.readouterr().out
-    assert "no test split was read" in text and "(best)" in text
+    assert "no test split was read" in text and "(best)" in text and "gate (val, chosen epoch)" in text
     with pytest.raises(SystemExit, match="unknown keys"):
         tasks_main(["tune", "flow", "--set", "dt_wieght=true,false", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])
     with pytest.raises(SystemExit, match="at least two values"):

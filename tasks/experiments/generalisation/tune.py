@@ -130,9 +130,25 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
             models = exp.build(variant)
             for st in exp.stages(variant, models):
                 train_stage(st, exp.dist)
+            # the baseline gate at the chosen epoch, on the validation split as the experiment
+            # measures it: a setting that lowers the selection score may still fail the gate
+            exp.select(variant, models)
+            gate = exp.gate(models)
     finally:
         exp.dist.close()
-    return {variant: json.loads((out / variant / "best.json").read_text())}
+    return {variant: json.loads((out / variant / "best.json").read_text())}, gate
+
+
+def gate_summary(per_seed: Dict[str, Any]) -> str:
+    """``"passed 2/3 (seed 1: MSE 0.0083, ...)"``: how many seeds' runs pass their gate, and the
+    figures of those that fail; ``"none"`` where the experiment has no gate."""
+    from tasks.eval.gates import describe_gate
+
+    measured = {s: g for s, g in per_seed.items() if g is not None}
+    if not measured:
+        return "none"
+    failed = [f"seed {s}: " + describe_gate("", g).split("FAILED ", 1)[1] for s, g in measured.items() if not g["passed"]]
+    return f"passed {len(measured) - len(failed)}/{len(measured)}" + (f" ({'; '.join(failed)})" if failed else "")
 
 
 def tune(args: argparse.Namespace) -> Dict[str, Any]:
@@ -168,6 +184,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
     root = Path(args.out or f"runs/tune/{args.experiment}-" + (args.frameworks if reg else f"{args.dataset or mod.DATASETS[0]}-{args.model or mod.MODELS[0]}")
                 + f"-{key}")
     scores: Dict[str, Dict[str, Dict[str, Dict]]] = {}  # value -> seed -> row -> selection record
+    gates: Dict[str, Dict[str, Dict]] = {}  # generalisation pairs: value -> seed -> validation gate (or None)
     if reg:
         metric, higher = ("success", True) if args.frameworks == "lcd" else DEEPI2P_SCORES[args.score]
     else:
@@ -180,8 +197,11 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
             override = out / "override.json"
             override.write_text(json.dumps({key: value}))
             print(f"\n=== {args.experiment}: {key} = {label}, training seed {seed} ({what}) ===")
-            scores.setdefault(label, {})[str(seed)] = (_train_registration(args, out, override, seed) if reg
-                                                        else _train_pair(args, mod, cls, out, override, seed, variant))
+            if reg:
+                scores.setdefault(label, {})[str(seed)] = _train_registration(args, out, override, seed)
+            else:
+                scores.setdefault(label, {})[str(seed)], gates.setdefault(label, {})[str(seed)] = _train_pair(
+                    args, mod, cls, out, override, seed, variant)
     # a run's score: the mean over its rows of their validation scores at the chosen epochs
     run_score = {v: {s: float(np.mean([r["value"] for r in rows.values()])) for s, rows in per.items()} for v, per in scores.items()}
     means = {v: float(np.mean(list(per.values()))) for v, per in run_score.items()}
@@ -189,19 +209,23 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
     lines = [f"tune {args.experiment} ({what}, world seed {args.world_seed}): {key} chosen on the validation split by {metric} "
              f"({'higher' if higher else 'lower'} is better; a run's score is the mean over its rows), "
              f"training seeds {','.join(map(str, seeds))}; no test split was read",
-             "", f"| {key} | val {metric} (mean +- sd over seeds) | per seed and row (chosen epoch) |", "|---|---|---|"]
+             "", f"| {key} | val {metric} (mean +- sd over seeds) | per seed and row (chosen epoch) |"
+             + (" gate (val, chosen epoch) |" if gates else ""), "|---|---|---|" + ("---|" if gates else "")]
     for v, per in scores.items():
         vals = list(run_score[v].values())
         sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else float("nan")
         each = "; ".join(f"seed {s}: " + ", ".join(f"{row} {r['value']:.4g} (epoch {r['epoch'] + 1})" for row, r in rows.items())
                          for s, rows in per.items())
-        lines.append(f"| {v}{' (best)' if v == pick else ''} | {means[v]:.4g} +- {sd:.2g} | {each} |")
+        line = f"| {v}{' (best)' if v == pick else ''} | {means[v]:.4g} +- {sd:.2g} | {each} |"
+        if gates:
+            line += f" {gate_summary(gates[v])} |"
+        lines.append(line)
     text = "\n".join(lines)
     print("\n" + text)
     (root / "tune.md").write_text(text + "\n")
     (root / "tune.json").write_text(json.dumps({"experiment": args.experiment, "key": key, "variant": variant, "metric": metric,
                                                 "higher": higher, "seeds": seeds, "scores": scores, "means": means, "best": pick,
-                                                "split": "val"}, indent=2))
+                                                **({"gates": gates} if gates else {}), "split": "val"}, indent=2))
     print(f"written: {root}/tune.md, tune.json")
     return {"best": json.loads(pick), "means": means, "scores": scores}
 
