@@ -143,6 +143,27 @@ def test_reconstruction_experiment(work, tmp_path, model):
         assert not (tmp_path / "r" / "ep2t" / "flow.ckpt").exists()
         train = m["train"]
         assert train["baseline/flow"]["steps_this_run"] > 0 and train["ep2t/flow"]["steps_this_run"] == 0
+        # the collapse probe reads the run's flow network and training windows only
+        tasks_main(["bteb-probe", str(tmp_path / "r"), "--windows", "4"])
+        probe = json.loads((tmp_path / "r" / "bteb_probe.json").read_text())
+        assert probe["split"] == "train" and probe["windows"] == 4 and probe["flow_px_per_interval"] >= 0
+        for r in probe["losses"].values():
+            assert r["constant"] > 0 and r["best_frame"] > 0 and 0 <= r["frame_wins_batches"] <= r["batches"]
+    else:
+        with pytest.raises(SystemExit, match="a 'cgan' run"):
+            tasks_main(["bteb-probe", str(tmp_path / "r")])
+
+
+def test_bteb_probe_scores_a_flat_image_by_the_events_alone():
+    """A constant image has no gradient: its single-window loss is the mean |C (ON - OFF)| per pixel."""
+    from ep2t import EventBatch
+    from tasks.experiments.generalisation.bteb_probe import single_window_loss
+
+    ev = torch.tensor([[1, 1, 0.1, 1], [1, 1, 0.2, 1], [2, 3, 0.3, -1], [0, 0, 0.4, 1]], dtype=torch.float32)
+    batch = EventBatch.from_samples([ev.numpy()], 4, 4)
+    flow = torch.randn(1, 2, 4, 4)
+    # pixel (1, 1): +2 ON, pixel (2, 3): 1 OFF, pixel (0, 0): 1 ON, over 16 pixels
+    assert single_window_loss(torch.zeros(1, 1, 4, 4), flow, batch, 0.2) == pytest.approx(0.2 * (2 + 1 + 1) / 16)
 
 
 def test_lpips_is_unavailable_without_weights(tmp_path, monkeypatch):
