@@ -145,16 +145,28 @@ def _grad(img: Tensor) -> Tuple[Tensor, Tensor]:
     return gx, gy
 
 
+PHOTOMETRIC_NORMS = ("l1", "l2")
+
+
 def reconstruction_loss(recs: List[Tensor], flows: List[Tensor], events: List[EventBatch], contrast: float = 0.2,
-                        tv_weight: float = 0.1, tc_weight: float = 0.05) -> Tensor:
+                        tv_weight: float = 0.1, tc_weight: float = 0.05, photometric: str = "l1") -> Tensor:
     """BTEB's loss over an unrolled sequence: ``recs[k]`` ``[B, 1, H, W]`` log intensity at the end
-    of window ``k``, ``flows[k]`` its flow (pixels over the window), ``events[k]`` its events."""
+    of window ``k``, ``flows[k]`` its flow (pixels over the window), ``events[k]`` its events.
+
+    ``photometric``: the norm of the photometric-constancy residual, ``"l1"`` (the paper's) or
+    ``"l2"`` (its mean square). Where a window holds well under one event per pixel, the
+    per-pixel change ``C E`` is zero at most pixels, and an L1 residual is smallest for an image
+    without gradients (its minimiser is the median, zero); the squared residual's is a scaled
+    regression of ``C E`` on ``-grad L . u``, which a textured image lowers."""
+    if photometric not in PHOTOMETRIC_NORMS:
+        raise ValueError(f"photometric={photometric!r}: one of {', '.join(PHOTOMETRIC_NORMS)}")
     total = recs[0].new_zeros(())
     for k, (rec, flow, ev) in enumerate(zip(recs, flows, events)):
         c = count_image(ev)
         e = (c[:, 1:2] - c[:, 0:1]) * contrast  # signed log-brightness change per pixel
         gx, gy = _grad(rec)
-        total = total + (e + gx * flow[:, :1] + gy * flow[:, 1:]).abs().mean()
+        r = e + gx * flow[:, :1] + gy * flow[:, 1:]
+        total = total + (r.abs().mean() if photometric == "l1" else r.square().mean())
         total = total + tv_weight * (gx.abs().mean() + gy.abs().mean())
         if k > 0:
             total = total + tc_weight * charbonnier(rec - warp(recs[k - 1], -flow)).mean()

@@ -147,6 +147,29 @@ def test_photometric_loss_is_lower_at_true_flow():
     assert float(loss_true) < float(loss_zero)
 
 
+def test_reconstruction_loss_norms_of_the_photometric_residual():
+    """One window, no TV: the loss is the mean |r| (``"l1"``) or mean r^2 (``"l2"``) of
+    ``r = C (ON - OFF) + grad L . u``, computed here by hand; another name is refused."""
+    from ep2t import EventBatch
+    from adapters.bteb import reconstruction_loss
+
+    ev = torch.tensor([[1, 1, 0.1, 1], [2, 1, 0.2, -1], [2, 2, 0.3, 1]], dtype=torch.float32)
+    batch = EventBatch.from_samples([ev.numpy()], 4, 4)
+    rec = torch.arange(16.0).view(1, 1, 4, 4) / 16  # grad x = 1/16 inside, grad y = 4/16 inside
+    flow = torch.zeros(1, 2, 4, 4)
+    flow[:, 0] = 2.0
+    e = torch.zeros(1, 1, 4, 4)
+    e[0, 0, 1, 1], e[0, 0, 1, 2], e[0, 0, 2, 2] = 0.2, -0.2, 0.2
+    gx = torch.zeros(1, 1, 4, 4)
+    gx[..., 1:3] = 1 / 16  # central differences, zero-padded at the border columns
+    r = e + gx * 2.0
+    kw = dict(tv_weight=0.0, tc_weight=0.0)
+    assert float(reconstruction_loss([rec], [flow], [batch], 0.2, photometric="l1", **kw)) == pytest.approx(float(r.abs().mean()))
+    assert float(reconstruction_loss([rec], [flow], [batch], 0.2, photometric="l2", **kw)) == pytest.approx(float(r.square().mean()))
+    with pytest.raises(ValueError, match="one of l1, l2"):
+        reconstruction_loss([rec], [flow], [batch], 0.2, photometric="huber")
+
+
 def test_normalise_image_range():
     x = torch.randn(3, 1, 16, 16) * 5 + 2
     y = normalise_image(x)

@@ -154,17 +154,6 @@ def test_reconstruction_experiment(work, tmp_path, model):
             tasks_main(["bteb-probe", str(tmp_path / "r")])
 
 
-def test_bteb_probe_scores_a_flat_image_by_the_events_alone():
-    """A constant image has no gradient: its single-window loss is the mean |C (ON - OFF)| per pixel."""
-    from ep2t import EventBatch
-    from tasks.experiments.generalisation.bteb_probe import single_window_loss
-
-    ev = torch.tensor([[1, 1, 0.1, 1], [1, 1, 0.2, 1], [2, 3, 0.3, -1], [0, 0, 0.4, 1]], dtype=torch.float32)
-    batch = EventBatch.from_samples([ev.numpy()], 4, 4)
-    flow = torch.randn(1, 2, 4, 4)
-    # pixel (1, 1): +2 ON, pixel (2, 3): 1 OFF, pixel (0, 0): 1 ON, over 16 pixels
-    assert single_window_loss(torch.zeros(1, 1, 4, 4), flow, batch, 0.2) == pytest.approx(0.2 * (2 + 1 + 1) / 16)
-
 
 def test_lpips_is_unavailable_without_weights(tmp_path, monkeypatch):
     from tasks.eval.lpips_metric import make_lpips
@@ -670,6 +659,12 @@ def test_tune_chooses_on_validation_and_never_reads_the_test_split(work, tmp_pat
         tasks_main(["tune", "flow", "--set", "dt_wieght=true,false", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])
     with pytest.raises(SystemExit, match="at least two values"):
         tasks_main(["tune", "flow", "--set", "dt_weight=true", "--preset", "tiny", "--work", str(work), "--out", str(tmp_path / "u")])
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({"dt_weight": False}))
+    with pytest.raises(SystemExit, match="the setting being tuned"):
+        tasks_main(["tune", "flow", "--set", "dt_weight=true,false", "--base", str(base), "--preset", "tiny", "--work", str(work),
+                    "--out", str(tmp_path / "u")])
+
 
 
 def test_eval_refuses_weights_of_another_seed(work, tmp_path, capsys):

@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -48,14 +48,17 @@ def _config(run: Path):
     return conf["args"], ReconConfig(**fields)
 
 
-def single_window_loss(rec: torch.Tensor, flow: torch.Tensor, events, contrast: float) -> float:
+def single_window_loss(rec: torch.Tensor, flow: torch.Tensor, events, contrast: float, tv_weight: float = 0.1,
+                       photometric: str = "l1") -> float:
     """The training loss of one window (photometric constancy + total variation), batch mean."""
     from adapters.bteb import reconstruction_loss
 
-    return float(reconstruction_loss([rec], [flow], [events], contrast=contrast))
+    return float(reconstruction_loss([rec], [flow], [events], contrast=contrast, tv_weight=tv_weight, photometric=photometric))
 
 
-def probe(run: Path, windows: int, rescale: bool = True) -> Dict:
+def probe(run: Path, windows: int, rescale: bool = True, photometric: Optional[str] = None, tv_weight: Optional[float] = None) -> Dict:
+    """The probe's figures (see the module docstring); ``photometric`` / ``tv_weight`` score the
+    same windows and flow with another loss than the run trained with."""
     from tasks.core.checkpoint import load_checkpoint
     from tasks.data.recon_windows import ReconWindows, collate
     from tasks.experiments.generalisation import common
@@ -78,6 +81,8 @@ def probe(run: Path, windows: int, rescale: bool = True) -> Dict:
     speeds = [manifest["sequences"][n].get("gt_flow_px_per_frame") for n in RECON_SPLITS["train"]]
     recorded = float(np.mean(speeds)) if all(s is not None for s in speeds) else None
     per_batch: List[Dict] = []
+    # the run's own loss, or the one asked for
+    terms = (cfg.contrast, cfg.tv_weight if tv_weight is None else tv_weight, cfg.photometric if photometric is None else photometric)
     with torch.no_grad():
         for s in range(0, min(windows, len(ds)), cfg.batch):
             b = collate([ds[i] for i in range(s, min(s + cfg.batch, windows, len(ds)))])
@@ -90,14 +95,15 @@ def probe(run: Path, windows: int, rescale: bool = True) -> Dict:
             if rescale and recorded is not None and mag > 0:
                 variants["flow rescaled to the recorded speed"] = flow * (recorded / mag)
             for name, u in variants.items():
-                const = single_window_loss(torch.zeros_like(log_frame), u, b["events"][0], cfg.contrast)
-                scored = {a: single_window_loss(a * log_frame, u, b["events"][0], cfg.contrast) for a in SCALES}
+                const = single_window_loss(torch.zeros_like(log_frame), u, b["events"][0], *terms)
+                scored = {a: single_window_loss(a * log_frame, u, b["events"][0], *terms) for a in SCALES}
                 best = min(scored, key=scored.get)
                 row[name] = {"constant": const, "best_frame": scored[best], "best_scale": best}
             per_batch.append(row)
     out = {"run": str(run), "windows": min(windows, len(ds)), "split": "train",
            "recorded_px_per_frame": recorded, "flow_px_per_interval": float(np.mean([r["flow_px_per_interval"] for r in per_batch])),
-           "scales": list(SCALES), "log_eps": LOG_EPS, "losses": {}}
+           "scales": list(SCALES), "log_eps": LOG_EPS, "photometric": terms[2], "tv_weight": terms[1],
+           "loss_of_the_run": photometric is None and tv_weight is None, "losses": {}}
     for name in (k for k in per_batch[0] if k != "flow_px_per_interval"):
         c = [r[name]["constant"] for r in per_batch]
         f = [r[name]["best_frame"] for r in per_batch]
@@ -109,7 +115,9 @@ def probe(run: Path, windows: int, rescale: bool = True) -> Dict:
 
 def describe(res: Dict) -> str:
     rec = res["recorded_px_per_frame"]
-    lines = [f"BTEB probe of {res['run']} on {res['windows']} training windows (no validation or test split read)",
+    lines = [f"BTEB probe of {res['run']} on {res['windows']} training windows (no validation or test split read); "
+             f"{'its' if res['loss_of_the_run'] else 'scored with another'} loss: {res['photometric']} photometric residual, "
+             f"TV weight {res['tv_weight']:g}",
              f"stage-1 flow: {res['flow_px_per_interval']:.3f} px per frame interval; the world recorded "
              + (f"{rec:.3f} px per frame" if rec is not None else "no image speed"), "",
              "| flow | loss of a constant image | lowest loss of a * log(frame) | batches where the frame wins | best a per batch |",
@@ -122,11 +130,11 @@ def describe(res: Dict) -> str:
 
 def run_probe(args: argparse.Namespace) -> Dict:
     torch.set_num_threads(args.threads)
-    res = probe(Path(args.run), args.windows)
-    text = describe(res)
-    print(text)
-    (Path(args.run) / "bteb_probe.json").write_text(json.dumps(res, indent=2))
-    print(f"written: {args.run}/bteb_probe.json")
+    res = probe(Path(args.run), args.windows, photometric=args.photometric, tv_weight=args.tv_weight)
+    print(describe(res))
+    name = "bteb_probe.json" if res["loss_of_the_run"] else f"bteb_probe_{res['photometric']}_tv{res['tv_weight']:g}.json"
+    (Path(args.run) / name).write_text(json.dumps(res, indent=2))
+    print(f"written: {args.run}/{name}")
     return res
 
 
@@ -134,5 +142,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("bteb-probe", help="BTEB: does its training loss, with its stage-1 flow, prefer the true image to a flat one? (training windows)")
     p.add_argument("run", help="a BTEB run's seed folder (holding config.json and flow.ckpt)")
     p.add_argument("--windows", type=int, default=48, help="training windows to probe (default 48)")
+    p.add_argument("--photometric", choices=("l1", "l2"), default=None, help="score with this photometric norm (default: the run's)")
+    p.add_argument("--tv-weight", type=float, default=None, help="score with this total-variation weight (default: the run's)")
     p.add_argument("--threads", type=int, default=1)
     p.set_defaults(fn=run_probe)

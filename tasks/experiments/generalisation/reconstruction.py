@@ -73,8 +73,18 @@ class ReconConfig:
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
     contrast: float = 0.2  # BTEB: assumed contrast threshold of the photometric-constancy loss
+    photometric: str = "l1"  # BTEB: the photometric residual's norm (adapters.bteb.PHOTOMETRIC_NORMS)
+    tv_weight: float = 0.1  # BTEB: total variation's weight in the reconstruction loss (the paper's)
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
+
+    def __post_init__(self) -> None:
+        from adapters.bteb import PHOTOMETRIC_NORMS
+
+        if self.photometric not in PHOTOMETRIC_NORMS:
+            raise SystemExit(f"photometric={self.photometric!r}: one of {', '.join(PHOTOMETRIC_NORMS)}")
+        if not self.tv_weight >= 0:
+            raise SystemExit(f"tv_weight={self.tv_weight!r}: must be >= 0")
 
     @staticmethod
     def preset(name: str) -> "ReconConfig":
@@ -151,7 +161,7 @@ def make_bteb_recon_step(models: Dict[str, nn.Module], cfg: ReconConfig):
             with ctx.autocast():
                 rec, state = net(ev, state, ep2t_events=sub)
             recs.append(rec.float())
-        loss = reconstruction_loss(recs, flows, b["events"], contrast=cfg.contrast)
+        loss = reconstruction_loss(recs, flows, b["events"], contrast=cfg.contrast, tv_weight=cfg.tv_weight, photometric=cfg.photometric)
         ctx.backward_step(loss, "net")
         return {"loss_rec": loss.item()}
 

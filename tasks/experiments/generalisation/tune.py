@@ -51,6 +51,25 @@ def parse_setting(text: str) -> tuple:
     return key, values
 
 
+def read_base(path: Any, key: str) -> Dict[str, Any]:
+    """``--base FILE``: JSON settings every compared run shares (``{}`` without one); the tuned
+    ``key`` may not be among them."""
+    if path is None:
+        return {}
+    path = Path(path)
+    if not path.is_file():
+        raise SystemExit(f"--base {path}: file not found")
+    try:
+        base = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--base {path}: not valid JSON ({e})") from None
+    if not isinstance(base, dict):
+        raise SystemExit(f"--base {path}: expected a JSON object of settings")
+    if key in base:
+        raise SystemExit(f"--base {path} sets {key!r}, the setting being tuned; remove it from the file")
+    return base
+
+
 def registration_options(**over: Any) -> argparse.Namespace:
     """The options of ``python -m tasks registration`` (its parser's defaults) with ``over`` set."""
     from tasks.experiments.registration.run import add_parser
@@ -177,6 +196,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
             if getattr(args, name) is not None and getattr(args, name) not in choices:
                 raise SystemExit(f"--{name} {getattr(args, name)!r}: {args.experiment} takes one of {list(choices)}")
     key, values = parse_setting(args.set)
+    base = read_base(getattr(args, "base", None), key)
     seeds = parse_seeds(args.seeds)
     variant = "ep2t" if args.ep2t else "baseline"
     what = (f"{args.frameworks} rows {args.reps or ','.join(DEFAULT_REPS)}" if reg else
@@ -195,7 +215,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
             out = root / f"{key}={label}" / f"seed{seed}"
             out.mkdir(parents=True, exist_ok=True)
             override = out / "override.json"
-            override.write_text(json.dumps({key: value}))
+            override.write_text(json.dumps({**base, key: value}))
             print(f"\n=== {args.experiment}: {key} = {label}, training seed {seed} ({what}) ===")
             if reg:
                 scores.setdefault(label, {})[str(seed)] = _train_registration(args, out, override, seed)
@@ -206,6 +226,8 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
     run_score = {v: {s: float(np.mean([r["value"] for r in rows.values()])) for s, rows in per.items()} for v, per in scores.items()}
     means = {v: float(np.mean(list(per.values()))) for v, per in run_score.items()}
     pick = (max if higher else min)(means, key=means.get)
+    if base:
+        what += ", with " + ", ".join(f"{k}={json.dumps(v)}" for k, v in base.items())
     lines = [f"tune {args.experiment} ({what}, world seed {args.world_seed}): {key} chosen on the validation split by {metric} "
              f"({'higher' if higher else 'lower'} is better; a run's score is the mean over its rows), "
              f"training seeds {','.join(map(str, seeds))}; no test split was read",
@@ -225,7 +247,7 @@ def _tune(args: argparse.Namespace, mod, cls) -> Dict[str, Any]:
     (root / "tune.md").write_text(text + "\n")
     (root / "tune.json").write_text(json.dumps({"experiment": args.experiment, "key": key, "variant": variant, "metric": metric,
                                                 "higher": higher, "seeds": seeds, "scores": scores, "means": means, "best": pick,
-                                                **({"gates": gates} if gates else {}), "split": "val"}, indent=2))
+                                                **({"gates": gates} if gates else {}), "base": base, "split": "val"}, indent=2))
     print(f"written: {root}/tune.md, tune.json")
     return {"best": json.loads(pick), "means": means, "scores": scores}
 
@@ -237,6 +259,8 @@ def add_parser(sub) -> None:
     p.add_argument("experiment", choices=sorted(EXPERIMENTS) + ["registration", "scene-radius"],
                    help="scene-radius: DeepI2P's scene radius, from the validation windows' scene-point coverage (no training)")
     p.add_argument("--set", required=True, help="KEY=V1,V2,...: a preset field (as in --config) and the values to compare")
+    p.add_argument("--base", type=Path, default=None,
+                   help="JSON file of settings (as in --config) shared by every compared run, e.g. another setting already chosen")
     p.add_argument("--model", default=None)
     p.add_argument("--dataset", default=None)
     p.add_argument("--ep2t", action="store_true", help="tune the + EP2T variant (default: the baseline)")
