@@ -149,6 +149,8 @@ def test_reconstruction_experiment(work, tmp_path, model):
         assert probe["split"] == "train" and probe["windows"] == 4 and probe["flow_px_per_interval"] >= 0
         for r in probe["losses"].values():
             assert r["constant"] > 0 and r["best_frame"] > 0 and 0 <= r["frame_wins_batches"] <= r["batches"]
+        with pytest.raises(SystemExit, match="--windows 0: probe at least one"):
+            tasks_main(["bteb-probe", str(tmp_path / "r"), "--windows", "0"])
     else:
         with pytest.raises(SystemExit, match="a 'cgan' run"):
             tasks_main(["bteb-probe", str(tmp_path / "r")])

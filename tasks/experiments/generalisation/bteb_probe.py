@@ -65,6 +65,8 @@ def probe(run: Path, windows: int, rescale: bool = True, photometric: Optional[s
     from tasks.experiments.generalisation.reconstruction import build_model
     from tasks.synthetic.cli import RECON_SPLITS
 
+    if windows < 1:
+        raise SystemExit(f"--windows {windows}: probe at least one training window")
     args, cfg = _config(run)
     if args.get("dataset") != "synthetic":
         raise SystemExit("bteb-probe reads the synthetic world's training sequences; real-data runs are not supported")
