@@ -166,7 +166,7 @@ def gate_summary(per_seed: Dict[str, Any]) -> str:
     measured = {s: g for s, g in per_seed.items() if g is not None}
     if not measured:
         return "none"
-    failed = [f"seed {s}: " + describe_gate("", g).split("FAILED ", 1)[1] for s, g in measured.items() if not g["passed"]]
+    failed = [f"seed {s}: " + describe_gate("", g).split("FAILED (", 1)[1][:-1] for s, g in measured.items() if not g["passed"]]
     return f"passed {len(measured) - len(failed)}/{len(measured)}" + (f" ({'; '.join(failed)})" if failed else "")
 
 
