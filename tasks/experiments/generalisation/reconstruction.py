@@ -73,8 +73,13 @@ class ReconConfig:
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
     contrast: float = 0.2  # BTEB: assumed contrast threshold of the photometric-constancy loss
-    photometric: str = "l1"  # BTEB: the photometric residual's norm (adapters.bteb.PHOTOMETRIC_NORMS)
-    tv_weight: float = 0.1  # BTEB: total variation's weight in the reconstruction loss (the paper's)
+    # BTEB's reconstruction loss: the photometric residual's norm (adapters.bteb.PHOTOMETRIC_NORMS)
+    # and the total variation's weight. The paper's L1 and 0.1 make a flat image the loss's
+    # minimum on these windows (under one event per pixel; ``python -m tasks bteb-probe``), and
+    # every seed collapsed to one; L2 with 0.001 chosen on validation against 0.01
+    # (results/tune/recon-bteb-tv.json); the paper preset keeps the paper's
+    photometric: str = "l2"
+    tv_weight: float = 0.001
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
 
@@ -93,7 +98,7 @@ class ReconConfig:
                                ep2t_centres=(3, 3, 2), ep2t_k=4, max_steps=2, label="tiny preset (tests)")
         if name == "paper":
             return ReconConfig(crop=256, base=64, cgan_depth=8, epochs=30, flow_epochs=30, bteb_epochs=30, unroll=20, unroll_stride=1, batch=8, lr=2e-4,
-                               ep2t_points=8192, ep2t_centres=(30, 30, 5), ep2t_k=64, label="paper sizes")
+                               ep2t_points=8192, ep2t_centres=(30, 30, 5), ep2t_k=64, photometric="l1", tv_weight=0.1, label="paper sizes")
         return ReconConfig()
 
 
