@@ -43,7 +43,8 @@ def _config(run: Path):
     conf = json.loads(cfg_file.read_text())
     if conf.get("args", {}).get("model") != "bteb":
         raise SystemExit(f"{run}: a {conf.get('args', {}).get('model')!r} run; the probe reads BTEB's stage-1 flow network")
-    fields = dict(conf["cfg"])
+    # a run from before these settings existed trained with the paper's loss (L1, TV 0.1)
+    fields = {"photometric": "l1", "tv_weight": 0.1, **conf["cfg"]}
     fields["ep2t_centres"] = tuple(fields["ep2t_centres"])
     return conf["args"], ReconConfig(**fields)
 
@@ -102,7 +103,7 @@ def probe(run: Path, windows: int, rescale: bool = True, photometric: Optional[s
                 best = min(scored, key=scored.get)
                 row[name] = {"constant": const, "best_frame": scored[best], "best_scale": best}
             per_batch.append(row)
-    out = {"run": str(run), "windows": min(windows, len(ds)), "split": "train",
+    out = {"run": str(run), "data_root": str(root), "windows": min(windows, len(ds)), "split": "train",
            "recorded_px_per_frame": recorded, "flow_px_per_interval": float(np.mean([r["flow_px_per_interval"] for r in per_batch])),
            "scales": list(SCALES), "log_eps": LOG_EPS, "photometric": terms[2], "tv_weight": terms[1],
            "loss_of_the_run": photometric is None and tv_weight is None, "losses": {}}
@@ -131,8 +132,17 @@ def describe(res: Dict) -> str:
 
 
 def run_probe(args: argparse.Namespace) -> Dict:
+    from tasks.benchmarks.results import provenance
+    from tasks.data.fingerprint import data_fingerprint
+
     torch.set_num_threads(args.threads)
     res = probe(Path(args.run), args.windows, photometric=args.photometric, tv_weight=args.tv_weight)
+    command = ["python -m tasks bteb-probe", args.run, f"--windows {args.windows}"]
+    if args.photometric is not None:
+        command.append(f"--photometric {args.photometric}")
+    if args.tv_weight is not None:
+        command.append(f"--tv-weight {args.tv_weight:g}")
+    res = {"command": " ".join(command), **provenance("cpu"), "data_fingerprint": data_fingerprint(Path(res.pop("data_root"))), **res}
     print(describe(res))
     name = "bteb_probe.json" if res["loss_of_the_run"] else f"bteb_probe_{res['photometric']}_tv{res['tv_weight']:g}.json"
     (Path(args.run) / name).write_text(json.dumps(res, indent=2))
