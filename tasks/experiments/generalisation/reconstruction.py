@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 from pathlib import Path
 from typing import Dict, List, Tuple
@@ -72,6 +73,7 @@ class ReconConfig:
     ep2t_points: int = 2048
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
+    l1_weight: float = 100.0  # cGAN: the L1 term's weight beside the adversarial one (pix2pix's)
     contrast: float = 0.2  # BTEB: assumed contrast threshold of the photometric-constancy loss
     # BTEB's reconstruction loss: the photometric residual's norm (adapters.bteb.PHOTOMETRIC_NORMS)
     # and the total variation's weight. The paper's L1 and 0.1 make a flat image the loss's
@@ -123,7 +125,12 @@ def build_model(name: str, cfg: ReconConfig, with_ep2t: bool, seed: int = 0) -> 
         return {"flow": flow, "net": Injected(VoxelGrid(5), RecurrentReconstruction(5, cfg.base), ep2t)}
 
 
-def cgan_step(ctx, b) -> Dict[str, float]:
+def make_cgan_step(cfg: ReconConfig):
+    """The pix2pix step: the discriminator, then the generator (adversarial + ``cfg.l1_weight`` x L1)."""
+    return functools.partial(cgan_step, l1_weight=cfg.l1_weight)
+
+
+def cgan_step(ctx, b, l1_weight: float = 100.0) -> Dict[str, float]:
     from adapters.cgan import discriminator_loss, generator_loss
 
     net, disc = ctx.models["net"], ctx.models["disc"]
@@ -137,7 +144,7 @@ def cgan_step(ctx, b) -> Dict[str, float]:
     ctx.backward_step(ld, "disc")
     with ctx.autocast():
         d_g = disc(fake, cond).float()
-    lg = generator_loss(d_g, fake, target, 100.0)
+    lg = generator_loss(d_g, fake, target, l1_weight)
     ctx.backward_step(lg, "net")
     return {"loss_g": lg.item(), "loss_d": ld.item()}
 
@@ -283,7 +290,7 @@ class ReconstructionExperiment(PairExperiment):
 
     def training(self, models: Dict[str, nn.Module]) -> List[Training]:
         if self.args.model != "bteb":
-            return [Training("train", list(models), cgan_step, self.train_ds, collate)]
+            return [Training("train", list(models), make_cgan_step(self.cfg), self.train_ds, collate)]
         return [Training("flow", ["flow"], bteb_flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True),
                 Training("recon", ["net"], make_bteb_recon_step(models, self.cfg), self.seq_ds, collate, self.cfg.bteb_epochs)]
 
