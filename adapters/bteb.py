@@ -10,8 +10,9 @@ optical flow and event-to-image reconstruction; our own code following the paper
   (head conv, ConvGRU, residual block, ConvGRU, residual block, 1x1 prediction of log
   intensity), trained with the flow network frozen by :func:`reconstruction_loss`:
   event-based photometric constancy (the linearised event generation model:
-  ``C * E(x) ~ -grad L(x) . u(x)``), total variation (weight 0.1) and temporal consistency
-  (``L_k(x) ~ L_{k-1}(x - u_k(x))``, weight 0.05), unrolled over consecutive windows.
+  ``C * E(x) ~ -grad L(x) . u(x)``, an L1 residual in the paper, or its square), total
+  variation (weight 0.1 in the paper) and temporal consistency (``L_k(x) ~ L_{k-1}(x -
+  u_k(x))``, weight 0.05), unrolled over consecutive windows.
 
 The reconstruction is known up to an offset and scale (a self-supervised method sees only
 brightness *changes*). ``tasks.experiments.generalisation.reconstruction`` therefore evaluates it after a

@@ -13,7 +13,8 @@ epoch the validation MSE is measured and the best epoch's network is evaluated o
   network by contrast maximisation on windows of ``flow_span`` frame intervals (the events
   must have moved a few pixels for the loss to see the motion), stage 2 the recurrent
   reconstruction network (flow frozen, read over the same span and divided by it) unrolled
-  over ``unroll`` windows. At evaluation the recurrent network runs over
+  over ``unroll`` windows, with the loss of ``ReconConfig.photometric`` / ``tv_weight`` (the CPU
+  preset's differs from the paper's; see there). At evaluation the recurrent network runs over
   the whole test sequence in order; its output (log intensity up to offset/scale) is mapped
   to [0, 1] per image by its 1st/99th percentiles. Reconstructions are matched to frames
   exactly (windows end at frame timestamps, well within the protocol's 1 ms).
