@@ -6,7 +6,9 @@ the gate of every training seed of a finished ``--seeds`` run (a generalisation 
 or both variants; or registration, every row) as ``results/gates/NAME.json``, with the command,
 commit, world seed, data fingerprint and machine; a baseline-only run (``--no-ep2t``) is enough
 to measure a gate. ``python -m tasks report`` writes ``docs/gates.md``: one row per run, row
-and seed, from those files and from the kept evidence runs (``results/evidence``).
+and seed, from those files and from the kept evidence runs (``results/evidence``), after a
+summary of the seeds passing per run; ``python -m tasks gates supersede NAME --by NEW --why
+"..."`` moves a run an earlier preset made out of the current table into its own section.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ from tasks.reports import evidence
 RESULTS = evidence.ROOT / "results" / "gates"
 DOC = evidence.ROOT / "docs" / "gates.md"
 
-__all__ = ["seed_gates", "keep", "document", "add_parser"]
+__all__ = ["seed_gates", "keep", "supersede", "summary", "document", "add_parser"]
 
 
 def seed_gates(metrics: Dict) -> List[Dict]:
@@ -67,6 +69,39 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, n
     return dest
 
 
+def supersede(name: str, by: str, why: str, folder: Optional[Path] = None) -> Path:
+    """Mark ``results/gates/<name>.json`` as superseded by the kept run ``by`` (an earlier preset
+    or data, say which in ``why``): it stays on file and in its own section of the document,
+    out of the current table and its count."""
+    folder = RESULTS if folder is None else folder
+    path, new = folder / f"{name}.json", folder / f"{by}.json"
+    for p in (path, new):
+        if not p.is_file():
+            raise SystemExit(f"{p}: no such kept gate run (python -m tasks gates add keeps one)")
+    if name == by:
+        raise SystemExit(f"{name} cannot supersede itself")
+    if not why.strip():
+        raise SystemExit("--why: say what changed (e.g. the preset's loss)")
+    rec = json.loads(path.read_text())
+    rec["superseded_by"], rec["superseded_why"] = by, why
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def summary(rows: List[Dict]) -> List[str]:
+    """One line per kept run and row: the seeds that pass of those measured."""
+    per: Dict[tuple, List[str]] = {}
+    for r in rows:
+        per.setdefault((r["run"], r["world"], r["row"]), []).append(r["passed"])
+    out = ["| run | world | row | seeds passing |", "|---|---|---|---|"]
+    for (run, world, row), passed in per.items():
+        n = sum(p == "yes" for p in passed)
+        out.append(f"| {run} | {world} | {row} | {n}/{len(passed)}{'' if n == len(passed) else ' (**fails**)'} |")
+    return out
+
+
 def _figures(values: Dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.4g}" for k, v in values.items())
 
@@ -84,10 +119,15 @@ def document(folder: Path = RESULTS) -> str:
            "`baseline has not learned the task` in place of its verdict. `python -m tasks gates add DIR --name NAME",
            "--command ...` keeps a run's gates.", ""]
     rows: List[Dict] = []
+    old: List[Dict] = []
     for path in sorted(folder.glob("*.json")):
         rec = json.loads(path.read_text())
-        rows += _rows(rec["name"], rec.get("world_seed"), rec["gates"], f"results/gates, commit {rec['commit']}, data {rec['data_fingerprint']}",
-                      rec.get("notes", ""))
+        kept = _rows(rec["name"], rec.get("world_seed"), rec["gates"], f"results/gates, commit {rec['commit']}, data {rec['data_fingerprint']}",
+                     rec.get("notes", ""))
+        if rec.get("superseded_by"):
+            old += [dict(r, notes=f"superseded by {rec['superseded_by']}: {rec['superseded_why']}") for r in kept]
+        else:
+            rows += kept
     recs = [evidence.load(p) for p in sorted(evidence.RESULTS.glob("*.json.gz"))]
     status = evidence.statuses(recs)
     for rec in recs:
@@ -97,15 +137,25 @@ def document(folder: Path = RESULTS) -> str:
     if not rows:
         return "\n".join(out + ["(no gate kept yet)", ""])
     failed = sum(r["passed"] != "yes" for r in rows)
-    out += [f"{len(rows)} gates kept, {failed} failed.", ""]
-    cols = list(rows[0])
-    out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)] + ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
+    out += [f"{len(rows)} gates kept, {failed} failed" + (f" (and {len(old)} of superseded runs, listed last)." if old else "."), ""]
+    out += summary(rows) + [""]
+
+    def table(rs: List[Dict]) -> List[str]:
+        cols = list(rs[0])
+        return ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)] + ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rs]
+
+    out += table(rows)
+    if old:
+        out += ["", "## Superseded runs", "", "Kept on file; an earlier preset or data, replaced by the run named in their notes.", ""]
+        out += table(old)
     return "\n".join(out + [""])
 
 
 def run(args: argparse.Namespace) -> None:
     if args.action == "add":
         print(f"written: {keep(Path(args.dir), args.name, args.command, args.commit, args.notes)}")
+    elif args.action == "supersede":
+        print(f"written: {supersede(args.name, args.by, args.why)}")
 
 
 def add_parser(sub) -> None:
@@ -117,4 +167,8 @@ def add_parser(sub) -> None:
     a.add_argument("--command", required=True, help="the command that made the run (recorded with it)")
     a.add_argument("--commit", default=None, help="the commit whose code made the run (default: the checkout's HEAD)")
     a.add_argument("--notes", default="", help="what the command does not say (e.g. the preset it ran has since changed)")
+    s = act.add_parser("supersede", help="mark a kept gate run as replaced by another (an earlier preset or data)")
+    s.add_argument("name", help="the kept run replaced, e.g. recon-bteb-w12")
+    s.add_argument("--by", required=True, help="the kept run that replaces it")
+    s.add_argument("--why", required=True, help="what changed between them")
     p.set_defaults(fn=run)

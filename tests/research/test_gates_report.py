@@ -29,7 +29,9 @@ def test_gates_are_kept_per_seed_and_the_document_counts_the_failures(tmp_path, 
     assert [g["seed"] for g in rec["gates"]] == [0, 1, 2] and [g["passed"] for g in rec["gates"]] == [True, False, True]
     assert rec["world_seed"] == 12 and rec["data_fingerprint"] == "fff000111222"
     doc = gates.document(tmp_path / "gates")
-    assert "3 gates kept, 1 failed." in doc and doc.count("| flow-evflownet-w12 | 12 | baseline |") == 3
+    # the summary line, then one row per seed
+    assert "3 gates kept, 1 failed." in doc and "| flow-evflownet-w12 | 12 | baseline | 2/3 (**fails**) |" in doc
+    assert doc.count("| flow-evflownet-w12 | 12 | baseline |") == 1 + 3
     assert "| **no** | dt1 AEE 1, dt1 zero-flow AEE 1.2 |" in doc
 
 
@@ -55,3 +57,22 @@ def test_a_run_without_gates_is_refused(tmp_path, monkeypatch):
         gates.keep(tmp_path / "run", "x", "cmd")
     with pytest.raises(SystemExit, match="no metrics.json"):
         gates.keep(tmp_path / "nowhere", "x", "cmd")
+
+
+def test_a_superseded_run_leaves_the_current_table_and_its_count(tmp_path, monkeypatch):
+    monkeypatch.setattr(gates, "RESULTS", tmp_path / "gates")
+    monkeypatch.setattr(evidence, "RESULTS", tmp_path / "evidence")
+    _flow_run(tmp_path / "old", [False, False, False])
+    _flow_run(tmp_path / "new", [True, True, False])
+    gates.keep(tmp_path / "old", "recon-bteb-w12", "cmd old")
+    gates.keep(tmp_path / "new", "recon-bteb-l2-w12", "cmd new")
+    with pytest.raises(SystemExit, match="no such kept gate run"):
+        gates.supersede("recon-bteb-w12", "nope", "the loss", tmp_path / "gates")
+    with pytest.raises(SystemExit, match="say what changed"):
+        gates.supersede("recon-bteb-w12", "recon-bteb-l2-w12", " ", tmp_path / "gates")
+    gates.supersede("recon-bteb-w12", "recon-bteb-l2-w12", "the preset's loss changed", tmp_path / "gates")
+    doc = gates.document(tmp_path / "gates")
+    current, old = doc.split("## Superseded runs")
+    assert "3 gates kept, 1 failed (and 3 of superseded runs, listed last)." in current
+    assert "| recon-bteb-l2-w12 | 12 | baseline | 2/3 (**fails**) |" in current and "recon-bteb-w12 |" not in current
+    assert old.count("| recon-bteb-w12 | 12 | baseline |") == 3 and "superseded by recon-bteb-l2-w12: the preset's loss changed" in old
