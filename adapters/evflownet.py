@@ -12,7 +12,7 @@ the flow, Charbonnier photometric + 8-neighbour Charbonnier smoothness, all scal
 """
 from __future__ import annotations
 
-from typing import List, Optional
+from typing import List, Optional, Union
 
 import torch
 import torch.nn.functional as F
@@ -21,16 +21,36 @@ from torch import Tensor, nn
 __all__ = ["EVFlowNet", "charbonnier", "photometric_loss", "smoothness_loss", "epe_loss", "warp"]
 
 
-def _conv(cin: int, cout: int, stride: int = 1, norm: bool = True) -> nn.Sequential:
-    layers: List[nn.Module] = [nn.Conv2d(cin, cout, 3, stride, 1, bias=not norm)]
-    if norm:
-        layers.append(nn.BatchNorm2d(cout))
+NORMS = ("batch", "group", "none")
+
+
+def _norm_kind(norm: Union[bool, str]) -> str:
+    """``True`` -> ``"batch"`` (EV-FlowNet's), ``False`` -> ``"none"``; names pass through."""
+    kind = {True: "batch", False: "none"}.get(norm, norm) if isinstance(norm, bool) else norm
+    if kind not in NORMS:
+        raise ValueError(f"norm={norm!r} must be True, False or one of {', '.join(NORMS)}")
+    return kind
+
+
+def _norm_layer(kind: str, c: int) -> nn.Module:
+    if kind == "batch":
+        return nn.BatchNorm2d(c)
+    # GroupNorm: per-sample statistics, the same in training and evaluation (no running
+    # statistics, no dependence on what else is in the batch); groups of >= 4 channels, <= 8 groups
+    return nn.GroupNorm(max(1, min(8, c // 4)), c)
+
+
+def _conv(cin: int, cout: int, stride: int = 1, norm: Union[bool, str] = True) -> nn.Sequential:
+    kind = _norm_kind(norm)
+    layers: List[nn.Module] = [nn.Conv2d(cin, cout, 3, stride, 1, bias=kind == "none")]
+    if kind != "none":
+        layers.append(_norm_layer(kind, cout))
     layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
 class _Residual(nn.Module):
-    def __init__(self, c: int, norm: bool) -> None:
+    def __init__(self, c: int, norm: Union[bool, str]) -> None:
         super().__init__()
         self.a, self.b = _conv(c, c, norm=norm), nn.Conv2d(c, c, 3, 1, 1)
 
@@ -42,13 +62,16 @@ class EVFlowNet(nn.Module):
     """``forward(x [B, C_in, H, W]) -> list of 4 flows [B, 2, H/8..H, W/8..W]`` (finest last), in
     pixels of each scale's resolution scaled to full-resolution pixels (the finest is the answer).
 
-    H and W must be multiples of 16.
+    H and W must be multiples of 16. ``norm``: ``True`` / ``"batch"`` (BatchNorm after every
+    3x3 conv but the residual blocks' second), ``"group"`` (GroupNorm there instead) or
+    ``False`` / ``"none"``.
     """
 
     input_conv = "enc.0.0"
 
-    def __init__(self, in_channels: int = 4, base: int = 64, max_flow: float = 256.0, norm: bool = True) -> None:
+    def __init__(self, in_channels: int = 4, base: int = 64, max_flow: float = 256.0, norm: Union[bool, str] = True) -> None:
         super().__init__()
+        _norm_kind(norm)  # refuse an unknown name before building anything
         w = [base, 2 * base, 4 * base, 8 * base]
         self.enc = nn.ModuleList([_conv(in_channels, w[0], 2, norm), _conv(w[0], w[1], 2, norm), _conv(w[1], w[2], 2, norm), _conv(w[2], w[3], 2, norm)])
         self.res = nn.Sequential(_Residual(w[3], norm), _Residual(w[3], norm))

@@ -54,7 +54,10 @@ class FlowConfig:
     crop: int = 128
     dts: Tuple[int, ...] = (1, 4)
     base: int = 16  # network width (64 = the papers)
-    norm: bool = True  # EV-FlowNet BatchNorm (off: DDP on CPU matches one process exactly; SyncBatchNorm needs CUDA)
+    norm: bool = True  # EV-FlowNet normalisation layers (off: DDP on CPU matches one process exactly; SyncBatchNorm needs CUDA)
+    # which, when norm is on: "batch" (EV-FlowNet's BatchNorm) or "group" (GroupNorm, per-sample
+    # statistics, so evaluation sees the network training saw): adapters.evflownet.NORMS
+    norm_layer: str = "batch"
     # EV-FlowNet's heads give tanh(.) * max_flow px: the published 256 px bounds flows of a
     # 256-px crop (the paper preset); 32 px, a gentler slope at zero for the few-px flows of the
     # 128-px crops, chosen on validation (results/tune/flow-max-flow.json)
@@ -76,6 +79,10 @@ class FlowConfig:
     dt_weight: bool = False
     max_steps: int = 0
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
+
+    def __post_init__(self) -> None:
+        if self.norm_layer not in ("batch", "group"):
+            raise SystemExit(f"norm_layer={self.norm_layer!r}: one of batch, group (norm=false turns normalisation off)")
 
     @staticmethod
     def preset(name: str) -> "FlowConfig":
@@ -99,7 +106,7 @@ def build_model(name: str, cfg: FlowConfig, with_ep2t: bool, seed: int = 0) -> D
     ep2t = common.make_ep2t(cfg, seed) if with_ep2t else None
     with seeded(seed, "backbone"):
         if name == "evflownet":
-            return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, max_flow=cfg.max_flow, norm=cfg.norm), ep2t)}
+            return {"net": Injected(CountTimestamp(), EVFlowNet(4, cfg.base, max_flow=cfg.max_flow, norm=cfg.norm_layer if cfg.norm else False), ep2t)}
         net = Injected(EventStack(3, "time"), UNetGenerator(3, 2, cfg.base, cfg.cgan_depth, output="linear", norm=cfg.cgan_norm), ep2t)
     with seeded(seed, "disc"):
         return {"net": net, "disc": PatchDiscriminator(2 + 3, cfg.base)}
