@@ -34,13 +34,20 @@ def flow_metrics(pred: np.ndarray, gt: np.ndarray, event_mask: np.ndarray) -> Tu
 
 
 def affine_align(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``pred [h, w]`` mapped by the least-squares ``a * pred + b`` onto ``target``, clipped to [0, 1].
+    """``pred [h, w]`` mapped by the least-squares ``a * pred + b`` (``a >= 0``) onto ``target``,
+    clipped to [0, 1].
 
     For methods defined up to offset and scale (BTEB sees only brightness changes, and its
     scale follows the assumed contrast threshold): two numbers per frame, fitted the same way
-    for the model and for its mean-image reference."""
+    for the model and for its mean-image reference. The scale's sign is not free: the events'
+    polarity fixes which way brightness changed, so an inverted image (what a reversed flow
+    produces) is a wrong reconstruction, not the right one up to scale. Where the free fit's
+    ``a`` is negative, the best ``a >= 0`` is ``a = 0`` and the frame's mean."""
     A = np.stack([pred.ravel(), np.ones(pred.size)], 1).astype(np.float64)
-    coef, *_ = np.linalg.lstsq(A, target.ravel().astype(np.float64), rcond=None)
+    y = target.ravel().astype(np.float64)
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    if coef[0] < 0:  # the constrained optimum lies on a = 0 (the least squares are convex in (a, b))
+        coef = np.array([0.0, y.mean()])
     return np.clip((A @ coef).reshape(pred.shape), 0, 1).astype(np.float32)
 
 

@@ -361,7 +361,9 @@ def test_affine_align_fits_offset_and_scale():
 
     rng = np.random.default_rng(0)
     t = rng.uniform(0.2, 0.8, (16, 16)).astype(np.float32)
-    np.testing.assert_allclose(affine_align(-3.0 * t + 7.0, t), t, atol=1e-5)  # any a != 0, b is undone
+    np.testing.assert_allclose(affine_align(3.0 * t + 7.0, t), t, atol=1e-5)  # any a > 0, b is undone
+    # an inverted image is not the frame up to scale (polarity fixes the sign): the best a >= 0 is 0
+    np.testing.assert_allclose(affine_align(-3.0 * t + 7.0, t), np.full_like(t, t.mean()), atol=1e-5)
     flat = affine_align(np.zeros_like(t), t)  # no structure: the best constant, the frame's mean
     np.testing.assert_allclose(flat, np.full_like(t, t.mean()), atol=1e-5)
 
