@@ -74,7 +74,10 @@ class ReconConfig:
     ep2t_points: int = 2048
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
-    l1_weight: float = 100.0  # cGAN: the L1 term's weight beside the adversarial one (pix2pix's)
+    # cGAN: the L1 term's weight beside the adversarial one. 1000 chosen on validation against 300
+    # and pix2pix's 100 (results/tune/recon-cgan-l1.json: at 100 no seed passed the SSIM gate);
+    # the paper preset keeps 100
+    l1_weight: float = 1000.0
     contrast: float = 0.2  # BTEB: assumed contrast threshold of the photometric-constancy loss
     # BTEB's reconstruction loss: the photometric residual's norm (adapters.bteb.PHOTOMETRIC_NORMS)
     # and the total variation's weight. The paper's L1 and 0.1 make a flat image the loss's
@@ -101,7 +104,8 @@ class ReconConfig:
                                ep2t_centres=(3, 3, 2), ep2t_k=4, max_steps=2, label="tiny preset (tests)")
         if name == "paper":
             return ReconConfig(crop=256, base=64, cgan_depth=8, epochs=30, flow_epochs=30, bteb_epochs=30, unroll=20, unroll_stride=1, batch=8, lr=2e-4,
-                               ep2t_points=8192, ep2t_centres=(30, 30, 5), ep2t_k=64, photometric="l1", tv_weight=0.1, label="paper sizes")
+                               ep2t_points=8192, ep2t_centres=(30, 30, 5), ep2t_k=64, photometric="l1", tv_weight=0.1, l1_weight=100.0,
+                               label="paper sizes")
         return ReconConfig()
 
 
