@@ -14,9 +14,10 @@ optical flow and event-to-image reconstruction; our own code following the paper
   variation (weight 0.1 in the paper) and temporal consistency (``L_k(x) ~ L_{k-1}(x -
   u_k(x))``, weight 0.05), unrolled over consecutive windows.
 
-The reconstruction is known up to an offset and scale (a self-supervised method sees only
-brightness *changes*). ``tasks.experiments.generalisation.reconstruction`` therefore evaluates it after a
-per-frame least-squares affine fit to the frame, applied to its mean-image reference too;
+The reconstruction is known up to an offset and a positive scale (a self-supervised method sees
+only brightness *changes*; their polarity fixes the sign). ``tasks.experiments.generalisation.reconstruction``
+therefore evaluates it after a per-frame least-squares affine fit to the frame with its scale held
+``>= 0``, applied to its mean-image reference too;
 :func:`normalise_image` (1st/99th percentiles to [0, 1]) is the GT-free alternative for display.
 """
 from __future__ import annotations

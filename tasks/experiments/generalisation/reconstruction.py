@@ -48,7 +48,7 @@ from tasks.experiments.generalisation.seeds import run_seeds
 
 MODELS = ("cgan", "bteb")
 ALIGNMENT = {"cgan": "none (absolute intensities)",
-             "bteb": "per-frame least-squares affine fit to the frame (model and mean-image reference alike)"}
+             "bteb": "per-frame least-squares affine fit to the frame, scale >= 0 (model and mean-image reference alike)"}
 DATASETS = ("synthetic", "ecd")
 # the options of ``python -m tasks reconstruction`` besides ``common.DEFAULTS``
 EXTRA_DEFAULTS = {"lpips_weights": None, "train_seqs": "dynamic_6dof,boxes_6dof,poster_6dof", "test_seqs": "shapes_6dof", "val_seqs": None}
