@@ -4,8 +4,10 @@ the fields of a ``--config`` file."""
 from __future__ import annotations
 
 import argparse
+import json
 import math
-from typing import Any
+from pathlib import Path
+from typing import Any, Dict
 
 
 def _number(text: str, kind: type, domain: str):
@@ -65,3 +67,18 @@ def check_override(where: str, default: Any, value: Any, annotation: str = "") -
             raise SystemExit(f"{where} is {value}; expected a finite number")
         return
     raise SystemExit(f"{where} is {value!r} ({got}); expected {'an' if want == 'int' else 'a'} {want} like the preset's {default!r}")
+
+
+def read_json_object(path: Path, flag: str, what: str) -> Dict[str, Any]:
+    """The JSON object in ``path``, given as ``flag``, or a one-line error naming the flag and the
+    problem (missing file, not JSON, not an object of ``what``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise SystemExit(f"{flag} {path}: file not found")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{flag} {path}: not valid JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise SystemExit(f"{flag} {path}: expected a JSON object of {what}")
+    return obj

@@ -26,6 +26,7 @@ from typing import Any, Dict, List
 
 import numpy as np
 
+from tasks.core.argtypes import read_json_object
 from tasks.core.experiment import train_stage
 from tasks.eval.stats import parse_seeds
 from tasks.experiments.generalisation import common, flow, recognition, reconstruction
@@ -56,15 +57,7 @@ def read_base(path: Any, key: str) -> Dict[str, Any]:
     ``key`` may not be among them."""
     if path is None:
         return {}
-    path = Path(path)
-    if not path.is_file():
-        raise SystemExit(f"--base {path}: file not found")
-    try:
-        base = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"--base {path}: not valid JSON ({e})") from None
-    if not isinstance(base, dict):
-        raise SystemExit(f"--base {path}: expected a JSON object of settings")
+    base = read_json_object(Path(path), "--base", "settings")
     if key in base:
         raise SystemExit(f"--base {path} sets {key!r}, the setting being tuned; remove it from the file")
     return base

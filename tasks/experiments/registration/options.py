@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any, Dict, List
 
+from tasks.core.argtypes import read_json_object
 from tasks.eval.gates import describe_gate
 from tasks.experiments.registration.profile import ABLATIONS, DEFAULT_FRAMEWORKS, DEFAULT_REPS, FRAMEWORKS, REPRESENTATIONS
 
@@ -69,12 +70,4 @@ def describe_gates(gates: Dict[str, Any]) -> str:
 
 def read_json_config(path: Path) -> Dict[str, Any]:
     """A ``--config`` file's object, or a clear error (missing file, not JSON, not an object)."""
-    if not path.is_file():
-        raise SystemExit(f"--config {path}: file not found")
-    try:
-        over = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"--config {path}: not valid JSON ({e})") from None
-    if not isinstance(over, dict):
-        raise SystemExit(f"--config {path}: expected a JSON object of profile fields")
-    return over
+    return read_json_object(path, "--config", "profile fields")
