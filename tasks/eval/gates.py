@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence
 
-__all__ = ["flow_gate", "reconstruction_gate", "recognition_gate", "retrieval_gate", "pose_gate", "gate_verdict", "gate_status", "describe_gate",
+__all__ = ["flow_gate", "reconstruction_gate", "recognition_gate", "retrieval_gate", "pose_gate", "gate_verdict", "gate_status", "describe_gate", "gate_figures",
            "FLOW_FACTOR", "RECON_MSE_FACTOR", "RECON_SSIM_MARGIN", "RECOGNITION_SHARE", "RETRIEVAL_FACTOR", "POSE_FACTOR"]
 
 FLOW_FACTOR = 0.6  # AEE at every dt at most this share of zero flow's
@@ -86,7 +86,11 @@ def gate_status(gates: Sequence[Optional[Dict]], seeds: Sequence[int]) -> str:
     return "passed" if not failed else f"failed (seed {', '.join(map(str, failed))})"
 
 
+def gate_figures(gate: Dict, fmt: str = ".4g") -> str:
+    """A gate's measured figures: ``"MSE 0.0083, SSIM 0.51, ..."``."""
+    return ", ".join(f"{k} {x:{fmt}}" for k, x in gate["values"].items())
+
+
 def describe_gate(name: str, gate: Dict, fmt: str = ".4g") -> str:
     """One line: ``name gate (rule): passed|FAILED (figures)``."""
-    vals = ", ".join(f"{k} {x:{fmt}}" for k, x in gate["values"].items())
-    return f"{name} gate ({gate['rule']}): {'passed' if gate['passed'] else 'FAILED'} ({vals})"
+    return f"{name} gate ({gate['rule']}): {'passed' if gate['passed'] else 'FAILED'} ({gate_figures(gate, fmt)})"

@@ -62,7 +62,11 @@ def keep(run_dir: Path, name: str, command: str, commit: Optional[str] = None, n
     record = {"name": name, "command": command, "commit": commit or evidence._commit(), "world_seed": world,
               "data_fingerprint": fingerprint, "machine": evidence._machine(), "label": label, "notes": notes, "gates": gates}
     RESULTS.mkdir(parents=True, exist_ok=True)
-    dest = RESULTS / f"{name}.json"
+    return _write(RESULTS / f"{name}.json", record)
+
+
+def _write(dest: Path, record: Dict) -> Path:
+    """``record`` as ``dest``, whole or not at all (a temporary file, then a rename)."""
     tmp = dest.with_name(dest.name + ".partial")
     tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
     os.replace(tmp, dest)
@@ -84,10 +88,7 @@ def supersede(name: str, by: str, why: str, folder: Optional[Path] = None) -> Pa
         raise SystemExit("--why: say what changed (e.g. the preset's loss)")
     rec = json.loads(path.read_text())
     rec["superseded_by"], rec["superseded_why"] = by, why
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    return path
+    return _write(path, rec)
 
 
 def summary(rows: List[Dict]) -> List[str]:

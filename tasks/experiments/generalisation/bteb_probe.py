@@ -151,10 +151,12 @@ def run_probe(args: argparse.Namespace) -> Dict:
 
 
 def add_parser(sub) -> None:
+    from adapters.bteb import PHOTOMETRIC_NORMS
+
     p = sub.add_parser("bteb-probe", help="BTEB: does its training loss, with its stage-1 flow, prefer the true image to a flat one? (training windows)")
     p.add_argument("run", help="a BTEB run's seed folder (holding config.json and flow.ckpt)")
     p.add_argument("--windows", type=int, default=48, help="training windows to probe (default 48)")
-    p.add_argument("--photometric", choices=("l1", "l2"), default=None, help="score with this photometric norm (default: the run's)")
+    p.add_argument("--photometric", choices=PHOTOMETRIC_NORMS, default=None, help="score with this photometric norm (default: the run's)")
     p.add_argument("--tv-weight", type=float, default=None, help="score with this total-variation weight (default: the run's)")
     p.add_argument("--threads", type=int, default=1)
     p.set_defaults(fn=run_probe)

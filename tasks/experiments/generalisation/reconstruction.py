@@ -135,7 +135,7 @@ def make_cgan_step(cfg: ReconConfig):
     return functools.partial(cgan_step, l1_weight=cfg.l1_weight)
 
 
-def cgan_step(ctx, b, l1_weight: float = 100.0) -> Dict[str, float]:
+def cgan_step(ctx, b, *, l1_weight: float) -> Dict[str, float]:
     from adapters.cgan import discriminator_loss, generator_loss
 
     net, disc = ctx.models["net"], ctx.models["disc"]

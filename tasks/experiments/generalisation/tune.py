@@ -154,12 +154,12 @@ def _train_pair(args: argparse.Namespace, mod, cls, out: Path, override: Path, s
 def gate_summary(per_seed: Dict[str, Any]) -> str:
     """``"passed 2/3 (seed 1: MSE 0.0083, ...)"``: how many seeds' runs pass their gate, and the
     figures of those that fail; ``"none"`` where the experiment has no gate."""
-    from tasks.eval.gates import describe_gate
+    from tasks.eval.gates import gate_figures
 
     measured = {s: g for s, g in per_seed.items() if g is not None}
     if not measured:
         return "none"
-    failed = [f"seed {s}: " + describe_gate("", g).split("FAILED (", 1)[1][:-1] for s, g in measured.items() if not g["passed"]]
+    failed = [f"seed {s}: {gate_figures(g)}" for s, g in measured.items() if not g["passed"]]
     return f"passed {len(measured) - len(failed)}/{len(measured)}" + (f" ({'; '.join(failed)})" if failed else "")
 
 
