@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from tasks.core.engine import derive_seed
+from tasks.data.dihedral import AUGMENTS, apply_to_events, apply_to_frames, draw_symmetry
 from tasks.data.windows import check_window_counts, crop_window, subsample
 
 __all__ = ["ReconWindows", "collate"]
@@ -21,14 +22,22 @@ class ReconWindows(torch.utils.data.Dataset):
     frame ``k - span`` to frame ``k`` (BTEB). ``unroll`` consecutive windows form one item;
     items start every ``stride`` frames. With ``flow_span`` the item also carries, per window,
     the events of the ``flow_span`` intervals ending at the same frame (BTEB's flow input).
+    ``augment="dihedral"`` (training only): each item is moved by one random symmetry of the
+    square crop (:mod:`tasks.data.dihedral`), its events and frames alike, drawn from the seed,
+    the epoch and the item.
     Item: ``events`` / ``ep2t_events`` [/ ``flow_events``]: lists of float32 ``[n, 4]``;
     ``frames`` float32 ``[L, 1, c, c]`` in [0, 1]; ``index`` (seq, k).
     """
 
     def __init__(self, folders: List[Path], cfg, train: bool, seed: int, align: str, unroll: int = 1,
-                 span: int = 1, stride: int = 1, flow_span: int = 0) -> None:
+                 span: int = 1, stride: int = 1, flow_span: int = 0, augment: str = "none") -> None:
         from tasks.data.ecd import ECDSequence
 
+        if augment not in AUGMENTS:
+            raise ValueError(f"augment={augment!r}: one of {', '.join(AUGMENTS)}")
+        if augment != "none" and not train:
+            raise ValueError("augment applies to training windows only (train=True)")
+        self.augment = augment
         self.cfg, self.train, self.seed, self.align, self.unroll, self.epoch = cfg, train, seed, align, unroll, 0
         self.span, self.flow_span = span, flow_span
         self.seqs, self.frames, self.ts, self.half = [], [], [], []
@@ -77,14 +86,17 @@ class ReconWindows(torch.utils.data.Dataset):
         s, k0 = self.items[idx]
         y0, x0 = self.crop_origin(s, idx)
         c = self.cfg.crop
+        sym = (False, False, False)
+        if self.augment == "dihedral":
+            sym = draw_symmetry(np.random.default_rng(derive_seed(self.seed, self.epoch, idx, "recon-dihedral")))
         evs, subs, frames, flow_evs = [], [], [], []
         for j, k in enumerate(range(k0, k0 + self.unroll)):
-            ev = self._crop_events(s, *self.window(s, k), y0, x0)
+            ev = apply_to_events(self._crop_events(s, *self.window(s, k), y0, x0), c, sym)
             evs.append(ev)
             subs.append(subsample(ev, self.cfg.ep2t_points, derive_seed(self.seed, self.epoch, idx, j, "ep2t")))
-            frames.append(self.frames[s][k, y0 : y0 + c, x0 : x0 + c].astype(np.float32)[None] / 255)
+            frames.append(apply_to_frames(self.frames[s][k, y0 : y0 + c, x0 : x0 + c].astype(np.float32)[None] / 255, sym))
             if self.flow_span:
-                flow_evs.append(self._crop_events(s, *self.window(s, k, self.flow_span), y0, x0))
+                flow_evs.append(apply_to_events(self._crop_events(s, *self.window(s, k, self.flow_span), y0, x0), c, sym))
         out = {"events": evs, "ep2t_events": subs, "frames": np.stack(frames), "crop": c, "index": (s, k0)}
         if self.flow_span:
             out["flow_events"] = flow_evs

@@ -66,6 +66,10 @@ class ReconConfig:
     # that moved a few pixels (over one interval they move ~1 px, and zero flow scores as
     # well as the true one); stage 2 reads the flow of the window over the same span, / span
     flow_span: int = 4
+    # BTEB stage 1's training windows: "dihedral" moves each by a random flip / transpose
+    # (tasks.data.dihedral), so a world whose camera mostly moves one way cannot teach that
+    # direction as a prior
+    flow_augment: str = "none"
     unroll: int = 3  # BTEB stage 2 (the paper: 20)
     unroll_stride: int = 3  # start frames of consecutive stage-2 sequences (1: every frame)
     bteb_epochs: int = 10  # BTEB stage 2
@@ -91,11 +95,14 @@ class ReconConfig:
 
     def __post_init__(self) -> None:
         from adapters.bteb import PHOTOMETRIC_NORMS
+        from tasks.data.dihedral import AUGMENTS
 
         if self.photometric not in PHOTOMETRIC_NORMS:
             raise SystemExit(f"photometric={self.photometric!r}: one of {', '.join(PHOTOMETRIC_NORMS)}")
         if not self.tv_weight >= 0:
             raise SystemExit(f"tv_weight={self.tv_weight!r}: must be >= 0")
+        if self.flow_augment not in AUGMENTS:
+            raise SystemExit(f"flow_augment={self.flow_augment!r}: one of {', '.join(AUGMENTS)}")
 
     @staticmethod
     def preset(name: str) -> "ReconConfig":
@@ -276,7 +283,8 @@ class ReconstructionExperiment(PairExperiment):
             self.data_files = sorted(set(train_f + test_f["test"] + (val_f or [])))  # the sequence folders read
         align = "centre" if args.model == "cgan" else "end"
         self.train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
-        self.flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span) if args.model == "bteb" else None
+        self.flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span,
+                                    augment=cfg.flow_augment) if args.model == "bteb" else None
         self.tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
         self.val_ds = ReconWindows(val_f, cfg, False, args.seed, align) if val_f is not None else None
         c = cfg.crop

@@ -1,0 +1,79 @@
+"""The square crop's symmetries (tasks.data.dihedral) and the reconstruction windows' use of them."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from tasks.data.dihedral import apply_to_events, apply_to_frames, draw_symmetry
+
+SYMS = list(itertools.product((False, True), repeat=3))
+
+
+def _count(ev: np.ndarray, size: int) -> np.ndarray:
+    img = np.zeros((size, size))
+    np.add.at(img, (ev[:, 1].astype(int), ev[:, 0].astype(int)), 1)
+    return img
+
+
+@pytest.mark.parametrize("sym", SYMS)
+def test_events_and_frames_move_alike(sym):
+    """The count image of the moved events is the moved count image, for each of the eight symmetries."""
+    rng = np.random.default_rng(0)
+    size = 7
+    ev = np.stack([rng.integers(0, size, 50), rng.integers(0, size, 50), np.sort(rng.random(50)), rng.integers(0, 2, 50)], 1).astype(np.float32)
+    moved = apply_to_events(ev, size, sym)
+    np.testing.assert_array_equal(_count(moved, size), apply_to_frames(_count(ev, size), sym))
+    np.testing.assert_array_equal(moved[:, 2:], ev[:, 2:])  # time and polarity untouched
+    assert moved.min() >= 0 and moved[:, :2].max() <= size - 1
+
+
+def test_flips_reverse_and_transpose_swaps_a_motion():
+    """A point moving +x over time: flipping x reverses it, a transpose turns it into +y motion."""
+    size = 16
+    t = np.linspace(0, 1, 9, dtype=np.float32)
+    ev = np.stack([2 + 8 * t, np.full_like(t, 5), t, np.ones_like(t)], 1)
+
+    def velocity(e):
+        return np.polyfit(e[:, 2], e[:, 0], 1)[0], np.polyfit(e[:, 2], e[:, 1], 1)[0]
+
+    vx, vy = velocity(apply_to_events(ev, size, (False, True, False)))
+    assert vx == pytest.approx(-8) and vy == pytest.approx(0, abs=1e-5)
+    vx, vy = velocity(apply_to_events(ev, size, (True, False, False)))
+    assert vx == pytest.approx(0, abs=1e-5) and vy == pytest.approx(8)
+
+
+def test_draws_cover_every_symmetry():
+    rng = np.random.default_rng(1)
+    assert {draw_symmetry(rng) for _ in range(200)} == set(SYMS)
+
+
+def test_reconstruction_windows_augment(work):
+    """augment="dihedral" moves an item's events and frames by one symmetry; "none" is the identity,
+    the same item is drawn the same way again, and a test split refuses it."""
+    from tasks.data.recon_windows import ReconWindows
+    from tasks.experiments.generalisation.common import synthetic_root
+    from tasks.experiments.generalisation.reconstruction import ReconConfig
+    from tasks.synthetic.cli import RECON_SPLITS
+
+    root = synthetic_root("recon", work, 0, tiny=True)
+    folders = [root / n for n in RECON_SPLITS["train"]]
+    cfg = ReconConfig.preset("tiny")
+    plain = ReconWindows(folders, cfg, True, 0, "end", 1, span=2)
+    aug = ReconWindows(folders, cfg, True, 0, "end", 1, span=2, augment="dihedral")
+    moved = 0
+    for i in range(min(len(plain), 12)):
+        a, b = plain[i], aug[i]
+        matches = [s for s in SYMS if np.array_equal(apply_to_frames(a["frames"], s), b["frames"])
+                   and np.array_equal(apply_to_events(a["events"][0], cfg.crop, s), b["events"][0])]
+        assert matches, f"item {i}: no symmetry maps the plain item onto the augmented one"
+        moved += (False, False, False) not in matches
+        np.testing.assert_array_equal(aug[i]["frames"], b["frames"])  # drawn from (seed, epoch, item)
+    assert moved > 0
+    with pytest.raises(ValueError, match="training windows only"):
+        ReconWindows(folders, cfg, False, 0, "end", 1, augment="dihedral")
+    with pytest.raises(ValueError, match="one of none, dihedral"):
+        ReconWindows(folders, cfg, True, 0, "end", 1, augment="rotate")
+    with pytest.raises(SystemExit, match="flow_augment='flip'"):
+        ReconConfig(flow_augment="flip")
