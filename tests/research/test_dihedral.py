@@ -77,3 +77,23 @@ def test_reconstruction_windows_augment(work):
         ReconWindows(folders, cfg, True, 0, "end", 1, augment="rotate")
     with pytest.raises(SystemExit, match="flow_augment='flip'"):
         ReconConfig(flow_augment="flip")
+
+
+def test_reconstruction_experiment_hands_each_dataset_its_augment(work, tmp_path):
+    """augment reaches the reconstruction network's training windows, flow_augment BTEB's stage 1;
+    validation and test windows are never moved."""
+    import argparse
+
+    from tasks.experiments.generalisation.reconstruction import ReconConfig, ReconstructionExperiment
+
+    with pytest.raises(SystemExit, match="augment='flip'"):
+        ReconConfig(augment="flip")
+    cfg = tmp_path / "aug.json"
+    cfg.write_text('{"augment": "dihedral", "flow_augment": "none"}')
+    from tasks.__main__ import build_parser
+
+    args = build_parser().parse_args(["reconstruction", "train", "--model", "bteb", "--preset", "tiny", "--work", str(work),
+                                      "--config", str(cfg), "--out", str(tmp_path / "r")])
+    exp = ReconstructionExperiment(args)
+    assert exp.train_ds.augment == exp.seq_ds.augment == "dihedral" and exp.flow_ds.augment == "none"
+    assert exp.val_ds.augment == "none" and all(d.augment == "none" for d in exp.tests.values())

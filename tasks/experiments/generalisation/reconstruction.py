@@ -70,6 +70,7 @@ class ReconConfig:
     # (tasks.data.dihedral), so a world whose camera mostly moves one way cannot teach that
     # direction as a prior
     flow_augment: str = "none"
+    augment: str = "none"  # the same, for the reconstruction network's training windows (cGAN; BTEB stage 2)
     unroll: int = 3  # BTEB stage 2 (the paper: 20)
     unroll_stride: int = 3  # start frames of consecutive stage-2 sequences (1: every frame)
     bteb_epochs: int = 10  # BTEB stage 2
@@ -101,8 +102,9 @@ class ReconConfig:
             raise SystemExit(f"photometric={self.photometric!r}: one of {', '.join(PHOTOMETRIC_NORMS)}")
         if not self.tv_weight >= 0:
             raise SystemExit(f"tv_weight={self.tv_weight!r}: must be >= 0")
-        if self.flow_augment not in AUGMENTS:
-            raise SystemExit(f"flow_augment={self.flow_augment!r}: one of {', '.join(AUGMENTS)}")
+        for key in ("flow_augment", "augment"):
+            if getattr(self, key) not in AUGMENTS:
+                raise SystemExit(f"{key}={getattr(self, key)!r}: one of {', '.join(AUGMENTS)}")
 
     @staticmethod
     def preset(name: str) -> "ReconConfig":
@@ -282,7 +284,7 @@ class ReconstructionExperiment(PairExperiment):
             self.data_root = args.data
             self.data_files = sorted(set(train_f + test_f["test"] + (val_f or [])))  # the sequence folders read
         align = "centre" if args.model == "cgan" else "end"
-        self.train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1)
+        self.train_ds = ReconWindows(train_f, cfg, True, args.seed, align, 1, augment=cfg.augment)
         self.flow_ds = ReconWindows(train_f, cfg, True, args.seed, "end", 1, span=cfg.flow_span,
                                     augment=cfg.flow_augment) if args.model == "bteb" else None
         self.tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
@@ -292,7 +294,7 @@ class ReconstructionExperiment(PairExperiment):
         self.mean_image = np.concatenate([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255
                                           for f in self.train_ds.frames]).mean(0)  # over all training frames
         self.seq_ds = ReconWindows(train_f, cfg, True, args.seed, "end", cfg.unroll, stride=cfg.unroll_stride,
-                                   flow_span=cfg.flow_span) if args.model == "bteb" else None
+                                   flow_span=cfg.flow_span, augment=cfg.augment) if args.model == "bteb" else None
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)
