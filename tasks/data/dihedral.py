@@ -13,7 +13,7 @@ from typing import Tuple
 
 import numpy as np
 
-__all__ = ["AUGMENTS", "Symmetry", "draw_symmetry", "apply_to_events", "apply_to_frames"]
+__all__ = ["AUGMENTS", "Symmetry", "draw_symmetry", "apply_to_events", "apply_to_frames", "apply_to_flow"]
 
 AUGMENTS = ("none", "dihedral")
 
@@ -49,3 +49,15 @@ def apply_to_frames(frames: np.ndarray, sym: Symmetry) -> np.ndarray:
     if fy:
         out = out[..., ::-1, :]
     return np.ascontiguousarray(out)
+
+
+def apply_to_flow(flow: np.ndarray, sym: Symmetry) -> np.ndarray:
+    """A flow field ``[2, size, size]`` (x then y component, pixels) moved by ``sym``: its pixels
+    move as the frames do, and its vectors turn with them (a transpose swaps the components, a
+    flip negates its own)."""
+    t, fx, fy = sym
+    out = apply_to_frames(flow, sym)
+    if t:
+        out = out[::-1]
+    sign = np.array([-1.0 if fx else 1.0, -1.0 if fy else 1.0], dtype=flow.dtype)[:, None, None]
+    return np.ascontiguousarray(out * sign)

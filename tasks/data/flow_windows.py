@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from tasks.core.engine import derive_seed
+from tasks.data.dihedral import apply_to_events, apply_to_flow, apply_to_frames, draw_symmetry
 from tasks.data.windows import check_window_counts, crop_window, subsample
 
 __all__ = ["FlowWindows", "collate"]
@@ -70,7 +71,12 @@ class FlowWindows(torch.utils.data.Dataset):
         prev = frames[i, y0 : y0 + c, x0 : x0 + c].astype(np.float32) / 255
         nxt = frames[i + dt, y0 : y0 + c, x0 : x0 + c].astype(np.float32) / 255
         flow = seq.gt_flow(t0, t1)[:, y0 : y0 + c, x0 : x0 + c].copy()
-        if self.train and rng.random() < 0.5:  # horizontal flip: x -> c - 1 - x, flow_x -> -flow_x
+        augment = getattr(self.cfg, "augment", "hflip")
+        if self.train and augment == "dihedral":  # one of the square crop's eight symmetries
+            sym = draw_symmetry(np.random.default_rng(derive_seed(self.seed, self.epoch, k, "flow-dihedral")))
+            ev = apply_to_events(ev, c, sym)
+            prev, nxt, flow = apply_to_frames(prev, sym), apply_to_frames(nxt, sym), apply_to_flow(flow, sym)
+        elif self.train and rng.random() < 0.5:  # horizontal flip: x -> c - 1 - x, flow_x -> -flow_x
             ev[:, 0] = c - 1 - ev[:, 0]
             prev, nxt, flow = prev[:, ::-1], nxt[:, ::-1], flow[:, :, ::-1] * np.array([-1, 1], np.float32)[:, None, None]
         sub = subsample(ev, self.cfg.ep2t_points, derive_seed(self.seed, self.epoch, k, "ep2t"))

@@ -97,3 +97,55 @@ def test_reconstruction_experiment_hands_each_dataset_its_augment(work, tmp_path
     exp = ReconstructionExperiment(args)
     assert exp.train_ds.augment == exp.seq_ds.augment == "dihedral" and exp.flow_ds.augment == "none"
     assert exp.val_ds.augment == "none" and all(d.augment == "none" for d in exp.tests.values())
+
+
+@pytest.mark.parametrize("sym", SYMS)
+def test_a_flow_field_turns_with_its_events(sym):
+    """Events of a point moving by v, and the constant flow v: after a symmetry, the events' motion is
+    the moved flow's vector, and a pixel-varying field's pixels move as the frames do."""
+    from tasks.data.dihedral import apply_to_flow
+
+    size, v = 16, np.array([5.0, -2.0])
+    t = np.linspace(0, 1, 9)
+    ev = np.stack([3 + v[0] * t, 9 + v[1] * t, t, np.ones_like(t)], 1).astype(np.float32)
+    moved = apply_to_events(ev, size, sym)
+    vel = [np.polyfit(moved[:, 2], moved[:, j], 1)[0] for j in (0, 1)]
+    flow = np.broadcast_to(v.astype(np.float32)[:, None, None], (2, size, size)).copy()
+    np.testing.assert_allclose(apply_to_flow(flow, sym)[:, 4, 7], vel, atol=1e-4)
+    field = np.random.default_rng(2).random((2, size, size)).astype(np.float32)
+    np.testing.assert_array_equal(np.abs(apply_to_flow(field, sym)), np.abs(apply_to_frames(field, sym)[::-1] if sym[0] else apply_to_frames(field, sym)))
+
+
+def test_flow_windows_dihedral_keeps_flow_consistent(work):
+    """A dihedral training item is the default item (the same crop, maybe flipped horizontally)
+    moved by one symmetry: events, both frames and the GT flow's vectors alike."""
+    import dataclasses
+
+    from tasks.data.dihedral import apply_to_flow
+    from tasks.data.flow_windows import FlowWindows
+    from tasks.experiments.generalisation.common import synthetic_root
+    from tasks.experiments.generalisation.flow import FlowConfig
+    from tasks.synthetic.cli import FLOW_SPLITS
+
+    with pytest.raises(SystemExit, match="augment='vflip'"):
+        FlowConfig(augment="vflip")
+    root = synthetic_root("flow", work, 0, tiny=True)
+    cfg = FlowConfig.preset("tiny")
+    paths = [root / f"{n}_data.hdf5" for n in FLOW_SPLITS["train"]]
+    plain = FlowWindows(paths, cfg, True)
+    aug = FlowWindows(paths, dataclasses.replace(cfg, augment="dihedral"), True)
+    c, turned = cfg.crop, 0
+    for k in range(min(8, len(aug))):
+        a, b = aug[k], plain[k]
+        # the default item is the crop or its horizontal flip: undo the flip where it applies
+        hf = (False, True, False)
+        bases = [b, {"events": apply_to_events(b["events"], c, hf), "prev": apply_to_frames(b["prev"], hf),
+                     "next": apply_to_frames(b["next"], hf), "flow": apply_to_flow(b["flow"], hf)}]
+        ev_key = lambda e: e[np.lexsort(e.T[::-1])]  # the same events, in any order
+        hits = [s for base in bases for s in SYMS
+                if np.array_equal(apply_to_frames(base["prev"], s), a["prev"]) and np.array_equal(apply_to_frames(base["next"], s), a["next"])
+                and np.allclose(apply_to_flow(base["flow"], s), a["flow"])
+                and np.array_equal(ev_key(apply_to_events(base["events"], c, s)), ev_key(a["events"]))]
+        assert hits, f"item {k}: the dihedral item is no symmetry of the default one"
+        turned += all(s[0] for s in hits)
+    assert turned > 0  # some item was transposed: the draw reaches every symmetry

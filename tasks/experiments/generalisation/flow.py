@@ -58,6 +58,9 @@ class FlowConfig:
     # which, when norm is on: "batch" (EV-FlowNet's BatchNorm) or "group" (GroupNorm, per-sample
     # statistics, so evaluation sees the network training saw): adapters.evflownet.NORMS
     norm_layer: str = "batch"
+    # training windows: "hflip" (a random horizontal flip, flow x negated) or "dihedral" (one of
+    # the crop's eight flips / transposes, tasks.data.dihedral, the flow's vectors turned with it)
+    augment: str = "hflip"
     # EV-FlowNet's heads give tanh(.) * max_flow px: the published 256 px bounds flows of a
     # 256-px crop (the paper preset); 32 px, a gentler slope at zero for the few-px flows of the
     # 128-px crops, chosen on validation (results/tune/flow-max-flow.json)
@@ -83,6 +86,8 @@ class FlowConfig:
     def __post_init__(self) -> None:
         if self.norm_layer not in ("batch", "group"):
             raise SystemExit(f"norm_layer={self.norm_layer!r}: one of batch, group (norm=false turns normalisation off)")
+        if self.augment not in ("hflip", "dihedral"):
+            raise SystemExit(f"augment={self.augment!r}: one of hflip, dihedral")
 
     @staticmethod
     def preset(name: str) -> "FlowConfig":
