@@ -48,3 +48,30 @@ def test_bteb_direction_command(work, tmp_path):
         tasks_main(["bteb-direction", str(run), "--split", "test"])
     with pytest.raises(SystemExit, match="--windows 0"):
         tasks_main(["bteb-direction", str(run), "--windows", "0"])
+
+
+def test_flow_smooth_weight_reaches_the_contrast_loss(monkeypatch):
+    """ReconConfig.flow_smooth_weight is the weight stage 1 trains with; a negative one is refused."""
+    from tasks.experiments.generalisation import reconstruction
+    from tasks.experiments.generalisation.reconstruction import ReconConfig, bteb_flow_step
+
+    with pytest.raises(SystemExit, match="flow_smooth_weight=-1"):
+        ReconConfig(flow_smooth_weight=-1)
+    seen = []
+    import adapters.bteb
+
+    monkeypatch.setattr(adapters.bteb, "contrast_loss", lambda flow, ev, smooth_weight: seen.append(smooth_weight) or flow.sum())
+
+    class Ctx:
+        models = {"flow": lambda ev: [torch.zeros(1, 2, 4, 4, requires_grad=True)]}
+
+        @staticmethod
+        def autocast():
+            return torch.autocast("cpu", enabled=False)
+
+        @staticmethod
+        def backward_step(loss, name):
+            pass
+
+    bteb_flow_step(Ctx, {"events": [None]}, smooth_weight=2.5)
+    assert seen == [2.5]

@@ -70,6 +70,8 @@ class ReconConfig:
     # (tasks.data.dihedral), so a world whose camera mostly moves one way cannot teach that
     # direction as a prior
     flow_augment: str = "none"
+    # BTEB stage 1: the Charbonnier smoothness term's weight beside the contrast loss (the paper's 0.1)
+    flow_smooth_weight: float = 0.1
     augment: str = "none"  # the same, for the reconstruction network's training windows (cGAN; BTEB stage 2)
     unroll: int = 3  # BTEB stage 2 (the paper: 20)
     unroll_stride: int = 3  # start frames of consecutive stage-2 sequences (1: every frame)
@@ -102,6 +104,8 @@ class ReconConfig:
             raise SystemExit(f"photometric={self.photometric!r}: one of {', '.join(PHOTOMETRIC_NORMS)}")
         if not self.tv_weight >= 0:
             raise SystemExit(f"tv_weight={self.tv_weight!r}: must be >= 0")
+        if not self.flow_smooth_weight >= 0:
+            raise SystemExit(f"flow_smooth_weight={self.flow_smooth_weight!r}: must be >= 0")
         for key in ("flow_augment", "augment"):
             if getattr(self, key) not in AUGMENTS:
                 raise SystemExit(f"{key}={getattr(self, key)!r}: one of {', '.join(AUGMENTS)}")
@@ -163,13 +167,13 @@ def cgan_step(ctx, b, *, l1_weight: float) -> Dict[str, float]:
     return {"loss_g": lg.item(), "loss_d": ld.item()}
 
 
-def bteb_flow_step(ctx, b) -> Dict[str, float]:
+def bteb_flow_step(ctx, b, *, smooth_weight: float) -> Dict[str, float]:
     from adapters.bteb import contrast_loss
 
     ev = b["events"][0]
     with ctx.autocast():
         flow = ctx.models["flow"](ev)[-1].float()
-    loss = contrast_loss(flow, ev)
+    loss = contrast_loss(flow, ev, smooth_weight=smooth_weight)
     ctx.backward_step(loss, "flow")
     return {"loss_cm": loss.item()}
 
@@ -306,7 +310,8 @@ class ReconstructionExperiment(PairExperiment):
     def training(self, models: Dict[str, nn.Module]) -> List[Training]:
         if self.args.model != "bteb":
             return [Training("train", list(models), make_cgan_step(self.cfg), self.train_ds, collate)]
-        return [Training("flow", ["flow"], bteb_flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True),
+        flow_step = functools.partial(bteb_flow_step, smooth_weight=self.cfg.flow_smooth_weight)
+        return [Training("flow", ["flow"], flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True),
                 Training("recon", ["net"], make_bteb_recon_step(models, self.cfg), self.seq_ds, collate, self.cfg.bteb_epochs)]
 
     def has_validation(self) -> bool:
