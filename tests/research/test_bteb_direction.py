@@ -43,7 +43,11 @@ def test_bteb_direction_command(work, tmp_path):
     res = json.loads((run / "bteb_direction_val.json").read_text())
     assert res["split"] == "val" and res["windows"] == len(res["per_window"]) <= 3
     assert all(-1 <= r["cosine"] <= 1 and r["loss_best"] <= r["loss_zero"] for r in res["per_window"])
-    assert 0 <= res["agreeing_share"] <= 1 and res["data_fingerprint"]
+    moved = [r["cosine"] for r in res["per_window"] if any(r["best_constant_flow"])]
+    assert res["windows_that_moved"] == len(moved) and res["data_fingerprint"]
+    if moved:
+        assert res["agreeing_share"] == pytest.approx(np.mean(np.array(moved) > 0.5))
+        assert res["mean_cosine"] == pytest.approx(np.mean(moved))
     with pytest.raises(SystemExit):  # the test splits are not a choice
         tasks_main(["bteb-direction", str(run), "--split", "test"])
     with pytest.raises(SystemExit, match="--windows 0"):

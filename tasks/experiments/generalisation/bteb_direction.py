@@ -7,8 +7,9 @@ reconstruction network an inverted image. The synthetic world's files (ECD layou
 per-pixel flow, so the reference is the events themselves: for each window, the constant flow
 on a grid that minimises the contrast-maximisation loss the network was trained with
 (:func:`adapters.bteb.contrast_loss`, smoothness off, a fixed dequantisation draw). The probe
-compares the network's mean flow over the crop with it: their cosine, and the share of windows
-where they point the same way (cosine > 0).
+compares the network's mean flow over the crop with it: their cosine, and over the windows
+where the events moved (a best constant flow other than zero) the shares where the network
+points the same way (cosine > 0.5, within 60 degrees), the reverse way (< -0.5) or across.
 
 Windows are spread evenly over the split (``--split train`` or ``val``; never the test
 splits), so a sequence whose camera moves one way cannot fill the sample alone.
@@ -25,6 +26,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 import torch
 
+AGREE = 0.5  # cosine of 60 degrees: "the same way"
 GRID = tuple(float(v) for v in range(-12, 13, 2))  # px over the window, per axis (13 x 13 flows)
 DEQUANTISE_SEED = 0  # the same sub-pixel jitter for every flow scored on a window
 
@@ -90,17 +92,22 @@ def direction(run: Path, split: str, windows: int) -> Dict:
             rows.append({"window": int(i), "sequence": RECON_SPLITS[split][ds.items[int(i)][0]], "events": int(ev.mask.sum()),
                          "best_constant_flow": list(best), "loss_best": l_best, "loss_zero": l_zero,
                          "network_mean_flow": mean, "cosine": _cosine(mean, best)})
-    cos = np.array([r["cosine"] for r in rows])
+    moved = np.array([r["cosine"] for r in rows if any(r["best_constant_flow"])])
+    shares = {k: float(v.mean()) if len(moved) else None
+              for k, v in (("agreeing_share", moved > AGREE), ("reversed_share", moved < -AGREE))}
     return {"run": str(run), "data_root": str(root), "split": split, "windows": len(rows), "grid_px": list(GRID),
-            "flow_span": cfg.flow_span, "mean_cosine": float(cos.mean()), "agreeing_share": float((cos > 0).mean()),
-            "per_window": rows}
+            "flow_span": cfg.flow_span, "windows_that_moved": len(moved),
+            "mean_cosine": float(moved.mean()) if len(moved) else None, **shares, "per_window": rows}
 
 
 def describe(res: Dict) -> str:
+    n = res["windows_that_moved"]
+    summary = ("no window's events moved (every best constant flow is zero)" if not n else
+               f"over the {n} windows whose events moved: mean cosine with the best constant flow {res['mean_cosine']:.3f}; "
+               f"the same way (cosine > {AGREE:g}) in {res['agreeing_share'] * 100:.0f} %, reversed (< -{AGREE:g}) in "
+               f"{res['reversed_share'] * 100:.0f} %")
     lines = [f"BTEB flow direction of {res['run']} on {res['windows']} {res['split']} windows (spread evenly; "
-             f"flows in px over {res['flow_span']} frame intervals)",
-             f"mean cosine with the best constant flow {res['mean_cosine']:.3f}; the same way in "
-             f"{res['agreeing_share'] * 100:.0f} % of windows", "",
+             f"flows in px over {res['flow_span']} frame intervals)", summary, "",
              "| window | sequence | events | best constant flow | its loss / zero flow's | network mean flow | cosine |",
              "|---|---|---|---|---|---|---|"]
     for r in res["per_window"]:
