@@ -1,5 +1,5 @@
 """The result files' provenance fields, kept importable here for the benchmarks: the code lives
-in :mod:`tasks.core.provenance`, which the experiments' diagnostics share."""
-from tasks.core.provenance import ROOT, ep2t_digest, provenance
+in :mod:`tasks.runtime.provenance`, which the experiments' diagnostics share."""
+from tasks.runtime.provenance import ROOT, ep2t_digest, provenance
 
 __all__ = ["ROOT", "ep2t_digest", "provenance"]

@@ -29,10 +29,11 @@ def test_a_new_module_with_add_parser_becomes_a_command(tmp_path):
 
 
 def test_the_library_benchmarks_import_only_ep2t():
-    """layer, compiled, tensorize and gpu reach no research module but this folder's helpers."""
+    """layer, compiled, tensorize and gpu reach no research module but this folder's helpers and the
+    run environment's (instruction set, core contention, a result file's provenance)."""
     code = ("import sys; import tasks.benchmarks.layer, tasks.benchmarks.compiled, tasks.benchmarks.tensorize, "
             "tasks.benchmarks.gpu; bad = sorted(m for m in sys.modules if (m.startswith('tasks.') or m.startswith('adapters')) "
             "and not m.startswith('tasks.benchmarks') and m not in ('tasks.runtime', 'tasks.runtime.isa', "
-            "'tasks.runtime.contention')); print(bad)")
+            "'tasks.runtime.contention', 'tasks.runtime.provenance')); print(bad)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out

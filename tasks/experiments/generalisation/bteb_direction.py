@@ -119,7 +119,7 @@ def describe(res: Dict) -> str:
 
 
 def run_direction(args: argparse.Namespace) -> Dict:
-    from tasks.core.provenance import provenance
+    from tasks.runtime.provenance import provenance
     from tasks.data.fingerprint import data_fingerprint
 
     torch.set_num_threads(args.threads)
