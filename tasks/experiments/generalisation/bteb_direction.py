@@ -56,28 +56,15 @@ def _cosine(a: Sequence[float], b: Sequence[float]) -> float:
 
 def direction(run: Path, split: str, windows: int) -> Dict:
     """The probe's figures (see the module docstring)."""
-    from tasks.core.checkpoint import load_checkpoint
     from tasks.data.recon_windows import ReconWindows, collate
-    from tasks.experiments.generalisation import common
-    from tasks.experiments.generalisation.bteb_probe import _config
-    from tasks.experiments.generalisation.reconstruction import build_model
+    from tasks.experiments.generalisation.bteb_probe import load_flow_network
     from tasks.synthetic.cli import RECON_SPLITS
 
     if split not in ("train", "val"):
         raise SystemExit(f"--split {split}: train or val (the test splits are read once, at the end)")
     if windows < 1:
         raise SystemExit(f"--windows {windows}: probe at least one window")
-    args, cfg = _config(run)
-    if args.get("dataset") != "synthetic":
-        raise SystemExit("bteb-direction reads the synthetic world's sequences; real-data runs are not supported")
-    root = Path(args["data"]) if args.get("data") else common.synthetic_root("recon", Path(args["work"]), args["world_seed"],
-                                                                           tiny=args.get("preset") == "tiny")
-    flow_ckpt = run / "flow.ckpt"
-    if not flow_ckpt.exists():
-        raise SystemExit(f"{flow_ckpt}: missing; the run has not finished its flow stage")
-    models = build_model("bteb", cfg, False, args["seed"])
-    models["flow"].load_state_dict(load_checkpoint(flow_ckpt)["models"]["flow"])
-    models["flow"].eval()
+    args, cfg, root, models = load_flow_network(run, "bteb-direction")
     # centred crops, not the training draw: the same windows for every run probed
     ds = ReconWindows([root / n for n in RECON_SPLITS[split]], cfg, False, args["seed"], "end", 1, span=cfg.flow_span)
     picks = np.unique(np.linspace(0, len(ds) - 1, min(windows, len(ds))).round().astype(int))

@@ -49,6 +49,27 @@ def _config(run: Path):
     return conf["args"], ReconConfig(**fields)
 
 
+def load_flow_network(run: Path, command: str):
+    """A synthetic-data BTEB run's ``(args, cfg, data root, models)``, its stage-1 flow network
+    loaded from ``flow.ckpt`` in eval mode; ``command`` names the caller in the errors."""
+    from tasks.core.checkpoint import load_checkpoint
+    from tasks.experiments.generalisation import common
+    from tasks.experiments.generalisation.reconstruction import build_model
+
+    args, cfg = _config(run)
+    if args.get("dataset") != "synthetic":
+        raise SystemExit(f"{command} reads the synthetic world's sequences; real-data runs are not supported")
+    root = Path(args["data"]) if args.get("data") else common.synthetic_root("recon", Path(args["work"]), args["world_seed"],
+                                                                           tiny=args.get("preset") == "tiny")
+    flow_ckpt = run / "flow.ckpt"
+    if not flow_ckpt.exists():
+        raise SystemExit(f"{flow_ckpt}: missing; the run has not finished its flow stage")
+    models = build_model("bteb", cfg, False, args["seed"])
+    models["flow"].load_state_dict(load_checkpoint(flow_ckpt)["models"]["flow"])
+    models["flow"].eval()
+    return args, cfg, root, models
+
+
 def single_window_loss(rec: torch.Tensor, flow: torch.Tensor, events, contrast: float, tv_weight: float = 0.1,
                        photometric: str = "l1") -> float:
     """The training loss of one window (photometric constancy + total variation), batch mean."""
@@ -60,25 +81,12 @@ def single_window_loss(rec: torch.Tensor, flow: torch.Tensor, events, contrast: 
 def probe(run: Path, windows: int, rescale: bool = True, photometric: Optional[str] = None, tv_weight: Optional[float] = None) -> Dict:
     """The probe's figures (see the module docstring); ``photometric`` / ``tv_weight`` score the
     same windows and flow with another loss than the run trained with."""
-    from tasks.core.checkpoint import load_checkpoint
     from tasks.data.recon_windows import ReconWindows, collate
-    from tasks.experiments.generalisation import common
-    from tasks.experiments.generalisation.reconstruction import build_model
     from tasks.synthetic.cli import RECON_SPLITS
 
     if windows < 1:
         raise SystemExit(f"--windows {windows}: probe at least one training window")
-    args, cfg = _config(run)
-    if args.get("dataset") != "synthetic":
-        raise SystemExit("bteb-probe reads the synthetic world's training sequences; real-data runs are not supported")
-    root = Path(args["data"]) if args.get("data") else common.synthetic_root("recon", Path(args["work"]), args["world_seed"],
-                                                                           tiny=args.get("preset") == "tiny")
-    flow_ckpt = run / "flow.ckpt"
-    if not flow_ckpt.exists():
-        raise SystemExit(f"{flow_ckpt}: missing; the run has not finished its flow stage")
-    models = build_model("bteb", cfg, False, args["seed"])
-    models["flow"].load_state_dict(load_checkpoint(flow_ckpt)["models"]["flow"])
-    models["flow"].eval()
+    args, cfg, root, models = load_flow_network(run, "bteb-probe")
     ds = ReconWindows([root / n for n in RECON_SPLITS["train"]], cfg, True, args["seed"], "end", 1, flow_span=cfg.flow_span)
     manifest = json.loads((root / "manifest.json").read_text())
     speeds = [manifest["sequences"][n].get("gt_flow_px_per_frame") for n in RECON_SPLITS["train"]]
