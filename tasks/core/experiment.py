@@ -55,7 +55,9 @@ class Stage:
     seed, autocast; ``ckpt``: the checkpoint file (atomic, exact resume); ``log``: the
     per-epoch ``log.jsonl`` (or ``None``); ``bar``: an outer progress bar to advance instead
     of the stage's own; ``shared``: the stage's models are the same in every variant (trained
-    once, its checkpoint reused by the others)."""
+    once, its checkpoint reused by the others); ``after``: called once the stage's weights are
+    trained or loaded, before the next stage (e.g. to load the epoch a shared stage chose on
+    validation)."""
 
     name: str
     spec: TaskSpec
@@ -65,6 +67,7 @@ class Stage:
     log: Optional[Path] = None
     bar: Any = None
     shared: bool = False
+    after: Optional[Callable[[], None]] = None
 
 
 @dataclasses.dataclass
@@ -213,6 +216,8 @@ def run_variant(exp: Experiment, v: str) -> Optional[VariantRun]:
             train[st.name] = train_stage(st, dist)
         else:
             _load_stage(st)
+        if st.after is not None:
+            st.after()
     wall = time.perf_counter() - t0
     if not dist.main:
         return None

@@ -51,8 +51,10 @@ def _config(run: Path):
 
 def load_flow_network(run: Path, command: str):
     """A synthetic-data BTEB run's ``(args, cfg, data root, models)``, its stage-1 flow network
-    loaded from ``flow.ckpt`` in eval mode; ``command`` names the caller in the errors."""
-    from tasks.core.checkpoint import load_checkpoint
+    in eval mode, as stage 2 read it: the epoch chosen on validation (``flow.best.pt``) where the
+    run chose one (``flow_selection: val``), else ``flow.ckpt``'s last; ``command`` names the
+    caller in the errors."""
+    from tasks.core.checkpoint import load_checkpoint, load_weights
     from tasks.experiments.generalisation import common
     from tasks.experiments.generalisation.reconstruction import build_model
 
@@ -65,7 +67,10 @@ def load_flow_network(run: Path, command: str):
     if not flow_ckpt.exists():
         raise SystemExit(f"{flow_ckpt}: missing; the run has not finished its flow stage")
     models = build_model("bteb", cfg, False, args["seed"])
-    models["flow"].load_state_dict(load_checkpoint(flow_ckpt)["models"]["flow"])
+    if cfg.flow_selection == "val" and (run / "flow.best.pt").exists():
+        models["flow"].load_state_dict(load_weights(run / "flow.best.pt")["flow"])
+    else:
+        models["flow"].load_state_dict(load_checkpoint(flow_ckpt)["models"]["flow"])
     models["flow"].eval()
     return args, cfg, root, models
 

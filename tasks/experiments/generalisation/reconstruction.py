@@ -43,6 +43,7 @@ from tasks.eval.gates import reconstruction_gate
 from tasks.eval.metrics import affine_align, image_metrics
 from tasks.eval.figures import recon_figure
 from tasks.experiments.generalisation import common
+from tasks.experiments.generalisation.recon_steps import bteb_flow_step, flow_validation_loss, make_bteb_recon_step, make_cgan_step
 from tasks.experiments.generalisation.runner import PairExperiment, Training, run_pair
 from tasks.experiments.generalisation.seeds import run_seeds
 
@@ -50,6 +51,7 @@ MODELS = ("cgan", "bteb")
 ALIGNMENT = {"cgan": "none (absolute intensities)",
              "bteb": "per-frame least-squares affine fit to the frame, scale >= 0 (model and mean-image reference alike)"}
 DATASETS = ("synthetic", "ecd")
+FLOW_SELECTIONS = ("last", "val")  # ReconConfig.flow_selection
 # the options of ``python -m tasks reconstruction`` besides ``common.DEFAULTS``
 EXTRA_DEFAULTS = {"lpips_weights": None, "train_seqs": "dynamic_6dof,boxes_6dof,poster_6dof", "test_seqs": "shapes_6dof", "val_seqs": None}
 
@@ -72,6 +74,9 @@ class ReconConfig:
     flow_augment: str = "none"
     # BTEB stage 1: the Charbonnier smoothness term's weight beside the contrast loss (the paper's 0.1)
     flow_smooth_weight: float = 0.1
+    # BTEB stage 1's kept epoch: "last", or "val": the lowest stage-1 loss on the validation
+    # sequence's windows (``flow_validation_loss``; a run without validation keeps the last)
+    flow_selection: str = "last"
     augment: str = "none"  # the same, for the reconstruction network's training windows (cGAN; BTEB stage 2)
     unroll: int = 3  # BTEB stage 2 (the paper: 20)
     unroll_stride: int = 3  # start frames of consecutive stage-2 sequences (1: every frame)
@@ -106,6 +111,8 @@ class ReconConfig:
             raise SystemExit(f"tv_weight={self.tv_weight!r}: must be >= 0")
         if not self.flow_smooth_weight >= 0:
             raise SystemExit(f"flow_smooth_weight={self.flow_smooth_weight!r}: must be >= 0")
+        if self.flow_selection not in FLOW_SELECTIONS:
+            raise SystemExit(f"flow_selection={self.flow_selection!r}: one of {', '.join(FLOW_SELECTIONS)}")
         for key in ("flow_augment", "augment"):
             if getattr(self, key) not in AUGMENTS:
                 raise SystemExit(f"{key}={getattr(self, key)!r}: one of {', '.join(AUGMENTS)}")
@@ -141,61 +148,6 @@ def build_model(name: str, cfg: ReconConfig, with_ep2t: bool, seed: int = 0) -> 
         flow = Injected(VoxelGrid(5), EVFlowNet(5, cfg.base, max_flow=64.0))
     with seeded(seed, "backbone"):
         return {"flow": flow, "net": Injected(VoxelGrid(5), RecurrentReconstruction(5, cfg.base), ep2t)}
-
-
-def make_cgan_step(cfg: ReconConfig):
-    """The pix2pix step: the discriminator, then the generator (adversarial + ``cfg.l1_weight`` x L1)."""
-    return functools.partial(cgan_step, l1_weight=cfg.l1_weight)
-
-
-def cgan_step(ctx, b, *, l1_weight: float) -> Dict[str, float]:
-    from adapters.cgan import discriminator_loss, generator_loss
-
-    net, disc = ctx.models["net"], ctx.models["disc"]
-    ev, sub, target = b["events"][0], b["ep2t_events"][0], b["frames"][:, 0]
-    with ctx.autocast():
-        fake = net(ev, ep2t_events=sub).float()
-    cond = (net.module if hasattr(net, "module") else net).native(ev)
-    with ctx.autocast():
-        d_real, d_fake = disc(torch.cat([target, fake.detach()]), torch.cat([cond, cond])).float().chunk(2)
-    ld = discriminator_loss(d_real, d_fake)
-    ctx.backward_step(ld, "disc")
-    with ctx.autocast():
-        d_g = disc(fake, cond).float()
-    lg = generator_loss(d_g, fake, target, l1_weight)
-    ctx.backward_step(lg, "net")
-    return {"loss_g": lg.item(), "loss_d": ld.item()}
-
-
-def bteb_flow_step(ctx, b, *, smooth_weight: float) -> Dict[str, float]:
-    from adapters.bteb import contrast_loss
-
-    ev = b["events"][0]
-    with ctx.autocast():
-        flow = ctx.models["flow"](ev)[-1].float()
-    loss = contrast_loss(flow, ev, smooth_weight=smooth_weight)
-    ctx.backward_step(loss, "flow")
-    return {"loss_cm": loss.item()}
-
-
-def make_bteb_recon_step(models: Dict[str, nn.Module], cfg: ReconConfig):
-    from adapters.bteb import reconstruction_loss
-
-    def step(ctx, b) -> Dict[str, float]:
-        flownet = models["flow"].to(ctx.device).eval()
-        net = ctx.models["net"]
-        recs, flows, state = [], [], None
-        for ev, sub, fev in zip(b["events"], b["ep2t_events"], b["flow_events"]):
-            with torch.no_grad():  # the flow over flow_span intervals, per interval
-                flows.append(flownet(fev)[-1].float() / cfg.flow_span)
-            with ctx.autocast():
-                rec, state = net(ev, state, ep2t_events=sub)
-            recs.append(rec.float())
-        loss = reconstruction_loss(recs, flows, b["events"], contrast=cfg.contrast, tv_weight=cfg.tv_weight, photometric=cfg.photometric)
-        ctx.backward_step(loss, "net")
-        return {"loss_rec": loss.item()}
-
-    return step
 
 
 @torch.no_grad()
@@ -293,6 +245,9 @@ class ReconstructionExperiment(PairExperiment):
                                     augment=cfg.flow_augment) if args.model == "bteb" else None
         self.tests = {k: ReconWindows(v, cfg, False, args.seed, align) for k, v in test_f.items()}
         self.val_ds = ReconWindows(val_f, cfg, False, args.seed, align) if val_f is not None else None
+        # BTEB stage 1 chosen on validation: the validation sequence's windows as stage 1 reads them
+        self.flow_val_ds = (ReconWindows(val_f, cfg, False, args.seed, "end", 1, span=cfg.flow_span)
+                            if args.model == "bteb" and cfg.flow_selection == "val" and val_f is not None else None)
         c = cfg.crop
         h, w = self.train_ds.frames[0].shape[1:]
         self.mean_image = np.concatenate([f[:, (h - c) // 2 : (h - c) // 2 + c, (w - c) // 2 : (w - c) // 2 + c].astype(np.float32) / 255
@@ -311,7 +266,11 @@ class ReconstructionExperiment(PairExperiment):
         if self.args.model != "bteb":
             return [Training("train", list(models), make_cgan_step(self.cfg), self.train_ds, collate)]
         flow_step = functools.partial(bteb_flow_step, smooth_weight=self.cfg.flow_smooth_weight)
-        return [Training("flow", ["flow"], flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True),
+        flow_val = None
+        if self.flow_val_ds is not None:
+            flow_val = lambda m: flow_validation_loss(m["flow"], self.flow_val_ds, self.cfg, next(m["flow"].parameters()).device)  # noqa: E731
+        return [Training("flow", ["flow"], flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True,
+                         validate=flow_val, val_metric="loss_cm"),
                 Training("recon", ["net"], make_bteb_recon_step(models, self.cfg), self.seq_ds, collate, self.cfg.bteb_epochs)]
 
     def has_validation(self) -> bool:

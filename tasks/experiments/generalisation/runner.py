@@ -4,7 +4,8 @@
 Output folder (``runs/<experiment>/<dataset>-<model>-<preset>/``)::
 
     config.json, table.md, metrics.json          # both variants, Table 3 layout
-    <stage>.ckpt                                 # a stage shared by both variants (BTEB flow)
+    <stage>.ckpt, <stage>.log.jsonl              # a stage shared by both variants (BTEB flow)
+    <stage>.best.pt, <stage>.best.json           # its epoch chosen on validation, where it chooses one
     baseline/ | ep2t/                            # per variant
         last.ckpt (atomic, exact resume), log.jsonl, metrics.json, figures (*.png)
         best.pt, best.json                       # the epoch chosen on the validation split
@@ -15,7 +16,6 @@ import argparse
 import contextlib
 import dataclasses
 import functools
-import json
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple, Union
@@ -34,6 +34,7 @@ from tasks.runtime.parallel import auto_workers
 from tasks.runtime.progress import progress
 from tasks.data.fingerprint import data_fingerprint
 from tasks.experiments.generalisation import common
+from tasks.experiments.generalisation.run_key import merge_results, run_key
 
 __all__ = ["PairExperiment", "Training", "merge_results", "run_key", "run_pair", "pair_workers"]
 
@@ -51,46 +52,10 @@ class Training:
     # the stage's models are the same in both variants (e.g. BTEB's flow network, which does
     # not take EP2T): trained once, checkpointed in the experiment folder, reused by the other
     shared: bool = False
-
-
-def run_key(name: str, args: argparse.Namespace, cfg: Any, selection: Optional[str] = None,
-            fingerprint: Optional[str] = None) -> Dict[str, Any]:
-    """What a variant's results depend on besides the variant: a stored result is shown beside
-    this run's only when its key is equal (see :func:`merge_results`). ``selection``: the epoch
-    selection rule, where it is not the plain one (see :meth:`PairExperiment.selection_rule`);
-    ``fingerprint``: the data's (:func:`tasks.data.fingerprint.data_fingerprint`: generated
-    data by its manifest's event digests, real data by the bytes of the files read; ``None``
-    only for a world from a generator that recorded no digests, whose path then stands for it).
-    A ``--threads`` other than the default is part of it too (training's last bits depend on it)."""
-    key = {"experiment": name, "model": args.model, "dataset": args.dataset, "data": str(args.data) if args.data else f"synthetic:{args.work}",
-           "data_fingerprint": fingerprint,
-           "seed": args.seed, "world_seed": getattr(args, "world_seed", None), "cfg": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
-    if selection is not None:
-        key["selection"] = selection
-    key.update(common.threads_override(args))
-    return key
-
-
-def merge_results(stored: Dict[str, Dict], current: Dict[str, Dict], key: Dict[str, Any],
-                  log: Callable[[str], None] = print) -> Dict[str, Dict]:
-    """This run's variants, plus the stored ones (from an earlier run in the same folder) whose
-    ``run_key`` equals ``key``. A stored variant with another key is dropped, naming the
-    difference: a 2-epoch seed-1 run is never printed beside a 12-epoch seed-0 baseline."""
-    merged = dict(current)
-    for v, res in stored.items():
-        if v in current:
-            continue
-        old = res.get("run_key")
-        if old == key:
-            merged[v] = res
-            continue
-        diff = "no run key (older run)" if old is None else ", ".join(
-            f"{k}: stored {old.get(k)!r} vs now {key[k]!r}" for k in key if old.get(k) != key[k] and k != "cfg")
-        if old is not None and old.get("cfg") != key["cfg"]:
-            cfg_diff = [f"{k}={old['cfg'].get(k)!r} vs {v2!r}" for k, v2 in key["cfg"].items() if old["cfg"].get(k) != v2]
-            diff = ", ".join(filter(None, [diff, "cfg " + "; ".join(cfg_diff)]))
-        log(f"note: the stored '{v}' results are not shown ({diff}); rerun that variant with these options to compare")
-    return merged
+    # a shared stage's own epoch selection: ``validate(models)``, the validation score (lower is
+    # better, named ``val_metric``); the best epoch's weights are what the next stage reads
+    validate: Optional[Callable[[Dict[str, nn.Module]], float]] = None
+    val_metric: str = ""
 
 
 def pair_workers(args: argparse.Namespace, n_variants: int, threads: int, device: torch.device, distributed: bool) -> int:
@@ -147,6 +112,7 @@ class PairExperiment(Experiment):
         # figures behind the last validation score that log.jsonl keeps beside it (``val_<name>``),
         # for reading an epoch's choice afterwards; :meth:`validate` may fill it, nothing selects on it
         self.val_details: Dict[str, float] = {}
+        self.shared_selected: Dict[str, Dict[str, Any]] = {}  # a shared stage's epoch chosen on validation (its best.json)
 
     # --- what a subclass provides -----------------------------------------------------
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
@@ -282,9 +248,39 @@ class PairExperiment(Experiment):
                                     **common.threads_override(a)},
                             # validation selects the variant's own models, not a stage both variants share
                             on_epoch_end=self._on_epoch_end(models, vdir) if self.has_validation() and not tr.shared else None)
-            out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=vdir / "log.jsonl",
-                             bar=self.bar, shared=tr.shared))
+            after = None
+            if tr.shared and tr.validate is not None:
+                spec.on_epoch_end, after = self._shared_selection(tr, {k: models[k] for k in tr.models}, ckpt)
+            # each log file is rewritten from its stage's checkpoint when the stage starts: a shared
+            # stage logs beside its checkpoint, so that the variant's next stage does not erase it
+            log = self.out / f"{tr.name}.log.jsonl" if tr.shared else vdir / "log.jsonl"
+            out.append(Stage(tr.name, spec, ecfg, ckpt, desc=f"{self.name} {a.model} {variant} {tr.name}", log=log,
+                             bar=self.bar, shared=tr.shared, after=after))
         return out
+
+    def _shared_selection(self, tr: Training, models: Dict[str, nn.Module], ckpt: Path):
+        """``(on_epoch_end, after)`` of a shared stage choosing its own epoch by ``tr.validate``
+        (``<stage>.best.pt`` / ``.best.json`` in the experiment folder; a fresh stage forgets an
+        earlier run's); once trained, resumed or loaded, the stage's models take those weights."""
+        best = BestEpoch(self.out / f"{tr.name}.best.pt", self.out / f"{tr.name}.best.json", tr.val_metric, higher=False, ties_to_later=False)
+        if not ckpt.exists():
+            best.forget()
+
+        def on_epoch_end(epoch: int) -> Dict[str, float]:
+            value = float(tr.validate(models))
+            best.offer(epoch, value, lambda: {k: {n: t.detach().cpu() for n, t in m.state_dict().items()} for k, m in models.items()})
+            for m in models.values():
+                m.train()
+            return {f"val_{tr.name}_{tr.val_metric}": value}
+
+        def after() -> None:
+            if best.chosen() is None:
+                raise SystemExit(f"{best.record}: the '{tr.name}' stage has no epoch chosen on validation; train it again ('train', same options)")
+            for k, sd in load_weights(best.weights).items():
+                models[k].load_state_dict(sd)
+            self.shared_selected[tr.name] = best.chosen()
+
+        return on_epoch_end, after
 
     def _on_epoch_end(self, models: Dict[str, nn.Module], vdir: Path) -> Callable[[int], Dict[str, float]]:
         """After every epoch: the validation score; the best epoch's weights to ``best.pt``
@@ -331,6 +327,8 @@ class PairExperiment(Experiment):
         res["selection_split"] = "val" if chosen is not None else "none (last epoch)"
         if chosen is not None:
             res["selected"] = chosen
+        for stage, rec in self.shared_selected.items():
+            res[f"selected_{stage}"] = rec
         res["parameters"] = {k: common.param_count(m) for k, m in models.items()}
         res["run_key"] = self.key()
         return res
