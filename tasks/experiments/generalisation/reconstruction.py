@@ -83,6 +83,10 @@ class ReconConfig:
     bteb_epochs: int = 10  # BTEB stage 2
     batch: int = 8
     lr: float = 1e-3
+    # the cGAN's learning rate over its ``epochs`` (common.adam_optimisers): "step" halves it every
+    # third of them, "cosine" decays it to 0. BTEB keeps "step" (its stages' schedulers count
+    # ``epochs``, not their own stage's)
+    schedule: str = "step"
     ep2t_points: int = 2048
     ep2t_centres: Tuple[int, int, int] = (8, 8, 2)
     ep2t_k: int = 16
@@ -111,6 +115,8 @@ class ReconConfig:
             raise SystemExit(f"tv_weight={self.tv_weight!r}: must be >= 0")
         if not self.flow_smooth_weight >= 0:
             raise SystemExit(f"flow_smooth_weight={self.flow_smooth_weight!r}: must be >= 0")
+        if self.schedule not in common.SCHEDULES:
+            raise SystemExit(f"schedule={self.schedule!r}: one of {', '.join(common.SCHEDULES)}")
         if self.flow_selection not in FLOW_SELECTIONS:
             raise SystemExit(f"flow_selection={self.flow_selection!r}: one of {', '.join(FLOW_SELECTIONS)}")
         for key in ("flow_augment", "augment"):
@@ -224,6 +230,8 @@ class ReconstructionExperiment(PairExperiment):
     def __init__(self, args: argparse.Namespace) -> None:
         super().__init__(args, common.resolve_config(ReconConfig.preset(args.preset), args))
         cfg = self.cfg
+        if args.model == "bteb" and cfg.schedule != "step":
+            raise SystemExit(f"schedule={cfg.schedule!r}: BTEB's two stages keep the step schedule; cosine is for the cGAN")
         if args.dataset == "synthetic":
             root = args.data or common.synthetic_root("recon", args.work, args.world_seed, tiny=args.preset == "tiny")
             from tasks.synthetic.cli import RECON_SPLITS
@@ -257,6 +265,9 @@ class ReconstructionExperiment(PairExperiment):
 
     def make_models(self, with_ep2t: bool) -> Dict[str, nn.Module]:
         return build_model(self.args.model, self.cfg, with_ep2t, self.args.seed)
+
+    def optimisers(self, models: Dict[str, nn.Module]):
+        return common.adam_optimisers(models, self.cfg.lr, self.cfg.epochs, self.cfg.schedule)
 
     def shares_a_stage(self) -> bool:
         """BTEB's flow network (no EP2T input) is trained once and read by both variants."""
