@@ -156,10 +156,14 @@ def ncaltech101(root, split: str = "train", seed: int = 0, transform=None,
     return EventClassification(items, classes, read_ncaltech_bin, (240, 180, 2), transform)
 
 
-def ncars(root, split: str = "train", seed: int = 0, transform=None) -> EventClassification:
-    """N-Cars from ``root`` holding ``n-cars_train`` and ``n-cars_test``; sensor (120, 100, 2)."""
+def ncars(root, split: str = "train", seed: int = 0, transform=None, val_share: float = 0.1) -> EventClassification:
+    """N-Cars from ``root`` holding ``n-cars_train`` and ``n-cars_test``; sensor (120, 100, 2).
+    N-Cars has no validation split: ``val_share`` of each class's training files (shuffled by
+    ``seed``) is it, the rest train; ``test`` is ``n-cars_test``."""
     if split not in ("train", "val", "test"):
         raise ValueError(f"split={split!r} must be train, val or test")
+    if not 0 < val_share < 1:
+        raise ValueError(f"val_share={val_share!r}: give the validation share of the training files, in (0, 1)")
     root = Path(root)
     folder = root / ("n-cars_test" if split == "test" else "n-cars_train")
     if not folder.is_dir():
@@ -171,7 +175,7 @@ def ncars(root, split: str = "train", seed: int = 0, transform=None) -> EventCla
         if split == "test":
             items += [(f, c) for f in sorted(files)]
         else:
-            tr, va, te = _split(files, (0.9, 0.1), seed)
+            tr, va, te = _split(files, (1 - val_share, val_share), seed)
             items += [(f, c) for f in ((tr + te) if split == "train" else va)]
     return EventClassification(items, classes, read_ncars_dat, (120, 100, 2), transform)
 

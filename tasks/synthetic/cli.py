@@ -63,6 +63,7 @@ PRESETS = ("e2p", "flow", "recon", "recognition")
 # the (train, val) shares of the N-Caltech101-like set's files (the rest: test); real
 # N-Caltech101 is split 70 / 15 / 15
 NCALTECH_LIKE_SPLIT = (0.3, 0.1)
+NCARS_LIKE_VAL_SHARE = 0.25  # of the N-Cars-like training folder (real N-Cars: tasks.data.recognition.ncars's 0.1)
 # the flow preset's sequences per split (train, validation for model selection, test)
 FLOW_SPLITS = {"train": ("flow_train", "flow_train2", "flow_train3"), "val": ("flow_val",),
                "test": ("flow_test", "flow_test2", "flow_test3")}
@@ -333,11 +334,14 @@ def _run_preset(preset: str, out: Path, seed: int, tiny: bool, duration: Optiona
             info["ncaltech101"] = write_ncaltech_like(out / "ncaltech101", n_cls, per, seed, size, progress=bar.update)
         info["ncaltech101_frame"] = list(size)  # the largest frame (W, H); the files do not store it
         info["ncaltech101_split"] = list(NCALTECH_LIKE_SPLIT)  # the (train, val) shares the experiment splits it by
-        # per class; 10 % of train is the validation split. 200 test samples per class (400 in
-        # all): accuracy moves in steps of 0.0025, finer than the paper's +3.4 % on N-Cars
-        tr, te = (4, 1) if tiny else (100, 200)
-        with progress(2 * (tr + te), "N-Cars-like", unit="sample") as bar:
-            info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update)
+        # per class: 160 training samples (100, then 60 appended in v7), a quarter of them the
+        # validation split (80 in all: accuracy moves in steps of 0.0125; at 10 % of 100 per class
+        # it moved in steps of 0.05), and 200 test samples (400 in all: steps of 0.0025, finer
+        # than the paper's +3.4 % on N-Cars)
+        tr, te, more = (4, 1, 0) if tiny else (100, 200, 60)
+        with progress(2 * (tr + te + more), "N-Cars-like", unit="sample") as bar:
+            info["ncars"] = write_ncars_like(out / "ncars", tr, te, seed, progress=bar.update, more_train=more)
+        info["ncars_val_share"] = NCARS_LIKE_VAL_SHARE  # the share of n-cars_train the experiment validates on
         _recognition_figure(out)
     info["wall_s"] = round(time.perf_counter() - t_start, 1)
     write_manifest(out, info)

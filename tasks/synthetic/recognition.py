@@ -146,20 +146,27 @@ CAR_LENGTH = (0.35, 0.75)  # of the width
 CAR_HEIGHT = (0.3, 0.45)  # the body's height over half its length
 
 
-def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed: int, progress=None) -> Dict[str, int]:
+def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed: int, progress=None,
+                     more_train: int = 0) -> Dict[str, int]:
     """``out/n-cars_{train,test}/{cars,background}/obj_XXXXX_td.dat``, 120x100, 100 ms.
 
     A sample is a scene of 1-3 clutter objects (``CLUTTER``) over a textured road, moved by
     the ego-motion (30-200 px/s sideways); a ``cars`` sample adds one car at a random depth
-    among the clutter layers (so clutter may occlude it)."""
+    among the clutter layers (so clutter may occlude it). ``more_train`` training samples per
+    class follow the test ones, from a random stream of their own (files numbered on from
+    ``per_class_train``): the first ``per_class_train`` and the test samples keep the bits they
+    have without them."""
     rng = np.random.default_rng(seed)
     w, h = NCARS_SIZE
     cfg = SimulatorConfig(min_dt=5e-4, max_dt=2e-3, shot_noise_hz=NCARS_NOISE_HZ)
     counts = {}
     k = 0
-    for split, n in (("n-cars_train", per_class_train), ("n-cars_test", per_class_test)):
+    for split, n, first in (("n-cars_train", per_class_train, 0), ("n-cars_test", per_class_test, 0),
+                            ("n-cars_train", more_train, per_class_train)):
+        if split == "n-cars_train" and first:
+            rng = np.random.default_rng([seed, 7])  # the appended samples' own stream
         for cls in ("cars", "background"):
-            for i in range(n):
+            for i in range(first, first + n):
                 f = street_scene(rng, w, h, with_car=cls == "cars")
                 vel = (rng.uniform(*EGO_SPEED) * rng.choice([-1, 1]), rng.uniform(-EGO_VERTICAL, EGO_VERTICAL))
                 ev = moving_sample(f, w, h, vel, cfg, seed * 7919 + k)

@@ -159,8 +159,9 @@ def synthetic_root(preset: str, work: Path, seed: int, tiny: bool) -> Path:
     # recognition v5: 400 N-Cars-like test samples (was 200; the training samples unchanged);
     # flow v4: three training and three test sequences (the first three sequences unchanged);
     # recon v6: three test sequences (seq1-6 unchanged); recognition v6: 70 N-Caltech101-like
-    # samples per class split 30 / 10 / 60 % (420 test samples; 21 training samples per class as before)
-    version = {"flow": 4, "recon": 6, "recognition": 6}.get(preset, 1)
+    # samples per class split 30 / 10 / 60 % (420 test samples; 21 training samples per class as before);
+    # recognition v7: 60 more N-Cars-like training samples per class, a quarter of the 160 the validation split
+    version = {"flow": 4, "recon": 6, "recognition": 7}.get(preset, 1)
     root = Path(work) / f"{preset}_{'tiny' if tiny else 'full'}_seed{seed}_v{version}"
     if not (root / "manifest.json").exists():
         if int(os.environ.get("RANK", "0")) == 0:

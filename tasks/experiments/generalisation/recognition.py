@@ -134,8 +134,9 @@ class RecognitionExperiment(PairExperiment):
             manifest = root / "manifest.json" if args.data is None else None
             shares = json.loads(manifest.read_text()).get("ncaltech101_split") if manifest is not None else None
             make = functools.partial(ncaltech101, fractions=tuple(shares)) if shares else ncaltech101
-        else:
-            make = ncars
+        else:  # the synthetic set names its validation share (a larger one than real data's 10 %)
+            share = json.loads((root / "manifest.json").read_text()).get("ncars_val_share") if args.data is None else None
+            make = functools.partial(ncars, val_share=share) if share else ncars
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
         self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}
         self.classes = self.splits["train"].base.classes
