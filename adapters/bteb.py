@@ -106,13 +106,22 @@ def _splat(x: Tensor, y: Tensor, weight: Tensor, plane: Tensor, h: int, w: int, 
     return out.view(b, planes, h, w)
 
 
-def contrast_loss(flow: Tensor, batch: EventBatch, smooth_weight: float = 0.1, dequantise: bool = True) -> Tensor:
+CONTRAST_NORMS = ("active", "unwarped")  # contrast_loss's ``normalise``
+
+
+def contrast_loss(flow: Tensor, batch: EventBatch, smooth_weight: float = 0.1, dequantise: bool = True,
+                  normalise: str = "active") -> Tensor:
     """Average-timestamp contrast-maximisation loss for ``flow [B, 2, H, W]`` (pixels over the window).
 
     For reference times 0 and 1 (window start / end) events move by ``(t_ref - tn) * u``;
     per polarity, the image of average weights ``sum(k * w) / sum(k)`` (``w`` = tn toward
-    the end, 1 - tn toward the start) is squared and summed, divided by the number of
-    pixels that received events.
+    the end, 1 - tn toward the start) is squared and summed, divided per sample by
+    (``normalise``) ``"active"``: the number of pixels the *warped* events reach (as in
+    Hagenaars et al. 2021), or ``"unwarped"``: the number of pixels the events occupy before
+    warping, a constant of the window. With ``"active"`` a flow that spreads the events over
+    more pixels enlarges the divisor, so it can pay even across the motion; with
+    ``"unwarped"`` only the sum itself (Zhu et al. 2019's loss) depends on the flow, and the
+    divisor keeps windows of different event counts on one scale.
 
     ``dequantise``: each event is placed uniformly at random inside its pixel (torch's
     global RNG) before warping. Event coordinates are integers, so with bilinear voting zero
@@ -120,12 +129,17 @@ def contrast_loss(flow: Tensor, batch: EventBatch, smooth_weight: float = 0.1, d
     then has a spurious minimum at zero with walls at +-0.5 px, and training drifts to the
     reversed flow (measured on the synthetic flow data). Jitter removes that lattice bias.
     """
+    if normalise not in CONTRAST_NORMS:
+        raise ValueError(f"normalise={normalise!r}: one of {', '.join(CONTRAST_NORMS)}")
     h, w = flow.shape[-2:]
     tn = normalized_time(batch)
     m = batch.mask.to(flow.dtype)
     u = flow_at_events(flow, batch)
     plane = (batch.p > 0).long()
     x, y = batch.x, batch.y
+    fixed = None
+    if normalise == "unwarped":  # pixels (per polarity plane) holding an event, at the events' own coordinates
+        fixed = (_splat(x.round(), y.round(), m, plane, h, w, 2) > 1e-3).to(flow.dtype).sum((1, 2, 3)).clamp_min(1)
     if dequantise:
         x = x + torch.rand_like(x) - 0.5
         y = y + torch.rand_like(y) - 0.5
@@ -136,7 +150,7 @@ def contrast_loss(flow: Tensor, batch: EventBatch, smooth_weight: float = 0.1, d
         k = _splat(xs, ys, m, plane, h, w, 2)
         kt = _splat(xs, ys, m * wt, plane, h, w, 2)
         avg = kt / (k + 1e-9)
-        active = (k > 1e-3).to(flow.dtype).sum((1, 2, 3)).clamp_min(1)
+        active = (k > 1e-3).to(flow.dtype).sum((1, 2, 3)).clamp_min(1) if fixed is None else fixed
         total = total + ((avg ** 2).sum((1, 2, 3)) / active).mean()
     return total + smooth_weight * smoothness_loss(flow)
 

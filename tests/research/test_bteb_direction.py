@@ -64,7 +64,7 @@ def test_flow_smooth_weight_reaches_the_contrast_loss(monkeypatch):
     seen = []
     import adapters.bteb
 
-    monkeypatch.setattr(adapters.bteb, "contrast_loss", lambda flow, ev, smooth_weight: seen.append(smooth_weight) or flow.sum())
+    monkeypatch.setattr(adapters.bteb, "contrast_loss", lambda flow, ev, smooth_weight, **kw: seen.append(smooth_weight) or flow.sum())
 
     class Ctx:
         models = {"flow": lambda ev: [torch.zeros(1, 2, 4, 4, requires_grad=True)]}

@@ -6,7 +6,8 @@ BTEB's reconstruction is known only up to the sign the flow gives it (photometri
 reconstruction network an inverted image. The synthetic world's files (ECD layout) hold no
 per-pixel flow, so the reference is the events themselves: for each window, the constant flow
 on a grid that minimises the contrast-maximisation loss the network was trained with
-(:func:`adapters.bteb.contrast_loss`, smoothness off, a fixed dequantisation draw). The probe
+(:func:`adapters.bteb.contrast_loss` with the run's ``flow_loss_norm``, smoothness off, a fixed
+dequantisation draw). The probe
 compares the network's mean flow over the crop with it: their cosine, and over the windows
 where the events moved (a best constant flow other than zero) the shares where the network
 points the same way (cosine > 0.5, within 60 degrees), the reverse way (< -0.5) or across.
@@ -31,10 +32,11 @@ GRID = tuple(float(v) for v in range(-12, 13, 2))  # px over the window, per axi
 DEQUANTISE_SEED = 0  # the same sub-pixel jitter for every flow scored on a window
 
 
-def best_constant_flow(events, height: int, width: int, grid: Sequence[float] = GRID) -> Tuple[Tuple[float, float], float, float]:
+def best_constant_flow(events, height: int, width: int, grid: Sequence[float] = GRID,
+                       normalise: str = "active") -> Tuple[Tuple[float, float], float, float]:
     """The constant flow ``(ux, uy)`` (px over the window) of ``grid x grid`` with the lowest
-    contrast loss on ``events`` (an :class:`ep2t.EventBatch` of one window); returns it, its loss
-    and zero flow's loss. The global RNG is left as it was."""
+    contrast loss (divided as ``normalise`` says) on ``events`` (an :class:`ep2t.EventBatch` of
+    one window); returns it, its loss and zero flow's loss. The global RNG is left as it was."""
     from adapters.bteb import contrast_loss
 
     def loss(ux: float, uy: float) -> float:
@@ -42,7 +44,7 @@ def best_constant_flow(events, height: int, width: int, grid: Sequence[float] = 
         f[:, 0], f[:, 1] = ux, uy
         with torch.random.fork_rng():
             torch.manual_seed(DEQUANTISE_SEED)
-            return float(contrast_loss(f, events, smooth_weight=0.0))
+            return float(contrast_loss(f, events, smooth_weight=0.0, normalise=normalise))
 
     scored = {(ux, uy): loss(ux, uy) for ux in grid for uy in grid}
     best = min(scored, key=scored.get)
@@ -75,7 +77,7 @@ def direction(run: Path, split: str, windows: int) -> Dict:
             ev = b["events"][0]
             net = models["flow"](ev)[-1].float()
             mean = [float(v) for v in net.mean((2, 3))[0]]
-            best, l_best, l_zero = best_constant_flow(ev, cfg.crop, cfg.crop)
+            best, l_best, l_zero = best_constant_flow(ev, cfg.crop, cfg.crop, normalise=cfg.flow_loss_norm)
             rows.append({"window": int(i), "sequence": RECON_SPLITS[split][ds.items[int(i)][0]], "events": int(ev.mask.sum()),
                          "best_constant_flow": list(best), "loss_best": l_best, "loss_zero": l_zero,
                          "network_mean_flow": mean, "cosine": _cosine(mean, best)})

@@ -41,20 +41,22 @@ def cgan_step(ctx, b, *, l1_weight: float) -> Dict[str, float]:
     return {"loss_g": lg.item(), "loss_d": ld.item()}
 
 
-def bteb_flow_step(ctx, b, *, smooth_weight: float) -> Dict[str, float]:
+def bteb_flow_step(ctx, b, *, smooth_weight: float, normalise: str = "active") -> Dict[str, float]:
+    """BTEB stage 1: the flow network by contrast maximisation (``adapters.bteb.contrast_loss``)."""
     from adapters.bteb import contrast_loss
 
     ev = b["events"][0]
     with ctx.autocast():
         flow = ctx.models["flow"](ev)[-1].float()
-    loss = contrast_loss(flow, ev, smooth_weight=smooth_weight)
+    loss = contrast_loss(flow, ev, smooth_weight=smooth_weight, normalise=normalise)
     ctx.backward_step(loss, "flow")
     return {"loss_cm": loss.item()}
 
 
 @torch.no_grad()
 def flow_validation_loss(flow: nn.Module, ds: ReconWindows, cfg, device) -> float:
-    """BTEB stage 1's loss (contrast + ``cfg.flow_smooth_weight`` x smoothness) averaged over the
+    """BTEB stage 1's loss (contrast, normalised by ``cfg.flow_loss_norm``, + ``cfg.flow_smooth_weight``
+    x smoothness) averaged over the
     windows of ``ds`` (batches of ``cfg.batch``), with one fixed dequantisation draw
     (``FLOW_VAL_SEED``) so that epochs are compared on the same jitter; torch's global RNG,
     which training draws from, is left as it was."""
@@ -66,7 +68,7 @@ def flow_validation_loss(flow: nn.Module, ds: ReconWindows, cfg, device) -> floa
         for s in range(0, len(ds), cfg.batch):
             ev = collate([ds[i] for i in range(s, min(s + cfg.batch, len(ds)))])["events"][0].to(device)
             k = ev.x.shape[0]
-            total += k * float(contrast_loss(flow(ev)[-1].float(), ev, smooth_weight=cfg.flow_smooth_weight))
+            total += k * float(contrast_loss(flow(ev)[-1].float(), ev, smooth_weight=cfg.flow_smooth_weight, normalise=cfg.flow_loss_norm))
             n += k
     return total / max(n, 1)
 

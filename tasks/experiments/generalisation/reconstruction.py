@@ -74,6 +74,10 @@ class ReconConfig:
     flow_augment: str = "none"
     # BTEB stage 1: the Charbonnier smoothness term's weight beside the contrast loss (the paper's 0.1)
     flow_smooth_weight: float = 0.1
+    # BTEB stage 1's contrast loss divides by the pixels the warped events reach ("active", as
+    # Hagenaars et al.) or by those the events hold before warping ("unwarped", a constant of
+    # the window: a flow that spreads events across the motion no longer pays); adapters.bteb.contrast_loss
+    flow_loss_norm: str = "active"
     # BTEB stage 1's kept epoch: "last", or "val": the lowest stage-1 loss on the validation
     # sequence's windows (``flow_validation_loss``; a run without validation keeps the last)
     flow_selection: str = "last"
@@ -106,7 +110,7 @@ class ReconConfig:
     label: str = "CPU preset: 128x128 crops, widths x1/4, small EP2T"
 
     def __post_init__(self) -> None:
-        from adapters.bteb import PHOTOMETRIC_NORMS
+        from adapters.bteb import CONTRAST_NORMS, PHOTOMETRIC_NORMS
         from tasks.data.dihedral import AUGMENTS
 
         if self.photometric not in PHOTOMETRIC_NORMS:
@@ -117,6 +121,8 @@ class ReconConfig:
             raise SystemExit(f"flow_smooth_weight={self.flow_smooth_weight!r}: must be >= 0")
         if self.schedule not in common.SCHEDULES:
             raise SystemExit(f"schedule={self.schedule!r}: one of {', '.join(common.SCHEDULES)}")
+        if self.flow_loss_norm not in CONTRAST_NORMS:
+            raise SystemExit(f"flow_loss_norm={self.flow_loss_norm!r}: one of {', '.join(CONTRAST_NORMS)}")
         if self.flow_selection not in FLOW_SELECTIONS:
             raise SystemExit(f"flow_selection={self.flow_selection!r}: one of {', '.join(FLOW_SELECTIONS)}")
         for key in ("flow_augment", "augment"):
@@ -276,7 +282,7 @@ class ReconstructionExperiment(PairExperiment):
     def training(self, models: Dict[str, nn.Module]) -> List[Training]:
         if self.args.model != "bteb":
             return [Training("train", list(models), make_cgan_step(self.cfg), self.train_ds, collate)]
-        flow_step = functools.partial(bteb_flow_step, smooth_weight=self.cfg.flow_smooth_weight)
+        flow_step = functools.partial(bteb_flow_step, smooth_weight=self.cfg.flow_smooth_weight, normalise=self.cfg.flow_loss_norm)
         flow_val = None
         if self.flow_val_ds is not None:
             flow_val = lambda m: flow_validation_loss(m["flow"], self.flow_val_ds, self.cfg, next(m["flow"].parameters()).device)  # noqa: E731
