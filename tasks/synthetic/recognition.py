@@ -156,15 +156,13 @@ def write_ncars_like(out: Path, per_class_train: int, per_class_test: int, seed:
     class follow the test ones, from a random stream of their own (files numbered on from
     ``per_class_train``): the first ``per_class_train`` and the test samples keep the bits they
     have without them."""
-    rng = np.random.default_rng(seed)
+    main, appended = np.random.default_rng(seed), np.random.default_rng([seed, 7])
     w, h = NCARS_SIZE
     cfg = SimulatorConfig(min_dt=5e-4, max_dt=2e-3, shot_noise_hz=NCARS_NOISE_HZ)
     counts = {}
     k = 0
-    for split, n, first in (("n-cars_train", per_class_train, 0), ("n-cars_test", per_class_test, 0),
-                            ("n-cars_train", more_train, per_class_train)):
-        if split == "n-cars_train" and first:
-            rng = np.random.default_rng([seed, 7])  # the appended samples' own stream
+    for split, n, first, rng in (("n-cars_train", per_class_train, 0, main), ("n-cars_test", per_class_test, 0, main),
+                                 ("n-cars_train", more_train, per_class_train, appended)):
         for cls in ("cars", "background"):
             for i in range(first, first + n):
                 f = street_scene(rng, w, h, with_car=cls == "cars")

@@ -54,9 +54,8 @@ def test_bteb_direction_command(work, tmp_path):
         tasks_main(["bteb-direction", str(run), "--windows", "0"])
 
 
-def test_flow_smooth_weight_reaches_the_contrast_loss(monkeypatch):
+def test_flow_smooth_weight_reaches_the_contrast_loss(monkeypatch, flow_step_ctx):
     """ReconConfig.flow_smooth_weight is the weight stage 1 trains with; a negative one is refused."""
-    from tasks.experiments.generalisation import reconstruction
     from tasks.experiments.generalisation.reconstruction import ReconConfig, bteb_flow_step
 
     with pytest.raises(SystemExit, match="flow_smooth_weight=-1"):
@@ -66,16 +65,5 @@ def test_flow_smooth_weight_reaches_the_contrast_loss(monkeypatch):
 
     monkeypatch.setattr(adapters.bteb, "contrast_loss", lambda flow, ev, smooth_weight, **kw: seen.append(smooth_weight) or flow.sum())
 
-    class Ctx:
-        models = {"flow": lambda ev: [torch.zeros(1, 2, 4, 4, requires_grad=True)]}
-
-        @staticmethod
-        def autocast():
-            return torch.autocast("cpu", enabled=False)
-
-        @staticmethod
-        def backward_step(loss, name):
-            pass
-
-    bteb_flow_step(Ctx, {"events": [None]}, smooth_weight=2.5)
+    bteb_flow_step(flow_step_ctx, {"events": [None]}, smooth_weight=2.5)
     assert seen == [2.5]

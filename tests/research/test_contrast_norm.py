@@ -63,7 +63,7 @@ def test_unwarped_loss_is_lowest_at_the_motion(v):
     assert best == v and l_best < l_zero
 
 
-def test_flow_loss_norm_reaches_stage_one(monkeypatch):
+def test_flow_loss_norm_reaches_stage_one(monkeypatch, flow_step_ctx):
     """ReconConfig.flow_loss_norm is what stage 1 trains with; unknown values are refused."""
     import adapters.bteb
     from tasks.experiments.generalisation.recon_steps import bteb_flow_step
@@ -75,16 +75,5 @@ def test_flow_loss_norm_reaches_stage_one(monkeypatch):
     seen = []
     monkeypatch.setattr(adapters.bteb, "contrast_loss", lambda flow, ev, smooth_weight, normalise: seen.append(normalise) or flow.sum())
 
-    class Ctx:
-        models = {"flow": lambda ev: [torch.zeros(1, 2, 4, 4, requires_grad=True)]}
-
-        @staticmethod
-        def autocast():
-            return torch.autocast("cpu", enabled=False)
-
-        @staticmethod
-        def backward_step(loss, name):
-            pass
-
-    bteb_flow_step(Ctx, {"events": [None]}, smooth_weight=0.1, normalise="unwarped")
+    bteb_flow_step(flow_step_ctx, {"events": [None]}, smooth_weight=0.1, normalise="unwarped")
     assert seen == ["unwarped"]

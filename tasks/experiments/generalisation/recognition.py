@@ -128,14 +128,15 @@ class RecognitionExperiment(PairExperiment):
             self.data_root = root
         else:
             data = self.data_root = args.data
+        # the synthetic sets name their splits in the manifest: N-Caltech101's (train, val) shares
+        # (more test samples, the training set of earlier versions' size), N-Cars' validation share
+        # (larger than real data's 10 %); real data keeps the readers' defaults
+        manifest = json.loads((root / "manifest.json").read_text()) if args.data is None else {}
         if args.dataset == "ncaltech101":
-            # the synthetic set names its (train, val) shares (more test samples, the training set of
-            # earlier versions' size); real data keeps the 70 / 15 / 15 split
-            manifest = root / "manifest.json" if args.data is None else None
-            shares = json.loads(manifest.read_text()).get("ncaltech101_split") if manifest is not None else None
+            shares = manifest.get("ncaltech101_split")
             make = functools.partial(ncaltech101, fractions=tuple(shares)) if shares else ncaltech101
-        else:  # the synthetic set names its validation share (a larger one than real data's 10 %)
-            share = json.loads((root / "manifest.json").read_text()).get("ncars_val_share") if args.data is None else None
+        else:
+            share = manifest.get("ncars_val_share")
             make = functools.partial(ncars, val_share=share) if share else ncars
         # the split follows the data's seed, not the training seed: every training seed is tested on the same samples
         self.splits = {s: Recognition(make(data, s, seed=args.world_seed), self.cfg, s == "train", args.seed) for s in ("train", "val", "test")}

@@ -283,15 +283,16 @@ class ReconstructionExperiment(PairExperiment):
         if self.args.model != "bteb":
             return [Training("train", list(models), make_cgan_step(self.cfg), self.train_ds, collate)]
         flow_step = functools.partial(bteb_flow_step, smooth_weight=self.cfg.flow_smooth_weight, normalise=self.cfg.flow_loss_norm)
-        flow_val = None
-        if self.flow_val_ds is not None:
-            flow_val = lambda m: flow_validation_loss(m["flow"], self.flow_val_ds, self.cfg, next(m["flow"].parameters()).device)  # noqa: E731
         return [Training("flow", ["flow"], flow_step, self.flow_ds, collate, self.cfg.flow_epochs, shared=True,
-                         validate=flow_val, val_metric="loss_cm"),
+                         validate=self.flow_validation if self.flow_val_ds is not None else None, val_metric="loss_cm"),
                 Training("recon", ["net"], make_bteb_recon_step(models, self.cfg), self.seq_ds, collate, self.cfg.bteb_epochs)]
 
     def has_validation(self) -> bool:
         return self.val_ds is not None
+
+    def flow_validation(self, models: Dict[str, nn.Module]) -> float:
+        """BTEB stage 1's score on the validation windows (``flow_selection: val``)."""
+        return flow_validation_loss(models["flow"], self.flow_val_ds, self.cfg, next(models["flow"].parameters()).device)
 
     def validate(self, models: Dict[str, nn.Module]) -> float:
         """Mean per-frame validation MSE (BTEB: after the same affine fit as the test metrics)."""

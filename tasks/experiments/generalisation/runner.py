@@ -70,6 +70,11 @@ def pair_workers(args: argparse.Namespace, n_variants: int, threads: int, device
     return auto_workers(n_variants, device, distributed, threads)
 
 
+def _cpu_states(models: Dict[str, nn.Module], names) -> Dict[str, Dict[str, torch.Tensor]]:
+    """The named models' weights, detached on the CPU (what a validation choice keeps)."""
+    return {k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in names}
+
+
 def _worker_experiment(cls: type, args: argparse.Namespace, fingerprint: Optional[str]) -> "PairExperiment":
     """``cls(args)`` in a worker process, with the parent's data fingerprint (real data is not
     hashed again)."""
@@ -268,7 +273,7 @@ class PairExperiment(Experiment):
 
         def on_epoch_end(epoch: int) -> Dict[str, float]:
             value = float(tr.validate(models))
-            best.offer(epoch, value, lambda: {k: {n: t.detach().cpu() for n, t in m.state_dict().items()} for k, m in models.items()})
+            best.offer(epoch, value, lambda: _cpu_states(models, list(models)))
             for m in models.values():
                 m.train()
             return {f"val_{tr.name}_{tr.val_metric}": value}
@@ -293,8 +298,7 @@ class PairExperiment(Experiment):
         def fn(epoch: int) -> Dict[str, float]:
             score = self.validate(models)
             value, tie = (float(score[0]), float(score[1])) if self.val_tie_metric else (float(score), None)
-            best.offer(epoch, value, lambda: {k: {n: t.detach().cpu() for n, t in models[k].state_dict().items()} for k in self.selected_models},
-                       tie=tie)
+            best.offer(epoch, value, lambda: _cpu_states(models, self.selected_models), tie=tie)
             for m in models.values():
                 m.train()
             extra = {f"val_{k}": float(v) for k, v in self.val_details.items()}
